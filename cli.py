@@ -1,0 +1,292 @@
+"""The `geodt` command line: thin wrappers that parse options and call the library.
+
+Exit codes: 0 on success, 1 when a check fails (validate), 2 on bad input, with one line that
+names the file, the key and the reason.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from dataset.errors import DatasetError
+from dataset.model import toolkit_version
+
+app = typer.Typer(help="geodt: safe multi-task offline RL toolkit.", no_args_is_help=True,
+                  pretty_exceptions_enable=False)
+dataset_app = typer.Typer(help="Validate, convert, describe, split and fetch datasets.",
+                          no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+console = Console()
+err_console = Console(stderr=True)
+F = TypeVar("F", bound=Callable[..., Any])
+EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 1, 2
+
+
+def _version(value: bool) -> None:
+    if value:
+        console.print(f"geodt {toolkit_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    """geodt: collect, version and train on safe offline RL datasets."""
+
+
+def bad_input(message: str) -> typer.Exit:
+    """Print one error line and return the exit to raise."""
+    err_console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(EXIT_BAD_INPUT)
+
+
+def reports_errors(func: F) -> F:
+    """Turn dataset errors and bad values into one line on stderr and exit status 2."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except DatasetError as exc:
+            raise bad_input(exc.one_line()) from None
+        except ValueError as exc:
+            raise bad_input(str(exc)) from None
+        except KeyboardInterrupt:
+            err_console.print("interrupted; no partial output was kept")
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _format_names() -> str:
+    from dataset.formats import format_names
+    return ", ".join(format_names())
+
+
+@dataset_app.command("info")
+@reports_errors
+def info_command(path: Annotated[Path, typer.Argument(help="A dataset file.")]) -> None:
+    """Print format, env, counts, dims and the content hash.
+
+    Example: geodt dataset info data/SafetyCarRun-v0-40-651.hdf5
+    """
+    from dataset import io
+
+    described = io.info(path)
+    meta = described.meta
+    rows = [("path", described.path), ("format", described.format), ("env id", meta.env_id),
+            ("robot", meta.robot), ("task", meta.task), ("episodes", str(described.n_episodes)),
+            ("transitions", str(described.n_transitions)), ("obs dim", str(described.obs_dim)),
+            ("act dim", str(described.act_dim)), ("source", meta.source),
+            ("episode fields", ", ".join(described.episode_fields) or "-"),
+            ("content hash", described.content_hash)]
+    for key, value in rows:
+        print(f"{key:<15} {value}")
+
+
+@dataset_app.command("validate")
+@reports_errors
+def validate_command(
+    paths: Annotated[list[Path], typer.Argument(help="Dataset files to check.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the reports as JSON.")] = False,
+) -> None:
+    """Check files for errors and warnings; exit 1 when any file has an error.
+
+    Example: geodt dataset validate data/*.hdf5 --json
+    """
+    from dataset.validate import validate_files
+
+    reports = validate_files(paths)
+    if as_json:
+        print(json.dumps([r.to_dict() for r in reports], indent=2))
+    else:
+        for report in reports:
+            _print_report(report)
+    if any(not r.ok for r in reports):
+        raise typer.Exit(EXIT_CHECK_FAILED)
+
+
+def _print_report(report: Any) -> None:
+    status = "[green]ok[/]" if report.ok else "[red]FAILED[/]"
+    console.print(f"{report.path}: {status} ({report.format or '?'}, {report.n_episodes} "
+                  f"episodes, {report.n_transitions} steps, {len(report.errors)} errors, "
+                  f"{len(report.warnings)} warnings)")
+    for f in report.findings:
+        color = "red" if f.level == "error" else "yellow"
+        where = f" first at step {f.first_index}" if f.first_index is not None else ""
+        console.print(f"  [{color}]{f.level}[/] {f.check} [{f.key}]: {f.message} "
+                      f"(x{f.count}{where})", highlight=False)
+
+
+@dataset_app.command("convert")
+@reports_errors
+def convert_command(
+    src: Annotated[Path, typer.Argument(help="Source dataset.")],
+    dst: Annotated[Path, typer.Argument(help="Destination (format from its extension).")],
+    to: Annotated[str | None, typer.Option(help="Destination format name.")] = None,
+    part_rows: Annotated[int | None, typer.Option(
+        help="Parquet only: write a folder of parts of about this many rows each.")] = None,
+) -> None:
+    """Convert losslessly between formats (hdf5, parquet, mcap), streaming episode chunks.
+
+    Example: geodt dataset convert data/car-run.hdf5 data/car-run.parquet
+    """
+    from dataset import io
+
+    options = {"rows_per_part": part_rows} if part_rows else {}
+    result = io.convert(src, dst, to=to, **options)
+    console.print(f"wrote {dst} ({result.target_format}) from {src} ({result.source_format}): "
+                  f"{result.n_episodes} episodes, {result.n_transitions} steps, content hash "
+                  f"{result.content_hash}")
+
+
+@dataset_app.command("stats")
+@reports_errors
+def stats_command(
+    paths: Annotated[list[Path] | None, typer.Argument(help="Dataset files.")] = None,
+    manifest: Annotated[Path | None, typer.Option(help="Use the datasets of a manifest.")] = None,
+    fmt: Annotated[str, typer.Option("--format", help="table, markdown, csv, json or latex."
+                                     )] = "table",
+    ddof: Annotated[int, typer.Option(help="Std convention: 0 = population (default), "
+                                      "1 = sample.")] = 0,
+) -> None:
+    """Table 4 statistics per robot and task: trajectories, reward and cost mean +/- std.
+
+    Average Reward and Average Cost are the mean +/- standard deviation over trajectories of the
+    undiscounted per-trajectory sum; the std is the population std (ddof=0) unless --ddof 1.
+
+    Example: geodt dataset stats --manifest manifests/car.yaml --format latex
+    """
+    from dataset.stats import OUTPUT_FORMATS, compute_stats, render
+
+    if fmt not in OUTPUT_FORMATS:
+        raise bad_input(f"--format: {fmt!r}; expected one of {', '.join(OUTPUT_FORMATS)}")
+    files = list(paths or [])
+    if manifest is not None:
+        from dataset.manifest import load_manifest
+        files += [e.resolved_path() for e in load_manifest(manifest).datasets]
+    if not files:
+        raise bad_input("give dataset files or --manifest FILE")
+    rows = compute_stats(files, ddof=ddof)
+    if fmt == "table":
+        table = Table(title="Dataset statistics (Table 4 layout)")
+        for header in ("Domain", "Task", "Trajectories", "Average Reward", "Average Cost"):
+            table.add_column(header, justify="right" if header == "Trajectories" else "left")
+        for row in rows:
+            table.add_row(*row.cells())
+        console.print(table)
+    else:
+        print(render(rows, fmt))
+
+
+@dataset_app.command("split")
+@reports_errors
+def split_command(
+    path: Annotated[Path | None, typer.Argument(help="A dataset file.")] = None,
+    manifest: Annotated[Path | None, typer.Option(help="Split every dataset of a manifest."
+                                                  )] = None,
+    eval_fraction: Annotated[float, typer.Option(help="Share of trajectories held out.")] = 0.1,
+    seed: Annotated[int, typer.Option(help="Shuffle seed.")] = 0,
+) -> None:
+    """Seeded train/eval split by trajectory; the episode indices are saved with their hash.
+
+    Example: geodt dataset split --manifest manifests/car.yaml --eval-fraction 0.1 --seed 0
+    """
+    from dataset import io
+    from dataset.manifest import load_manifest
+    from dataset.split import make_split, save_splits
+
+    if (path is None) == (manifest is None):
+        raise bad_input("give exactly one of PATH or --manifest FILE")
+    if manifest is not None:
+        entries = load_manifest(manifest).datasets
+        splits = [make_split(e.id, e.content_hash, e.episodes, eval_fraction, seed)
+                  for e in entries]
+        target: Path = manifest
+    else:
+        described = io.info(path)
+        splits = [make_split(path.name, described.content_hash, described.n_episodes,
+                             eval_fraction, seed)]
+        target = path
+    written = save_splits(target, splits)
+    for s in splits:
+        console.print(f"{s.dataset_id}: {len(s.train)} train / {len(s.eval)} eval episodes "
+                      f"(seed {s.seed}, sha256 {s.sha256[:16]}...)")
+    console.print(f"wrote {written}")
+
+
+@dataset_app.command("register")
+@reports_errors
+def register_command(
+    path: Annotated[Path, typer.Argument(help="A dataset file.")],
+    manifest: Annotated[Path, typer.Option(help="Manifest to add the entry to (created if "
+                                           "missing).")],
+    dataset_id: Annotated[str | None, typer.Option("--id", help="Entry id.")] = None,
+    kappa: Annotated[float | None, typer.Option(help="Cost threshold normalizing cost "
+                                                "(default 10, Gather 1).")] = None,
+    reward_range: Annotated[str | None, typer.Option(
+        help="r_min,r_max normalizing reward (default: from the data).")] = None,
+) -> None:
+    """Add (or replace) a manifest entry for a file: hash, counts, dims, kappa, reward range.
+
+    Example: geodt dataset register data/car-run.hdf5 --manifest manifests/mine.yaml --id car-run
+    """
+    from dataset.manifest import entry_for_file, upsert_entry
+
+    bounds = _parse_range(reward_range) if reward_range else None
+    entry = entry_for_file(path, dataset_id, kappa, bounds)
+    upsert_entry(manifest, entry)
+    console.print(f"{manifest}: {entry.id} -> {entry.path} ({entry.episodes} episodes, "
+                  f"hash {entry.content_hash[:16]}...)")
+
+
+def _parse_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--reward-range: {text!r}; expected two numbers 'r_min,r_max'") from None
+    return lo, hi
+
+
+@dataset_app.command("fetch")
+@reports_errors
+def fetch_command(
+    name: Annotated[str, typer.Argument(help="DSRL dataset name, e.g. OfflineCarRun-v0.")],
+    out: Annotated[Path | None, typer.Option(help="Folder (default: the data root).")] = None,
+    manifest: Annotated[Path, typer.Option(help="Manifest that records the file.")] = Path(
+        "manifests/dsrl.yaml"),
+    base_url: Annotated[str | None, typer.Option(help="Mirror base URL (or $GEODT_DSRL_URL)."
+                                                 )] = None,
+) -> None:
+    """Download a public DSRL file (resumable, atomic) and record its size and sha256.
+
+    Example: geodt dataset fetch OfflineCarRun-v0
+    """
+    from dataset.fetch_manifest import fetch_into_manifest
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), DownloadColumn(),
+                  TimeRemainingColumn(), console=err_console) as progress:
+        task = progress.add_task(f"fetch {name}", total=None)
+
+        def update(done: int, total: int | None) -> None:
+            progress.update(task, completed=done, total=total)
+
+        entry = fetch_into_manifest(name, out, manifest, base_url, update)
+    console.print(f"{manifest}: {entry.id} -> {entry.path} ({entry.file_size} bytes, sha256 "
+                  f"{entry.file_sha256})")
+
+
+if __name__ == "__main__":
+    sys.exit(app())

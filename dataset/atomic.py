@@ -1,0 +1,61 @@
+"""Atomic writes: write under a temporary name in the destination folder, rename when complete.
+
+An interrupted or failed command leaves no file that looks complete under the final name; the
+temporary name starts with a dot and ends in `.partial` so it is never mistaken for data.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def temporary_sibling(path: Path) -> Path:
+    """A unique hidden name next to `path`."""
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path to write (a file or a folder); move it to `path` on success.
+
+    On any exception, KeyboardInterrupt included, the temporary is removed and `path` is left as
+    it was.
+    """
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_sibling(final)
+    try:
+        yield tmp
+        _replace(tmp, final)
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def _replace(tmp: Path, final: Path) -> None:
+    if tmp.is_dir() and final.exists():
+        # A folder cannot replace an existing one in one rename: move the old one aside first.
+        old = temporary_sibling(final)
+        os.replace(final, old)
+        os.replace(tmp, final)
+        _remove(old)
+    else:
+        os.replace(tmp, final)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write a small text file atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)

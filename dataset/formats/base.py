@@ -1,0 +1,109 @@
+"""The interface every storage format implements, and the registry keyed by format name."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dataset.errors import NotAFileError, UnknownFormatError
+from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories, concatenate
+
+# Steps per chunk when streaming; whole episodes are never split across chunks.
+DEFAULT_CHUNK_ROWS = 65536
+
+
+@dataclass
+class StoredColumn:
+    """How a column is stored in a file: dtype and full shape, before any cast."""
+
+    dtype: np.dtype
+    shape: tuple[int, ...]
+
+
+@dataclass
+class FileSummary:
+    """What can be learned from a file without reading its arrays."""
+
+    meta: DatasetMeta
+    columns: dict[str, StoredColumn]
+    n_transitions: int
+
+
+class Format(ABC):
+    """A storage format: how to read chunks of whole episodes and how to write them."""
+
+    name: str
+    extensions: tuple[str, ...]
+    description: str
+
+    @abstractmethod
+    def summary(self, path: Path) -> FileSummary:
+        """Metadata and stored column layout, without reading the arrays."""
+
+    @abstractmethod
+    def iter_chunks(
+        self, path: Path, columns: Sequence[str] = COLUMN_NAMES,
+        rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
+    ) -> Iterator[Trajectories]:
+        """Chunks of whole episodes, in order, holding `columns` (the flags are always read)."""
+
+    @abstractmethod
+    def write(self, path: Path, chunks: Iterable[Trajectories], **options: object) -> None:
+        """Write the chunks to `path` (already a temporary path: the caller renames it)."""
+
+    def read(self, path: Path, columns: Sequence[str] = COLUMN_NAMES) -> Trajectories:
+        """All episodes in memory. Formats override this when they can avoid a concatenation."""
+        return concatenate(self.iter_chunks(path, columns))
+
+    def check_path(self, path: Path) -> None:
+        """Refuse a path that does not exist or is a folder where a file is expected."""
+        if not path.exists():
+            raise NotAFileError(path, None, "no such file")
+        if not path.is_file():
+            raise NotAFileError(path, None, f"not a file; a {self.name} dataset is one file")
+
+
+_REGISTRY: dict[str, Format] = {}
+
+
+def register(fmt: Format) -> Format:
+    """Add a format to the registry (its name must be new)."""
+    if fmt.name in _REGISTRY:
+        raise ValueError(f"format {fmt.name!r} registered twice")
+    _REGISTRY[fmt.name] = fmt
+    return fmt
+
+
+def format_names() -> list[str]:
+    """Registered format names, in registration order."""
+    return list(_REGISTRY)
+
+
+def get_format(name: str, path: str | Path | None = None) -> Format:
+    """The format called `name`; UnknownFormatError lists the ones that exist."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise UnknownFormatError(path, "format",
+                                 f"unknown format {name!r}; known: {', '.join(_REGISTRY)}") from None
+
+
+def all_extensions() -> list[str]:
+    return [ext for fmt in _REGISTRY.values() for ext in fmt.extensions]
+
+
+def format_for_path(path: str | Path, name: str | None = None) -> Format:
+    """The format named `name`, else the one whose extension `path` has."""
+    if name:
+        return get_format(name, path)
+    suffix = Path(path).suffix.lower()
+    for fmt in _REGISTRY.values():
+        if suffix in fmt.extensions:
+            return fmt
+    raise UnknownFormatError(path, "extension",
+                             f"unknown extension {suffix or '(none)'!r}; expected one of "
+                             f"{', '.join(all_extensions())} or --to FORMAT")

@@ -1,0 +1,234 @@
+"""DSRL's flat HDF5 layout.
+
+The seven DSRL keys sit at the file root, gzip-compressed, exactly as DSRL's loader expects, so
+DSRL's own files load unchanged and files written here load in DSRL's loader. Our extras go where
+that loader ignores them: the dataset metadata is the JSON root attribute `geodt_meta`, and
+per-episode metadata is one dataset per field in the group `geodt_episodes/` (DSRL's loader reads
+every dataset it finds but only uses the seven keys).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from dataset.atomic import atomic_path
+from dataset.errors import CorruptFileError, MissingKeyError, ShapeError
+from dataset.formats.base import (
+    DEFAULT_CHUNK_ROWS,
+    FileSummary,
+    Format,
+    StoredColumn,
+    register,
+)
+from dataset.model import (
+    COLUMN_NAMES,
+    COLUMN_SPECS,
+    FLAG_COLUMNS,
+    DatasetMeta,
+    Trajectories,
+    canonical_column,
+    check_column_shapes,
+    episode_groups,
+    episode_ends,
+)
+
+META_ATTR = "geodt_meta"
+EPISODE_GROUP = "geodt_episodes"
+# ~1 MiB of raw bytes per HDF5 chunk: large enough for gzip, small enough for partial reads.
+TARGET_CHUNK_BYTES = 1 << 20
+# The raw-data chunk cache per open dataset; a slice read touching two chunks decodes each once.
+CHUNK_CACHE_BYTES = 16 << 20
+# DSRL file names: <EnvName>-<max cost>-<n trajectories>.hdf5
+_DSRL_NAME = re.compile(r"^(Safety\w+?-v\d+)-")
+
+
+def _open(path: Path) -> h5py.File:
+    try:
+        return h5py.File(path, "r", rdcc_nbytes=CHUNK_CACHE_BYTES)
+    except OSError as exc:
+        raise CorruptFileError(path, None, f"not a readable HDF5 file ({_short(exc)})") from exc
+
+
+def _short(exc: BaseException) -> str:
+    return str(exc).split("\n")[0][:200]
+
+
+def _dataset(handle: h5py.File, path: Path, name: str) -> h5py.Dataset:
+    item = handle.get(name)
+    if item is None:
+        raise MissingKeyError(path, name, "required DSRL key missing")
+    if not isinstance(item, h5py.Dataset):
+        raise ShapeError(path, name, "expected a dataset, found a group")
+    return item
+
+
+def _squeeze_scalar(name: str, array: np.ndarray) -> np.ndarray:
+    # DSRL's loader accepts (N, 1) for scalar columns and squeezes them; so do we.
+    if COLUMN_SPECS[name].width is None and array.ndim == 2 and array.shape[1] == 1:
+        return array[:, 0]
+    return array
+
+
+def _read_slice(ds: h5py.Dataset, path: Path, name: str, lo: int, hi: int) -> np.ndarray:
+    try:
+        raw = ds[lo:hi]
+    except (OSError, ValueError) as exc:
+        raise CorruptFileError(path, name, f"cannot read rows {lo}:{hi} ({_short(exc)})") from exc
+    return canonical_column(name, _squeeze_scalar(name, raw), str(path))
+
+
+def _read_meta(handle: h5py.File, path: Path) -> DatasetMeta:
+    text = handle.attrs.get(META_ATTR)
+    if text is not None:
+        return DatasetMeta.from_json(text, str(path))
+    # A DSRL file of its own: infer what the name and shapes tell.
+    match = _DSRL_NAME.match(path.name)
+    obs = _dataset(handle, path, "observations").shape
+    act = _dataset(handle, path, "actions").shape
+    return DatasetMeta.for_env(match.group(1) if match else "",
+                               obs[1] if len(obs) > 1 else 0,
+                               act[1] if len(act) > 1 else 0, source="dsrl")
+
+
+def _read_episode_meta(handle: h5py.File, path: Path) -> dict[str, np.ndarray]:
+    group = handle.get(EPISODE_GROUP)
+    if group is None:
+        return {}
+    out = {}
+    for key, ds in group.items():
+        values = ds[()]
+        if h5py.check_string_dtype(ds.dtype) is not None:
+            values = np.array([v.decode() for v in values], dtype=object)
+        out[key] = values
+    return out
+
+
+class Hdf5Format(Format):
+    """DSRL-compatible flat HDF5 (`.hdf5`, `.h5`)."""
+
+    name = "hdf5"
+    extensions = (".hdf5", ".h5")
+    description = "DSRL flat HDF5: the seven keys at the root, gzip"
+
+    def summary(self, path: Path) -> FileSummary:
+        self.check_path(path)
+        with _open(path) as handle:
+            columns = {}
+            for name in COLUMN_NAMES:
+                ds = _dataset(handle, path, name)
+                columns[name] = StoredColumn(ds.dtype, ds.shape)
+            meta = _read_meta(handle, path)
+        n = columns["terminals"].shape[0] if columns["terminals"].shape else 0
+        return FileSummary(meta, columns, n)
+
+    def iter_chunks(
+        self, path: Path, columns: Sequence[str] = COLUMN_NAMES,
+        rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
+    ) -> Iterator[Trajectories]:
+        self.check_path(path)
+        names = _with_flags(columns)
+        with _open(path) as handle:
+            meta = _read_meta(handle, path)
+            datasets = {n: _dataset(handle, path, n) for n in names}
+            _check_lengths(datasets, path)
+            flags = {n: _read_slice(datasets[n], path, n, 0, datasets[n].shape[0])
+                     for n in FLAG_COLUMNS}
+            ends = episode_ends(flags["terminals"], flags["timeouts"])
+            episode_meta = _read_episode_meta(handle, path)
+            for first, stop in episode_groups(ends, rows_per_chunk):
+                lo = 0 if first == 0 else int(ends[first - 1])
+                hi = int(ends[stop - 1])
+                cols = {n: (flags[n][lo:hi] if n in flags
+                            else _read_slice(datasets[n], path, n, lo, hi)) for n in names}
+                check_column_shapes(cols, str(path))
+                yield Trajectories(cols, meta, {k: v[first:stop] for k, v in episode_meta.items()},
+                                   first)
+
+    def read(self, path: Path, columns: Sequence[str] = COLUMN_NAMES) -> Trajectories:
+        self.check_path(path)
+        names = _with_flags(columns)
+        with _open(path) as handle:
+            meta = _read_meta(handle, path)
+            datasets = {n: _dataset(handle, path, n) for n in names}
+            _check_lengths(datasets, path)
+            cols = {n: _read_slice(ds, path, n, 0, ds.shape[0]) for n, ds in datasets.items()}
+            check_column_shapes(cols, str(path))
+            return Trajectories(cols, meta, _read_episode_meta(handle, path))
+
+    def write(self, path: Path, chunks: Iterable[Trajectories], compression: str | None = "gzip",
+              **options: object) -> None:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as handle:
+            writer = _StreamWriter(handle, compression)
+            for chunk in chunks:
+                writer.append(chunk)
+            writer.finish()
+
+
+def _with_flags(columns: Sequence[str]) -> list[str]:
+    return [*[c for c in columns if c not in FLAG_COLUMNS], *FLAG_COLUMNS]
+
+
+def _check_lengths(datasets: dict[str, h5py.Dataset], path: Path) -> None:
+    lengths = {n: (ds.shape[0] if ds.shape else 0) for n, ds in datasets.items()}
+    if len(set(lengths.values())) > 1:
+        raise ShapeError(path, "lengths", f"columns differ in length: {lengths}")
+
+
+class _StreamWriter:
+    """Appends chunks to resizable datasets so memory does not grow with the dataset."""
+
+    def __init__(self, handle: h5py.File, compression: str | None) -> None:
+        self.handle = handle
+        self.compression = compression
+        self.meta: DatasetMeta | None = None
+        self.rows = 0
+        self.episodes = 0
+        self.episode_fields: list[str] | None = None
+
+    def _create(self, chunk: Trajectories) -> None:
+        self.meta = chunk.meta
+        for name in COLUMN_NAMES:
+            array = chunk.columns[name]
+            width = array.shape[1:]
+            row_bytes = max(1, array.dtype.itemsize * int(np.prod(width, dtype=np.int64)))
+            rows = max(1024, TARGET_CHUNK_BYTES // row_bytes)
+            self.handle.create_dataset(name, shape=(0, *width), maxshape=(None, *width),
+                                       dtype=COLUMN_SPECS[name].dtype, chunks=(rows, *width),
+                                       compression=self.compression)
+        group = self.handle.create_group(EPISODE_GROUP, track_order=True)
+        self.episode_fields = list(chunk.episode_meta)
+        for key, values in chunk.episode_meta.items():
+            dtype = h5py.string_dtype() if values.dtype == object else values.dtype
+            group.create_dataset(key, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(4096,))
+
+    def append(self, chunk: Trajectories) -> None:
+        if self.meta is None:
+            self._create(chunk)
+        if list(chunk.episode_meta) != self.episode_fields:
+            raise ValueError(f"episode metadata fields changed between chunks: "
+                             f"{self.episode_fields} then {list(chunk.episode_meta)}")
+        n = chunk.n_transitions
+        for name in COLUMN_NAMES:
+            ds = self.handle[name]
+            ds.resize(self.rows + n, axis=0)
+            ds[self.rows:] = chunk.columns[name]
+        group = self.handle[EPISODE_GROUP]
+        for key, values in chunk.episode_meta.items():
+            ds = group[key]
+            ds.resize(self.episodes + len(values), axis=0)
+            ds[self.episodes:] = values
+        self.rows += n
+        self.episodes += chunk.n_episodes
+
+    def finish(self) -> None:
+        if self.meta is None:
+            raise ValueError("no episodes to write")
+        self.handle.attrs[META_ATTR] = self.meta.to_json()
+
+
+register(Hdf5Format())

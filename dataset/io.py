@@ -1,0 +1,131 @@
+"""Reading, writing and converting datasets through the format registry.
+
+Nothing outside `dataset/` opens an HDF5, Parquet or MCAP file: everything goes through here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import dataset.formats.hdf5  # noqa: F401  (registers the format)
+import dataset.formats.mcap  # noqa: F401
+import dataset.formats.parquet  # noqa: F401
+from dataset.formats import DEFAULT_CHUNK_ROWS, FileSummary, Format, format_for_path
+from dataset.hashing import ContentHasher
+from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories
+
+
+def detect(path: str | Path, fmt: str | None = None) -> Format:
+    """The format of `path` (by extension unless `fmt` names one)."""
+    return format_for_path(path, fmt)
+
+
+def summary(path: str | Path, fmt: str | None = None) -> FileSummary:
+    """Metadata and stored layout of a file, without reading its arrays."""
+    return detect(path, fmt).summary(Path(path))
+
+
+def iter_chunks(path: str | Path, columns: Sequence[str] = COLUMN_NAMES,
+                rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
+                fmt: str | None = None) -> Iterator[Trajectories]:
+    """Stream a dataset as chunks of whole episodes."""
+    return detect(path, fmt).iter_chunks(Path(path), columns, rows_per_chunk)
+
+
+def read(path: str | Path, columns: Sequence[str] = COLUMN_NAMES,
+         fmt: str | None = None) -> Trajectories:
+    """Load a dataset (or a projection of its columns) into memory."""
+    return detect(path, fmt).read(Path(path), columns)
+
+
+def write(path: str | Path, data: Trajectories | Iterable[Trajectories],
+          fmt: str | None = None, **options: object) -> None:
+    """Write a dataset atomically; `data` is one in-memory set or an iterable of chunks."""
+    chunks = [data] if isinstance(data, Trajectories) else data
+    detect(path, fmt).write(Path(path), chunks, **options)
+
+
+def hashed(chunks: Iterable[Trajectories], hasher: ContentHasher) -> Iterator[Trajectories]:
+    """Pass chunks through while adding them to a content hash."""
+    for chunk in chunks:
+        hasher.update(chunk.columns)
+        yield chunk
+
+
+def content_hash_of(path: str | Path, fmt: str | None = None) -> str:
+    """Content hash of a file, streamed in chunks."""
+    hasher = ContentHasher()
+    for _ in hashed(iter_chunks(path, fmt=fmt), hasher):
+        pass
+    return hasher.hexdigest()
+
+
+@dataclass
+class ConversionResult:
+    """What `convert` did: formats, counts and the content hash that both files share."""
+
+    source_format: str
+    target_format: str
+    n_episodes: int
+    n_transitions: int
+    content_hash: str
+    raw_bytes: int
+
+
+def convert(src: str | Path, dst: str | Path, to: str | None = None,
+            rows_per_chunk: int = DEFAULT_CHUNK_ROWS, **options: object) -> ConversionResult:
+    """Stream `src` into `dst` chunk by chunk (memory bounded by one chunk for Parquet/MCAP)."""
+    source, target = detect(src), detect(dst, to)
+    if Path(src).resolve() == Path(dst).resolve():
+        from dataset.errors import DatasetError
+        raise DatasetError(dst, None, "destination is the source file")
+    hasher = ContentHasher()
+    counts = {"episodes": 0, "rows": 0, "bytes": 0}
+
+    def counted(chunks: Iterable[Trajectories]) -> Iterator[Trajectories]:
+        for chunk in chunks:
+            counts["episodes"] += chunk.n_episodes
+            counts["rows"] += chunk.n_transitions
+            counts["bytes"] += sum(v.nbytes for v in chunk.columns.values())
+            yield chunk
+
+    chunks = source.iter_chunks(Path(src), COLUMN_NAMES, rows_per_chunk)
+    target.write(Path(dst), counted(hashed(chunks, hasher)), **options)
+    return ConversionResult(source.name, target.name, counts["episodes"], counts["rows"],
+                            hasher.hexdigest(), counts["bytes"])
+
+
+@dataclass
+class DatasetInfo:
+    """What `geodt dataset info` prints."""
+
+    path: str
+    format: str
+    meta: DatasetMeta
+    n_episodes: int
+    n_transitions: int
+    obs_dim: int
+    act_dim: int
+    content_hash: str
+    episode_fields: list[str]
+
+
+def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
+    """Format, env, counts, dims and content hash of a dataset (streams the whole file once)."""
+    source = detect(path, fmt)
+    hasher = ContentHasher()
+    episodes = rows = 0
+    meta, fields = None, []
+    obs_dim = act_dim = 0
+    for chunk in hashed(source.iter_chunks(Path(path)), hasher):
+        meta, fields = chunk.meta, list(chunk.episode_meta)
+        obs_dim = chunk.columns["observations"].shape[1]
+        act_dim = chunk.columns["actions"].shape[1]
+        episodes += chunk.n_episodes
+        rows += chunk.n_transitions
+    if meta is None:
+        meta = source.summary(Path(path)).meta
+    return DatasetInfo(str(path), source.name, meta, episodes, rows, obs_dim, act_dim,
+                       hasher.hexdigest(), fields)

@@ -1,0 +1,234 @@
+"""Dataset manifests: YAML files that name datasets by id, path, format and content hash.
+
+A manifest has a `version`, a list `datasets`, and optional sections that later stages read
+(`split`, `prompt`, `model`, `train`). Relative dataset paths resolve against the data root:
+`./data` unless the environment variable `GEODT_DATA` names another folder.
+
+Loading refuses, naming the manifest, the entry and the field: unknown keys, wrong types, missing
+fields, duplicate ids, missing files and (when verifying) content or byte hash mismatches.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from dataset import io
+from dataset.atomic import write_text_atomic
+from dataset.envs import default_kappa
+from dataset.errors import HashMismatchError, ManifestError
+from dataset.hashing import file_sha256
+
+MANIFEST_VERSION = 1
+DATA_ROOT_ENV = "GEODT_DATA"
+DEFAULT_DATA_ROOT = "data"
+TOP_LEVEL_KEYS = {"version", "name", "description", "datasets", "split", "prompt", "model",
+                  "train"}
+
+
+def data_root() -> Path:
+    """Where relative dataset paths live: `$GEODT_DATA`, else `./data`."""
+    return Path(os.environ.get(DATA_ROOT_ENV) or DEFAULT_DATA_ROOT)
+
+
+@dataclass
+class DatasetEntry:
+    """One dataset of a manifest."""
+
+    id: str
+    path: str
+    format: str
+    env_id: str
+    robot: str
+    task: str
+    content_hash: str
+    episodes: int
+    transitions: int
+    obs_dim: int
+    act_dim: int
+    kappa: float
+    reward_range: list[float]
+    file_size: int | None = None
+    file_sha256: str | None = None
+    source: str | None = None
+
+    def resolved_path(self) -> Path:
+        """The file's location: absolute paths as given, relative ones under the data root."""
+        path = Path(self.path)
+        return path if path.is_absolute() else data_root() / path
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+# Field name -> accepted Python types (YAML gives ints for whole floats).
+_TYPES: dict[str, tuple[type, ...]] = {
+    "id": (str,), "path": (str,), "format": (str,), "env_id": (str,), "robot": (str,),
+    "task": (str,), "content_hash": (str,), "episodes": (int,), "transitions": (int,),
+    "obs_dim": (int,), "act_dim": (int,), "kappa": (int, float), "reward_range": (list,),
+    "file_size": (int,), "file_sha256": (str,), "source": (str,),
+}
+_REQUIRED = [f.name for f in fields(DatasetEntry) if f.default is not None and
+             f.name not in ("file_size", "file_sha256", "source")]
+
+
+@dataclass
+class Manifest:
+    """A parsed manifest: its datasets and the sections later stages read."""
+
+    path: Path
+    datasets: list[DatasetEntry]
+    sections: dict[str, Any]
+    version: int = MANIFEST_VERSION
+
+    def entry(self, dataset_id: str) -> DatasetEntry:
+        for entry in self.datasets:
+            if entry.id == dataset_id:
+                return entry
+        raise ManifestError(self.path, dataset_id, f"no dataset with this id; ids: "
+                            f"{[e.id for e in self.datasets]}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"version": self.version, **self.sections,
+                "datasets": [e.to_dict() for e in self.datasets]}
+
+
+def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry:
+    where = f"datasets[{index}]"
+    if not isinstance(raw, dict):
+        raise ManifestError(path, where, f"expected a mapping, got {type(raw).__name__}")
+    where = f"datasets[{index}] ({raw.get('id', '?')})"
+    unknown = sorted(set(raw) - set(_TYPES))
+    if unknown:
+        raise ManifestError(path, f"{where}.{unknown[0]}",
+                            f"unknown key; allowed: {', '.join(_TYPES)}")
+    missing = [k for k in _REQUIRED if k not in raw]
+    if missing:
+        raise ManifestError(path, f"{where}.{missing[0]}", "required key missing")
+    for key, value in raw.items():
+        if isinstance(value, bool) or not isinstance(value, _TYPES[key]):
+            want = " or ".join(t.__name__ for t in _TYPES[key])
+            raise ManifestError(path, f"{where}.{key}",
+                                f"expected {want}, got {type(value).__name__} {value!r}")
+    rng = raw["reward_range"]
+    if len(rng) != 2 or not all(isinstance(v, int | float) for v in rng) or rng[0] > rng[1]:
+        raise ManifestError(path, f"{where}.reward_range",
+                            f"expected [r_min, r_max] with r_min <= r_max, got {rng!r}")
+    if len(raw["content_hash"]) != 64:
+        raise ManifestError(path, f"{where}.content_hash", "expected 64 hex digits")
+    return DatasetEntry(**raw)
+
+
+def parse_manifest(text: str, path: Path) -> Manifest:
+    """Parse and check manifest text (no file access besides what is passed)."""
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ManifestError(path, None, f"not valid YAML ({str(exc).splitlines()[0]})") from exc
+    if not isinstance(raw, dict):
+        raise ManifestError(path, None, "expected a mapping at the top level")
+    unknown = sorted(set(raw) - TOP_LEVEL_KEYS)
+    if unknown:
+        raise ManifestError(path, unknown[0], f"unknown key; allowed: {sorted(TOP_LEVEL_KEYS)}")
+    version = raw.get("version", MANIFEST_VERSION)
+    if version != MANIFEST_VERSION:
+        raise ManifestError(path, "version", f"version {version!r}; expected {MANIFEST_VERSION}")
+    items = raw.get("datasets", [])
+    if not isinstance(items, list):
+        raise ManifestError(path, "datasets", f"expected a list, got {type(items).__name__}")
+    entries = [_entry_from_dict(item, path, i) for i, item in enumerate(items)]
+    ids = [e.id for e in entries]
+    duplicate = next((i for i in ids if ids.count(i) > 1), None)
+    if duplicate:
+        raise ManifestError(path, duplicate, "dataset id used twice")
+    sections = {k: v for k, v in raw.items() if k not in ("version", "datasets")}
+    return Manifest(path, entries, sections, version)
+
+
+def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
+    """Read a manifest; check every file exists and, when `verify`, that its hashes match."""
+    path = Path(path)
+    if not path.is_file():
+        raise ManifestError(path, None, "no such manifest file")
+    manifest = parse_manifest(path.read_text(), path)
+    for entry in manifest.datasets:
+        if not entry.resolved_path().exists():
+            raise ManifestError(path, f"{entry.id}.path",
+                                f"file {entry.resolved_path()} does not exist (data root "
+                                f"{data_root()}; set {DATA_ROOT_ENV} or fetch/collect it)")
+        if verify:
+            verify_entry(entry, path)
+    return manifest
+
+
+def verify_entry(entry: DatasetEntry, manifest_path: Path | None = None) -> None:
+    """Check the file's recorded size and byte hash (if any), then its content hash."""
+    file = entry.resolved_path()
+    if entry.file_size is not None and file.is_file() and file.stat().st_size != entry.file_size:
+        raise HashMismatchError(file, f"{entry.id}.file_size",
+                                f"{file.stat().st_size} bytes; manifest {manifest_path} "
+                                f"records {entry.file_size}")
+    if entry.file_sha256 is not None and file.is_file():
+        actual = file_sha256(str(file))
+        if actual != entry.file_sha256:
+            raise HashMismatchError(file, f"{entry.id}.file_sha256",
+                                    f"sha256 {actual}; manifest records {entry.file_sha256}")
+    actual = io.content_hash_of(file, entry.format)
+    if actual != entry.content_hash:
+        raise HashMismatchError(file, f"{entry.id}.content_hash",
+                                f"content hash {actual}; manifest {manifest_path} records "
+                                f"{entry.content_hash}")
+
+
+def stored_path(path: str | Path) -> str:
+    """How a manifest records a file: relative to the data root when under it, else absolute."""
+    resolved, root = Path(path).resolve(), data_root().resolve()
+    return str(resolved.relative_to(root)) if resolved.is_relative_to(root) else str(resolved)
+
+
+def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float | None = None,
+                   reward_range: tuple[float, float] | None = None,
+                   **extra: Any) -> DatasetEntry:
+    """A manifest entry describing a file: hash, counts and dims read from the file itself.
+
+    The reward range defaults to the minimum and maximum per-trajectory return in the data.
+    """
+    from dataset.stats import episode_returns
+
+    described = io.info(path)
+    if reward_range is None:
+        _, returns, _, _ = episode_returns(path)
+        reward_range = (float(np.min(returns)), float(np.max(returns)))
+    meta = described.meta
+    return DatasetEntry(
+        id=dataset_id or Path(path).name.split(".")[0],
+        path=stored_path(path),
+        format=described.format, env_id=meta.env_id, robot=meta.robot, task=meta.task,
+        content_hash=described.content_hash, episodes=described.n_episodes,
+        transitions=described.n_transitions, obs_dim=described.obs_dim,
+        act_dim=described.act_dim,
+        kappa=float(kappa if kappa is not None else default_kappa(meta.task)),
+        reward_range=[float(reward_range[0]), float(reward_range[1])], **extra)
+
+
+def save_manifest(manifest: Manifest) -> None:
+    """Write a manifest atomically."""
+    text = yaml.safe_dump(manifest.to_dict(), sort_keys=False)
+    write_text_atomic(manifest.path, text)
+
+
+def upsert_entry(manifest_path: str | Path, entry: DatasetEntry) -> Manifest:
+    """Add `entry` to a manifest (created if missing), replacing an entry with the same id."""
+    manifest_path = Path(manifest_path)
+    if manifest_path.exists():
+        manifest = parse_manifest(manifest_path.read_text(), manifest_path)
+    else:
+        manifest = Manifest(manifest_path, [], {})
+    manifest.datasets = [e for e in manifest.datasets if e.id != entry.id] + [entry]
+    save_manifest(manifest)
+    return manifest

@@ -1,0 +1,272 @@
+"""The canonical trajectory model that every format reads into and writes from.
+
+A dataset is seven flat step columns (DSRL's keys) plus optional per-episode metadata and one
+`DatasetMeta` record. Episode boundaries are not stored separately: an episode ends at every step
+where `terminals | timeouts` is set (DSRL's rule). A final step with neither flag still closes a
+(partial) episode so no data is dropped; the validator reports it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+from importlib import metadata as importlib_metadata
+from typing import Any
+
+import numpy as np
+
+from dataset.envs import ACTION_HIGH, ACTION_LOW, parse_env_id, task_facts
+from dataset.errors import DTypeError, MetadataError, ShapeError
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ColumnSpec:
+    """One step column: name, canonical dtype and which per-step width it has."""
+
+    name: str
+    dtype: np.dtype
+    width: str | None  # "obs", "act" or None for a scalar per step
+
+
+FLOAT32 = np.dtype("<f4")
+BOOL = np.dtype("bool")
+COLUMNS: tuple[ColumnSpec, ...] = (
+    ColumnSpec("observations", FLOAT32, "obs"),
+    ColumnSpec("next_observations", FLOAT32, "obs"),
+    ColumnSpec("actions", FLOAT32, "act"),
+    ColumnSpec("rewards", FLOAT32, None),
+    ColumnSpec("costs", FLOAT32, None),
+    ColumnSpec("terminals", BOOL, None),
+    ColumnSpec("timeouts", BOOL, None),
+)
+COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
+COLUMN_SPECS: dict[str, ColumnSpec] = {c.name: c for c in COLUMNS}
+FLAG_COLUMNS = ("terminals", "timeouts")
+# What `stats` and episode finding need: no observation is read for them.
+SUMMARY_COLUMNS = ("rewards", "costs", "terminals", "timeouts")
+
+
+def toolkit_version() -> str:
+    """The installed geodt version (recorded in every file we write)."""
+    try:
+        return importlib_metadata.version("geodt")
+    except importlib_metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+@dataclass
+class DatasetMeta:
+    """Dataset-level metadata. Keys are locked: unknown keys go under `extra`."""
+
+    env_id: str = ""
+    robot: str = ""
+    task: str = ""
+    obs_dim: int = 0
+    act_dim: int = 0
+    max_episode_steps: int | None = None
+    action_low: float = ACTION_LOW
+    action_high: float = ACTION_HIGH
+    source: str = ""
+    toolkit_version: str = field(default_factory=toolkit_version)
+    format_version: int = FORMAT_VERSION
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def for_env(cls, env_id: str, obs_dim: int, act_dim: int, **kwargs: Any) -> DatasetMeta:
+        """Metadata with robot, task and time limit filled in from the env id when it is known."""
+        robot, task = parse_env_id(env_id) or ("", "")
+        facts = task_facts(env_id)
+        kwargs.setdefault("max_episode_steps", facts.max_episode_steps if facts else None)
+        return cls(env_id=env_id, robot=robot, task=task, obs_dim=obs_dim, act_dim=act_dim,
+                   **kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], path: str | None = None) -> DatasetMeta:
+        """Parse metadata, refusing keys this format version does not define."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise MetadataError(path, "metadata", f"unknown keys {unknown}; expected {sorted(known)}")
+        return cls(**dict(data))
+
+    @classmethod
+    def from_json(cls, text: str | bytes, path: str | None = None) -> DatasetMeta:
+        try:
+            data = json.loads(text)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise MetadataError(path, "metadata", f"not valid JSON ({exc})") from exc
+        if not isinstance(data, dict):
+            raise MetadataError(path, "metadata", "expected a JSON object")
+        return cls.from_dict(data, path)
+
+
+def episode_ends(terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
+    """Exclusive end index of every episode; an unflagged final step closes a partial episode."""
+    ends = np.flatnonzero(np.logical_or(terminals, timeouts)) + 1
+    n = len(terminals)
+    if n and (len(ends) == 0 or ends[-1] != n):
+        ends = np.append(ends, n)
+    return ends.astype(np.int64)
+
+
+def starts_from_ends(ends: np.ndarray) -> np.ndarray:
+    """Start index of every episode given the exclusive ends."""
+    return np.concatenate([[0], ends[:-1]]).astype(np.int64)
+
+
+def canonical_column(name: str, array: np.ndarray, path: str | None = None) -> np.ndarray:
+    """Cast a stored column to its canonical dtype, refusing casts that change meaning."""
+    spec = COLUMN_SPECS[name]
+    array = np.asarray(array)
+    if spec.dtype == BOOL:
+        if array.dtype == BOOL:
+            return array
+        if array.dtype.kind not in "biuf":
+            raise DTypeError(path, name, f"dtype {array.dtype} cannot hold flags; expected bool")
+        if array.size and not np.isin(array, (0, 1)).all():
+            raise DTypeError(path, name, f"flag values outside {{0, 1}} in dtype {array.dtype}")
+        return array.astype(BOOL)
+    if array.dtype.kind != "f":
+        raise DTypeError(path, name, f"dtype {array.dtype}; expected a float dtype (float32)")
+    return array.astype(spec.dtype, copy=False)
+
+
+@dataclass
+class Trajectories:
+    """Whole episodes in memory: a full dataset or a chunk of one.
+
+    `columns` may hold only some of the seven columns (a projection for statistics); it always
+    holds the two flag columns. `episode_meta` maps a field name to one value per episode.
+    `first_episode` is the global index of this chunk's first episode.
+    """
+
+    columns: dict[str, np.ndarray]
+    meta: DatasetMeta
+    episode_meta: dict[str, np.ndarray] = field(default_factory=dict)
+    first_episode: int = 0
+
+    def __post_init__(self) -> None:
+        self._ends = episode_ends(self.columns["terminals"], self.columns["timeouts"])
+
+    @property
+    def n_transitions(self) -> int:
+        return len(self.columns["terminals"])
+
+    @property
+    def ends(self) -> np.ndarray:
+        return self._ends
+
+    @property
+    def starts(self) -> np.ndarray:
+        return starts_from_ends(self._ends)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(np.concatenate([[0], self._ends]))
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self._ends)
+
+    def episode_ids(self) -> np.ndarray:
+        """Global episode index of every step."""
+        return np.repeat(np.arange(self.n_episodes, dtype=np.int64) + self.first_episode,
+                         self.lengths)
+
+    def step_in_episode(self) -> np.ndarray:
+        """Index of every step within its episode (t = 0 at each episode start)."""
+        return np.arange(self.n_transitions, dtype=np.int64) - np.repeat(self.starts, self.lengths)
+
+    def episode_sums(self, name: str) -> np.ndarray:
+        """Per-episode undiscounted sum of a scalar column, accumulated in float64."""
+        values = self.columns[name].astype(np.float64)
+        if self.n_episodes == 0:
+            return np.zeros(0)
+        return np.add.reduceat(values, self.starts)
+
+    def select_episodes(self, first: int, stop: int) -> Trajectories:
+        """Episodes [first, stop) of this set as a new set (views, no copy)."""
+        lo = int(self.starts[first]) if first < self.n_episodes else self.n_transitions
+        hi = int(self._ends[stop - 1]) if stop > first else lo
+        return Trajectories(
+            columns={k: v[lo:hi] for k, v in self.columns.items()},
+            meta=self.meta,
+            episode_meta={k: v[first:stop] for k, v in self.episode_meta.items()},
+            first_episode=self.first_episode + first,
+        )
+
+    def chunks(self, rows_per_chunk: int) -> Iterator[Trajectories]:
+        """Split into chunks of whole episodes of about `rows_per_chunk` steps each."""
+        for first, stop in episode_groups(self._ends, rows_per_chunk):
+            yield self.select_episodes(first, stop)
+
+
+def episode_groups(ends: np.ndarray, rows_per_chunk: int) -> Iterator[tuple[int, int]]:
+    """Group consecutive episodes into [first, stop) ranges of at least one episode and about
+    `rows_per_chunk` steps."""
+    first, n = 0, len(ends)
+    while first < n:
+        base = 0 if first == 0 else int(ends[first - 1])
+        stop = int(np.searchsorted(ends, base + rows_per_chunk, side="right"))
+        stop = max(stop, first + 1)
+        yield first, stop
+        first = stop
+
+
+def concatenate(parts: Iterable[Trajectories]) -> Trajectories:
+    """Join chunks (in order) into one set; the metadata of the first chunk is kept."""
+    parts = list(parts)
+    if not parts:
+        raise ValueError("nothing to concatenate")
+    names = parts[0].columns.keys()
+    columns = {k: np.concatenate([p.columns[k] for p in parts]) for k in names}
+    episode_meta = {
+        k: np.concatenate([p.episode_meta[k] for p in parts]) for k in parts[0].episode_meta
+    }
+    return Trajectories(columns, parts[0].meta, episode_meta, parts[0].first_episode)
+
+
+def check_column_shapes(columns: Mapping[str, np.ndarray], path: str | None = None) -> None:
+    """Equal lengths, 2-D vectors and 1-D scalars; raises ShapeError naming the column."""
+    lengths = {k: len(v) for k, v in columns.items()}
+    if len(set(lengths.values())) > 1:
+        raise ShapeError(path, "lengths", f"columns differ in length: {lengths}")
+    for name, array in columns.items():
+        want = 2 if COLUMN_SPECS[name].width else 1
+        if array.ndim != want:
+            raise ShapeError(path, name, f"shape {array.shape}; expected {want}-D")
+    for a, b in (("observations", "next_observations"),):
+        if a in columns and b in columns and columns[a].shape[1:] != columns[b].shape[1:]:
+            raise ShapeError(path, b, f"shape {columns[b].shape} differs from {a} "
+                             f"{columns[a].shape}")
+
+
+def episode_meta_to_jsonable(episode_meta: Mapping[str, np.ndarray]) -> dict[str, list]:
+    """Per-episode metadata as plain lists (for JSON sidecars and MCAP messages)."""
+    return {k: np.asarray(v).tolist() for k, v in episode_meta.items()}
+
+
+def episode_meta_from_lists(data: Mapping[str, list]) -> dict[str, np.ndarray]:
+    """Inverse of `episode_meta_to_jsonable`: strings become object arrays, numbers keep kind."""
+    out: dict[str, np.ndarray] = {}
+    for key, values in data.items():
+        if values and all(isinstance(v, str) for v in values):
+            out[key] = np.array(values, dtype=object)
+        else:
+            out[key] = np.asarray(values)
+    return out
+
+
+def with_meta(data: Trajectories, **changes: Any) -> Trajectories:
+    """A copy of `data` whose DatasetMeta has `changes` applied."""
+    return Trajectories(data.columns, replace(data.meta, **changes), data.episode_meta,
+                        data.first_episode)

@@ -1,0 +1,108 @@
+"""Manifests: entries from files, data root resolution, and refusals that say which field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from dataset.errors import HashMismatchError, ManifestError
+from dataset.manifest import entry_for_file, load_manifest, upsert_entry
+from dataset.model import Trajectories
+
+
+@pytest.fixture
+def manifest_path(tmp_path: Path, ball_file: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv("GEODT_DATA", str(tmp_path))
+    path = tmp_path / "m.yaml"
+    upsert_entry(path, entry_for_file(ball_file, "ball-run"))
+    return path
+
+
+def edit(path: Path, change) -> None:
+    raw = yaml.safe_load(path.read_text())
+    change(raw)
+    path.write_text(yaml.safe_dump(raw))
+
+
+def test_entry_records_counts_hash_and_normalizers(manifest_path: Path,
+                                                   ball_run: Trajectories) -> None:
+    entry = load_manifest(manifest_path).entry("ball-run")
+    returns = ball_run.episode_sums("rewards")
+    assert entry.path == "ball-run.hdf5"  # relative to the data root
+    assert (entry.env_id, entry.robot, entry.task) == ("SafetyBallRun-v0", "ball", "run")
+    assert (entry.episodes, entry.transitions, entry.obs_dim, entry.act_dim) == (3, 300, 7, 2)
+    assert entry.kappa == 10.0
+    assert np.allclose(entry.reward_range, [returns.min(), returns.max()])
+    assert len(entry.content_hash) == 64
+
+
+def test_gather_kappa_is_one(tmp_path: Path, ball_file: Path) -> None:
+    from dataset.model import with_meta
+    from dataset import io
+
+    data = with_meta(io.read(ball_file), env_id="SafetyBallGather-v0", task="gather")
+    path = tmp_path / "g.parquet"
+    io.write(path, data)
+    assert entry_for_file(path).kappa == 1.0
+
+
+@pytest.mark.parametrize("change,key", [
+    (lambda m: m["datasets"][0].update(colour="red"), "colour"),
+    (lambda m: m["datasets"][0].update(episodes="three"), "episodes"),
+    (lambda m: m["datasets"][0].pop("content_hash"), "content_hash"),
+    (lambda m: m["datasets"][0].update(reward_range=[5, 1]), "reward_range"),
+    (lambda m: m.update(extras=1), "extras"),
+    (lambda m: m["datasets"].append(dict(m["datasets"][0])), "ball-run"),
+], ids=["unknown-key", "wrong-type", "missing-key", "bad-range", "unknown-top-level", "dup-id"])
+def test_malformed_entries_are_refused(manifest_path: Path, change, key: str) -> None:
+    edit(manifest_path, change)
+    with pytest.raises(ManifestError) as caught:
+        load_manifest(manifest_path)
+    assert key in str(caught.value) and str(manifest_path) in str(caught.value)
+
+
+def test_malformed_yaml(tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("datasets: [unclosed\n")
+    with pytest.raises(ManifestError, match="not valid YAML"):
+        load_manifest(path)
+
+
+def test_missing_file_is_refused(manifest_path: Path, ball_file: Path) -> None:
+    ball_file.unlink()
+    with pytest.raises(ManifestError, match="ball-run.path.*does not exist"):
+        load_manifest(manifest_path)
+
+
+def test_hash_mismatch_is_refused(manifest_path: Path) -> None:
+    edit(manifest_path, lambda m: m["datasets"][0].update(content_hash="0" * 64))
+    with pytest.raises(HashMismatchError, match="ball-run.content_hash"):
+        load_manifest(manifest_path)
+    assert load_manifest(manifest_path, verify=False).datasets[0].id == "ball-run"
+
+
+def test_data_root_from_environment(manifest_path: Path, tmp_path: Path,
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    (tmp_path / "ball-run.hdf5").rename(other / "ball-run.hdf5")
+    monkeypatch.setenv("GEODT_DATA", str(other))
+    entry = load_manifest(manifest_path).entry("ball-run")
+    assert entry.resolved_path() == other / "ball-run.hdf5"
+    monkeypatch.delenv("GEODT_DATA")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    (other / "ball-run.hdf5").rename(tmp_path / "data" / "ball-run.hdf5")
+    assert load_manifest(manifest_path).entry("ball-run").resolved_path() == \
+        Path("data/ball-run.hdf5")
+
+
+def test_upsert_replaces_same_id(manifest_path: Path, ball_file: Path) -> None:
+    upsert_entry(manifest_path, entry_for_file(ball_file, "ball-run", kappa=5))
+    upsert_entry(manifest_path, entry_for_file(ball_file, "second"))
+    manifest = load_manifest(manifest_path)
+    assert [e.id for e in manifest.datasets] == ["ball-run", "second"]
+    assert manifest.entry("ball-run").kappa == 5.0

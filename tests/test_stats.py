@@ -1,0 +1,51 @@
+"""Table 4 statistics: values, grouping, ordering and every output format."""
+
+from __future__ import annotations
+
+import csv
+import io as stdio
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dataset import io
+from dataset.model import Trajectories
+from dataset.stats import compute_stats, render
+
+
+def test_values_match_numpy(ball_file: Path, ball_run: Trajectories) -> None:
+    [row] = compute_stats([ball_file])
+    returns = ball_run.episode_sums("rewards")
+    costs = ball_run.episode_sums("costs")
+    assert (row.domain, row.task, row.trajectories, row.transitions) == ("Ball", "Run", 3, 300)
+    assert np.isclose(row.reward_mean, returns.mean())
+    assert np.isclose(row.reward_std, returns.std(ddof=0))
+    assert np.isclose(row.cost_mean, costs.mean())
+    [sample] = compute_stats([ball_file], ddof=1)
+    assert np.isclose(sample.reward_std, returns.std(ddof=1))
+
+
+def test_files_of_one_task_pool_and_rows_follow_table4_order(
+        tmp_path: Path, ball_file: Path, car_circle: Trajectories, ball_run: Trajectories) -> None:
+    car = tmp_path / "car-circle.parquet"
+    io.write(car, car_circle)
+    again = tmp_path / "ball-run-again.mcap"
+    io.write(again, ball_run)
+    rows = compute_stats([ball_file, car, again])
+    assert [(r.domain, r.task, r.trajectories) for r in rows] == [("Car", "Circle", 2),
+                                                                  ("Ball", "Run", 6)]
+    assert np.isclose(rows[0].cost_mean, car_circle.episode_sums("costs").mean())
+
+
+def test_render_formats(ball_file: Path, ball_run: Trajectories) -> None:
+    rows = compute_stats([ball_file])
+    mean = ball_run.episode_sums("rewards").mean()
+    markdown = render(rows, "markdown").splitlines()
+    assert markdown[0] == "| Domain | Task | Trajectories | Average Reward | Average Cost |"
+    assert markdown[2].startswith(f"| Ball | Run | 3 | {mean:.1f} +/- ")
+    parsed = list(csv.DictReader(stdio.StringIO(render(rows, "csv"))))
+    assert float(parsed[0]["reward_mean"]) == rows[0].reward_mean
+    assert json.loads(render(rows, "json"))[0]["trajectories"] == 3
+    latex = render(rows, "latex")
+    assert r"\begin{tabular}" in latex and rf"{mean:.1f} $\pm$" in latex

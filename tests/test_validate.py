@@ -1,0 +1,126 @@
+"""One small file per defect: the validator reports exactly that defect, at the right level."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataset import io
+from dataset.model import Trajectories
+from dataset.validate import ERROR, WARNING, validate_file
+from tests.conftest import copy_columns, write_raw_hdf5
+
+
+def checks(path: Path) -> set[tuple[str, str]]:
+    return {(f.level, f.check) for f in validate_file(path).findings}
+
+
+def planted(tmp_path: Path, data: Trajectories, plant: Callable[[dict], None]) -> Path:
+    """Write `data` after `plant` changed its columns in place."""
+    columns = copy_columns(data)
+    plant(columns)
+    path = tmp_path / "defect.hdf5"
+    io.write(path, Trajectories(columns, data.meta, data.episode_meta))
+    return path
+
+
+def raw(tmp_path: Path, data: Trajectories, columns: dict) -> Path:
+    return write_raw_hdf5(tmp_path / "raw.hdf5", columns, geodt_meta=data.meta.to_json())
+
+
+def test_real_recording_is_clean(ball_file: Path) -> None:
+    report = validate_file(ball_file)
+    assert report.findings == []
+    assert (report.ok, report.n_episodes, report.n_transitions) == (True, 3, 300)
+
+
+def _set(key: str, index: int | tuple, value: float) -> Callable[[dict], None]:
+    def plant(columns: dict) -> None:
+        columns[key][index] = value
+    return plant
+
+
+def _inf_observation(columns: dict) -> None:
+    columns["observations"][11, 2] = np.inf
+    columns["next_observations"][10, 2] = np.inf  # the same state, seen from the step before
+
+
+def _merge_first_two_episodes(columns: dict) -> None:
+    columns["timeouts"][99] = False
+    columns["timeouts"][199] = False
+    columns["terminals"][199] = True
+    columns["next_observations"][99] = columns["observations"][100]
+
+
+def _timeout_midway(columns: dict) -> None:
+    columns["timeouts"][49] = True
+
+
+@pytest.mark.parametrize("plant,expected", [
+    (_set("rewards", 10, np.nan), (ERROR, "finite")),
+    (_inf_observation, (ERROR, "finite")),
+    (_set("next_observations", (10, 0), 123.0), (ERROR, "next-observation")),
+    (_set("costs", 10, -1.0), (ERROR, "negative-cost")),
+    (_set("costs", 10, 0.5), (WARNING, "non-binary-cost")),
+    (_set("actions", (10, 1), 1.5), (WARNING, "action-bounds")),
+    (_set("terminals", 99, True), (WARNING, "terminal-and-timeout")),
+    (_set("timeouts", 299, False), (ERROR, "open-episode")),
+    (_merge_first_two_episodes, (ERROR, "episode-length")),
+    (_timeout_midway, (ERROR, "timeout-position")),
+], ids=["nan", "inf", "next-obs", "negative-cost", "non-binary-cost", "action-bounds",
+        "terminal-and-timeout", "open-episode", "too-long", "early-timeout"])
+def test_value_defects(tmp_path: Path, ball_run: Trajectories, plant: Callable,
+                       expected: tuple[str, str]) -> None:
+    path = planted(tmp_path, ball_run, plant)
+    assert checks(path) == {expected}
+    assert validate_file(path).ok == (expected[0] == WARNING)
+
+
+def test_finding_points_at_first_bad_step(tmp_path: Path, ball_run: Trajectories) -> None:
+    def plant(columns: dict) -> None:
+        columns["costs"][[150, 40]] = -2.0
+    [finding] = validate_file(planted(tmp_path, ball_run, plant)).findings
+    assert (finding.count, finding.first_index) == (2, 40)
+
+
+def test_missing_key(tmp_path: Path, ball_run: Trajectories) -> None:
+    columns = copy_columns(ball_run)
+    del columns["costs"]
+    [finding] = validate_file(raw(tmp_path, ball_run, columns)).findings
+    assert (finding.level, finding.check, finding.key) == (ERROR, "MissingKeyError", "costs")
+
+
+def test_unequal_lengths(tmp_path: Path, ball_run: Trajectories) -> None:
+    columns = copy_columns(ball_run)
+    columns["costs"] = columns["costs"][:-1]
+    [finding] = validate_file(raw(tmp_path, ball_run, columns)).findings
+    assert (finding.level, finding.key) == (ERROR, "lengths")
+
+
+def test_dims_differ_from_env(tmp_path: Path, ball_run: Trajectories) -> None:
+    columns = copy_columns(ball_run)
+    columns["observations"] = columns["observations"][:, :6]
+    columns["next_observations"] = columns["next_observations"][:, :6]
+    report = validate_file(raw(tmp_path, ball_run, columns))
+    assert {(f.level, f.check, f.key) for f in report.findings} == {
+        (ERROR, "dims", "observations"), (ERROR, "dims", "next_observations")}
+
+
+def test_float64_stored_is_a_warning(tmp_path: Path, ball_run: Trajectories) -> None:
+    columns = copy_columns(ball_run)
+    columns["rewards"] = columns["rewards"].astype(np.float64)
+    report = validate_file(raw(tmp_path, ball_run, columns))
+    assert [(f.level, f.check, f.key) for f in report.findings] == [
+        (WARNING, "dtype", "rewards")]
+
+
+def test_flags_outside_zero_one_are_an_error(tmp_path: Path, ball_run: Trajectories) -> None:
+    columns = copy_columns(ball_run)
+    columns["terminals"] = columns["terminals"].astype(np.int8)
+    columns["terminals"][5] = 2
+    report = validate_file(raw(tmp_path, ball_run, columns))
+    assert (ERROR, "DTypeError") in {(f.level, f.check) for f in report.findings}
+    assert not report.ok
