@@ -42,7 +42,7 @@ def main() -> None:
     os.environ["GEODT_DATA"] = str(data_dir)
     manifest = DEMO_DIR / "demo.yaml"
     files = [data_dir / f"{env_id}-random-{DEMO_EPISODES}.hdf5" for env_id in DEMO_ENVS]
-    for env_id, path in zip(DEMO_ENVS, files):
+    for env_id, path in zip(DEMO_ENVS, files, strict=True):
         record(env_id, path)
     _geodt("dataset", "validate", *map(str, files))
     for path in files:

@@ -26,7 +26,7 @@ def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0) -> Traje
                 action = env.rng.uniform(low, high).astype(np.float32)
                 next_obs, reward, terminated, truncated, info = env.env.step(action)
                 for key, value in zip(steps, (obs, next_obs, action, reward, info["cost"],
-                                              terminated, truncated)):
+                                              terminated, truncated), strict=True):
                     steps[key].append(value)
                 obs, done = next_obs, terminated or truncated
     finally:

@@ -95,7 +95,8 @@ class DatasetMeta:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise MetadataError(path, "metadata", f"unknown keys {unknown}; expected {sorted(known)}")
+            raise MetadataError(path, "metadata",
+                                f"unknown keys {unknown}; expected {sorted(known)}")
         return cls(**dict(data))
 
     @classmethod

@@ -40,8 +40,8 @@ def test_entry_records_counts_hash_and_normalizers(manifest_path: Path,
 
 
 def test_gather_kappa_is_one(tmp_path: Path, ball_file: Path) -> None:
-    from dataset.model import with_meta
     from dataset import io
+    from dataset.model import with_meta
 
     data = with_meta(io.read(ball_file), env_id="SafetyBallGather-v0", task="gather")
     path = tmp_path / "g.parquet"

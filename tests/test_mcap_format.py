@@ -19,6 +19,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from dataset.errors import (
     CorruptFileError,
+    DatasetError,
     MissingKeyError,
     NotAFileError,
     ShapeError,
@@ -27,6 +28,7 @@ from dataset.errors import (
 from dataset.formats import format_for_path, get_format
 from dataset.formats.mcap import (
     METADATA_NAME,
+    RECORD_CRC_KEY,
     SCHEMA_NAME,
     TOPIC,
     EpisodeMessage,
@@ -34,6 +36,7 @@ from dataset.formats.mcap import (
     decode_episode,
     encode_episode,
     episode_schema,
+    record_crc,
 )
 from dataset.hashing import content_hash
 from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories, concatenate
@@ -361,6 +364,35 @@ def test_flipped_byte_in_summary(written: Path) -> None:
     flip_byte(written, (summary_start + len(raw) - 37) // 2)
     with pytest.raises(CorruptFileError, match="summary"):
         FMT.summary(written)
+
+
+def test_every_flipped_byte_is_caught_or_harmless(written: Path, data: Trajectories) -> None:
+    raw = written.read_bytes()
+    expected = content_hash(data)
+    for offset in range(0, len(raw), 3):
+        damaged = bytearray(raw)
+        damaged[offset] ^= 0x5A
+        written.write_bytes(bytes(damaged))
+        try:
+            back = FMT.read(written)
+        except DatasetError:
+            continue
+        # Bytes no check covers (the library name, message indexes) must not change the data.
+        assert content_hash(back) == expected, offset
+        assert back.meta == data.meta, offset
+        assert_same_episode_meta(back, data)
+
+
+def test_metadata_record_crc(tmp_path: Path) -> None:
+    record = good_record(1, 1)
+    record[RECORD_CRC_KEY] = str(record_crc(record))
+    path = tmp_path / "crc.mcap"
+    write_raw(path, [encode_episode(one_step_episode())], record)
+    assert FMT.summary(path).n_transitions == 1
+    record["obs_dim"] = "5"
+    write_raw(path, [encode_episode(one_step_episode())], record)
+    with pytest.raises(CorruptFileError, match="CRC"):
+        FMT.summary(path)
 
 
 @pytest.mark.parametrize("content", [b"", b"not an mcap file at all" * 10])

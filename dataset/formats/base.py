@@ -88,8 +88,9 @@ def get_format(name: str, path: str | Path | None = None) -> Format:
     try:
         return _REGISTRY[name]
     except KeyError:
+        known = ", ".join(_REGISTRY)
         raise UnknownFormatError(path, "format",
-                                 f"unknown format {name!r}; known: {', '.join(_REGISTRY)}") from None
+                                 f"unknown format {name!r}; known: {known}") from None
 
 
 def all_extensions() -> list[str]:

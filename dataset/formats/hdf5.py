@@ -33,8 +33,8 @@ from dataset.model import (
     Trajectories,
     canonical_column,
     check_column_shapes,
-    episode_groups,
     episode_ends,
+    episode_groups,
 )
 
 META_ATTR = "geodt_meta"

@@ -66,6 +66,7 @@ ENCODING = "protobuf"  # both the message encoding and the schema encoding
 PROFILE = "geodt-episodes"
 PROFILE_VERSION = "1"
 METADATA_NAME = "geodt.dataset"
+RECORD_CRC_KEY = "crc32"
 # Uncompressed bytes after which the writer closes a chunk (a chunk always holds whole messages).
 DEFAULT_CHUNK_BYTES = 4 << 20
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
@@ -391,6 +392,19 @@ def _record_fields(data: dict[str, str], path: Path) -> list[str]:
     return fields
 
 
+def record_crc(record: dict[str, str]) -> int:
+    """CRC-32 of a `geodt.dataset` record's other entries: UTF-8 of the JSON object with sorted
+    keys (MCAP itself gives metadata records no CRC that a seeking reader checks)."""
+    body = {k: v for k, v in record.items() if k != RECORD_CRC_KEY}
+    return zlib.crc32(json.dumps(body, sort_keys=True).encode())
+
+
+def _check_record_crc(data: dict[str, str], path: Path) -> None:
+    if RECORD_CRC_KEY in data and data[RECORD_CRC_KEY] != str(record_crc(data)):
+        raise CorruptFileError(path, f"{METADATA_NAME}.{RECORD_CRC_KEY}",
+                               "metadata record CRC mismatch")
+
+
 def _read_record(reader: McapReader, path: Path) -> _DatasetRecord:
     with _library_errors(path, METADATA_NAME):
         records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
@@ -400,6 +414,7 @@ def _read_record(reader: McapReader, path: Path) -> _DatasetRecord:
     if len(records) > 1:
         raise MetadataError(path, METADATA_NAME, f"{len(records)} records; expected one")
     data = records[0].metadata
+    _check_record_crc(data, path)
     version = _record_value(data, "format_version", path)
     if version != PROFILE_VERSION:
         raise MetadataError(path, f"{METADATA_NAME}.format_version",
@@ -685,7 +700,7 @@ class _EpisodeWriter:
             raise MissingKeyError(self.path, "meta", "no episodes to write and no meta= given")
         obs_dim, act_dim = self.dims or (meta.obs_dim, meta.act_dim)
         self.writer.flush()  # so the record follows every message
-        self.writer.add_metadata(METADATA_NAME, {
+        record = {
             "meta": meta.to_json(),
             "format_version": PROFILE_VERSION,
             "episode_meta_fields": json.dumps(self.fields or []),
@@ -693,7 +708,9 @@ class _EpisodeWriter:
             "n_transitions": str(self.steps),
             "obs_dim": str(obs_dim),
             "act_dim": str(act_dim),
-        })
+        }
+        record[RECORD_CRC_KEY] = str(record_crc(record))
+        self.writer.add_metadata(METADATA_NAME, record)
         self.writer.finish()
 
 
