@@ -26,7 +26,7 @@ app = typer.Typer(help="geodt: safe multi-task offline RL toolkit.", no_args_is_
 dataset_app = typer.Typer(help="Validate, convert, describe, split and fetch datasets.",
                           no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
-console = Console()
+console = Console(soft_wrap=True)
 err_console = Console(stderr=True)
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 1, 2
