@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset.errors import NotAFileError, UnknownFormatError
-from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories, concatenate
+from dataset.errors import MissingKeyError, NotAFileError, UnknownFormatError
+from dataset.model import COLUMN_NAMES, FLAG_COLUMNS, DatasetMeta, Trajectories, concatenate
 
 # Steps per chunk when streaming; whole episodes are never split across chunks.
 DEFAULT_CHUNK_ROWS = 65536
@@ -65,6 +65,22 @@ class Format(ABC):
             raise NotAFileError(path, None, "no such file")
         if not path.is_file():
             raise NotAFileError(path, None, f"not a file; a {self.name} dataset is one file")
+
+
+def short_reason(exc: BaseException) -> str:
+    """A library exception as a short reason for a one-line error."""
+    text = str(exc).split("\n")[0][:200]
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def columns_with_flags(columns: Sequence[str], path: Path) -> list[str]:
+    """The requested columns in canonical order, plus the flags (episodes need them)."""
+    unknown = [c for c in columns if c not in COLUMN_NAMES]
+    if unknown:
+        raise MissingKeyError(path, unknown[0], f"no such column; expected one of "
+                              f"{', '.join(COLUMN_NAMES)}")
+    return [*[c for c in COLUMN_NAMES if c in columns and c not in FLAG_COLUMNS],
+            *FLAG_COLUMNS]
 
 
 _REGISTRY: dict[str, Format] = {}

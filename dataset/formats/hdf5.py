@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
@@ -23,7 +24,9 @@ from dataset.formats.base import (
     FileSummary,
     Format,
     StoredColumn,
+    columns_with_flags,
     register,
+    short_reason,
 )
 from dataset.model import (
     COLUMN_NAMES,
@@ -51,11 +54,8 @@ def _open(path: Path) -> h5py.File:
     try:
         return h5py.File(path, "r", rdcc_nbytes=CHUNK_CACHE_BYTES)
     except OSError as exc:
-        raise CorruptFileError(path, None, f"not a readable HDF5 file ({_short(exc)})") from exc
-
-
-def _short(exc: BaseException) -> str:
-    return str(exc).split("\n")[0][:200]
+        raise CorruptFileError(path, None,
+            f"not a readable HDF5 file ({short_reason(exc)})") from exc
 
 
 def _dataset(handle: h5py.File, path: Path, name: str) -> h5py.Dataset:
@@ -78,7 +78,8 @@ def _read_slice(ds: h5py.Dataset, path: Path, name: str, lo: int, hi: int) -> np
     try:
         raw = ds[lo:hi]
     except (OSError, ValueError) as exc:
-        raise CorruptFileError(path, name, f"cannot read rows {lo}:{hi} ({_short(exc)})") from exc
+        raise CorruptFileError(path, name,
+            f"cannot read rows {lo}:{hi} ({short_reason(exc)})") from exc
     return canonical_column(name, _squeeze_scalar(name, raw), str(path))
 
 
@@ -126,16 +127,22 @@ class Hdf5Format(Format):
         n = columns["terminals"].shape[0] if columns["terminals"].shape else 0
         return FileSummary(meta, columns, n)
 
+    @contextmanager
+    def _open_columns(self, path: Path, columns: Sequence[str]
+                      ) -> Iterator[tuple[h5py.File, DatasetMeta, dict[str, h5py.Dataset]]]:
+        """The open file, its metadata and the requested datasets, lengths checked."""
+        self.check_path(path)
+        names = columns_with_flags(columns, path)
+        with _open(path) as handle:
+            datasets = {n: _dataset(handle, path, n) for n in names}
+            _check_lengths(datasets, path)
+            yield handle, _read_meta(handle, path), datasets
+
     def iter_chunks(
         self, path: Path, columns: Sequence[str] = COLUMN_NAMES,
         rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
     ) -> Iterator[Trajectories]:
-        self.check_path(path)
-        names = _with_flags(columns)
-        with _open(path) as handle:
-            meta = _read_meta(handle, path)
-            datasets = {n: _dataset(handle, path, n) for n in names}
-            _check_lengths(datasets, path)
+        with self._open_columns(path, columns) as (handle, meta, datasets):
             flags = {n: _read_slice(datasets[n], path, n, 0, datasets[n].shape[0])
                      for n in FLAG_COLUMNS}
             ends = episode_ends(flags["terminals"], flags["timeouts"])
@@ -144,18 +151,13 @@ class Hdf5Format(Format):
                 lo = 0 if first == 0 else int(ends[first - 1])
                 hi = int(ends[stop - 1])
                 cols = {n: (flags[n][lo:hi] if n in flags
-                            else _read_slice(datasets[n], path, n, lo, hi)) for n in names}
+                            else _read_slice(ds, path, n, lo, hi)) for n, ds in datasets.items()}
                 check_column_shapes(cols, str(path))
                 yield Trajectories(cols, meta, {k: v[first:stop] for k, v in episode_meta.items()},
                                    first)
 
     def read(self, path: Path, columns: Sequence[str] = COLUMN_NAMES) -> Trajectories:
-        self.check_path(path)
-        names = _with_flags(columns)
-        with _open(path) as handle:
-            meta = _read_meta(handle, path)
-            datasets = {n: _dataset(handle, path, n) for n in names}
-            _check_lengths(datasets, path)
+        with self._open_columns(path, columns) as (handle, meta, datasets):
             cols = {n: _read_slice(ds, path, n, 0, ds.shape[0]) for n, ds in datasets.items()}
             check_column_shapes(cols, str(path))
             return Trajectories(cols, meta, _read_episode_meta(handle, path))
@@ -167,10 +169,6 @@ class Hdf5Format(Format):
             for chunk in chunks:
                 writer.append(chunk)
             writer.finish()
-
-
-def _with_flags(columns: Sequence[str]) -> list[str]:
-    return [*[c for c in columns if c not in FLAG_COLUMNS], *FLAG_COLUMNS]
 
 
 def _check_lengths(datasets: dict[str, h5py.Dataset], path: Path) -> None:

@@ -42,7 +42,9 @@ from dataset.formats.base import (
     FileSummary,
     Format,
     StoredColumn,
+    columns_with_flags,
     register,
+    short_reason,
 )
 from dataset.model import (
     BOOL,
@@ -309,18 +311,14 @@ class _DatasetRecord:
     act_dim: int
 
 
-def _short(exc: BaseException) -> str:
-    text = str(exc).split("\n")[0][:200]
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
 @contextmanager
 def _library_errors(path: Path, key: str | None = None) -> Iterator[None]:
     """Turn what the mcap library raises on a damaged file into CorruptFileError."""
     try:
         yield
     except _LIBRARY_ERRORS as exc:
-        raise CorruptFileError(path, key, f"not a readable MCAP file ({_short(exc)})") from exc
+        raise CorruptFileError(path, key,
+            f"not a readable MCAP file ({short_reason(exc)})") from exc
 
 
 def _check_footer(handle: IO[bytes], path: Path) -> None:
@@ -353,7 +351,7 @@ def _open(path: Path) -> Iterator[tuple[McapReader, Summary | None]]:
     try:
         handle = open(path, "rb")  # noqa: SIM115 (closed below)
     except OSError as exc:
-        raise CorruptFileError(path, None, f"cannot open ({_short(exc)})") from exc
+        raise CorruptFileError(path, None, f"cannot open ({short_reason(exc)})") from exc
     with handle:
         with _library_errors(path):
             _check_footer(handle, path)
@@ -471,15 +469,6 @@ def _episode_messages(reader: McapReader, path: Path, wanted: Collection[str],
             _check_channel(schema, channel, path)
             checked.add(channel.id)
         yield decode_episode(message.data, wanted, path)
-
-
-def _with_flags(columns: Sequence[str], path: Path) -> list[str]:
-    unknown = [c for c in columns if c not in COLUMN_SPECS]
-    if unknown:
-        raise MissingKeyError(path, unknown[0], f"no such column; expected one of "
-                              f"{', '.join(COLUMN_NAMES)}")
-    return [*[c for c in COLUMN_NAMES if c in columns and c not in FLAG_COLUMNS],
-            *FLAG_COLUMNS]
 
 
 def _width(name: str, message: EpisodeMessage) -> int:
@@ -740,7 +729,7 @@ class McapFormat(Format):
         """Stream chunks of whole episodes; columns not asked for are never copied out."""
         path = Path(path)
         self.check_path(path)
-        names = _with_flags(columns, path)
+        names = columns_with_flags(columns, path)
         with _open(path) as (reader, summary):
             record = _read_record(reader, path)
             _check_summary(summary, record, path)
@@ -756,7 +745,7 @@ class McapFormat(Format):
         if parts:
             return parts[0]
         info = self.summary(path)
-        names = _with_flags(columns, path)
+        names = columns_with_flags(columns, path)
         empty = {n: np.zeros(info.columns[n].shape, info.columns[n].dtype) for n in names}
         return Trajectories(empty, info.meta)
 

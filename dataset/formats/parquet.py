@@ -23,11 +23,18 @@ import pyarrow.parquet as pq
 
 from dataset.atomic import atomic_path, write_text_atomic
 from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
-from dataset.formats.base import DEFAULT_CHUNK_ROWS, FileSummary, Format, StoredColumn, register
+from dataset.formats.base import (
+    DEFAULT_CHUNK_ROWS,
+    FileSummary,
+    Format,
+    StoredColumn,
+    columns_with_flags,
+    register,
+    short_reason,
+)
 from dataset.model import (
     COLUMN_NAMES,
     COLUMN_SPECS,
-    FLAG_COLUMNS,
     DatasetMeta,
     Trajectories,
     canonical_column,
@@ -44,10 +51,6 @@ FOLDER_SIDECAR = "_geodt.json"
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 1  # zstd level 1 keeps conversion fast; the gain from higher levels is small
 ROW_GROUP_ROWS = 1 << 17
-
-
-def _short(exc: BaseException) -> str:
-    return str(exc).split("\n")[0][:200]
 
 
 def _sidecar_path(path: Path) -> Path:
@@ -69,7 +72,8 @@ def _open(part: Path) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(part)
     except (pa.ArrowException, OSError) as exc:
-        raise CorruptFileError(part, None, f"not a readable Parquet file ({_short(exc)})") from exc
+        raise CorruptFileError(part, None,
+            f"not a readable Parquet file ({short_reason(exc)})") from exc
 
 
 def _schema_info(pf: pq.ParquetFile, part: Path) -> tuple[DatasetMeta, list[str]]:
@@ -80,7 +84,8 @@ def _schema_info(pf: pq.ParquetFile, part: Path) -> tuple[DatasetMeta, list[str]
         info = json.loads(raw)
         return DatasetMeta.from_dict(info["meta"], str(part)), list(info["episode_fields"])
     except (ValueError, KeyError, TypeError) as exc:
-        raise MetadataError(part, "schema metadata 'geodt'", f"malformed ({_short(exc)})") from exc
+        raise MetadataError(part, "schema metadata 'geodt'",
+            f"malformed ({short_reason(exc)})") from exc
 
 
 def _arrow_vector(array: np.ndarray) -> pa.Array:
@@ -146,8 +151,8 @@ class ParquetFormat(Format):
         self, path: Path, columns: Sequence[str], batch_rows: int
     ) -> Iterator[Trajectories]:
         """Blocks of whole episodes; a batch's unfinished last episode waits for the next one."""
-        names = [*[c for c in columns if c not in FLAG_COLUMNS], *FLAG_COLUMNS]
         parts = _part_files(path)
+        names = columns_with_flags(columns, path)
         meta, episode_fields = _schema_info(_open(parts[0]), parts[0])
         wanted = [*names, *[EPISODE_PREFIX + f for f in episode_fields]]
         carry: dict[str, np.ndarray] | None = None
@@ -193,7 +198,7 @@ def _batches(pf: pq.ParquetFile, part: Path, wanted: list[str],
     try:
         yield from pf.iter_batches(batch_size=batch_rows, columns=wanted)
     except (pa.ArrowException, OSError) as exc:
-        raise CorruptFileError(part, None, f"cannot decode ({_short(exc)})") from exc
+        raise CorruptFileError(part, None, f"cannot decode ({short_reason(exc)})") from exc
 
 
 def _block(cols: dict[str, np.ndarray], names: list[str], episode_fields: list[str],
