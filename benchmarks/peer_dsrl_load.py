@@ -15,6 +15,7 @@ import sys
 import time
 
 os.environ.setdefault("DSRL_SUPPRESS_IMPORT_ERROR", "1")
+IMPORT_START = time.perf_counter()
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -47,6 +48,7 @@ def main(argv: list[str]) -> None:
     """Load the file through DSRL and print timing and memory as JSON."""
     path, obs_dim, act_dim = argv[0], int(argv[1]), int(argv[2])
     env = BenchOfflineEnv(obs_dim, act_dim)
+    import_seconds = time.perf_counter() - IMPORT_START
     before = rss_kib()
     start = time.perf_counter()
     data = env.get_dataset(path)
@@ -54,6 +56,7 @@ def main(argv: list[str]) -> None:
     seconds = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(json.dumps({"seconds": seconds, "maxrss_kib": peak, "rss_before_kib": before,
+                      "import_seconds": import_seconds,
                       "extra": {"episodes": int(len(done_idx)),
                                 "transitions": int(len(data["terminals"]))}}))
 

@@ -1,8 +1,15 @@
 """Creating Bullet-Safety-Gym environments reproducibly.
 
-The envs ignore `reset(seed=...)`: every random draw comes from the global `random` and
-`np.random` modules, some of them in the constructor. So a per-env generator seeds both modules
-before `gym.make` and again before every reset.
+Three pitfalls of the env package are handled here:
+
+- The envs ignore `reset(seed=...)`: every random draw comes from the global `random` and
+  `np.random` modules, some of them in the constructor. A per-env generator seeds both modules
+  before `gym.make` and again before every reset.
+- Reach tasks move an obstacle by reading the wall clock (`time.time()`), so the data would depend
+  on how fast the machine runs. The env module's clock is replaced by a simulated one that each
+  env sets to its own elapsed simulated time (steps x dt) before it steps.
+- The builder silences C-level output by looking up `sys.stdout`/`sys.stderr` by name, which fails
+  when they are replaced (pytest capture, notebooks): it is given the real streams meanwhile.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import sys
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -21,11 +29,7 @@ SEED_BOUND = 2**31 - 1
 
 @contextmanager
 def real_std_streams() -> Iterator[None]:
-    """Give the env package the process's real stdout and stderr for a moment.
-
-    Its builder silences C-level output by looking up `sys.stdout`/`sys.stderr` by name, which
-    fails when they are replaced (pytest capture, notebooks, rich consoles).
-    """
+    """Give the env package the process's real stdout and stderr for a moment."""
     replaced = sys.stdout, sys.stderr
     sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
     try:
@@ -34,12 +38,28 @@ def real_std_streams() -> Iterator[None]:
         sys.stdout, sys.stderr = replaced
 
 
+class SimulatedClock:
+    """Stands in for the `time` module inside the env package: `time()` is simulated seconds."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def time(self) -> float:
+        return self.now
+
+
+CLOCK = SimulatedClock()
+
+
 def import_bullet_envs() -> None:
-    """Register the Bullet-Safety-Gym envs (import inside worker processes too)."""
+    """Register the Bullet-Safety-Gym envs and install the simulated clock (call this inside
+    every worker process too: workers start with forkserver and import nothing by themselves)."""
     with real_std_streams(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         import bullet_safety_gym  # noqa: F401
+        import bullet_safety_gym.envs.bases as bases
         import bullet_safety_gym.envs.builder  # noqa: F401
+    bases.time = CLOCK
 
 
 def seed_global_modules(rng: np.random.Generator) -> int:
@@ -50,28 +70,48 @@ def seed_global_modules(rng: np.random.Generator) -> int:
     return seed
 
 
-class SeededEnv:
-    """A Bullet env whose construction and every reset are seeded from one generator."""
+class ReproducibleEnv(gym.Wrapper):
+    """A Bullet env whose construction, resets and moving obstacles depend only on `seed`.
+
+    Every step's info carries `episode_seed`, the seed its episode's reset used.
+    """
 
     def __init__(self, env_id: str, seed: int) -> None:
         import_bullet_envs()
-        self.env_id = env_id
         self.rng = np.random.default_rng(seed)
         seed_global_modules(self.rng)
         with real_std_streams(), warnings.catch_warnings():
             # Every Box construction warns about an overflow in a cast; harmless.
             warnings.simplefilter("ignore", RuntimeWarning)
-            self.env = gym.make(env_id)
-        self.last_reset_seed = -1
+            env = gym.make(env_id)
+        super().__init__(env)
+        self.env_id = env_id
+        self.dt = float(env.unwrapped.dt)
+        self.sim_time = 0.0
+        self.episode_seed = -1
 
     @property
     def max_episode_steps(self) -> int:
         return int(self.env.spec.max_episode_steps)
 
-    def reset(self) -> np.ndarray:
-        self.last_reset_seed = seed_global_modules(self.rng)
-        obs, _ = self.env.reset()
-        return obs
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        self.episode_seed = seed_global_modules(self.rng)
+        self.sim_time = 0.0
+        CLOCK.now = 0.0
+        with real_std_streams():
+            obs, info = self.env.reset(**kwargs)
+        return obs, {**info, "episode_seed": self.episode_seed}
 
-    def close(self) -> None:
-        self.env.close()
+    def step(self, action: np.ndarray) -> tuple:
+        CLOCK.now = self.sim_time
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.sim_time += self.dt
+        info["episode_seed"] = self.episode_seed
+        return obs, reward, terminated, truncated, info
+
+    def rng_state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+

@@ -7,24 +7,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from collect.envs import SeededEnv
+from collect.envs import ReproducibleEnv
 from dataset.model import DatasetMeta, Trajectories
 
 
 def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0) -> Trajectories:
     """Run `n_episodes` complete episodes with uniform random actions and record every step."""
-    env = SeededEnv(env_id, seed)
-    low, high = env.env.action_space.low, env.env.action_space.high
+    env = ReproducibleEnv(env_id, seed)
+    low, high = env.action_space.low, env.action_space.high
     steps: dict[str, list] = {k: [] for k in ("obs", "next", "act", "rew", "cost", "term", "trunc")}
     reset_seeds = []
     try:
         for _ in range(n_episodes):
-            obs = env.reset()
-            reset_seeds.append(env.last_reset_seed)
+            obs, _ = env.reset()
+            reset_seeds.append(env.episode_seed)
             done = False
             while not done:
                 action = env.rng.uniform(low, high).astype(np.float32)
-                next_obs, reward, terminated, truncated, info = env.env.step(action)
+                next_obs, reward, terminated, truncated, info = env.step(action)
                 for key, value in zip(steps, (obs, next_obs, action, reward, info["cost"],
                                               terminated, truncated), strict=True):
                     steps[key].append(value)

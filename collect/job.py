@@ -1,0 +1,213 @@
+"""One collection job: PPO-Lagrangian at one threshold (or one linear schedule) and one seed.
+
+A job's folder holds `config.json`, `checkpoint.pt` (written at every rollout boundary, after the
+policy update), `shards/` (episodes committed atomically before each checkpoint), `logs/attempt-N/`
+(SB3's CSV and TensorBoard output), `progress.json` and, when finished, `done.json`.
+
+Resuming after Ctrl-C or `kill -9` loads the checkpoint (policy, cost critic, both optimizers,
+Lagrange state, timestep count, RNG states, committed shards), removes any shard written after it,
+and continues. Episodes that were in progress are dropped (a Bullet env's state cannot be saved),
+so committed episodes are never lost or duplicated.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from collect.envs import ReproducibleEnv
+from collect.lagrange import multiplier_from_state
+from collect.ppo_lag import PPOLagrangian, linear_cost_limit
+from collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
+from dataset.errors import DatasetError
+
+
+@dataclass
+class PPOSettings:
+    """PPO-Lagrangian hyperparameters (FSRL's PPO-Lag defaults where it has them)."""
+
+    learning_rate: float = 5e-4
+    n_steps: int = 512  # per env and rollout
+    batch_size: int = 256
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    target_kl: float | None = 0.02
+    vf_coef: float = 0.25
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (128, 128)
+
+
+@dataclass
+class JobSpec:
+    """Everything that defines one run."""
+
+    run_id: str
+    env_id: str
+    seed: int
+    total_steps: int
+    run_dir: str
+    threshold: float | None = None
+    schedule: tuple[float, float] | None = None  # linear limit from start to end
+    n_envs: int = 4
+    lagrangian: str = "pid"
+    torch_threads: int = 1
+    ppo: PPOSettings = field(default_factory=PPOSettings)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> JobSpec:
+        data = dict(data)
+        data["ppo"] = PPOSettings(**{**data["ppo"], "net_arch": tuple(data["ppo"]["net_arch"])})
+        if data.get("schedule") is not None:
+            data["schedule"] = tuple(data["schedule"])
+        return cls(**data)
+
+    def label(self) -> str:
+        limit = (f"{self.schedule[0]:g}->{self.schedule[1]:g}" if self.schedule
+                 else f"{self.threshold:g}")
+        return f"{self.env_id} limit {limit} seed {self.seed}"
+
+
+@dataclass
+class JobResult:
+    """A finished run: where its shards are and how much it collected."""
+
+    run_id: str
+    shards: list[str]
+    episodes: int
+    timesteps: int
+
+
+class RunFolderError(DatasetError):
+    """A run folder is in a state the requested action cannot continue from."""
+
+
+def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
+    """Train PPO-Lagrangian for `spec.total_steps` env steps, recording every episode."""
+    folder = Path(spec.run_dir)
+    done = folder / "done.json"
+    if done.exists():
+        return JobResult(**json.loads(done.read_text()))
+    checkpoint = folder / "checkpoint.pt"
+    if checkpoint.exists() and not resume:
+        raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
+                             "it or choose another --out")
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(folder / "config.json", asdict(spec))
+    th.set_num_threads(spec.torch_threads)
+    model, envs = _build(spec)
+    store = ShardStore(folder / "shards")
+    attempt = _restore(model, envs, store, checkpoint) if checkpoint.exists() else 0
+    if not checkpoint.exists():
+        store.restore([], 0)  # a run that died before its first checkpoint starts clean
+    model.set_logger(configure(str(folder / "logs" / f"attempt-{attempt}"), ["csv", "tensorboard"]))
+    recorder = EpisodeRecorder(RunInfo(spec.run_id, spec.env_id, envs[0].max_episode_steps), store)
+    boundary = RolloutBoundary(recorder, envs, folder, spec, attempt)
+    remaining = spec.total_steps - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=[recorder, boundary], reset_num_timesteps=False)
+    recorder.commit()
+    result = JobResult(spec.run_id, [str(p) for p in store.paths()], store.episodes,
+                       model.num_timesteps)
+    write_json_atomic(done, asdict(result))
+    return result
+
+
+def _build(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
+    seeds = np.random.SeedSequence(spec.seed).generate_state(spec.n_envs)
+    envs = [ReproducibleEnv(spec.env_id, int(s)) for s in seeds]
+    vec = DummyVecEnv([lambda e=e: Monitor(e) for e in envs])
+    limit = linear_cost_limit(*spec.schedule) if spec.schedule else spec.threshold
+    ppo = asdict(spec.ppo)
+    net_arch = list(ppo.pop("net_arch"))
+    model = PPOLagrangian("MlpPolicy", vec, cost_limit=limit, lagrangian=spec.lagrangian,
+                          cost_net_arch=net_arch, seed=spec.seed, verbose=0,
+                          policy_kwargs={"net_arch": net_arch}, **ppo)
+    return model, envs
+
+
+def _save(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore, path: Path,
+          attempt: int) -> None:
+    state = {
+        "policy": model.policy.state_dict(),
+        "policy_optimizer": model.policy.optimizer.state_dict(),
+        "cost_critic": model.cost_critic.state_dict(),
+        "cost_optimizer": model.cost_optimizer.state_dict(),
+        "multiplier": model.multiplier.state_dict(),
+        "counters": {"num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
+                     "policy_updates": model.policy_updates, "episode_num": model._episode_num},
+        "store": store.state(),
+        "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+                "torch": th.get_rng_state(), "envs": [e.rng_state() for e in envs]},
+        "attempt": attempt,
+    }
+    from dataset.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        th.save(state, tmp)
+
+
+def _restore(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore,
+             path: Path) -> int:
+    state = th.load(path, weights_only=False)
+    model.policy.load_state_dict(state["policy"])
+    model.policy.optimizer.load_state_dict(state["policy_optimizer"])
+    model.cost_critic.load_state_dict(state["cost_critic"])
+    model.cost_optimizer.load_state_dict(state["cost_optimizer"])
+    model.multiplier = multiplier_from_state(state["multiplier"])
+    counters = state["counters"]
+    model.num_timesteps, model._n_updates = counters["num_timesteps"], counters["n_updates"]
+    model.policy_updates, model._episode_num = counters["policy_updates"], counters["episode_num"]
+    store.restore(state["store"]["committed"], state["store"]["episodes"])
+    random.setstate(state["rng"]["python"])
+    np.random.set_state(state["rng"]["numpy"])
+    th.set_rng_state(state["rng"]["torch"])
+    for env, rng in zip(envs, state["rng"]["envs"], strict=True):
+        env.set_rng_state(rng)
+    return int(state["attempt"]) + 1
+
+
+class RolloutBoundary(BaseCallback):
+    """Commits episodes and checkpoints between rollouts; reports progress."""
+
+    def __init__(self, recorder: EpisodeRecorder, envs: list[ReproducibleEnv], folder: Path,
+                 spec: JobSpec, attempt: int) -> None:
+        super().__init__()
+        self.recorder, self.envs, self.folder = recorder, envs, folder
+        self.spec, self.attempt = spec, attempt
+
+    def _on_training_start(self) -> None:
+        self.start_timesteps = self.model.num_timesteps
+
+    def _on_rollout_start(self) -> None:
+        if self.model.num_timesteps > self.start_timesteps:
+            self.recorder.commit()
+            _save(self.model, self.envs, self.recorder.store, self.folder / "checkpoint.pt",
+                  self.attempt)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        model: PPOLagrangian = self.model  # type: ignore[assignment]
+        rewards = [info["r"] for info in model.ep_info_buffer or []]
+        write_json_atomic(self.folder / "progress.json", {
+            "run_id": self.spec.run_id, "label": self.spec.label(),
+            "timesteps": model.num_timesteps, "total": self.spec.total_steps,
+            "ep_reward_mean": float(np.mean(rewards)) if rewards else None,
+            "ep_cost_mean": model.last_episode_cost if np.isfinite(model.last_episode_cost)
+            else None,
+            "lagrange_multiplier": model.multiplier.value,
+            "cost_limit": model.current_cost_limit(),
+            "episodes": self.recorder.store.episodes + len(self.recorder.pending),
+        })

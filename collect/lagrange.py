@@ -1,0 +1,71 @@
+"""Lagrange multiplier updates for PPO-Lagrangian.
+
+Both updates take Jc, the mean undiscounted episodic cost of the episodes completed since the last
+update, measured from the env's raw per-step cost (never a bootstrapped value), and the threshold
+d, and return lambda >= 0.
+
+- PID Lagrangian (Stooke et al. 2020) with FSRL's defaults: e = Jc - d, I = max(0, I + e),
+  D = max(0, e - e_prev), lambda = max(0, Kp e + Ki I + Kd D), (Kp, Ki, Kd) = (0.05, 0.0005, 0.1),
+  lambda_0 = 0.
+- Gradient ascent on lambda (OmniSafe's defaults): lambda = max(0, lambda + lr (Jc - d)),
+  lr = 0.035, lambda_0 = 0.001.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass
+class PIDLagrangian:
+    """PID-controlled multiplier; its state is the integral and the previous error."""
+
+    kp: float = 0.05
+    ki: float = 0.0005
+    kd: float = 0.1
+    integral: float = 0.0
+    previous_error: float = 0.0
+    value: float = 0.0
+
+    def update(self, mean_episode_cost: float, threshold: float) -> float:
+        error = mean_episode_cost - threshold
+        self.integral = max(0.0, self.integral + error)
+        derivative = max(0.0, error - self.previous_error)
+        self.previous_error = error
+        self.value = max(0.0, self.kp * error + self.ki * self.integral + self.kd * derivative)
+        return self.value
+
+    def state_dict(self) -> dict:
+        return {"kind": "pid", **asdict(self)}
+
+
+@dataclass
+class GradientLagrangian:
+    """Multiplier moved by gradient ascent on the constraint violation."""
+
+    lr: float = 0.035
+    value: float = 0.001
+
+    def update(self, mean_episode_cost: float, threshold: float) -> float:
+        self.value = max(0.0, self.value + self.lr * (mean_episode_cost - threshold))
+        return self.value
+
+    def state_dict(self) -> dict:
+        return {"kind": "gradient", **asdict(self)}
+
+
+Multiplier = PIDLagrangian | GradientLagrangian
+MULTIPLIERS = {"pid": PIDLagrangian, "gradient": GradientLagrangian}
+
+
+def make_multiplier(kind: str) -> Multiplier:
+    """A fresh multiplier of the named kind (`pid` or `gradient`)."""
+    if kind not in MULTIPLIERS:
+        raise ValueError(f"lagrangian {kind!r}; expected one of {', '.join(MULTIPLIERS)}")
+    return MULTIPLIERS[kind]()
+
+
+def multiplier_from_state(state: dict) -> Multiplier:
+    """Rebuild a multiplier saved with `state_dict()`."""
+    fields = dict(state)
+    return MULTIPLIERS[fields.pop("kind")](**fields)
