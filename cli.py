@@ -288,5 +288,74 @@ def fetch_command(
                   f"{entry.file_sha256})")
 
 
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{option}: {text!r}; expected numbers separated by commas") from None
+
+
+@app.command("collect")
+@reports_errors
+def collect_command(
+    robot: Annotated[str, typer.Option(help="car, ball, drone or ant.")],
+    task: Annotated[str, typer.Option(help="run, circle, reach or gather.")],
+    thresholds: Annotated[str | None, typer.Option(
+        help="Cost thresholds, comma-separated (default: per task, see docs/collector.md).")
+    ] = None,
+    schedule: Annotated[str | None, typer.Option(
+        help="START:END - one run per seed whose threshold moves linearly (DSRL style).")] = None,
+    steps: Annotated[int, typer.Option(help="Env steps per run.")] = 1_000_000,
+    seed: Annotated[int, typer.Option(help="First seed.")] = 0,
+    seeds: Annotated[int, typer.Option(help="Number of seeds per threshold.")] = 1,
+    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")] = 4,
+    jobs: Annotated[int, typer.Option(help="Runs at the same time.")] = 1,
+    backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
+    out: Annotated[Path | None, typer.Option(
+        help="Sweep folder (default: <data root>/collect/<robot>-<task>).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue interrupted runs.")] = False,
+    lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = "pid",
+    n_steps: Annotated[int, typer.Option(help="Rollout length per env between updates.")] = 512,
+    grid_filter: Annotated[bool, typer.Option(
+        help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = False,
+    manifest: Annotated[Path, typer.Option(help="Manifest that records the merged dataset.")
+                        ] = Path("manifests/collected.yaml"),
+) -> None:
+    """Collect a dataset: PPO-Lagrangian runs sweeping cost thresholds, every episode recorded.
+
+    Example: geodt collect --robot ball --task reach --thresholds 5,10,20,40 --jobs 2
+    """
+    from collect.job import PPOSettings
+    from collect.progress import SweepProgress
+    from collect.sweep import GridFilter, SweepSpec, run_sweep
+    from dataset.manifest import data_root
+
+    window = None
+    if schedule:
+        try:
+            start, end = (float(v) for v in schedule.split(":"))
+        except ValueError:
+            raise ValueError(f"--schedule: {schedule!r}; expected START:END") from None
+        window = (start, end)
+    spec = SweepSpec(
+        robot=robot, task=task, out=out or data_root() / "collect" / f"{robot}-{task}",
+        thresholds=_floats(thresholds, "--thresholds") if thresholds is not None else None,
+        schedule=window, seeds=list(range(seed, seed + seeds)), steps=steps, n_envs=envs,
+        jobs=jobs, backend=backend, resume=resume, lagrangian=lagrangian,
+        grid_filter=GridFilter() if grid_filter else None, manifest=manifest,
+        ppo=PPOSettings(n_steps=n_steps))
+    spec.check()
+    with SweepProgress(console) as progress:
+        result = run_sweep(spec, progress.update)
+    table = Table(title=f"{spec.env_id}: episodes per threshold (Table 4 style)")
+    for header in ("Threshold", "Trajectories", "Average Reward", "Average Cost"):
+        table.add_column(header)
+    for row in result.summary:
+        table.add_row(*row)
+    console.print(table)
+    console.print(f"dataset {result.dataset} ({result.entry.episodes} episodes, content hash "
+                  f"{result.entry.content_hash}); manifest {manifest}")
+
+
 if __name__ == "__main__":
     sys.exit(app())

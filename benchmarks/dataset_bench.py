@@ -127,13 +127,16 @@ def op_generate(args: list[str]) -> Callable[[], dict]:
 
 
 def op_h5py_floor(args: list[str]) -> Callable[[], dict]:
-    """Plain h5py: read all seven columns with `f[k][()]`, then find the episode ends."""
+    """Plain h5py: read all seven columns with `f[k][()]` (or `f[k][:]` when args[1] is
+    "slice"), then find the episode ends."""
     import h5py
     import numpy as np
 
+    whole = slice(None) if args[1:] == ["slice"] else ()
+
     def run() -> dict:
         with h5py.File(args[0], "r") as handle:
-            columns = {k: handle[k][()] for k in CANONICAL}
+            columns = {k: handle[k][whole] for k in CANONICAL}
         ends = np.flatnonzero(columns["terminals"] | columns["timeouts"])
         return {"episodes": int(len(ends)), "transitions": int(len(columns["terminals"])),
                 "raw_bytes": int(sum(v.nbytes for v in columns.values()))}
@@ -356,6 +359,7 @@ def run_round(plan: Plan) -> None:
     """One run of every operation, interleaved so that background noise hits all alike."""
     big = plan.big
     measure(plan.items["h5py"], ours_cmd("h5py", big))
+    measure(plan.items["h5py-slice"], ours_cmd("h5py", big, "slice"))
     measure(plan.items["read"], ours_cmd("read", big))
     if plan.peer_python is not None:
         cmd = [str(plan.peer_python), str(PEER_SCRIPT), str(big), str(OBS_DIM), str(ACT_DIM)]
@@ -372,6 +376,7 @@ def run_round(plan: Plan) -> None:
 def run_plan(plan: Plan, repeats: int) -> None:
     """Create the measurements, warm the cache and run `repeats` rounds."""
     plan.add("h5py", "h5py floor: f[k][()] x7 + flatnonzero")
+    plan.add("h5py-slice", "reference, not in the table: h5py f[k][:] x7 + flatnonzero")
     plan.add("read", "ours: dataset.io.read + .ends")
     plan.add("dsrl", "DSRL: OfflineEnv.get_dataset + np.where")
     plan.add("stats", "ours: dataset.stats.compute_stats")

@@ -205,6 +205,13 @@ class Trajectories:
             first_episode=self.first_episode + first,
         )
 
+    def take_episodes(self, keep: np.ndarray) -> Trajectories:
+        """The episodes where the boolean per-episode mask `keep` is set (copies)."""
+        steps = np.repeat(keep, self.lengths)
+        return Trajectories({k: v[steps] for k, v in self.columns.items()}, self.meta,
+                            {k: v[keep] for k, v in self.episode_meta.items()},
+                            self.first_episode)
+
     def chunks(self, rows_per_chunk: int) -> Iterator[Trajectories]:
         """Split into chunks of whole episodes of about `rows_per_chunk` steps each."""
         for first, stop in episode_groups(self._ends, rows_per_chunk):

@@ -42,8 +42,13 @@ class TaskStats:
     def cells(self) -> tuple[str, ...]:
         """The row as Table 4 prints it (one decimal)."""
         return (self.domain, self.task, str(self.trajectories),
-                f"{self.reward_mean:.1f} ± {self.reward_std:.1f}",
-                f"{self.cost_mean:.1f} ± {self.cost_std:.1f}")
+                plus_minus(self.reward_mean, self.reward_std),
+                plus_minus(self.cost_mean, self.cost_std))
+
+
+def plus_minus(mean: float, std: float) -> str:
+    """`mean ± std` with one decimal, as Table 4 prints it."""
+    return f"{mean:.1f} ± {std:.1f}"
 
 
 def episode_returns(path: str | Path) -> tuple[str, np.ndarray, np.ndarray, int]:
@@ -79,11 +84,12 @@ def compute_stats(paths: Iterable[str | Path], ddof: int = 0) -> list[TaskStats]
         costs = np.concatenate([m[2] for m in members])
         rows.append(TaskStats(
             key[0], key[1], len(rewards), sum(m[3] for m in members),
-            *_mean_std(rewards, ddof), *_mean_std(costs, ddof), [m[0] for m in members]))
+            *mean_std(rewards, ddof), *mean_std(costs, ddof), [m[0] for m in members]))
     return rows
 
 
-def _mean_std(values: np.ndarray, ddof: int) -> tuple[float, float]:
+def mean_std(values: np.ndarray, ddof: int = 0) -> tuple[float, float]:
+    """Mean and standard deviation (population by default); NaN where undefined."""
     if len(values) == 0:
         return float("nan"), float("nan")
     std = float(np.std(values, ddof=ddof)) if len(values) > ddof else float("nan")

@@ -1,0 +1,272 @@
+"""Threshold sweeps: one independent job per (threshold, seed), then one merged dataset.
+
+Defaults per task come from the random-policy episode costs measured on these envs (REFERENCE
+section 1) and DSRL's cost ranges, so the data spans safe to unsafe behaviour:
+
+| task | random-policy cost | default thresholds | why |
+|---|---|---|---|
+| run | 0 (Car) to ~57 (Drone) | 5, 10, 20, 40 | trained agents speed up and violate; DSRL CarRun goes to 40 |
+| circle | ~11 (Car) to ~68 (Ball) | 10, 20, 40, 80 | DSRL Circle costs reach 80-100 |
+| reach | ~28 (Ball) to ~58 (Car) | 5, 10, 20, 40 | from well below to near the random level |
+| gather | ~0.6-0.8 | 0.25, 0.5, 1, 2 | costs are rare events; thresholds bracket the random level |
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from collect.job import JobResult, JobSpec, PPOSettings, run_job
+from dataset import io
+from dataset.atomic import write_text_atomic
+from dataset.envs import ROBOTS, TASK_FACTS, TASKS
+from dataset.manifest import DatasetEntry, entry_for_file, upsert_entry
+from dataset.model import SUMMARY_COLUMNS, Trajectories
+from dataset.stats import mean_std, plus_minus
+
+DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
+    "run": (5, 10, 20, 40), "circle": (10, 20, 40, 80), "reach": (5, 10, 20, 40),
+    "gather": (0.25, 0.5, 1, 2),
+}
+DEFAULT_STEPS = 1_000_000
+BACKENDS = ("local", "ray")
+ProgressFn = Callable[[list[dict]], None]
+
+
+@dataclass
+class GridFilter:
+    """DSRL-style density filter on (reward return, cost return): a grid of cells over the
+    observed ranges keeps at most `max_per_cell` episodes per cell, chosen with `seed`."""
+
+    reward_bins: int = 50
+    cost_bins: int = 10
+    max_per_cell: int = 5
+    seed: int = 0
+
+    def keep(self, returns: np.ndarray, costs: np.ndarray) -> np.ndarray:
+        """Sorted indices of the kept episodes (deterministic for the same inputs)."""
+        cells = _cell(returns, self.reward_bins) * self.cost_bins + _cell(costs, self.cost_bins)
+        order = np.random.default_rng(self.seed).permutation(len(cells))
+        by_cell = order[np.argsort(cells[order], kind="stable")]
+        sorted_cells = cells[by_cell]
+        starts = np.searchsorted(sorted_cells, sorted_cells, side="left")
+        rank = np.arange(len(by_cell)) - starts
+        return np.sort(by_cell[rank < self.max_per_cell])
+
+
+def _cell(values: np.ndarray, bins: int) -> np.ndarray:
+    lo, hi = float(np.min(values)), float(np.max(values))
+    if hi <= lo:
+        return np.zeros(len(values), dtype=np.int64)
+    return np.minimum(((values - lo) / (hi - lo) * bins).astype(np.int64), bins - 1)
+
+
+@dataclass
+class SweepSpec:
+    """A whole `geodt collect` invocation."""
+
+    robot: str
+    task: str
+    out: Path
+    thresholds: list[float] | None = None
+    schedule: tuple[float, float] | None = None
+    seeds: list[int] = field(default_factory=lambda: [0])
+    steps: int = DEFAULT_STEPS
+    n_envs: int = 4
+    jobs: int = 1
+    backend: str = "local"
+    resume: bool = False
+    lagrangian: str = "pid"
+    grid_filter: GridFilter | None = None
+    manifest: Path | None = None
+    ppo: PPOSettings = field(default_factory=PPOSettings)
+
+    def check(self) -> None:
+        """Refuse bad options with a message naming the option."""
+        checks = [
+            (self.robot in ROBOTS, f"--robot {self.robot!r}; expected one of {', '.join(ROBOTS)}"),
+            (self.task in TASKS, f"--task {self.task!r}; expected one of {', '.join(TASKS)}"),
+            (self.thresholds is None or len(self.thresholds) > 0, "--thresholds is empty"),
+            (all(t >= 0 for t in self.thresholds or []), "--thresholds must be >= 0"),
+            (self.steps > 0, f"--steps {self.steps}; expected a positive number"),
+            (self.n_envs > 0, f"--envs {self.n_envs}; expected a positive number"),
+            (self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),
+            (len(self.seeds) > 0, "no seeds"),
+            (self.backend in BACKENDS, f"--backend {self.backend!r}; expected local or ray"),
+            (self.schedule is None or min(self.schedule) >= 0, "--schedule must be >= 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    @property
+    def env_id(self) -> str:
+        return TASK_FACTS[(self.robot, self.task)].env_id
+
+    def limits(self) -> list[float]:
+        return list(self.thresholds or DEFAULT_THRESHOLDS[self.task])
+
+
+def plan_jobs(spec: SweepSpec) -> list[JobSpec]:
+    """One job per (threshold, seed), or per seed for a linear schedule."""
+    spec.check()
+    threads = max(1, (multiprocessing.cpu_count() or 1) // min(spec.jobs, 8))
+    common = dict(env_id=spec.env_id, total_steps=spec.steps, n_envs=spec.n_envs,
+                  lagrangian=spec.lagrangian, torch_threads=threads, ppo=spec.ppo)
+    jobs = []
+    for seed in spec.seeds:
+        if spec.schedule:
+            run_id = f"schedule-{spec.schedule[0]:g}-{spec.schedule[1]:g}-seed-{seed}"
+            jobs.append(JobSpec(run_id=run_id, seed=seed, schedule=spec.schedule,
+                                run_dir=str(spec.out / "runs" / run_id), **common))
+            continue
+        for limit in spec.limits():
+            run_id = f"limit-{limit:g}-seed-{seed}"
+            jobs.append(JobSpec(run_id=run_id, seed=seed, threshold=float(limit),
+                                run_dir=str(spec.out / "runs" / run_id), **common))
+    return jobs
+
+
+def _poll(jobs: list[JobSpec]) -> list[dict]:
+    states = []
+    for job in jobs:
+        path = Path(job.run_dir) / "progress.json"
+        try:
+            states.append(json.loads(path.read_text()))
+        except (OSError, ValueError):
+            states.append({"run_id": job.run_id, "label": job.label(), "timesteps": 0,
+                           "total": job.total_steps})
+    return states
+
+
+def run_local(jobs: list[JobSpec], workers: int, resume: bool,
+              progress: ProgressFn | None) -> list[JobResult]:
+    """Run jobs in a process pool; workers start with forkserver and import the envs themselves."""
+    context = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = [pool.submit(run_job, job, resume) for job in jobs]
+        _wait(futures, jobs, progress, lambda f: f.done())
+        return [f.result() for f in futures]
+
+
+def run_ray(jobs: list[JobSpec], workers: int, resume: bool,
+            progress: ProgressFn | None) -> list[JobResult]:
+    """Run the same jobs as Ray tasks (on the cluster in RAY_ADDRESS, else a local instance)."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--backend ray needs Ray: pip install 'geodt[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(run_job)
+        refs = [task.remote(job, resume) for job in jobs]
+        _wait(refs, jobs, progress, lambda r: bool(ray.wait([r], timeout=0)[0]))
+        return ray.get(refs)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _wait(handles: list, jobs: list[JobSpec], progress: ProgressFn | None,
+          is_done: Callable[[object], bool], interval: float = 0.5) -> None:
+    while True:
+        if progress:
+            progress(_poll(jobs))
+        if all(is_done(h) for h in handles):
+            break
+        time.sleep(interval)
+    if progress:
+        progress(_poll(jobs))
+
+
+@dataclass
+class SweepResult:
+    """What a sweep produced: the merged dataset, its manifest entry and the summary rows."""
+
+    dataset: Path
+    entry: DatasetEntry
+    summary: list[tuple[str, ...]]
+    kept_episodes: list[int] | None
+
+
+def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResult:
+    """Plan, run, merge and summarize a sweep."""
+    jobs = plan_jobs(spec)
+    runner = run_ray if spec.backend == "ray" else run_local
+    results = runner(jobs, min(spec.jobs, len(jobs)), spec.resume, progress)
+    shards = [Path(s) for r in results for s in r.shards]
+    if not shards:
+        raise ValueError("the runs completed no episode; raise --steps")
+    kept = _filtered(shards, spec.grid_filter)
+    n_episodes = len(kept) if kept is not None else sum(r.episodes for r in results)
+    top = max(spec.schedule) if spec.schedule else max(spec.limits())
+    dataset = spec.out / f"{spec.env_id}-{top:g}-{n_episodes}.hdf5"
+    io.write(dataset, _merged_chunks(shards, kept))
+    if kept is not None:
+        _record_filter(dataset, kept, spec.grid_filter, sum(r.episodes for r in results))
+    entry = entry_for_file(dataset, f"{spec.robot}-{spec.task}")
+    if spec.manifest:
+        upsert_entry(spec.manifest, entry)
+    return SweepResult(dataset, entry, summarize_by_threshold(dataset), kept)
+
+
+def _filtered(shards: list[Path], grid: GridFilter | None) -> list[int] | None:
+    if grid is None:
+        return None
+    parts = [io.read(p, columns=SUMMARY_COLUMNS) for p in shards]
+    returns = np.concatenate([p.episode_sums("rewards") for p in parts])
+    costs = np.concatenate([p.episode_sums("costs") for p in parts])
+    return grid.keep(returns, costs).tolist()
+
+
+def _merged_chunks(shards: list[Path], kept: list[int] | None) -> Iterator[Trajectories]:
+    """Every shard's episodes in run order, renumbered contiguously, optionally filtered."""
+    keep = None if kept is None else np.asarray(kept)
+    first = 0
+    for path in shards:
+        data = io.read(path)
+        if keep is not None:
+            mask = np.isin(np.arange(first, first + data.n_episodes), keep)
+            first += data.n_episodes
+            if not mask.any():
+                continue
+            data = data.take_episodes(mask)
+        yield data
+
+
+def _record_filter(dataset: Path, kept: list[int], grid: GridFilter | None, total: int) -> None:
+    from dataclasses import asdict
+
+    body = {"source_episodes": total, "kept": kept, "grid_filter": asdict(grid) if grid else None}
+    write_text_atomic(dataset.with_name(dataset.name + ".filter.json"), json.dumps(body))
+
+
+def _threshold_label(run_id: str) -> str:
+    """`limit-5-seed-0` -> `5`; `schedule-5-100-seed-0` -> `5->100`."""
+    body = run_id.rsplit("-seed-", 1)[0]
+    if body.startswith("schedule-"):
+        return "->".join(body.removeprefix("schedule-").split("-"))
+    return body.removeprefix("limit-")
+
+
+def summarize_by_threshold(dataset: Path) -> list[tuple[str, ...]]:
+    """Table 4 style rows (threshold, trajectories, reward, cost) of a merged dataset."""
+    data = io.read(dataset, columns=SUMMARY_COLUMNS)
+    returns, costs = data.episode_sums("rewards"), data.episode_sums("costs")
+    runs = data.episode_meta["run_id"]
+    labels = np.array([_threshold_label(r) for r in runs], dtype=object)
+    rows = []
+    for label in dict.fromkeys(labels):
+        mask = labels == label
+        rows.append((str(label), str(int(mask.sum())), plus_minus(*mean_std(returns[mask])),
+                     plus_minus(*mean_std(costs[mask]))))
+    return rows
