@@ -92,16 +92,22 @@ class RunFolderError(DatasetError):
     """A run folder is in a state the requested action cannot continue from."""
 
 
+def check_can_start(spec: JobSpec, resume: bool) -> None:
+    """Refuse to overwrite an unfinished run unless asked to resume it."""
+    folder = Path(spec.run_dir)
+    if (folder / "checkpoint.pt").exists() and not (folder / "done.json").exists() and not resume:
+        raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
+                             "it or choose another --out")
+
+
 def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     """Train PPO-Lagrangian for `spec.total_steps` env steps, recording every episode."""
     folder = Path(spec.run_dir)
     done = folder / "done.json"
     if done.exists():
         return JobResult(**json.loads(done.read_text()))
+    check_can_start(spec, resume)
     checkpoint = folder / "checkpoint.pt"
-    if checkpoint.exists() and not resume:
-        raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
-                             "it or choose another --out")
     folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(folder / "config.json", asdict(spec))
     th.set_num_threads(spec.torch_threads)

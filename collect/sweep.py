@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.job import JobResult, JobSpec, PPOSettings, run_job
+from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
 from dataset import io
 from dataset.atomic import write_text_atomic
 from dataset.envs import ROBOTS, TASK_FACTS, TASKS
@@ -201,6 +201,8 @@ class SweepResult:
 def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResult:
     """Plan, run, merge and summarize a sweep."""
     jobs = plan_jobs(spec)
+    for job in jobs:
+        check_can_start(job, spec.resume)
     runner = run_ray if spec.backend == "ray" else run_local
     results = runner(jobs, min(spec.jobs, len(jobs)), spec.resume, progress)
     shards = [Path(s) for r in results for s in r.shards]

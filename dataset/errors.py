@@ -18,6 +18,10 @@ class DatasetError(Exception):
         self.reason = reason
         super().__init__(self.one_line())
 
+    def __reduce__(self) -> tuple:
+        # Keeps the error intact when it crosses a process boundary (process pools, Ray).
+        return type(self), (self.path, self.key, self.reason)
+
     def one_line(self) -> str:
         """The message as one line: `<file>: <key>: <reason>`."""
         parts = [p for p in (self.path, self.key) if p]

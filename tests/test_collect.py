@@ -1,0 +1,157 @@
+"""The collector on real envs: reproducibility, lossless recording, resume after kill -9,
+sweeps on both backends, bad options."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from collect.job import JobSpec, PPOSettings, run_job
+from collect.random_policy import record_random_episodes
+from collect.sweep import GridFilter, SweepSpec, run_sweep
+from dataset import io
+from dataset.model import concatenate
+from dataset.validate import validate_file
+
+TINY = PPOSettings(n_steps=128, batch_size=128, n_epochs=2)
+
+
+def tiny_job(tmp_path: Path, name: str, steps: int = 1024, **kwargs) -> JobSpec:
+    return JobSpec(run_id=name, env_id=kwargs.pop("env_id", "SafetyBallRun-v0"), seed=0,
+                   total_steps=steps, run_dir=str(tmp_path / name), threshold=5.0, n_envs=2,
+                   ppo=TINY, **kwargs)
+
+
+@pytest.mark.parametrize("env_id", ["SafetyCarRun-v0", "SafetyCarReach-v0", "SafetyBallReach-v0"])
+def test_same_seed_bit_identical_episodes(env_id: str) -> None:
+    first = record_random_episodes(env_id, 1, seed=11)
+    time.sleep(0.2)  # Reach's moving obstacle used to read the wall clock
+    second = record_random_episodes(env_id, 1, seed=11)
+    for name, column in first.columns.items():
+        assert column.tobytes() == second.columns[name].tobytes(), (env_id, name)
+
+
+def test_training_runs_are_reproducible(tmp_path: Path) -> None:
+    a = run_job(tiny_job(tmp_path, "a"))
+    b = run_job(tiny_job(tmp_path, "b"))
+    data_a = concatenate([io.read(p) for p in a.shards])
+    data_b = concatenate([io.read(p) for p in b.shards])
+    for name, column in data_a.columns.items():
+        assert column.tobytes() == data_b.columns[name].tobytes(), name
+
+
+def test_recording_is_lossless_and_valid(tmp_path: Path) -> None:
+    result = run_job(tiny_job(tmp_path, "rec"))
+    assert result.episodes == 10  # 1024 steps / 100-step episodes, 2 envs: 5 complete each
+    for shard in result.shards:
+        assert validate_file(shard).findings == []
+    data = concatenate([io.read(p) for p in result.shards])
+    cols, ends = data.columns, data.ends
+    assert list(data.lengths) == [100] * 10 and cols["timeouts"][ends - 1].all()
+    assert not cols["terminals"].any()
+    # The final next observation is the true one, not the next episode's reset observation.
+    assert not np.array_equal(cols["next_observations"][ends[0] - 1], cols["observations"][ends[0]])
+    meta = data.episode_meta
+    assert list(meta["run_episode"]) == list(range(10))
+    assert set(meta["env_index"]) == {0, 1}
+    assert (meta["cost_threshold"] == 5.0).all()
+    assert np.all(np.diff(meta["timestep"]) >= 0)
+    assert np.all(meta["lagrange_multiplier"] >= 0)
+    assert len(set(meta["env_seed"])) == 10
+
+
+def _collect_args(out: Path, steps: int) -> list[str]:
+    return ["collect", "--robot", "ball", "--task", "run", "--thresholds", "5", "--steps",
+            str(steps), "--envs", "2", "--n-steps", "128", "--out", str(out), "--manifest",
+            str(out / "m.yaml")]
+
+
+def test_kill_and_resume(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    args = _collect_args(out, 6144)
+    proc = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    shards = out / "runs" / "limit-5-seed-0" / "shards"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(shards.glob("shard-*.hdf5"))) < 3:
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "runs" / "limit-5-seed-0" / "done.json").exists()
+    refused = CliRunner().invoke(app, args)
+    assert refused.exit_code == 2 and "--resume" in refused.stderr
+    resumed = CliRunner().invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    [dataset] = out.glob("SafetyBallRun-v0-5-*.hdf5")
+    assert validate_file(dataset).ok
+    data = io.read(dataset)
+    ids = data.episode_meta["run_episode"]
+    assert list(ids) == list(range(data.n_episodes))
+    assert data.n_episodes >= 50  # 6144 steps x 2 envs of 100-step episodes, minus dropped ones
+    assert (out / "runs" / "limit-5-seed-0" / "logs" / "attempt-1" / "progress.csv").exists()
+
+
+def test_sweep_merges_filters_and_summarizes(tmp_path: Path) -> None:
+    spec = SweepSpec(robot="ball", task="run", out=tmp_path / "s", thresholds=[2.0, 30.0],
+                     steps=512, n_envs=2, jobs=2, ppo=TINY, grid_filter=GridFilter(
+                         reward_bins=3, cost_bins=2, max_per_cell=2),
+                     manifest=tmp_path / "m.yaml")
+    result = run_sweep(spec)
+    assert result.kept_episodes is not None and 0 < len(result.kept_episodes) <= 12
+    data = io.read(result.dataset)
+    assert data.n_episodes == len(result.kept_episodes) == result.entry.episodes
+    assert result.dataset.name == f"SafetyBallRun-v0-30-{data.n_episodes}.hdf5"
+    assert {row[0] for row in result.summary} <= {"2", "30"}
+    assert (tmp_path / "m.yaml").exists()
+    again = run_sweep(spec)  # finished runs are reused, the filter is deterministic
+    assert again.kept_episodes == result.kept_episodes
+
+
+def test_grid_filter_caps_each_cell() -> None:
+    rng = np.random.default_rng(0)
+    returns, costs = rng.normal(size=500), rng.exponential(size=500)
+    grid = GridFilter(reward_bins=5, cost_bins=4, max_per_cell=3)
+    kept = grid.keep(returns, costs)
+    assert np.array_equal(kept, grid.keep(returns, costs))
+    cells = np.minimum(((returns - returns.min()) / np.ptp(returns) * 5).astype(int), 4) * 4 + \
+        np.minimum(((costs - costs.min()) / np.ptp(costs) * 4).astype(int), 3)
+    counts = np.bincount(cells[kept], minlength=20)
+    assert counts.max() <= 3
+    assert np.array_equal(counts, np.minimum(np.bincount(cells, minlength=20), 3))
+
+
+def test_linear_schedule_run(tmp_path: Path) -> None:
+    spec = tiny_job(tmp_path, "sched", steps=1024)
+    spec.threshold, spec.schedule = None, (0.0, 50.0)
+    data = concatenate([io.read(p) for p in run_job(spec).shards])
+    limits = data.episode_meta["cost_threshold"]
+    assert limits[0] < limits[-1] <= 50.0 and np.all(np.diff(limits) >= 0)
+
+
+def test_ray_backend(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    spec = SweepSpec(robot="ball", task="run", out=tmp_path / "r", thresholds=[5.0, 10.0],
+                     steps=256, n_envs=1, jobs=2, backend="ray", ppo=TINY)
+    result = run_sweep(spec)
+    assert result.entry.episodes == 4
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["--robot", "tank", "--task", "run"], "--robot"),
+    (["--robot", "car", "--task", "fly"], "--task"),
+    (["--robot", "car", "--task", "run", "--thresholds", ""], "--thresholds"),
+    (["--robot", "car", "--task", "run", "--steps", "-5"], "--steps"),
+    (["--robot", "car", "--task", "run", "--thresholds", "a,b"], "--thresholds"),
+])
+def test_bad_options_exit_2(args: list[str], fragment: str) -> None:
+    result = CliRunner().invoke(app, ["collect", *args])
+    assert result.exit_code == 2 and fragment in result.stderr

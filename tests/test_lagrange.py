@@ -1,0 +1,71 @@
+"""Lagrange multiplier updates against hand-computed values, and cost GAE with a truncation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from collect.lagrange import GradientLagrangian, PIDLagrangian, make_multiplier, \
+    multiplier_from_state
+from collect.ppo_lag import gae, linear_cost_limit
+
+
+def test_pid_update_by_hand() -> None:
+    pid = PIDLagrangian()
+    # Jc = 30, d = 10: e = 20, I = 20, D = max(0, 20 - 0) = 20
+    assert pid.update(30.0, 10.0) == pytest.approx(0.05 * 20 + 0.0005 * 20 + 0.1 * 20)
+    # Jc = 25: e = 15, I = 35, D = max(0, 15 - 20) = 0
+    assert pid.update(25.0, 10.0) == pytest.approx(0.05 * 15 + 0.0005 * 35)
+    # Jc = 0: e = -10, I = 25, D = 0 -> 0.05 * -10 + 0.0005 * 25 < 0 -> 0
+    assert pid.update(0.0, 10.0) == 0.0
+    assert (pid.integral, pid.previous_error) == (25.0, -10.0)
+
+
+def test_lambda_rises_above_threshold_and_falls_to_zero_below() -> None:
+    for kind in ("pid", "gradient"):
+        multiplier = make_multiplier(kind)
+        values = np.array([multiplier.update(40.0, 10.0) for _ in range(20)])
+        # (PID's derivative term only acts on the first rise; the integral keeps climbing.)
+        assert values.min() > 0 and np.all(np.diff(values[1:]) > 0), kind
+        for _ in range(2000):
+            multiplier.update(0.0, 10.0)
+        assert multiplier.value == 0.0, kind
+
+
+def test_gradient_update_by_hand() -> None:
+    lag = GradientLagrangian()
+    assert lag.update(12.0, 10.0) == pytest.approx(0.001 + 0.035 * 2)
+    assert lag.update(0.0, 10.0) == 0.0
+
+
+def test_state_round_trip() -> None:
+    pid = PIDLagrangian()
+    pid.update(30, 10)
+    again = multiplier_from_state(pid.state_dict())
+    assert again == pid and again.update(5, 10) == pid.update(5, 10)
+
+
+def test_cost_gae_with_a_truncation_by_hand() -> None:
+    gamma, lam = 0.9, 0.5
+    # One env, 4 steps. The episode is truncated after step 1 (its cost already holds the
+    # bootstrap gamma * Vc(terminal) = 0.9 * 2.0), a new episode starts at step 2.
+    costs = np.array([[1.0], [0.0 + 0.9 * 2.0], [1.0], [0.0]], dtype=np.float32)
+    values = np.array([[0.5], [1.0], [0.2], [0.4]], dtype=np.float32)
+    starts = np.array([[1.0], [0.0], [1.0], [0.0]], dtype=np.float32)
+    last_values, last_dones = np.array([0.3], dtype=np.float32), np.array([False])
+    adv, ret = gae(costs, values, starts, last_values, last_dones, gamma, lam)
+    d3 = 0.0 + gamma * 0.3 - 0.4
+    d2 = 1.0 + gamma * 0.4 - 0.2
+    d1 = 1.8 - 1.0  # the next step starts a new episode: no bootstrap through it
+    d0 = 1.0 + gamma * 1.0 - 0.5
+    a3 = d3
+    a2 = d2 + gamma * lam * a3
+    a1 = d1
+    a0 = d0 + gamma * lam * a1
+    assert np.allclose(adv[:, 0], [a0, a1, a2, a3])
+    assert np.allclose(ret, adv + values)
+
+
+def test_linear_schedule() -> None:
+    limit = linear_cost_limit(5.0, 100.0)
+    assert (limit(0.0), limit(0.5), limit(1.0), limit(2.0)) == (5.0, 52.5, 100.0, 100.0)
