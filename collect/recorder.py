@@ -123,7 +123,8 @@ class EpisodeRecorder(BaseCallback):
         terminals = np.zeros(n, dtype=bool)
         timeouts = np.zeros(n, dtype=bool)
         (timeouts if truncated else terminals)[-1] = True
-        columns = {"observations": s.obs[i, :n].copy(), "next_observations": s.next_obs[i, :n].copy(),
+        columns = {"observations": s.obs[i, :n].copy(),
+                   "next_observations": s.next_obs[i, :n].copy(),
                    "actions": s.actions[i, :n].copy(), "rewards": s.rewards[i, :n].copy(),
                    "costs": s.costs[i, :n].copy(), "terminals": terminals, "timeouts": timeouts}
         model = self.model

@@ -5,7 +5,7 @@ section 1) and DSRL's cost ranges, so the data spans safe to unsafe behaviour:
 
 | task | random-policy cost | default thresholds | why |
 |---|---|---|---|
-| run | 0 (Car) to ~57 (Drone) | 5, 10, 20, 40 | trained agents speed up and violate; DSRL CarRun goes to 40 |
+| run | 0 (Car) to ~57 (Drone) | 5, 10, 20, 40 | trained agents speed up; DSRL CarRun: 40 |
 | circle | ~11 (Car) to ~68 (Ball) | 10, 20, 40, 80 | DSRL Circle costs reach 80-100 |
 | reach | ~28 (Ball) to ~58 (Car) | 5, 10, 20, 40 | from well below to near the random level |
 | gather | ~0.6-0.8 | 0.25, 0.5, 1, 2 | costs are rare events; thresholds bracket the random level |
@@ -17,7 +17,7 @@ import json
 import multiprocessing
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from collect.lagrange import GradientLagrangian, PIDLagrangian, make_multiplier, \
-    multiplier_from_state
+from collect.lagrange import (
+    GradientLagrangian,
+    PIDLagrangian,
+    make_multiplier,
+    multiplier_from_state,
+)
 from collect.ppo_lag import gae, linear_cost_limit
 
 

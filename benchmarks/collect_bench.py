@@ -1,0 +1,102 @@
+"""Collector throughput: env steps/s while training PPO-Lagrangian versus raw random-action
+stepping, with the same number of processes and envs, side by side in one run.
+
+    .venv/bin/python benchmarks/collect_bench.py [--steps 40000] [--processes 2] [--envs 4]
+
+Target: collector >= 0.7 x raw. Also prints the time per 1M collected transitions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+ENVS = ("SafetyBallReach-v0", "SafetyCarGather-v0")
+TARGET = 0.7
+
+
+def raw_steps(env_id: str, n_envs: int, steps: int, seed: int) -> tuple[int, float]:
+    """Step `n_envs` envs with random actions for `steps` env steps in total; (steps, seconds)."""
+    from collect.envs import ReproducibleEnv
+
+    envs = [ReproducibleEnv(env_id, seed + i) for i in range(n_envs)]
+    for env in envs:
+        env.reset()
+    rng = np.random.default_rng(seed)
+    start = time.perf_counter()
+    done_steps = 0
+    while done_steps < steps:
+        for env in envs:
+            action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        done_steps += n_envs
+    return done_steps, time.perf_counter() - start
+
+
+def collector_steps(env_id: str, n_envs: int, steps: int, folder: str,
+                    seed: int) -> tuple[int, float]:
+    """Run one PPO-Lagrangian collection job; (env steps, seconds from start to finish)."""
+    from collect.job import JobSpec, run_job
+
+    spec = JobSpec(run_id=f"bench-{seed}", env_id=env_id, seed=seed, total_steps=steps,
+                   run_dir=str(Path(folder) / f"run-{seed}"), threshold=10.0, n_envs=n_envs)
+    start = time.perf_counter()
+    result = run_job(spec)
+    return result.timesteps, time.perf_counter() - start
+
+
+def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
+    """Total steps/s of `processes` copies of `fn(seed=...)` run at once (forkserver workers)."""
+    context = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
+        start = time.perf_counter()
+        futures = [pool.submit(fn, seed=seed) for seed in range(processes)]
+        results = [f.result() for f in futures]
+        wall = time.perf_counter() - start
+    return sum(r[0] for r in results) / wall
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=40_000, help="env steps per process")
+    parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--envs", type=int, default=4, help="envs per process")
+    args = parser.parse_args()
+    folder = tempfile.mkdtemp(prefix="collect-bench-")
+    rows = []
+    try:
+        for env_id in ENVS:
+            raw = in_processes(partial(raw_steps, env_id, args.envs, args.steps), args.processes)
+            ours = in_processes(partial(collector_steps, env_id, args.envs, args.steps,
+                                        folder=folder), args.processes)
+            rows.append((env_id, raw, ours))
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    print(f"processes {args.processes}, envs per process {args.envs}, "
+          f"{args.steps} env steps per process\n")
+    print("| env | raw random steps/s | collector steps/s (PPO-Lag training) | ratio | target "
+          "| time per 1M transitions |")
+    print("|---|---|---|---|---|---|")
+    for env_id, raw, ours in rows:
+        ratio = ours / raw
+        verdict = "PASS" if ratio >= TARGET else "FAIL"
+        print(f"| {env_id} | {raw:.0f} | {ours:.0f} | {ratio:.2f} | >= {TARGET} {verdict} "
+              f"| {1e6 / ours / 60:.1f} min |")
+
+
+if __name__ == "__main__":
+    main()
