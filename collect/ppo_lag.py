@@ -7,7 +7,8 @@
   time-limit-truncated steps (as SB3 does for rewards), and records the cost values.
   `on_rollout_end` (after SB3 computed reward advantages, before `train()`) computes cost
   advantages, updates lambda from the undiscounted costs of the episodes completed in that
-  rollout, replaces the advantages the policy is trained on with (A_r - lambda A_c) / (1 + lambda), and fits the cost critic.
+  rollout, replaces the advantages the policy is trained on with
+  (A_r - lambda A_c) / (1 + lambda), and fits the cost critic.
 - `PPOLagrangian` (a small PPO subclass) owns the separate cost critic, its optimizer and the
   multiplier, and adds `CostCallback` to every `learn()`.
 """
