@@ -1,0 +1,176 @@
+"""Multi-task training data without task identifiers.
+
+- Each task's dataset is read once and checked against the content hash its manifest pins.
+- Episodes are split by trajectory with the split persisted beside the manifest (the same file
+  `geodt dataset split --manifest` writes); an existing split is reused and verified.
+- States are normalized per task with the mean and standard deviation of that task's TRAIN split
+  (every step, every dim): tasks of one family have very different scales per dim, and statistics
+  from the train split only keep the held-out episodes unseen. Dims with std below 1e-6 are left
+  unscaled. The evaluator applies the same statistics, saved in every checkpoint.
+- States of one family have different dims per task (Car 7/8/33/39): they are zero-padded to the
+  family maximum, and `state_dim_mask` marks the real dims; the model never gets a task id.
+- Every batch draws equally from every task (Prompt-DT practice) and every sample gets a prompt
+  drawn from the same task's split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dataset import io
+from dataset.errors import HashMismatchError, ManifestError
+from dataset.hashing import content_hash
+from dataset.manifest import DatasetEntry, Manifest, load_manifest
+from dataset.sampling import EpisodeTable, sample_prompts, sample_windows
+from dataset.split import Split, load_split, make_split, save_splits
+
+STD_FLOOR = 1e-6
+
+
+@dataclass
+class TaskData:
+    """One task: its manifest entry, split tables and train-split state statistics."""
+
+    entry: DatasetEntry
+    train: EpisodeTable
+    eval: EpisodeTable
+    state_mean: np.ndarray
+    state_std: np.ndarray
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.state_mean)
+
+    def normalize(self, states: np.ndarray) -> np.ndarray:
+        return (states - self.state_mean) / self.state_std
+
+
+def how_to_get(entry: DatasetEntry) -> str:
+    """The command that produces or fetches a dataset, for error messages."""
+    if entry.id.startswith("Offline"):
+        return f"run `geodt dataset fetch {entry.id}`"
+    return f"run `geodt collect --robot {entry.robot} --task {entry.task}` and register the result"
+
+
+def load_task(entry: DatasetEntry, split: Split) -> TaskData:
+    """Read one dataset, verify its content hash, and build its split tables."""
+    path = entry.resolved_path()
+    data = io.read(path, fmt=entry.format)
+    actual = content_hash(data)
+    if actual != entry.content_hash:
+        raise HashMismatchError(path, f"{entry.id}.content_hash",
+                                f"content hash {actual[:16]}... differs from the manifest's "
+                                f"{entry.content_hash[:16]}...; {how_to_get(entry)}")
+    train = EpisodeTable.from_trajectories(data, np.asarray(split.train, dtype=np.int64))
+    held_out = split.eval or split.train  # a one-episode dataset evaluates on its train episode
+    evaluation = EpisodeTable.from_trajectories(data, np.asarray(held_out, dtype=np.int64))
+    steps = _steps_of(train)
+    states = data.columns["observations"][steps].astype(np.float64)
+    std = states.std(axis=0)
+    std[std < STD_FLOOR] = 1.0
+    return TaskData(entry, train, evaluation, states.mean(axis=0).astype(np.float32),
+                    std.astype(np.float32))
+
+
+def _steps_of(table: EpisodeTable) -> np.ndarray:
+    offsets = np.arange(table.n_steps) - np.repeat(table.cum_lengths - table.lengths,
+                                                   table.lengths)
+    return np.repeat(table.starts, table.lengths) + offsets
+
+
+def splits_for(manifest: Manifest, eval_fraction: float, seed: int) -> dict[str, Split]:
+    """Each dataset's persisted split; missing ones are made with the seed and saved.
+
+    A split made for other data (its content hash differs) stops the run: re-split explicitly.
+    """
+    splits: dict[str, Split] = {}
+    made = False
+    for entry in manifest.datasets:
+        try:
+            splits[entry.id] = load_split(manifest.path, entry.id, entry.content_hash)
+        except ManifestError:  # no split file yet, or none for this dataset
+            splits[entry.id] = make_split(entry.id, entry.content_hash, entry.episodes,
+                                          eval_fraction, seed)
+            made = True
+    if made:
+        save_splits(manifest.path, list(splits.values()))
+    return splits
+
+
+class MultiTaskData:
+    """All tasks of a training manifest, with batch and prompt sampling."""
+
+    def __init__(self, manifest_path: str | Path, eval_fraction: float = 0.1,
+                 split_seed: int = 0, reward_scale: float = 0.1) -> None:
+        manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
+        if not manifest.datasets:
+            raise ManifestError(manifest.path, "datasets", "a training manifest needs datasets")
+        splits = splits_for(manifest, eval_fraction, split_seed)
+        self.manifest = manifest
+        self.tasks = [load_task(e, splits[e.id]) for e in manifest.datasets]
+        act_dims = {t.entry.act_dim for t in self.tasks}
+        if len(act_dims) > 1:
+            raise ManifestError(manifest.path, "datasets", f"tasks have different action dims "
+                                f"{sorted(act_dims)}; train one robot family per manifest")
+        self.act_dim = act_dims.pop()
+        self.state_dim = max(t.obs_dim for t in self.tasks)
+        self.reward_scale = reward_scale
+
+    def per_task_counts(self, batch_size: int) -> list[int]:
+        """Equal draws per task; the remainder goes to the first tasks."""
+        n = len(self.tasks)
+        return [batch_size // n + (i < batch_size % n) for i in range(n)]
+
+    def sample(self, batch_size: int, context: int, prompt: int, rng: np.random.Generator,
+               split: str = "train") -> dict[str, np.ndarray]:
+        """One batch of windows and prompts as numpy arrays (fields of `ModelBatch`)."""
+        parts = [self._task_batch(task, n, context, prompt, rng, split)
+                 for task, n in zip(self.tasks, self.per_task_counts(batch_size), strict=True)
+                 if n > 0]
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def _pad(self, task: TaskData, states: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        out = np.zeros((*states.shape[:-1], self.state_dim), dtype=np.float32)
+        out[..., : task.obs_dim] = task.normalize(states) * mask[..., None]
+        return out
+
+    def _task_batch(self, task: TaskData, n: int, context: int, prompt: int,
+                    rng: np.random.Generator, split: str) -> dict[str, np.ndarray]:
+        table = task.train if split == "train" else task.eval
+        w = sample_windows(table, n, context, rng)
+        dim_mask = np.zeros((n, self.state_dim), dtype=bool)
+        dim_mask[:, : task.obs_dim] = True
+        batch = {
+            "states": self._pad(task, w.states, w.mask),
+            "actions": w.actions,
+            "returns_to_go": w.returns_to_go * self.reward_scale,
+            "costs_to_go": w.costs_to_go,
+            "timesteps": w.timesteps,
+            "mask": w.mask,
+            "next_states": self._pad(task, w.next_states, w.mask),
+            "next_valid": w.next_valid,
+            "state_dim_mask": dim_mask,
+            "cost_scale": np.full(n, task.entry.kappa, dtype=np.float32),
+            "step_costs": w.costs,
+        }
+        if prompt > 0:
+            p = sample_prompts(table, n, prompt, rng)
+            batch |= {
+                "prompt_states": self._pad(task, p.states, p.mask),
+                "prompt_actions": p.actions,
+                "prompt_returns_to_go": p.returns_to_go * self.reward_scale,
+                "prompt_costs_to_go": p.costs_to_go,
+                "prompt_timesteps": p.timesteps,
+                "prompt_mask": p.mask,
+            }
+        return batch
+
+    def normalization(self) -> list[dict]:
+        """Per-task statistics and facts the evaluator needs (saved in checkpoints)."""
+        return [{"id": t.entry.id, "env_id": t.entry.env_id, "obs_dim": t.obs_dim,
+                 "state_mean": t.state_mean.tolist(), "state_std": t.state_std.tolist(),
+                 "kappa": t.entry.kappa, "reward_range": t.entry.reward_range}
+                for t in self.tasks]
