@@ -11,7 +11,7 @@ fields, duplicate ids, missing files and (when verifying) content or byte hash m
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +78,36 @@ _REQUIRED = [f.name for f in fields(DatasetEntry) if f.default is not None and
 
 
 @dataclass
+class PendingEntry:
+    """A dataset a manifest needs but that is not produced yet: no file, no hash.
+
+    `geodt dataset fetch` (DSRL ids) or `geodt collect ... --manifest` replaces it with a full
+    entry of the same id.
+    """
+
+    id: str
+    env_id: str
+    robot: str
+    task: str
+    kappa: float | None = None
+    reward_range: list[float] | None = None
+    source: str | None = None
+
+    def how_to_get(self) -> str:
+        return how_to_get(self.id, self.robot, self.task)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+def how_to_get(dataset_id: str, robot: str, task: str) -> str:
+    """The command that produces or fetches a dataset, for error messages."""
+    if dataset_id.startswith("Offline"):
+        return f"run `geodt dataset fetch {dataset_id} --manifest MANIFEST`"
+    return f"run `geodt collect --robot {robot} --task {task} --manifest MANIFEST`"
+
+
+@dataclass
 class Manifest:
     """A parsed manifest: its datasets and the sections later stages read."""
 
@@ -85,6 +115,14 @@ class Manifest:
     datasets: list[DatasetEntry]
     sections: dict[str, Any]
     version: int = MANIFEST_VERSION
+    pending: list[PendingEntry] = field(default_factory=list)
+
+    def require_complete(self) -> None:
+        """Refuse a manifest that still names datasets nobody has produced."""
+        if self.pending:
+            first = self.pending[0]
+            hint = first.how_to_get().replace("MANIFEST", str(self.path))
+            raise ManifestError(self.path, first.id, f"dataset not available yet; {hint}")
 
     def entry(self, dataset_id: str) -> DatasetEntry:
         for entry in self.datasets:
@@ -95,14 +133,19 @@ class Manifest:
 
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, **self.sections,
-                "datasets": [e.to_dict() for e in self.datasets]}
+                "datasets": [e.to_dict() for e in [*self.datasets, *self.pending]]}
 
 
-def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry:
+_PENDING_KEYS = {f.name for f in fields(PendingEntry)}
+
+
+def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry | PendingEntry:
     where = f"datasets[{index}]"
     if not isinstance(raw, dict):
         raise ManifestError(path, where, f"expected a mapping, got {type(raw).__name__}")
     where = f"datasets[{index}] ({raw.get('id', '?')})"
+    if "path" not in raw and set(raw) <= _PENDING_KEYS:
+        return _pending_from_dict(raw, path, where)
     unknown = sorted(set(raw) - set(_TYPES))
     if unknown:
         raise ManifestError(path, f"{where}.{unknown[0]}",
@@ -124,6 +167,14 @@ def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry:
     return DatasetEntry(**raw)
 
 
+def _pending_from_dict(raw: dict, path: Path, where: str) -> PendingEntry:
+    for key in ("id", "env_id", "robot", "task"):
+        if not isinstance(raw.get(key), str):
+            raise ManifestError(path, f"{where}.{key}", "a pending dataset needs id, env_id, "
+                                "robot and task as strings")
+    return PendingEntry(**raw)
+
+
 def parse_manifest(text: str, path: Path) -> Manifest:
     """Parse and check manifest text (no file access besides what is passed)."""
     try:
@@ -141,13 +192,15 @@ def parse_manifest(text: str, path: Path) -> Manifest:
     items = raw.get("datasets", [])
     if not isinstance(items, list):
         raise ManifestError(path, "datasets", f"expected a list, got {type(items).__name__}")
-    entries = [_entry_from_dict(item, path, i) for i, item in enumerate(items)]
-    ids = [e.id for e in entries]
+    parsed = [_entry_from_dict(item, path, i) for i, item in enumerate(items)]
+    entries = [e for e in parsed if isinstance(e, DatasetEntry)]
+    pending = [e for e in parsed if isinstance(e, PendingEntry)]
+    ids = [e.id for e in parsed]
     duplicate = next((i for i in ids if ids.count(i) > 1), None)
     if duplicate:
         raise ManifestError(path, duplicate, "dataset id used twice")
     sections = {k: v for k, v in raw.items() if k not in ("version", "datasets")}
-    return Manifest(path, entries, sections, version)
+    return Manifest(path, entries, sections, version, pending)
 
 
 def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
@@ -156,6 +209,7 @@ def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
     if not path.is_file():
         raise ManifestError(path, None, "no such manifest file")
     manifest = parse_manifest(path.read_text(), path)
+    manifest.require_complete()
     for entry in manifest.datasets:
         if not entry.resolved_path().exists():
             raise ManifestError(path, f"{entry.id}.path",
@@ -230,5 +284,6 @@ def upsert_entry(manifest_path: str | Path, entry: DatasetEntry) -> Manifest:
     else:
         manifest = Manifest(manifest_path, [], {})
     manifest.datasets = [e for e in manifest.datasets if e.id != entry.id] + [entry]
+    manifest.pending = [e for e in manifest.pending if e.id != entry.id]
     save_manifest(manifest)
     return manifest

@@ -23,7 +23,7 @@ import numpy as np
 from dataset import io
 from dataset.errors import HashMismatchError, ManifestError
 from dataset.hashing import content_hash
-from dataset.manifest import DatasetEntry, Manifest, load_manifest
+from dataset.manifest import DatasetEntry, Manifest, how_to_get, load_manifest
 from dataset.sampling import EpisodeTable, sample_prompts, sample_windows
 from dataset.split import Split, load_split, make_split, save_splits
 
@@ -48,13 +48,6 @@ class TaskData:
         return (states - self.state_mean) / self.state_std
 
 
-def how_to_get(entry: DatasetEntry) -> str:
-    """The command that produces or fetches a dataset, for error messages."""
-    if entry.id.startswith("Offline"):
-        return f"run `geodt dataset fetch {entry.id}`"
-    return f"run `geodt collect --robot {entry.robot} --task {entry.task}` and register the result"
-
-
 def load_task(entry: DatasetEntry, split: Split) -> TaskData:
     """Read one dataset, verify its content hash, and build its split tables."""
     path = entry.resolved_path()
@@ -63,7 +56,8 @@ def load_task(entry: DatasetEntry, split: Split) -> TaskData:
     if actual != entry.content_hash:
         raise HashMismatchError(path, f"{entry.id}.content_hash",
                                 f"content hash {actual[:16]}... differs from the manifest's "
-                                f"{entry.content_hash[:16]}...; {how_to_get(entry)}")
+                                f"{entry.content_hash[:16]}...; "
+                                f"{how_to_get(entry.id, entry.robot, entry.task)}")
     train = EpisodeTable.from_trajectories(data, np.asarray(split.train, dtype=np.int64))
     held_out = split.eval or split.train  # a one-episode dataset evaluates on its train episode
     evaluation = EpisodeTable.from_trajectories(data, np.asarray(held_out, dtype=np.int64))

@@ -1,0 +1,301 @@
+"""`geodt train`: a training loop that reads top to bottom.
+
+Per step: sample a multi-task batch (numpy gathers), move it to the device, compute the model's
+loss terms, AdamW step with linear warmup and gradient clipping. Every `log_every` steps the loss
+terms, mean gate, prototype usage entropy, learning rate, samples/s and the share of step time
+spent sampling go to `metrics.csv` and TensorBoard; every `eval_every` steps the loss on a fixed
+batch of the eval split decides `best.pt`; every `checkpoint_every` steps `last.pt` is written
+(model, optimizer, scheduler, step, RNG states, resolved config, normalization statistics), so
+`--resume` continues exactly. Under `torchrun` the same command trains with
+DistributedDataParallel (gloo on CPU, nccl on GPU); rank 0 logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from dataset.atomic import atomic_path, write_text_atomic
+from dataset.errors import DatasetError
+from dataset.manifest import parse_manifest
+from train.config import RunConfig, resolve
+from train.data import MultiTaskData
+from train.models import build_model
+from train.models.batch import ModelBatch
+from train.seeding import restore_rng_state, rng_state, seed_everything
+
+EVAL_SEED_OFFSET = 1_000_003  # the eval batch is fixed: its own generator, reseeded each time
+
+
+class RunFolderError(DatasetError):
+    """A run folder holds a run the request cannot continue from."""
+
+
+@dataclass
+class Distributed:
+    """Rank and world size (1 when not launched by torchrun)."""
+
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Distributed:
+    """Join the process group torchrun set up, if any."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed()
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    torch.distributed.init_process_group(backend)
+    return Distributed(torch.distributed.get_rank(), world)
+
+
+def pick_device(name: str) -> torch.device:
+    """`auto` is CUDA when present, else the CPU."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and "LOCAL_RANK" in os.environ:
+        name = f"cuda:{os.environ['LOCAL_RANK']}"
+    return torch.device(name)
+
+
+class LossModule(torch.nn.Module):
+    """Wraps a model so that `forward` returns its loss: DDP syncs gradients of forward only."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: ModelBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.model.loss(batch)
+
+
+def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> ModelBatch:
+    """numpy batch -> ModelBatch of tensors on `device`."""
+    return ModelBatch(**{k: torch.as_tensor(v, device=device) for k, v in arrays.items()})
+
+
+def warmup_schedule(optimizer: torch.optim.Optimizer,
+                    warmup_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warmup to the base learning rate, then constant."""
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min(1.0, (step + 1) / max(1, warmup_steps)))
+
+
+@dataclass
+class TrainResult:
+    """Where the run is and how it ended."""
+
+    folder: Path
+    steps: int
+    last_loss: float
+    best_eval_loss: float
+
+
+class MetricLog:
+    """CSV and TensorBoard writers for one run (rank 0 only)."""
+
+    def __init__(self, folder: Path) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.folder = folder
+        self.tensorboard = SummaryWriter(str(folder / "tensorboard"))
+        self.files: dict[str, tuple[Any, csv.DictWriter]] = {}
+
+    def write(self, name: str, step: int, values: dict[str, float]) -> None:
+        row = {"step": step, **values}
+        if name not in self.files:
+            path = self.folder / f"{name}.csv"
+            handle = path.open("a", newline="")
+            writer = csv.DictWriter(handle, fieldnames=list(row), extrasaction="ignore")
+            if path.stat().st_size == 0:
+                writer.writeheader()
+            self.files[name] = (handle, writer)
+        handle, writer = self.files[name]
+        writer.writerow(row)
+        handle.flush()
+        for key, value in values.items():
+            self.tensorboard.add_scalar(f"{name}/{key}", value, step)
+
+    def close(self) -> None:
+        for handle, _ in self.files.values():
+            handle.close()
+        self.tensorboard.close()
+
+
+def default_run_dir(manifest: Path, config: RunConfig) -> Path:
+    return Path("runs") / "train" / f"{manifest.stem}-{config.model.name}-seed{config.train.seed}"
+
+
+def load_config(manifest: Path, overrides: list[str]) -> RunConfig:
+    """The resolved configuration of a manifest with `--set` overrides."""
+    if not manifest.is_file():
+        raise RunFolderError(manifest, None, "no such manifest file")
+    parsed = parse_manifest(manifest.read_text(), manifest)
+    try:
+        return resolve(parsed.sections, overrides)
+    except DatasetError as exc:
+        raise type(exc)(manifest, exc.key, exc.reason) from None
+
+
+class Trainer:
+    """Everything one run holds: data, model, optimizer, schedule, generators and logs."""
+
+    def __init__(self, manifest: Path, config: RunConfig, folder: Path) -> None:
+        self.config, self.folder = config, folder
+        self.device = pick_device(config.train.device)
+        self.dist = init_distributed(self.device)
+        self.sampler = seed_everything(config.train.seed + self.dist.rank)
+        self.data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
+                                  config.train.reward_scale)
+        self.model = build_model(config.model.name, model_settings(config, self.data))
+        self.model.to(self.device)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.train.learning_rate,
+                                           weight_decay=config.train.weight_decay)
+        self.scheduler = warmup_schedule(self.optimizer, config.train.warmup_steps)
+        self.step = 0
+        self.best_eval = math.inf
+        self.loss_module: torch.nn.Module = LossModule(self.model)
+        if self.dist.world > 1:
+            self.loss_module = torch.nn.parallel.DistributedDataParallel(self.loss_module)
+
+    @property
+    def rank_batch(self) -> int:
+        return max(1, self.config.train.batch_size // self.dist.world)
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "step": self.step,
+                "best_eval": self.best_eval, "rng": rng_state(self.sampler),
+                "config": self.config.to_dict(), "normalization": self.data.normalization(),
+                "state_dim": self.data.state_dim, "act_dim": self.data.act_dim}
+
+    def save(self, name: str) -> None:
+        if self.dist.main:
+            with atomic_path(self.folder / name) as tmp:
+                torch.save(self.checkpoint_state(), tmp)
+
+    def restore(self, path: Path) -> None:
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        if state["config"] != self.config.to_dict():
+            raise RunFolderError(path, "config", "the resolved configuration differs from the "
+                                 "checkpoint's; resume with the same manifest and --set values")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step, self.best_eval = state["step"], state["best_eval"]
+        restore_rng_state(state["rng"], self.sampler)
+
+    def sample(self, rng: np.random.Generator, split: str = "train") -> ModelBatch:
+        cfg = self.config
+        arrays = self.data.sample(self.rank_batch, cfg.model.context, cfg.prompt.length, rng,
+                                  split)
+        return to_batch(arrays, self.device)
+
+    def train_step(self) -> tuple[dict[str, float], float]:
+        """One optimizer step; returns the loss terms and the seconds spent sampling."""
+        self.model.train()
+        started = time.perf_counter()
+        batch = self.sample(self.sampler)
+        sampling = time.perf_counter() - started
+        loss, terms = self.loss_module(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        return {k: float(v) for k, v in terms.items()}, sampling
+
+    @torch.no_grad()
+    def eval_loss(self) -> float:
+        """Loss on a fixed batch of the eval split (dropout off)."""
+        self.model.eval()
+        rng = np.random.default_rng(self.config.train.seed + EVAL_SEED_OFFSET)
+        loss, _ = self.model.loss(self.sample(rng, "eval"))
+        return float(loss)
+
+
+def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
+    """The model module's own config for this run's data."""
+    from train.models import config_for
+
+    return config_for(config.model, config.prompt.length, data.state_dim, data.act_dim)
+
+
+def prepare_folder(folder: Path, resume: bool, config: RunConfig) -> Path | None:
+    """Create the run folder; return the checkpoint to resume from, refusing to overwrite."""
+    last = folder / "last.pt"
+    if last.exists() and not resume:
+        raise RunFolderError(folder, None, "holds a run; pass --resume to continue it or "
+                             "choose another --out")
+    if resume and not last.exists():
+        raise RunFolderError(folder, "last.pt", "nothing to resume")
+    folder.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(folder / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
+    return last if resume else None
+
+
+def train(manifest: Path, overrides: list[str], out: Path | None = None, resume: bool = False,
+          progress: Any = None) -> TrainResult:
+    """Train a model from a manifest; `progress(step, total, terms)` is called after each log."""
+    config = load_config(manifest, overrides)
+    folder = out or default_run_dir(manifest, config)
+    checkpoint = prepare_folder(folder, resume, config)
+    trainer = Trainer(manifest, config, folder)
+    if checkpoint is not None:
+        trainer.restore(checkpoint)
+    log = MetricLog(folder) if trainer.dist.main else None
+    terms: dict[str, float] = {}
+    try:
+        terms = _loop(trainer, log, progress)
+    finally:
+        if log:
+            log.close()
+        if trainer.dist.world > 1:
+            torch.distributed.destroy_process_group()
+    return TrainResult(folder, trainer.step, terms.get("loss", math.nan), trainer.best_eval)
+
+
+def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, float]:
+    cfg = trainer.config.train
+    terms: dict[str, float] = {}
+    window_start, sampling = time.perf_counter(), 0.0
+    steps_in_window = 0
+    while trainer.step < cfg.steps:
+        terms, seconds = trainer.train_step()
+        sampling += seconds
+        steps_in_window += 1
+        step = trainer.step
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            elapsed = time.perf_counter() - window_start
+            rates = {"lr": trainer.scheduler.get_last_lr()[0],
+                     "samples_per_s": steps_in_window * cfg.batch_size / elapsed,
+                     "sampling_share": sampling / elapsed}
+            if log:
+                log.write("train", step, {**terms, **rates})
+            if progress:
+                progress(step, cfg.steps, {**terms, **rates})
+            window_start, sampling, steps_in_window = time.perf_counter(), 0.0, 0
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            loss = trainer.eval_loss()
+            if log:
+                log.write("eval", step, {"loss": loss})
+            if loss < trainer.best_eval:
+                trainer.best_eval = loss
+                trainer.save("best.pt")
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            trainer.save("last.pt")
+    return terms
