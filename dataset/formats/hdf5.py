@@ -36,6 +36,7 @@ from dataset.model import (
     Trajectories,
     canonical_column,
     check_column_shapes,
+    concatenate,
     episode_ends,
     episode_groups,
 )
@@ -46,6 +47,8 @@ EPISODE_GROUP = "geodt_episodes"
 TARGET_CHUNK_BYTES = 1 << 20
 # The raw-data chunk cache per open dataset; a slice read touching two chunks decodes each once.
 CHUNK_CACHE_BYTES = 16 << 20
+# Steps gathered before an append, so that each gzip chunk is rewritten only once or twice.
+FLUSH_ROWS = 1 << 16
 # DSRL file names: <EnvName>-<max cost>-<n trajectories>.hdf5
 _DSRL_NAME = re.compile(r"^(Safety\w+?-v\d+)-")
 
@@ -178,7 +181,11 @@ def _check_lengths(datasets: dict[str, h5py.Dataset], path: Path) -> None:
 
 
 class _StreamWriter:
-    """Appends chunks to resizable datasets so memory does not grow with the dataset."""
+    """Appends chunks to resizable datasets so memory does not grow with the dataset.
+
+    Small chunks are gathered up to FLUSH_ROWS steps before they are written: appending a few
+    rows at a time would decompress and recompress the same gzip chunk over and over.
+    """
 
     def __init__(self, handle: h5py.File, compression: str | None) -> None:
         self.handle = handle
@@ -187,6 +194,8 @@ class _StreamWriter:
         self.rows = 0
         self.episodes = 0
         self.episode_fields: list[str] | None = None
+        self.buffer: list[Trajectories] = []
+        self.buffered_rows = 0
 
     def _create(self, chunk: Trajectories) -> None:
         self.meta = chunk.meta
@@ -210,6 +219,16 @@ class _StreamWriter:
         if list(chunk.episode_meta) != self.episode_fields:
             raise ValueError(f"episode metadata fields changed between chunks: "
                              f"{self.episode_fields} then {list(chunk.episode_meta)}")
+        self.buffer.append(chunk)
+        self.buffered_rows += chunk.n_transitions
+        if self.buffered_rows >= FLUSH_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.buffer:
+            return
+        chunk = self.buffer[0] if len(self.buffer) == 1 else concatenate(self.buffer)
+        self.buffer, self.buffered_rows = [], 0
         n = chunk.n_transitions
         for name in COLUMN_NAMES:
             ds = self.handle[name]
@@ -226,6 +245,7 @@ class _StreamWriter:
     def finish(self) -> None:
         if self.meta is None:
             raise ValueError("no episodes to write")
+        self._flush()
         self.handle.attrs[META_ATTR] = self.meta.to_json()
 
 

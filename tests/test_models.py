@@ -1,0 +1,450 @@
+"""GeoDT, CDT and Prompt-DT: shapes, masking, causality, ablation switches, losses, training."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from train.models import (
+    CDTConfig,
+    GeoDTConfig,
+    ModelBatch,
+    PromptDTConfig,
+    build_model,
+    config_class,
+    count_parameters,
+    parameter_groups,
+    random_batch,
+)
+from train.models.context import (
+    feasibility_weights,
+    prototype_balancing_loss,
+    prototype_usage_stats,
+)
+from train.models.decomposition import (
+    GeometryPredictor,
+    GeometrySemanticGate,
+    geometry_consistency_loss,
+    geometry_target,
+)
+from train.models.policy import policy_loss
+
+D_STATE, D_ACT, B, H, K = 6, 2, 3, 5, 4
+TINY = dict(state_dim=D_STATE, act_dim=D_ACT, embed_dim=16, n_layers=2, n_heads=2,
+            max_timestep=100, dropout=0.0)
+
+GEODT_VARIANTS = {
+    "full": {},
+    "no_decomposition": {"decomposition": False},
+    "no_prototypes": {"prototypes": 0},
+    "no_feasibility": {"feasibility_weighting": False},
+    "no_geo": {"lambda_geo": 0.0},
+    "balance": {"lambda_bal": 0.1},
+    "additive": {"weighting": "additive"},
+}
+ALL_MODELS = [("geodt", v) for v in GEODT_VARIANTS.values()] + [
+    ("cdt", {}), ("pdt", {}), ("pdt", {"use_cost": True})]
+ALL_IDS = [f"geodt-{k}" for k in GEODT_VARIANTS] + ["cdt", "pdt", "pdt-cost"]
+
+
+def tiny(name: str, **overrides: object) -> torch.nn.Module:
+    torch.manual_seed(0)
+    config = {**TINY, **overrides}
+    return build_model(name, config_class(name)(**config))
+
+
+def make_batch(seed: int = 0, pad: bool = True) -> ModelBatch:
+    """Sample 0 is padded (2 left steps, 2 right prompt steps, 2 state dims); sample 1 is not."""
+    g = torch.Generator().manual_seed(seed)
+    batch = random_batch(B, H, K, D_STATE, D_ACT, generator=g)
+    if not pad:
+        return batch
+    mask, prompt_mask, dim_mask = batch.mask.clone(), batch.prompt_mask.clone(), \
+        batch.state_dim_mask.clone()
+    mask[0, :2] = False
+    prompt_mask[0, -2:] = False
+    dim_mask[0, -2:] = False
+    dim_mask[2, -1] = False
+    return batch.replace(mask=mask, next_valid=mask.clone(), prompt_mask=prompt_mask,
+                         state_dim_mask=dim_mask)
+
+
+def perturb_padding(batch: ModelBatch, seed: int = 1) -> ModelBatch:
+    """New random values wherever a mask says "padding" (steps, prompt steps, state dims)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def noise(x: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+        where = where.expand_as(x)
+        if x.dtype == torch.long:
+            return torch.where(where, torch.randint(0, 90, x.shape, generator=g), x)
+        return torch.where(where, torch.randn(x.shape, generator=g) * 5, x)
+
+    pad_step = ~batch.mask
+    pad_prompt = ~batch.prompt_mask
+    pad_dim = ~batch.state_dim_mask[:, None, :]
+    changes = {}
+    for name in ("states", "next_states"):
+        changes[name] = noise(noise(getattr(batch, name), pad_step[..., None]), pad_dim)
+    for name in ("actions",):
+        changes[name] = noise(getattr(batch, name), pad_step[..., None])
+    for name in ("returns_to_go", "costs_to_go", "step_costs", "timesteps"):
+        changes[name] = noise(getattr(batch, name), pad_step)
+    changes["prompt_states"] = noise(noise(batch.prompt_states, pad_prompt[..., None]), pad_dim)
+    changes["prompt_actions"] = noise(batch.prompt_actions, pad_prompt[..., None])
+    for name in ("prompt_returns_to_go", "prompt_costs_to_go", "prompt_timesteps"):
+        changes[name] = noise(getattr(batch, name), pad_prompt)
+    return batch.replace(**changes)
+
+
+def names(model: torch.nn.Module) -> set[str]:
+    return {n for n, _ in model.named_parameters()}
+
+
+# ---------------------------------------------------------------- shapes and the registry
+
+
+@pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
+def test_output_shapes(name: str, overrides: dict) -> None:
+    model = tiny(name, **overrides).eval()
+    out = model(make_batch())
+    assert out.action_mean.shape == (B, H, D_ACT)
+    assert out.action_log_std.shape == (B, H, D_ACT)
+    assert torch.isfinite(out.action_mean).all() and torch.isfinite(out.action_log_std).all()
+    total, terms = model.loss(make_batch())
+    assert total.dim() == 0 and torch.isfinite(total)
+    assert all(v.dim() == 0 and not v.requires_grad for v in terms.values())
+    assert float(terms["loss/total"]) == pytest.approx(float(total.detach()))
+    if name == "cdt":
+        assert out.cost_logits.shape == (B, H)
+
+
+def test_geodt_output_fields() -> None:
+    model = tiny("geodt").eval()
+    out = model(make_batch())
+    assert out.gate.shape == (B, H, D_STATE) and out.s_geo.shape == (B, H, D_STATE)
+    assert out.c_geo.shape == (B, 16)
+    assert out.beta.shape == (B, 8)
+    assert torch.allclose(out.beta.sum(-1), torch.ones(B))
+    assert out.feasibility.shape == (B, K) and out.prompt_attention.shape == (B, K, K)
+    # The gate is 0 on padded dims; with Ĉ >= 0 the feasibility weight never exceeds 0.5.
+    assert (out.gate[0, :, -2:] == 0).all() and (out.gate[1] > 0).all()
+    assert float(out.feasibility.max()) <= 0.5
+
+
+def test_build_model_registry() -> None:
+    model = build_model("GeoDT", {"state_dim": 39, "act_dim": 2})
+    assert type(model).__name__ == "GeoDT"
+    assert model.config.embed_dim == 128 and model.config.prototypes == 8
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("bc", {"state_dim": 3, "act_dim": 1})
+    with pytest.raises(TypeError, match="CDTConfig"):
+        build_model("cdt", GeoDTConfig(state_dim=3, act_dim=1))
+    with pytest.raises(TypeError):
+        build_model("cdt", {"state_dim": 3, "act_dim": 1, "prompt": 20})
+
+
+def test_config_defaults_and_checks() -> None:
+    assert CDTConfig(3, 1).context == 10 and CDTConfig(3, 1).cost_loss_weight == 0.02
+    assert PromptDTConfig(3, 1).n_heads == 1 and not PromptDTConfig(3, 1).use_cost
+    geo = GeoDTConfig(3, 1)
+    assert (geo.context, geo.prompt, geo.n_heads, geo.n_layers) == (20, 20, 8, 3)
+    for bad in ({"prototypes": 1}, {"prototypes": 0, "lambda_bal": 0.1}, {"n_heads": 3},
+                {"weighting": "both"}, {"lambda_geo": -1.0}, {"cost_transform": "50-x"}):
+        with pytest.raises(ValueError):
+            GeoDTConfig(3, 1, **bad)
+
+
+def test_batch_validate_names_the_field() -> None:
+    batch = make_batch()
+    batch.validate(D_STATE, D_ACT, max_timestep=100)
+    with pytest.raises(ValueError, match="actions"):
+        batch.replace(actions=batch.actions[..., :1]).validate(D_STATE, D_ACT)
+    with pytest.raises(ValueError, match="max_timestep"):
+        batch.validate(D_STATE, D_ACT, max_timestep=10)
+    with pytest.raises(ValueError, match="prompt"):
+        tiny("geodt")(batch.replace(prompt_states=None))
+
+
+# ---------------------------------------------------------------- masking and causality
+
+
+@pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
+def test_padding_invariance(name: str, overrides: dict) -> None:
+    model = tiny(name, **overrides).eval()
+    batch = make_batch()
+    other = perturb_padding(batch)
+    assert not torch.equal(batch.states, other.states)
+    with torch.no_grad():
+        a, b = model(batch), model(other)
+        real = batch.mask
+        assert torch.allclose(a.action_mean[real], b.action_mean[real], atol=1e-5)
+        assert torch.allclose(a.action_log_std[real], b.action_log_std[real], atol=1e-5)
+        # The losses only read real steps, real prompt steps and real dims.
+        assert float(model.loss(batch)[0]) == pytest.approx(float(model.loss(other)[0]),
+                                                            abs=1e-5)
+
+
+@pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
+def test_causality(name: str, overrides: dict) -> None:
+    model = tiny(name, **overrides).eval()
+    batch = make_batch(pad=False)
+    t = 2
+    g = torch.Generator().manual_seed(5)
+    future = torch.zeros(B, H, dtype=torch.bool)
+    future[:, t + 1:] = True
+
+    def change(x: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+        return torch.where(where.expand_as(x), torch.randn(x.shape, generator=g) * 3, x)
+
+    f3 = future[..., None]
+    act_where = f3.clone()
+    act_where[:, t] = True  # a_t itself must not inform the prediction of a_t
+    other = batch.replace(
+        states=change(batch.states, f3), next_states=change(batch.next_states, f3),
+        actions=change(batch.actions, act_where),
+        returns_to_go=change(batch.returns_to_go, future),
+        costs_to_go=change(batch.costs_to_go, future),
+        timesteps=torch.where(future, batch.timesteps + 7, batch.timesteps))
+    with torch.no_grad():
+        a, b = model(batch), model(other)
+    assert torch.allclose(a.action_mean[:, : t + 1], b.action_mean[:, : t + 1], atol=1e-5)
+    assert torch.allclose(a.action_log_std[:, : t + 1], b.action_log_std[:, : t + 1], atol=1e-5)
+    assert not torch.allclose(a.action_mean[:, t + 1], b.action_mean[:, t + 1], atol=1e-4)
+
+
+# ---------------------------------------------------------------- ablation switches
+
+
+@pytest.mark.parametrize(("overrides", "removed"), [
+    ({"decomposition": False}, "gate."),
+    ({"prototypes": 0}, "context.prototypes."),
+    ({"lambda_geo": 0.0}, "predictor."),
+])
+def test_ablation_removes_exactly_its_parameters(overrides: dict, removed: str) -> None:
+    full = names(tiny("geodt"))
+    ablated = names(tiny("geodt", **overrides))
+    assert ablated < full
+    assert full - ablated == {n for n in full if n.startswith(removed)}
+    assert len(full - ablated) >= 2
+
+
+@pytest.mark.parametrize("overrides", [{"feasibility_weighting": False}, {"lambda_bal": 0.5},
+                                       {"weighting": "additive"}])
+def test_switches_without_parameters(overrides: dict) -> None:
+    full, other = tiny("geodt"), tiny("geodt", **overrides)
+    assert {n: p.shape for n, p in full.named_parameters()} == \
+        {n: p.shape for n, p in other.named_parameters()}
+
+
+def test_baseline_switches() -> None:
+    assert names(tiny("pdt", use_cost=True)) - names(tiny("pdt")) == {
+        "embed_cost.weight", "embed_cost.bias",
+        "prompt_embed_cost.weight", "prompt_embed_cost.bias"}
+    assert names(tiny("cdt")) - names(tiny("cdt", cost_loss_weight=0.0)) == {
+        "cost_head.weight", "cost_head.bias"}
+    assert not any(n.startswith("prompt") for n in names(tiny("cdt")))
+
+
+def test_feasibility_weighting_changes_outputs_not_parameters() -> None:
+    full = tiny("geodt").eval()
+    with torch.no_grad():  # sharpen the relational logits: at init they are ~0, and scaling
+        full.context.relation.query.weight.mul_(10.0)  # ~0 logits by w_i w_j changes ~nothing
+        full.context.relation.key.weight.mul_(10.0)
+    plain = tiny("geodt", feasibility_weighting=False).eval()
+    plain.load_state_dict(full.state_dict())
+    additive = tiny("geodt", weighting="additive").eval()
+    additive.load_state_dict(full.state_dict())
+    batch = make_batch()
+    costlier = batch.replace(prompt_costs_to_go=(batch.prompt_costs_to_go * 4 + 3)
+                             * batch.prompt_mask)
+    with torch.no_grad():
+        # Prompt costs reach GeoDT's action only through the weights of eq. 10.
+        assert not torch.allclose(full(batch).action_mean, full(costlier).action_mean,
+                                  atol=1e-5)
+        assert torch.allclose(plain(batch).action_mean, plain(costlier).action_mean, atol=1e-6)
+        assert not torch.allclose(full(batch).action_mean, plain(batch).action_mean, atol=1e-5)
+        assert not torch.allclose(full(batch).action_mean, additive(batch).action_mean,
+                                  atol=1e-5)
+        assert plain(batch).feasibility is None
+
+
+def test_feasibility_weights_scale_and_saturation() -> None:
+    kappa = torch.tensor([10.0, 10.0])
+    w = feasibility_weights(torch.tensor([[0.0, 10.0, 200.0], [0.0, 0.0, 0.0]]), kappa, 1.0)
+    assert w[0, 0] == pytest.approx(0.5) and w[0, 1] == pytest.approx(1 / (1 + math.e))
+    assert float(w[0, 2]) < 1e-8  # 20 budgets of remaining cost: saturated at ~0
+    log_w = feasibility_weights(torch.tensor([[1e4]]), kappa[:1], 1.0, log=True)
+    assert torch.isfinite(log_w).all() and float(log_w) == pytest.approx(-1e3)
+
+
+@pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
+def test_every_parameter_gets_a_gradient(name: str, overrides: dict) -> None:
+    model = tiny(name, dropout=0.1, **overrides).train()
+    total, _ = model.loss(make_batch())
+    total.backward()
+    missing = [n for n, p in model.named_parameters()
+               if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    assert missing == []
+
+
+def test_parameter_groups_cover_every_parameter_once() -> None:
+    model = tiny("geodt")
+    groups = {g["name"]: g for g in parameter_groups(model, weight_decay=1e-4)}
+    ids = [id(p) for g in groups.values() for p in g["params"]]
+    assert sorted(ids) == sorted(id(p) for p in model.parameters())
+    assert groups["temperature"]["params"] == [model.policy.log_alpha]
+    assert groups["decay"]["weight_decay"] == 1e-4 and groups["no_decay"]["weight_decay"] == 0
+    no_decay = {id(p) for p in groups["no_decay"]["params"]}
+    assert id(model.context.prototypes.prototypes) in no_decay
+    assert id(model.transformer.timestep_embedding.weight) in no_decay
+
+
+# ---------------------------------------------------------------- losses
+
+
+def _closed_gate(d: int, value: float) -> GeometrySemanticGate:
+    """A gate whose output is the constant `value` on every dim."""
+    gate = GeometrySemanticGate(d, hidden_dim=8)
+    with torch.no_grad():
+        gate.mlp[-1].weight.zero_()
+        gate.mlp[-1].bias.fill_(math.log(value / (1 - value)))
+    return gate
+
+
+def test_gate_collapse_does_not_lower_the_normalized_loss() -> None:
+    torch.manual_seed(0)
+    d, a = 5, 2
+    states, next_states = torch.randn(4, 6, d), torch.randn(4, 6, d)
+    actions = torch.randn(4, 6, a)
+    pairs = torch.ones(4, 6, dtype=torch.bool)
+    # The trivial predictor (outputs zeros), which is what a collapsing gate invites.
+    zero = GeometryPredictor(d, a, hidden_dim=8)
+    with torch.no_grad():
+        zero.net[-1].weight.zero_()
+        zero.net[-1].bias.zero_()
+
+    def losses(gate_value: float) -> tuple[float, float]:
+        gate = _closed_gate(d, gate_value)
+        prediction = zero(gate(states).s_geo, actions)
+        target = geometry_target(gate, next_states)
+        assert not target.requires_grad
+        raw = geometry_consistency_loss(prediction, target, pairs, normalization="none")[0]
+        norm = geometry_consistency_loss(prediction, target, pairs)[0]
+        return float(raw), float(norm)
+
+    raw_open, norm_open = losses(0.5)
+    raw_closed, norm_closed = losses(1e-3)
+    assert raw_closed < 1e-4 * raw_open  # eq. 6 read literally: closing the gate is free
+    assert norm_open == pytest.approx(1.0, abs=1e-4)  # zero prediction scores exactly 1 ...
+    assert norm_closed == pytest.approx(1.0, abs=1e-3)  # ... however far the gate is closed
+    # And for any predictor: shrinking prediction and target together changes nothing.
+    prediction, target = torch.randn(4, 6, d), torch.randn(4, 6, d)
+    scaled = geometry_consistency_loss(prediction * 1e-3, target * 1e-3, pairs)[0]
+    assert float(scaled) == pytest.approx(
+        float(geometry_consistency_loss(prediction, target, pairs)[0]), rel=1e-3)
+
+
+def test_gate_collapse_inside_geodt_loss() -> None:
+    batch = make_batch()
+    results = {}
+    for normalization in ("magnitude", "none"):
+        model = tiny("geodt", geo_normalization=normalization).eval()
+        with torch.no_grad():
+            model.gate.mlp[-1].weight.zero_()
+            model.gate.mlp[-1].bias.fill_(-9.0)  # m ~ 1.2e-4
+            model.predictor.net[-1].weight.zero_()
+            model.predictor.net[-1].bias.zero_()
+        _, terms = model.loss(batch)
+        assert float(terms["gate/mean"]) < 2e-4
+        results[normalization] = float(terms["loss/geo"])
+    assert results["none"] < 1e-6
+    assert results["magnitude"] == pytest.approx(1.0, abs=1e-2)
+
+
+def test_geometry_loss_masks_pairs_and_dims() -> None:
+    prediction, target = torch.zeros(2, 3, 4), torch.ones(2, 3, 4)
+    pairs = torch.tensor([[True, False, False], [False, False, False]])
+    dims = torch.tensor([[True, True, False, False], [True] * 4])
+    target[0, 1:] = 100.0  # invalid pairs
+    target[0, :, 2:] = 100.0  # padded dims
+    loss, stats = geometry_consistency_loss(prediction, target, pairs, dims, "none")
+    assert float(loss) == pytest.approx(1.0) and float(stats["mse"]) == pytest.approx(1.0)
+    # No valid pair at all: 0, not NaN, and still part of the graph.
+    prediction.requires_grad_(True)
+    empty, _ = geometry_consistency_loss(prediction, target, torch.zeros(2, 3, dtype=torch.bool))
+    assert float(empty) == 0.0 and empty.requires_grad
+
+
+def test_prototype_balancing_loss() -> None:
+    M = 8
+    uniform = torch.full((5, M), 1.0 / M)
+    assert float(prototype_balancing_loss(uniform)) == pytest.approx(-math.log(M))
+    one_hot = torch.zeros(5, M)
+    one_hot[:, 3] = 1.0
+    assert float(prototype_balancing_loss(one_hot)) == pytest.approx(0.0, abs=1e-6)
+    # Each sample one-hot on a different prototype: sharp retrieval but balanced usage.
+    spread = torch.eye(M)
+    assert float(prototype_balancing_loss(spread)) == pytest.approx(-math.log(M))
+    stats = prototype_usage_stats(spread)
+    assert float(stats["entropy"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(stats["usage_entropy"]) == pytest.approx(math.log(M))
+
+
+def test_balancing_term_enters_the_geodt_loss() -> None:
+    batch = make_batch()
+    plain, balanced = tiny("geodt").eval(), tiny("geodt", lambda_bal=0.5).eval()
+    balanced.load_state_dict(plain.state_dict())
+    total_plain, terms_plain = plain.loss(batch)
+    total_bal, terms_bal = balanced.loss(batch)
+    assert "loss/bal" not in terms_plain
+    assert float(total_bal - total_plain) == pytest.approx(0.5 * float(terms_bal["loss/bal"]),
+                                                           abs=1e-5)
+    assert "loss/geo" not in tiny("geodt", lambda_geo=0.0).loss(batch)[1]
+
+
+def test_policy_loss_pieces() -> None:
+    mean, log_std = torch.zeros(2, 3, 2), torch.zeros(2, 3, 2)
+    actions = torch.zeros(2, 3, 2)
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    mask[0, 0] = False
+    actions[0, 0] = 100.0  # a padded step: ignored
+    log_alpha = torch.tensor(math.log(0.1), requires_grad=True)
+    out = policy_loss(mean, log_std, actions, mask, log_alpha, target_entropy=-2.0)
+    joint_entropy = 2 * 0.5 * (1 + math.log(2 * math.pi))
+    assert float(out.nll) == pytest.approx(math.log(2 * math.pi))  # 2 dims x 0.5 log 2pi
+    assert float(out.entropy) == pytest.approx(joint_entropy)
+    assert float(out.policy) == pytest.approx(float(out.nll) - 0.1 * joint_entropy)
+    out.total.backward()
+    # d/d log_alpha of alpha * (H - target): the temperature falls when H is above target.
+    assert float(log_alpha.grad) == pytest.approx(0.1 * (joint_entropy + 2.0))
+
+
+# ---------------------------------------------------------------- a tiny training run
+
+
+@pytest.mark.parametrize("name", ["geodt", "cdt", "pdt"])
+def test_a_few_hundred_steps_lower_the_loss(name: str) -> None:
+    model = tiny(name).train()
+    batch = make_batch(seed=3)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(200):
+        total, terms = model.loss(batch)
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        first = terms if first is None else first
+    model.eval()
+    _, last = model.loss(batch)
+    assert float(last["loss/nll"]) < float(first["loss/nll"]) - 2.0
+    assert float(last["loss/total"]) < float(first["loss/total"]) - 1.0
+    if name == "geodt":
+        assert float(last["loss/geo"]) < float(first["loss/geo"])
+
+
+def test_table5_parameter_counts_are_stable() -> None:
+    counts = {name: count_parameters(build_model(name, {"state_dim": 39, "act_dim": 2}))
+              for name in ("geodt", "cdt", "pdt")}
+    assert counts == {"geodt": 970_579, "cdt": 729_990, "pdt": 863_365}

@@ -1,0 +1,143 @@
+"""Small building blocks shared by the model modules: MLPs, masked reductions, optimizer groups.
+
+Nothing here is specific to one model. `parameter_groups` encodes two practices the trainer needs
+to follow for every model of this package (see its docstring): no weight decay on biases, norms,
+embeddings and prototypes, and the entropy temperature kept out of weight decay and gradient
+clipping.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+from torch import Tensor, nn
+
+from train.models.batch import COST_TRANSFORMS
+
+__all__ = [
+    "TEMPERATURE_PARAMETER",
+    "check_common_config",
+    "count_parameters",
+    "expand_dim_mask",
+    "masked_mean",
+    "mlp",
+    "named_parameter_shapes",
+    "parameter_groups",
+]
+
+# Name (last component) of the learnable log-temperature of the entropy term (policy.py).
+TEMPERATURE_PARAMETER = "log_alpha"
+# Parameters whose last name component is one of these are never weight-decayed.
+_NO_DECAY_NAMES = ("bias", TEMPERATURE_PARAMETER, "prototypes")
+
+
+def mlp(in_dim: int, hidden_dim: int, out_dim: int, n_hidden: int = 1,
+        dropout: float = 0.0) -> nn.Sequential:
+    """`n_hidden` Linear + GELU (+ dropout) layers of width `hidden_dim`, then a Linear output."""
+    if n_hidden < 1:
+        raise ValueError(f"n_hidden must be >= 1, got {n_hidden}")
+    layers: list[nn.Module] = []
+    width = in_dim
+    for _ in range(n_hidden):
+        layers += [nn.Linear(width, hidden_dim), nn.GELU()]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        width = hidden_dim
+    layers.append(nn.Linear(width, out_dim))
+    return nn.Sequential(*layers)
+
+
+def masked_mean(values: Tensor, mask: Tensor, dim: int | tuple[int, ...] | None = None) -> Tensor:
+    """Mean of `values` over the entries where `mask` is True (broadcast to `values`).
+
+    With `dim=None` the result is a scalar. An all-False slice gives 0 (never NaN), so an empty
+    prompt or a window without any valid pair cannot poison a batch.
+    """
+    mask = mask.to(values.dtype).expand_as(values)
+    total = (values * mask).sum() if dim is None else (values * mask).sum(dim)
+    count = mask.sum() if dim is None else mask.sum(dim)
+    return total / count.clamp(min=1.0)
+
+
+def expand_dim_mask(dim_mask: Tensor | None, like: Tensor) -> Tensor | None:
+    """Reshape a per-sample state-dimension mask (B, d) to broadcast against `like` (B, ..., d)."""
+    if dim_mask is None:
+        return None
+    if dim_mask.shape[0] != like.shape[0] or dim_mask.shape[-1] != like.shape[-1]:
+        raise ValueError(f"state_dim_mask has shape {tuple(dim_mask.shape)}, which does not fit "
+                         f"states of shape {tuple(like.shape)}; expected (B, d) with the same B, d")
+    return dim_mask.view(dim_mask.shape[0], *([1] * (like.dim() - 2)), dim_mask.shape[-1])
+
+
+def _no_decay(name: str, param: nn.Parameter, module_types: dict[str, type]) -> bool:
+    leaf = name.rsplit(".", 1)[-1]
+    owner = module_types.get(name.rsplit(".", 1)[0] if "." in name else "")
+    if leaf in _NO_DECAY_NAMES or param.dim() < 2:
+        return True
+    return owner is not None and issubclass(owner, (nn.Embedding, nn.LayerNorm))
+
+
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW parameter groups: "decay", "no_decay" and "temperature" (each with a "name" key).
+
+    - "decay": weight matrices of Linear layers and the like, with `weight_decay`.
+    - "no_decay": biases, LayerNorm and Embedding weights, prototypes (decay would pull the
+      prototype memory to the origin), with weight decay 0.
+    - "temperature": the entropy temperature `log_alpha`, weight decay 0. Decay would drag the
+      temperature to 1 whatever the target entropy says. Keep this group out of gradient
+      clipping too: its gradient (alpha * (entropy - target)) is unrelated to the model's and,
+      clipped jointly at 0.25, it would scale down every other gradient. OSRL trains the
+      temperature with an optimizer of its own for the same reason.
+
+    Empty groups are left out.
+    """
+    module_types = {name: type(module) for name, module in model.named_modules()}
+    groups: dict[str, list[nn.Parameter]] = {"decay": [], "no_decay": [], "temperature": []}
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        if name.rsplit(".", 1)[-1] == TEMPERATURE_PARAMETER:
+            groups["temperature"].append(param)
+        elif _no_decay(name, param, module_types):
+            groups["no_decay"].append(param)
+        else:
+            groups["decay"].append(param)
+    decay = {"decay": weight_decay, "no_decay": 0.0, "temperature": 0.0}
+    return [{"name": k, "params": v, "weight_decay": decay[k]} for k, v in groups.items() if v]
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable scalars."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def named_parameter_shapes(model: nn.Module) -> Iterator[tuple[str, tuple[int, ...]]]:
+    """(name, shape) of every parameter, for comparing configurations."""
+    for name, param in model.named_parameters():
+        yield name, tuple(param.shape)
+
+
+
+def check_common_config(config: object) -> None:
+    """Validate the fields every model config shares; raise ValueError naming the field."""
+    def get(name: str) -> Any:
+        return getattr(config, name)
+
+    for name in ("state_dim", "act_dim", "embed_dim", "n_layers", "n_heads", "context",
+                 "max_timestep"):
+        if not isinstance(get(name), int) or get(name) < 1:
+            raise ValueError(f"{name} must be a positive integer, got {get(name)!r}")
+    if get("embed_dim") % get("n_heads"):
+        raise ValueError(f"embed_dim ({get('embed_dim')}) must be divisible by n_heads "
+                         f"({get('n_heads')})")
+    if not 0.0 <= get("dropout") < 1.0:
+        raise ValueError(f"dropout must lie in [0, 1), got {get('dropout')}")
+    if get("init_temperature") <= 0:
+        raise ValueError(f"init_temperature must be > 0, got {get('init_temperature')}")
+    if not get("log_std_min") < get("log_std_max"):
+        raise ValueError(f"need log_std_min < log_std_max, got {get('log_std_min')}, "
+                         f"{get('log_std_max')}")
+    if get("cost_transform") not in COST_TRANSFORMS:
+        raise ValueError(f"cost_transform must be one of {COST_TRANSFORMS}, "
+                         f"got {get('cost_transform')!r}")
