@@ -308,14 +308,14 @@ def collect_command(
     steps: Annotated[int, typer.Option(help="Env steps per run.")] = 1_000_000,
     seed: Annotated[int, typer.Option(help="First seed.")] = 0,
     seeds: Annotated[int, typer.Option(help="Number of seeds per threshold.")] = 1,
-    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")] = 4,
+    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")] = 8,
     jobs: Annotated[int, typer.Option(help="Runs at the same time.")] = 1,
     backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
     out: Annotated[Path | None, typer.Option(
         help="Sweep folder (default: <data root>/collect/<robot>-<task>).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue interrupted runs.")] = False,
     lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = "pid",
-    n_steps: Annotated[int, typer.Option(help="Rollout length per env between updates.")] = 512,
+    n_steps: Annotated[int, typer.Option(help="Rollout length per env between updates.")] = 256,
     grid_filter: Annotated[bool, typer.Option(
         help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = False,
     manifest: Annotated[Path, typer.Option(help="Manifest that records the merged dataset.")
@@ -355,6 +355,42 @@ def collect_command(
     console.print(table)
     console.print(f"dataset {result.dataset} ({result.entry.episodes} episodes, content hash "
                   f"{result.entry.content_hash}); manifest {manifest}")
+
+
+@app.command("train")
+@reports_errors
+def train_command(
+    manifest: Annotated[Path, typer.Option(help="Training manifest (datasets, model, train).")],
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override a setting, e.g. --set model.prototypes=0 --set train.steps=2000."
+    )] = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default: runs/train/<manifest>-"
+                                             "<model>-seed<seed>).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the run in the folder.")] = False,
+) -> None:
+    """Train GeoDT, CDT or Prompt-DT on a manifest's datasets (one family, any number of tasks).
+
+    Example: geodt train --manifest manifests/car.yaml --set model.name=cdt --set train.steps=2000
+    """
+    from rich.progress import MofNCompleteColumn
+
+    from train.trainer import load_config, train
+
+    config = load_config(manifest, set_ or [])
+    console.print_json(json.dumps(config.to_dict()))
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=console) as progress:
+        task = progress.add_task("train", total=config.train.steps)
+
+        def update(step: int, total: int, terms: dict[str, float]) -> None:
+            text = f"loss {terms.get('loss', float('nan')):.3f}  " \
+                   f"{terms.get('samples_per_s', 0):.0f} samples/s"
+            progress.update(task, completed=step, description=text)
+
+        result = train(manifest, set_ or [], out, resume, update)
+    console.print(f"run {result.folder}: {result.steps} steps, last loss {result.last_loss:.4f}, "
+                  f"best eval loss {result.best_eval_loss:.4f}")
 
 
 if __name__ == "__main__":

@@ -31,11 +31,11 @@ def raw_steps(env_id: str, n_envs: int, steps: int, seed: int) -> tuple[int, flo
     """Step `n_envs` envs with random actions for `steps` env steps in total; (steps, seconds)."""
     from collect.envs import ReproducibleEnv
 
+    start = time.perf_counter()  # env construction counts on both sides
     envs = [ReproducibleEnv(env_id, seed + i) for i in range(n_envs)]
     for env in envs:
         env.reset()
     rng = np.random.default_rng(seed)
-    start = time.perf_counter()
     done_steps = 0
     while done_steps < steps:
         for env in envs:
@@ -49,11 +49,13 @@ def raw_steps(env_id: str, n_envs: int, steps: int, seed: int) -> tuple[int, flo
 
 def collector_steps(env_id: str, n_envs: int, steps: int, folder: str,
                     seed: int) -> tuple[int, float]:
-    """Run one PPO-Lagrangian collection job; (env steps, seconds from start to finish)."""
+    """Run one PPO-Lagrangian collection job with the collector's default PPO settings;
+    (env steps, seconds from start to finish, env construction and shard writes included)."""
     from collect.job import JobSpec, run_job
 
     spec = JobSpec(run_id=f"bench-{seed}", env_id=env_id, seed=seed, total_steps=steps,
-                   run_dir=str(Path(folder) / f"run-{seed}"), threshold=10.0, n_envs=n_envs)
+                   run_dir=str(Path(folder) / f"{env_id}-{seed}"), threshold=10.0,
+                   n_envs=n_envs)
     start = time.perf_counter()
     result = run_job(spec)
     return result.timesteps, time.perf_counter() - start
@@ -61,8 +63,12 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str,
 
 def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
     """Total steps/s of `processes` copies of `fn(seed=...)` run at once (forkserver workers)."""
+    from collect.sweep import environment, worker_threads
+
     context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
+    # Both sides run in workers set up as the collector sets up its own (BLAS threads capped).
+    with environment(worker_threads(1)), \
+            ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
         start = time.perf_counter()
         futures = [pool.submit(fn, seed=seed) for seed in range(processes)]
         results = [f.result() for f in futures]
@@ -74,7 +80,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40_000, help="env steps per process")
     parser.add_argument("--processes", type=int, default=2)
-    parser.add_argument("--envs", type=int, default=4, help="envs per process")
+    parser.add_argument("--envs", type=int, default=8, help="envs per process")
     args = parser.parse_args()
     folder = tempfile.mkdtemp(prefix="collect-bench-")
     rows = []

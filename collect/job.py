@@ -36,8 +36,8 @@ class PPOSettings:
     """PPO-Lagrangian hyperparameters (FSRL's PPO-Lag defaults where it has them)."""
 
     learning_rate: float = 5e-4
-    n_steps: int = 512  # per env and rollout
-    batch_size: int = 256
+    n_steps: int = 256  # per env and rollout
+    batch_size: int = 512  # FSRL uses 256; 512 halves the optimizer steps per rollout
     n_epochs: int = 10
     gamma: float = 0.99
     gae_lambda: float = 0.95
@@ -59,7 +59,7 @@ class JobSpec:
     run_dir: str
     threshold: float | None = None
     schedule: tuple[float, float] | None = None  # linear limit from start to end
-    n_envs: int = 4
+    n_envs: int = 8
     lagrangian: str = "pid"
     torch_threads: int = 1
     ppo: PPOSettings = field(default_factory=PPOSettings)

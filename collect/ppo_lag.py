@@ -2,12 +2,14 @@
 
 - `CostRolloutBuffer` (a `RolloutBuffer` subclass) also stores per-step costs and cost values and
   computes cost advantages with the same GAE recursion SB3 uses for rewards.
-- `CostCallback` runs inside SB3's rollout loop. `on_step` sees the raw `info["cost"]` before SB3
-  changes anything, adds the truncation bootstrap gamma * V_c(terminal observation) to the cost of
-  time-limit-truncated steps (as SB3 does for rewards), and records the cost values.
-  `on_rollout_end` (after SB3 computed reward advantages, before `train()`) computes cost
-  advantages, updates lambda from the undiscounted costs of the episodes completed in that
-  rollout, replaces the advantages the policy is trained on with
+- `CostCallback` runs inside SB3's rollout loop. `on_step` stores the raw `info["cost"]` (seen
+  before SB3 changes anything) and remembers the terminal observation of every time-limit
+  truncation. `on_rollout_end` (after SB3 computed reward advantages, before `train()`) evaluates
+  the cost critic on the whole rollout in one batch (it does not change during a rollout, so
+  this equals evaluating it step by step), adds the truncation bootstrap
+  gamma * V_c(terminal observation) to the cost of truncated steps (as SB3 does for rewards),
+  computes cost advantages, updates lambda from the undiscounted costs of the episodes completed
+  in that rollout, replaces the advantages the policy is trained on with
   (A_r - lambda A_c) / (1 + lambda), and fits the cost critic.
 - `PPOLagrangian` (a small PPO subclass) owns the separate cost critic, its optimizer and the
   multiplier, and adds `CostCallback` to every `learn()`.
@@ -27,6 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from collect.lagrange import make_multiplier
 
 CostLimit = Callable[[float], float]  # fraction of training done -> threshold
+COST_CRITIC_BATCH = 1024
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, episode_starts: np.ndarray,
@@ -74,10 +77,9 @@ class CostRolloutBuffer(RolloutBuffer):
         self.cost_advantages = np.zeros(shape, dtype=np.float32)
         self.cost_returns = np.zeros(shape, dtype=np.float32)
 
-    def add_costs(self, costs: np.ndarray, cost_values: np.ndarray) -> None:
-        """Costs (bootstrapped at truncations) and V_c for the step `add()` will store next."""
+    def add_costs(self, costs: np.ndarray) -> None:
+        """Raw costs of the step `add()` will store next."""
         self.costs[self.pos] = costs
-        self.cost_values[self.pos] = cost_values
 
     def compute_cost_advantage(self, last_cost_values: np.ndarray, dones: np.ndarray) -> None:
         self.cost_advantages, self.cost_returns = gae(
@@ -120,13 +122,19 @@ class PPOLagrangian(PPO):
         return float(self.cost_limit(1.0 - self._current_progress_remaining))
 
     def predict_cost_values(self, obs: np.ndarray) -> np.ndarray:
-        """V_c for a batch of raw observations."""
+        """V_c for raw observations of any leading shape, flattened: (..., obs) -> (prod(...),)."""
+        obs_dim = int(np.prod(self.observation_space.shape))
         with th.no_grad():
             tensor = th.as_tensor(np.asarray(obs), dtype=th.float32, device=self.device)
-            return self.cost_critic(tensor.reshape(len(tensor), -1)).cpu().numpy().ravel()
+            return self.cost_critic(tensor.reshape(-1, obs_dim)).cpu().numpy().ravel()
 
     def fit_cost_critic(self) -> float:
-        """Regress V_c on the rollout's cost returns (n_epochs passes of minibatches)."""
+        """Regress V_c on the rollout's cost returns (n_epochs passes of minibatches).
+
+        The regression uses minibatches of COST_CRITIC_BATCH (at least the policy's batch):
+        a plain MSE fit needs no small batches, and this keeps the fit a small share of a
+        rollout's time.
+        """
         buffer: CostRolloutBuffer = self.rollout_buffer  # type: ignore[assignment]
         obs = th.as_tensor(buffer.observations.reshape(-1, buffer.observations.shape[-1]),
                            dtype=th.float32, device=self.device)
@@ -134,7 +142,7 @@ class PPOLagrangian(PPO):
         losses = []
         for _ in range(self.n_epochs):
             order = th.randperm(len(obs), device=self.device)
-            for batch in order.split(self.batch_size):
+            for batch in order.split(max(self.batch_size, COST_CRITIC_BATCH)):
                 loss = th.nn.functional.mse_loss(self.cost_critic(obs[batch]).ravel(),
                                                  targets[batch])
                 self.cost_optimizer.zero_grad()
@@ -157,18 +165,17 @@ class CostCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self.running_cost = np.zeros(self.training_env.num_envs)
         self.completed_costs: list[float] = []
+        self.truncations: list[tuple[int, int, np.ndarray]] = []  # (step, env, final obs)
 
     def _on_step(self) -> bool:
-        model = self.model
         infos, dones = self.locals["infos"], self.locals["dones"]
+        buffer: CostRolloutBuffer = self.model.rollout_buffer  # type: ignore[assignment]
         raw = np.array([float(info.get("cost", 0.0)) for info in infos])
-        costs = raw.astype(np.float32)
-        truncated = [i for i in np.flatnonzero(dones) if infos[i].get("TimeLimit.truncated")
-                     and infos[i].get("terminal_observation") is not None]
-        if truncated:
-            final = np.stack([infos[i]["terminal_observation"] for i in truncated])
-            costs[truncated] += model.gamma * model.predict_cost_values(final)
-        model.rollout_buffer.add_costs(costs, model.predict_cost_values(model._last_obs))
+        buffer.add_costs(raw)
+        for i in np.flatnonzero(dones):
+            final = infos[i].get("terminal_observation")
+            if infos[i].get("TimeLimit.truncated") and final is not None:
+                self.truncations.append((buffer.pos, int(i), final))
         self.running_cost += raw
         for i in np.flatnonzero(dones):
             self.completed_costs.append(float(self.running_cost[i]))
@@ -178,6 +185,13 @@ class CostCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         model = self.model
         buffer: CostRolloutBuffer = model.rollout_buffer  # type: ignore[assignment]
+        steps, envs = buffer.costs.shape
+        buffer.cost_values = model.predict_cost_values(buffer.observations).reshape(steps, envs)
+        if self.truncations:
+            t, i, final = zip(*self.truncations, strict=True)
+            buffer.costs[list(t), list(i)] += model.gamma * model.predict_cost_values(
+                np.stack(final))
+            self.truncations = []
         buffer.compute_cost_advantage(model.predict_cost_values(self.locals["new_obs"]),
                                       self.locals["dones"])
         limit = model.current_cost_limit()

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,7 +81,7 @@ class SweepSpec:
     schedule: tuple[float, float] | None = None
     seeds: list[int] = field(default_factory=lambda: [0])
     steps: int = DEFAULT_STEPS
-    n_envs: int = 4
+    n_envs: int = 8
     jobs: int = 1
     backend: str = "local"
     resume: bool = False
@@ -146,11 +148,37 @@ def _poll(jobs: list[JobSpec]) -> list[dict]:
     return states
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_threads(threads: int) -> dict[str, str]:
+    """Environment that caps a worker's BLAS/OpenMP threads: jobs running side by side would
+    otherwise each start one thread per core and slow each other down (measured: 0.63 -> 0.75
+    of raw env speed on BallReach with two jobs on two cores)."""
+    return {name: os.environ.get(name, str(threads)) for name in THREAD_VARIABLES}
+
+
+@contextmanager
+def environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables for the duration (inherited by processes started inside)."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 def run_local(jobs: list[JobSpec], workers: int, resume: bool,
               progress: ProgressFn | None) -> list[JobResult]:
     """Run jobs in a process pool; workers start with forkserver and import the envs themselves."""
     context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with environment(worker_threads(jobs[0].torch_threads)), \
+            ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = [pool.submit(run_job, job, resume) for job in jobs]
         _wait(futures, jobs, progress, lambda f: f.done())
         return [f.result() for f in futures]
@@ -165,7 +193,8 @@ def run_ray(jobs: list[JobSpec], workers: int, resume: bool,
         raise ValueError("--backend ray needs Ray: pip install 'geodt[ray]'") from None
     started = not ray.is_initialized()
     if started:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": worker_threads(jobs[0].torch_threads)})
     try:
         task = ray.remote(num_cpus=1)(run_job)
         refs = [task.remote(job, resume) for job in jobs]

@@ -30,7 +30,9 @@ Decisions on the points the paper leaves open (REFERENCE §6):
   w_i w_j <= 0.25 *flattens* rows toward uniform, more so for unsafe queries/keys; it does not
   by itself steer attention away from unsafe keys, and at w ~ 0 the structure is uniform. The
   "additive" option uses softmax_j(Ã_ij + log w_j), which does down-weight unsafe keys (by the
-  factor w_j) and leaves Ã's sharpness alone.
+  factor w_j) and leaves Ã's sharpness alone. Seen in the tests: at initialization Ã is near 0
+  (attention near uniform), so the multiplicative form changes c_geo very little until the
+  relational logits have grown, while the additive form acts from the first step.
 - `feasibility_weighting=False` uses eq. 8-9's h_prompt in place of h^safe_prompt (no
   parameters change: the weighting has none).
 - Prototypes p_m live in the embedding width D, as does q = phi_q(h) (a Linear); the logits

@@ -23,6 +23,10 @@ m = 0, f = 0 stays a global minimum. We therefore (1) stop the gradient through 
 target, a predictor outputting zeros scores exactly 1 whatever the gate, and shrinking the gate
 buys nothing. The normalization is per sample (per window of the batch): a ratio of sums over
 the window's valid pairs and real dims, which is robust to single steps whose state is near 0.
+An absolute `eps` (1e-8 per entry) keeps a window whose real successor states are all zero
+finite; it is the only place where a closing gate could still pay, and only once
+m^2 * mean(s^2) falls to ~1e-8 (m ~ 1e-4 for unit-scale states, a sigmoid logit near -9), a
+regime the scale-invariant loss exerts no pull toward; `gate/mean` is logged to watch for it.
 `normalization="none"` gives the paper's raw eq. 6 (used by tests to show the collapse).
 The gate may still close *some* dims and keep the predictable ones open; that is the intended
 selection of "stable dynamical structure", not a collapse.
@@ -121,7 +125,7 @@ def geometry_target(gate: GeometrySemanticGate | None, next_states: Tensor,
 def geometry_consistency_loss(prediction: Tensor, target: Tensor, pair_mask: Tensor,
                               dim_mask: Tensor | None = None,
                               normalization: str = "magnitude",
-                              eps: float = 1e-6) -> tuple[Tensor, dict[str, Tensor]]:
+                              eps: float = 1e-8) -> tuple[Tensor, dict[str, Tensor]]:
     """Eq. 6 over valid (t, t+1) pairs, with the gate-collapse guard of the module docstring.
 
     `prediction` = f_psi(s_geo^t, a_t) and `target` (detached here whatever the caller did) are
