@@ -72,6 +72,7 @@ class TrainConfig:
     warmup_steps: int = 500
     grad_clip: float = 0.25
     reward_scale: float = 0.1  # CDT's return scale
+    cost_transform: str = "kappa"  # cost-to-go fed in units of the task's kappa ("none": raw)
     seed: int = 0
     device: str = "auto"
     log_every: int = 100

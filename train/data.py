@@ -28,6 +28,7 @@ from dataset.sampling import EpisodeTable, sample_prompts, sample_windows
 from dataset.split import Split, load_split, make_split, save_splits
 
 STD_FLOOR = 1e-6
+COST_TRANSFORMS = ("kappa", "none")
 
 
 @dataclass
@@ -98,7 +99,8 @@ class MultiTaskData:
     """All tasks of a training manifest, with batch and prompt sampling."""
 
     def __init__(self, manifest_path: str | Path, eval_fraction: float = 0.1,
-                 split_seed: int = 0, reward_scale: float = 0.1) -> None:
+                 split_seed: int = 0, reward_scale: float = 0.1,
+                 cost_transform: str = "kappa") -> None:
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
         if not manifest.datasets:
             raise ManifestError(manifest.path, "datasets", "a training manifest needs datasets")
@@ -112,6 +114,14 @@ class MultiTaskData:
         self.act_dim = act_dims.pop()
         self.state_dim = max(t.obs_dim for t in self.tasks)
         self.reward_scale = reward_scale
+        if cost_transform not in COST_TRANSFORMS:
+            raise ManifestError(manifest.path, "train.cost_transform",
+                                f"{cost_transform!r}; expected one of {', '.join(COST_TRANSFORMS)}")
+        self.cost_transform = cost_transform
+
+    def cost_unit(self, task: TaskData) -> float:
+        """What cost-to-go is divided by before the model sees it."""
+        return task.entry.kappa if self.cost_transform == "kappa" else 1.0
 
     def per_task_counts(self, batch_size: int) -> list[int]:
         """Equal draws per task; the remainder goes to the first tasks."""
@@ -134,6 +144,7 @@ class MultiTaskData:
     def _task_batch(self, task: TaskData, n: int, context: int, prompt: int,
                     rng: np.random.Generator, split: str) -> dict[str, np.ndarray]:
         table = task.train if split == "train" else task.eval
+        unit = self.cost_unit(task)
         w = sample_windows(table, n, context, rng)
         dim_mask = np.zeros((n, self.state_dim), dtype=bool)
         dim_mask[:, : task.obs_dim] = True
@@ -141,13 +152,14 @@ class MultiTaskData:
             "states": self._pad(task, w.states, w.mask),
             "actions": w.actions,
             "returns_to_go": w.returns_to_go * self.reward_scale,
-            "costs_to_go": w.costs_to_go,
+            "costs_to_go": w.costs_to_go / unit,
             "timesteps": w.timesteps,
             "mask": w.mask,
             "next_states": self._pad(task, w.next_states, w.mask),
             "next_valid": w.next_valid,
             "state_dim_mask": dim_mask,
-            "cost_scale": np.full(n, task.entry.kappa, dtype=np.float32),
+            # kappa in the units the prompt's cost-to-go is given in (the model's contract)
+            "cost_scale": np.full(n, task.entry.kappa / unit, dtype=np.float32),
             "step_costs": w.costs,
         }
         if prompt > 0:
@@ -156,7 +168,7 @@ class MultiTaskData:
                 "prompt_states": self._pad(task, p.states, p.mask),
                 "prompt_actions": p.actions,
                 "prompt_returns_to_go": p.returns_to_go * self.reward_scale,
-                "prompt_costs_to_go": p.costs_to_go,
+                "prompt_costs_to_go": p.costs_to_go / unit,
                 "prompt_timesteps": p.timesteps,
                 "prompt_mask": p.mask,
             }

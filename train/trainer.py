@@ -16,7 +16,7 @@ import csv
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from dataset.errors import DatasetError
 from dataset.manifest import parse_manifest
 from train.config import RunConfig, resolve
 from train.data import MultiTaskData
-from train.models import build_model
+from train.models import build_model, config_class, parameter_groups
 from train.models.batch import ModelBatch
 from train.seeding import restore_rng_state, rng_state, seed_everything
 
@@ -159,11 +159,13 @@ class Trainer:
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
         self.data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
-                                  config.train.reward_scale)
+                                  config.train.reward_scale, config.train.cost_transform)
         self.model = build_model(config.model.name, model_settings(config, self.data))
         self.model.to(self.device)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.train.learning_rate,
-                                           weight_decay=config.train.weight_decay)
+        groups = parameter_groups(self.model, config.train.weight_decay)
+        self.optimizer = torch.optim.AdamW(groups, lr=config.train.learning_rate)
+        # The entropy temperature stays out of clipping: its gradient would dominate the norm.
+        self.clipped = [p for g in groups if g["name"] != "temperature" for p in g["params"]]
         self.scheduler = warmup_schedule(self.optimizer, config.train.warmup_steps)
         self.step = 0
         self.best_eval = math.inf
@@ -213,7 +215,7 @@ class Trainer:
         loss, terms = self.loss_module(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.clipped, self.config.train.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
@@ -229,10 +231,16 @@ class Trainer:
 
 
 def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
-    """The model module's own config for this run's data."""
-    from train.models import config_for
+    """The chosen model's own config: the run's model section, prompt length and data dims.
 
-    return config_for(config.model, config.prompt.length, data.state_dim, data.act_dim)
+    Settings the chosen model does not have (e.g. `prototypes` for CDT) are left out.
+    """
+    cls = config_class(config.model.name)
+    values = {**asdict(config.model), "prompt": config.prompt.length,
+              "state_dim": data.state_dim, "act_dim": data.act_dim,
+              "cost_transform": config.train.cost_transform}
+    wanted = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in values.items() if k in wanted})
 
 
 def prepare_folder(folder: Path, resume: bool, config: RunConfig) -> Path | None:

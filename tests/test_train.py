@@ -1,0 +1,152 @@
+"""The trainer on tiny real datasets: data pipeline, configuration, training, resume, CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from typer.testing import CliRunner
+
+from cli import app
+from collect.random_policy import record_random_episodes
+from dataset import io
+from dataset.errors import HashMismatchError, ManifestError
+from dataset.manifest import entry_for_file, upsert_entry
+from train.config import resolve
+from train.data import MultiTaskData
+from train.trainer import train
+
+TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0}
+
+
+@pytest.fixture(scope="module")
+def car_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two Car tasks with different state sizes (Run 7, Circle 8), 4 episodes each."""
+    folder = tmp_path_factory.mktemp("car")
+    files = {}
+    for env_id in ("SafetyCarRun-v0", "SafetyCarCircle-v0"):
+        path = folder / f"{env_id}.hdf5"
+        io.write(path, record_random_episodes(env_id, 4, seed=1))
+        files[env_id] = path
+    return files
+
+
+def make_manifest(folder: Path, files: dict[str, Path], **sections) -> Path:
+    manifest = folder / "car.yaml"
+    for env_id, path in files.items():
+        upsert_entry(manifest, entry_for_file(path, env_id.removeprefix("Safety").lower()))
+    raw = yaml.safe_load(manifest.read_text())
+    raw.update(sections)
+    manifest.write_text(yaml.safe_dump(raw))
+    return manifest
+
+
+def tiny_sections(model: str = "geodt", steps: int = 40, **train) -> dict:
+    return {"model": {"name": model, **TINY_MODEL},
+            "train": {"steps": steps, "batch_size": 16, "log_every": 10, "eval_every": 20,
+                      "checkpoint_every": 10, "warmup_steps": 5, "learning_rate": 1e-3,
+                      **train},
+            "prompt": {"length": 5}}
+
+
+def test_batches_mix_tasks_equally_with_padded_dims(tmp_path: Path, car_files) -> None:
+    data = MultiTaskData(make_manifest(tmp_path, car_files))
+    assert (data.state_dim, data.act_dim) == (8, 2)
+    batch = data.sample(10, context=6, prompt=5, rng=np.random.default_rng(0))
+    real_dims = batch["state_dim_mask"].sum(axis=1)
+    assert list(real_dims) == [7] * 5 + [8] * 5  # equal draws, no task id anywhere
+    assert np.all(batch["states"][:5, :, 7] == 0) and np.all(batch["prompt_states"][:5, :, 7] == 0)
+    assert batch["states"].shape == (10, 6, 8) and batch["prompt_states"].shape == (10, 5, 8)
+    assert np.all(batch["cost_scale"] == 1.0)  # cost-to-go is fed in units of kappa
+    run = data.tasks[0]
+    train_steps = np.concatenate([np.arange(s, s + n) for s, n in
+                                  zip(run.train.starts, run.train.lengths, strict=True)])
+    states = io.read(car_files["SafetyCarRun-v0"]).columns["observations"][train_steps]
+    assert np.allclose(run.state_mean, states.mean(axis=0), atol=1e-5)
+    assert (tmp_path / "car.splits.json").exists()
+
+
+def test_config_layers(tmp_path: Path, car_files) -> None:
+    config = resolve({"model": {"name": "pdt"}, "train": {"steps": 7}}, ["train.steps=9",
+                                                                          "model.use_cost=true"])
+    assert (config.model.n_heads, config.model.context, config.train.grad_clip) == (1, 20, 0.5)
+    assert (config.train.steps, config.model.use_cost) == (9, True)
+    assert resolve({"model": {"name": "cdt"}}, []).model.context == 10
+    with pytest.raises(ManifestError, match="model.protoypes"):
+        resolve({}, ["model.protoypes=0"])
+    with pytest.raises(ManifestError, match="train.steps"):
+        resolve({}, ["train.steps=many"])
+
+
+def test_missing_data_and_hash_mismatch_say_what_to_do(tmp_path: Path, car_files) -> None:
+    manifest = make_manifest(tmp_path, car_files)
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"].append({"id": "car-reach", "env_id": "SafetyCarReach-v0", "robot": "car",
+                            "task": "reach"})
+    manifest.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ManifestError, match="geodt collect --robot car --task reach"):
+        MultiTaskData(manifest)
+    raw["datasets"].pop()
+    raw["datasets"][0]["content_hash"] = "0" * 64
+    manifest.write_text(yaml.safe_dump(raw))
+    with pytest.raises(HashMismatchError, match="content hash"):
+        MultiTaskData(manifest)
+
+
+@pytest.mark.parametrize("model", ["geodt", "cdt", "pdt"])
+def test_training_lowers_the_loss(tmp_path: Path, car_files, model: str) -> None:
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(model, steps=200))
+    result = train(manifest, [], out=tmp_path / "run")
+    rows = (tmp_path / "run" / "train.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    losses = [float(r.split(",")[header.index("loss/total")]) for r in rows[1:]]
+    assert result.steps == 200 and losses[-1] < losses[0]
+    assert {"lr", "samples_per_s", "sampling_share"} <= set(header)
+    if model == "geodt":
+        assert {"gate/mean", "proto/usage_entropy", "loss/geo"} <= set(header)
+    assert (tmp_path / "run" / "best.pt").exists() and (tmp_path / "run" / "last.pt").exists()
+
+
+def test_resume_equals_uninterrupted(tmp_path: Path, car_files) -> None:
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=20,
+                                                                  checkpoint_every=10))
+    train(manifest, [], out=tmp_path / "straight")
+    train(manifest, ["train.steps=10"], out=tmp_path / "split")
+    # The resumed run must be the same configuration: continue it with the full step count.
+    state = torch.load(tmp_path / "split" / "last.pt", weights_only=False)
+    state["config"]["train"]["steps"] = 20
+    torch.save(state, tmp_path / "split" / "last.pt")
+    train(manifest, [], out=tmp_path / "split", resume=True)
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_cli_prints_and_saves_resolved_config(tmp_path: Path, car_files) -> None:
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
+    out = tmp_path / "cli-run"
+    result = CliRunner().invoke(app, ["train", "--manifest", str(manifest), "--set",
+                                      "model.prototypes=0", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert '"prototypes": 0' in result.stdout
+    assert yaml.safe_load((out / "config.yaml").read_text())["model"]["prototypes"] == 0
+    again = CliRunner().invoke(app, ["train", "--manifest", str(manifest), "--out", str(out)])
+    assert again.exit_code == 2 and "--resume" in again.stderr
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes(tmp_path: Path, car_files) -> None:
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+               "-m", "cli", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
+    subprocess.run(command, check=True, env=env, timeout=300)
+    assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)["step"] == 10
