@@ -150,3 +150,22 @@ def test_torchrun_two_cpu_processes(tmp_path: Path, car_files) -> None:
                "-m", "cli", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
     subprocess.run(command, check=True, env=env, timeout=300)
     assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)["step"] == 10
+
+
+def test_gradient_conflict_by_hand() -> None:
+    from train.diagnostics import gradient_conflict
+
+    values = gradient_conflict([torch.tensor([1.0, 0.0]), torch.tensor([-1.0, 0.0]),
+                                torch.tensor([0.0, 2.0])])
+    assert values["cosine_mean"] == pytest.approx(-1 / 3)
+    assert values["negative_pair_ratio"] == pytest.approx(1 / 3)
+    assert values["grad_norm_mean"] == pytest.approx(4 / 3)
+
+
+def test_gradient_diagnostic_is_logged(tmp_path: Path, car_files) -> None:
+    sections = tiny_sections(steps=10, gradient_diagnostic=True, diagnostic_every=5)
+    manifest = make_manifest(tmp_path, car_files, **sections)
+    train(manifest, [], out=tmp_path / "diag")
+    rows = (tmp_path / "diag" / "gradients.csv").read_text().splitlines()
+    assert rows[0] == "step,cosine_mean,negative_pair_ratio,grad_norm_mean"
+    assert len(rows) == 3 and -1 <= float(rows[1].split(",")[1]) <= 1

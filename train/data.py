@@ -131,7 +131,7 @@ class MultiTaskData:
     def sample(self, batch_size: int, context: int, prompt: int, rng: np.random.Generator,
                split: str = "train") -> dict[str, np.ndarray]:
         """One batch of windows and prompts as numpy arrays (fields of `ModelBatch`)."""
-        parts = [self._task_batch(task, n, context, prompt, rng, split)
+        parts = [self.task_batch(task, n, context, prompt, rng, split)
                  for task, n in zip(self.tasks, self.per_task_counts(batch_size), strict=True)
                  if n > 0]
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -141,8 +141,9 @@ class MultiTaskData:
         out[..., : task.obs_dim] = task.normalize(states) * mask[..., None]
         return out
 
-    def _task_batch(self, task: TaskData, n: int, context: int, prompt: int,
+    def task_batch(self, task: TaskData, n: int, context: int, prompt: int,
                     rng: np.random.Generator, split: str) -> dict[str, np.ndarray]:
+        """`n` windows (and prompts) of one task."""
         table = task.train if split == "train" else task.eval
         unit = self.cost_unit(task)
         w = sample_windows(table, n, context, rng)

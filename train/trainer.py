@@ -297,6 +297,12 @@ def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, f
             if progress:
                 progress(step, cfg.steps, {**terms, **rates})
             window_start, sampling, steps_in_window = time.perf_counter(), 0.0, 0
+        if cfg.gradient_diagnostic and step % cfg.diagnostic_every == 0:
+            from train.diagnostics import diagnose
+
+            values = diagnose(trainer, max(1, cfg.batch_size // len(trainer.data.tasks)))
+            if log:
+                log.write("gradients", step, values)
         if step % cfg.eval_every == 0 or step == cfg.steps:
             loss = trainer.eval_loss()
             if log:
