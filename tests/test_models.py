@@ -433,7 +433,7 @@ def test_policy_loss_pieces() -> None:
 def test_a_few_hundred_steps_lower_the_loss(name: str) -> None:
     model = tiny(name).train()
     batch = make_batch(seed=3)
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     first = None
     for _ in range(200):
         total, terms = model.loss(batch)
