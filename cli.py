@@ -384,7 +384,7 @@ def train_command(
         task = progress.add_task("train", total=config.train.steps)
 
         def update(step: int, total: int, terms: dict[str, float]) -> None:
-            text = f"loss {terms.get('loss', float('nan')):.3f}  " \
+            text = f"loss {terms.get('loss/total', float('nan')):.3f}  " \
                    f"{terms.get('samples_per_s', 0):.0f} samples/s"
             progress.update(task, completed=step, description=text)
 

@@ -72,8 +72,9 @@ def random_batches(torch, n: int, args: argparse.Namespace) -> list[tuple]:
 def main(argv: list[str]) -> None:
     args = parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-    import torch
     from importlib.metadata import version
+
+    import torch
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)

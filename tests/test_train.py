@@ -107,6 +107,7 @@ def test_training_lowers_the_loss(tmp_path: Path, car_files, model: str) -> None
     header = rows[0].split(",")
     losses = [float(r.split(",")[header.index("loss/total")]) for r in rows[1:]]
     assert result.steps == 200 and losses[-1] < losses[0]
+    assert result.last_loss == pytest.approx(losses[-1])
     assert {"lr", "samples_per_s", "sampling_share"} <= set(header)
     if model == "geodt":
         assert {"gate/mean", "proto/usage_entropy", "loss/geo"} <= set(header)

@@ -274,7 +274,8 @@ def train(manifest: Path, overrides: list[str], out: Path | None = None, resume:
             log.close()
         if trainer.dist.world > 1:
             torch.distributed.destroy_process_group()
-    return TrainResult(folder, trainer.step, terms.get("loss", math.nan), trainer.best_eval)
+    last_loss = terms.get("loss/total", math.nan)
+    return TrainResult(folder, trainer.step, last_loss, trainer.best_eval)
 
 
 def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, float]:
