@@ -46,6 +46,7 @@ def plot_sweep(dataset: Path, out: Path, window: int = 20) -> Path:
     for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)
         ax.set_xlabel("env steps")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         ax.grid(alpha=0.3)
     axes[1].legend()
     fig.suptitle(f"{data.meta.env_id}: moving averages over {window} episodes")
