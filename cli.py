@@ -64,7 +64,8 @@ def reports_errors(func: F) -> F:
         except ValueError as exc:
             raise bad_input(str(exc)) from None
         except KeyboardInterrupt:
-            err_console.print("interrupted; no partial output was kept")
+            err_console.print("interrupted: finished files and committed work are kept, partial "
+                              "files are not (collect and train continue with --resume)")
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
