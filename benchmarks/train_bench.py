@@ -381,6 +381,10 @@ def main() -> None:
     geo_ratio = geodt_t5.timing.step_s / cdt_t5.timing.step_s
     geo_same_ratio = geodt_t5.timing.step_s / cdt_same.timing.step_s
     shares = [(run.label, run.timing.sampling_share) for run in runs]
+    per_round_speedup = ", ".join(f"{a / b:.2f}" for a, b in
+                                  zip(cdt_same.timing.rounds, osrl.rounds, strict=False))
+    per_round_geo = ", ".join(f"{b / a:.2f}" for a, b in
+                              zip(geodt_t5.timing.rounds, cdt_t5.timing.rounds, strict=True))
 
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     lines = [
@@ -419,9 +423,11 @@ def main() -> None:
                   timing_row(geodt_t5.label, geodt_t5.describe, geodt_t5.timing)]),
         "",
         f"- our CDT / OSRL CDT samples/s (context {args.context}): "
-        + (f"{speedup:.2f}x" if speedup is not None else "n/a"),
-        f"- GeoDT / our CDT step time, each at its Table 5 context/prompt: {geo_ratio:.2f}x; "
-        f"GeoDT (Table 5) / our CDT at context {args.context}: {geo_same_ratio:.2f}x",
+        + (f"{speedup:.2f}x (per round: {per_round_speedup})" if speedup is not None
+           else "n/a"),
+        f"- GeoDT / our CDT step time, each at its Table 5 context/prompt: {geo_ratio:.2f}x "
+        f"(per round: {per_round_geo}); GeoDT (Table 5) / our CDT at context {args.context}: "
+        f"{geo_same_ratio:.2f}x",
         "",
         f"### Paper's batch {PAPER_BATCH} on this machine ({device})",
         "",

@@ -45,8 +45,10 @@ META_ATTR = "geodt_meta"
 EPISODE_GROUP = "geodt_episodes"
 # ~1 MiB of raw bytes per HDF5 chunk: large enough for gzip, small enough for partial reads.
 TARGET_CHUNK_BYTES = 1 << 20
-# The raw-data chunk cache per open dataset; a slice read touching two chunks decodes each once.
-CHUNK_CACHE_BYTES = 16 << 20
+# The raw-data chunk cache per open dataset: enough for the chunk two consecutive slice reads
+# share; a bigger cache only grows peak memory with the dataset (measured: HDF5 -> MCAP peak RSS
+# 175 -> 220 MB for 4x the data with 16 MiB, 138 -> 161 MB with 2 MiB).
+CHUNK_CACHE_BYTES = 2 << 20
 # Steps gathered before an append, so that each gzip chunk is rewritten only once or twice.
 FLUSH_ROWS = 1 << 16
 # DSRL file names: <EnvName>-<max cost>-<n trajectories>.hdf5
