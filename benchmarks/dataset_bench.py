@@ -52,7 +52,7 @@ SEED = 20240601
 CANONICAL = ("observations", "next_observations", "actions", "rewards", "costs", "terminals",
              "timeouts")
 
-# Targets from the brief.
+# Targets of the dataset layer (see docs/benchmarks.md).
 STATS_MAX_RATIO = 1.2  # stats time / plain h5py read of everything
 LOAD_MAX_RSS_RATIO = 2.0  # load peak RSS / raw array bytes
 PARQUET_MIN_MBPS = 100.0
@@ -311,17 +311,26 @@ def peer_env() -> dict[str, str]:
     return {**os.environ, "DSRL_SUPPRESS_IMPORT_ERROR": "1"}
 
 
-def ensure_peer_venv() -> tuple[Path | None, str]:
-    """(python of the peer venv, "") once dsrl's loader imports there, else (None, why)."""
-    python = PEER_VENV / "bin" / "python"
+def build_peer_venv(python: Path) -> None:
+    """Create the peer venv with dsrl (no deps) and its loader's imports; removed on failure."""
     steps = [[shutil.which("python3") or sys.executable, "-m", "venv", str(PEER_VENV)],
              [str(python), "-m", "pip", "install", "-q", "--no-deps", DSRL_SPEC],
              [str(python), "-m", "pip", "install", "-q", *PEER_PACKAGES]]
+    print(f"creating {shown(PEER_VENV)} ...", file=sys.stderr, flush=True)
+    try:
+        for step in steps:
+            subprocess.run(step, check=True, capture_output=True, text=True, timeout=900)
+    except BaseException:
+        shutil.rmtree(PEER_VENV, ignore_errors=True)  # so that the next run tries again
+        raise
+
+
+def ensure_peer_venv() -> tuple[Path | None, str]:
+    """(python of the peer venv, "") once dsrl's loader imports there, else (None, why)."""
+    python = PEER_VENV / "bin" / "python"
     try:
         if not python.exists():
-            print(f"creating {PEER_VENV.relative_to(ROOT)} ...", file=sys.stderr, flush=True)
-            for step in steps:
-                subprocess.run(step, check=True, capture_output=True, text=True, timeout=900)
+            build_peer_venv(python)
         subprocess.run([str(python), "-c", "import dsrl.offline_env"], check=True,
                        capture_output=True, text=True, timeout=120, env=peer_env())
     except subprocess.CalledProcessError as exc:
@@ -585,7 +594,7 @@ def main(argv: list[str]) -> int:
     peer_python, peer_note = None, "skipped (--skip-peer)"
     if not args.skip_peer:
         peer_python, why = ensure_peer_venv()
-        peer_note = (f"`{PEER_VENV.relative_to(ROOT)}`: {peer_versions(peer_python)}"
+        peer_note = (f"`{shown(PEER_VENV)}`: {peer_versions(peer_python)}"
                      if peer_python else f"not measured: {why}")
         if peer_python is None:
             print(f"DSRL peer venv unavailable: {why}", file=sys.stderr)
