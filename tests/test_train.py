@@ -75,11 +75,14 @@ def test_batches_mix_tasks_equally_with_padded_dims(tmp_path: Path, car_files) -
 def test_config_layers(tmp_path: Path, car_files) -> None:
     config = resolve({"model": {"name": "pdt"}, "train": {"steps": 7}}, ["train.steps=9",
                                                                           "model.use_cost=true"])
-    assert (config.model.n_heads, config.model.context, config.train.grad_clip) == (1, 20, 0.5)
-    assert (config.train.steps, config.model.use_cost) == (9, True)
+    model = config.model.settings
+    assert (model["n_heads"], config.model.context, config.train.grad_clip) == (1, 20, 0.5)
+    assert (config.train.steps, model["use_cost"]) == (9, True)
     assert resolve({"model": {"name": "cdt"}}, []).model.context == 10
     with pytest.raises(ManifestError, match="model.protoypes"):
         resolve({}, ["model.protoypes=0"])
+    with pytest.raises(ManifestError, match="unknown setting for cdt"):
+        resolve({"model": {"name": "cdt"}}, ["model.prototypes=0"])
     with pytest.raises(ManifestError, match="train.steps"):
         resolve({}, ["train.steps=many"])
 

@@ -16,19 +16,22 @@ YAML scalars. The resolved configuration is printed and saved in the run folder.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
 import yaml
 
 from dataset.errors import ManifestError
 
-# Table 5 of the paper: per-model transformer settings that differ between GeoDT, CDT and PDT.
-MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
-    "geodt": {"n_heads": 8, "context": 20, "prompt": 20, "grad_clip": 0.25},
-    "cdt": {"n_heads": 8, "context": 10, "prompt": 0, "grad_clip": 0.25},
-    "pdt": {"n_heads": 1, "context": 20, "prompt": 20, "grad_clip": 0.50},
+# Table 5 of the paper, the part the trainer owns; heads and context are defaults of each model's
+# own config class (train/models), the one place they are written down.
+TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {
+    "geodt": {"prompt": 20, "grad_clip": 0.25},
+    "cdt": {"prompt": 0, "grad_clip": 0.25},
+    "pdt": {"prompt": 20, "grad_clip": 0.50},
 }
+# Fields of a model's config that the trainer fills in from the data and the other sections.
+TRAINER_SET = ("state_dim", "act_dim", "prompt", "cost_transform")
 
 
 @dataclass
@@ -44,23 +47,34 @@ class PromptConfig:
 
 @dataclass
 class ModelConfig:
-    """Model choice and its switches (the ablations of Table 2 are fields here)."""
+    """`name` picks the model; `settings` are the fields of that model's own config class
+    (`GeoDTConfig`, `CDTConfig`, `PromptDTConfig`), starting from its defaults. The ablations of
+    Table 2 are settings here (`prototypes`, `decomposition`, ...)."""
 
     name: str = "geodt"
-    embed_dim: int = 128
-    n_layers: int = 3
-    n_heads: int = 8
-    context: int = 20
-    dropout: float = 0.1
-    max_timestep: int = 1000
-    decomposition: bool = True
-    feasibility_weighting: bool = True
-    prototypes: int = 8
-    lambda_geo: float = 1.0
-    lambda_bal: float = 0.0
-    alpha: float = 1.0
-    weighting: str = "multiplicative"
-    use_cost: bool = False  # Prompt-DT only: add cost-to-go tokens
+    settings: dict[str, Any] = field(default_factory=lambda: model_defaults("geodt"))
+
+    @property
+    def context(self) -> int:
+        return int(self.settings["context"])
+
+
+def model_defaults(name: str) -> dict[str, Any]:
+    """The default settings of a model, from its config class (minus what the trainer sets)."""
+    from train.models import config_class
+
+    return {f.name: f.default for f in fields(config_class(name))
+            if f.name not in TRAINER_SET and f.default is not MISSING}
+
+
+def _model_settings(name: str, section: dict[str, Any]) -> dict[str, Any]:
+    settings = model_defaults(name)
+    for key, value in section.items():
+        if key not in settings:
+            raise ManifestError(None, f"model.{key}", f"unknown setting for {name}; known: "
+                                f"{', '.join(settings)}")
+        settings[key] = _coerce(settings[key], value, f"model.{key}")
+    return settings
 
 
 @dataclass
@@ -90,7 +104,10 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain data; the model section reads as in a manifest: `{name, **settings}`."""
+        data = asdict(self)
+        data["model"] = {"name": self.model.name, **self.model.settings}
+        return data
 
 
 def _apply(target: Any, values: dict[str, Any], where: str) -> None:
@@ -144,12 +161,13 @@ def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
     """Defaults, then the model's Table 5 settings, then the manifest, then `--set`."""
     config = RunConfig()
     merged = _merge(dict(sections), parse_overrides(overrides))
-    name = merged.get("model", {}).get("name", config.model.name)
-    if name not in MODEL_DEFAULTS:
+    model_section = dict(merged.pop("model", None) or {})
+    name = model_section.pop("name", config.model.name)
+    if name not in TRAINER_DEFAULTS:
         raise ManifestError(None, "model.name", f"{name!r}; expected one of "
-                            f"{', '.join(MODEL_DEFAULTS)}")
-    table5 = MODEL_DEFAULTS[name]
-    config.model.n_heads, config.model.context = table5["n_heads"], table5["context"]
+                            f"{', '.join(TRAINER_DEFAULTS)}")
+    config.model = ModelConfig(name, _model_settings(name, model_section))
+    table5 = TRAINER_DEFAULTS[name]
     config.prompt.length, config.train.grad_clip = table5["prompt"], table5["grad_clip"]
     _apply(config, merged, "config")
     return config

@@ -16,7 +16,7 @@ import csv
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -231,16 +231,12 @@ class Trainer:
 
 
 def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
-    """The chosen model's own config: the run's model section, prompt length and data dims.
-
-    Settings the chosen model does not have (e.g. `prototypes` for CDT) are left out.
-    """
+    """The chosen model's own config: the run's model settings, prompt length and data dims."""
     cls = config_class(config.model.name)
-    values = {**asdict(config.model), "prompt": config.prompt.length,
-              "state_dim": data.state_dim, "act_dim": data.act_dim,
-              "cost_transform": config.train.cost_transform}
+    filled = {"prompt": config.prompt.length, "state_dim": data.state_dim,
+              "act_dim": data.act_dim, "cost_transform": config.train.cost_transform}
     wanted = {f.name for f in fields(cls)}
-    return cls(**{k: v for k, v in values.items() if k in wanted})
+    return cls(**config.model.settings, **{k: v for k, v in filled.items() if k in wanted})
 
 
 def prepare_folder(folder: Path, resume: bool, config: RunConfig) -> Path | None:
