@@ -168,10 +168,10 @@ class Ours:
         config = load_config(MANIFEST, [f"model.name={self.model}", *self.overrides,
                                         f"train.batch_size={self.batch}"])
         self.trainer = Trainer(MANIFEST, config, folder / self.label.replace(" ", "-"))
-        m = config.model
-        self.describe = (f"context {m.context}, prompt {config.prompt.length}, embed "
-                         f"{m.embed_dim}, {m.n_layers} layers, {m.n_heads} heads, dropout "
-                         f"{m.dropout}")
+        m = config.model.settings
+        self.describe = (f"context {m['context']}, prompt {config.prompt.length}, embed "
+                         f"{m['embed_dim']}, {m['n_layers']} layers, {m['n_heads']} heads, "
+                         f"dropout {m['dropout']}")
 
     def run(self, steps: int, warmup: int) -> None:
         import torch
