@@ -5,6 +5,7 @@ Nothing outside `dataset/` opens an HDF5, Parquet or MCAP file: everything goes 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,6 +111,7 @@ class DatasetInfo:
     act_dim: int
     content_hash: str
     episode_fields: list[str]
+    return_range: tuple[float, float]  # min and max per-episode undiscounted return
 
 
 def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
@@ -119,7 +121,10 @@ def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
     episodes = rows = 0
     meta, fields = None, []
     obs_dim = act_dim = 0
+    lowest, highest = math.inf, -math.inf
     for chunk in hashed(source.iter_chunks(Path(path)), hasher):
+        returns = chunk.episode_sums("rewards")
+        lowest, highest = min(lowest, float(returns.min())), max(highest, float(returns.max()))
         meta, fields = chunk.meta, list(chunk.episode_meta)
         obs_dim = chunk.columns["observations"].shape[1]
         act_dim = chunk.columns["actions"].shape[1]
@@ -128,4 +133,4 @@ def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
     if meta is None:
         meta = source.summary(Path(path)).meta
     return DatasetInfo(str(path), source.name, meta, episodes, rows, obs_dim, act_dim,
-                       hasher.hexdigest(), fields)
+                       hasher.hexdigest(), fields, (lowest, highest))

@@ -15,7 +15,6 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 from dataset import io
@@ -252,12 +251,9 @@ def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float
 
     The reward range defaults to the minimum and maximum per-trajectory return in the data.
     """
-    from dataset.stats import episode_returns
-
-    described = io.info(path)
+    described = io.info(path)  # one pass: hash, counts, dims and the return range
     if reward_range is None:
-        _, returns, _, _ = episode_returns(path)
-        reward_range = (float(np.min(returns)), float(np.max(returns)))
+        reward_range = described.return_range
     meta = described.meta
     return DatasetEntry(
         id=dataset_id or Path(path).name.split(".")[0],

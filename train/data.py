@@ -24,7 +24,13 @@ from dataset import io
 from dataset.errors import HashMismatchError, ManifestError
 from dataset.hashing import content_hash
 from dataset.manifest import DatasetEntry, Manifest, how_to_get, load_manifest
-from dataset.sampling import EpisodeTable, sample_prompts, sample_windows
+from dataset.sampling import (
+    EpisodeTable,
+    PromptBatch,
+    WindowBatch,
+    sample_prompts,
+    sample_windows,
+)
 from dataset.split import Split, load_split, make_split, save_splits
 
 STD_FLOOR = 1e-6
@@ -141,6 +147,20 @@ class MultiTaskData:
         out[..., : task.obs_dim] = task.normalize(states) * mask[..., None]
         return out
 
+    def _conditioning(self, task: TaskData, segment: WindowBatch | PromptBatch, unit: float,
+                      prefix: str = "") -> dict[str, np.ndarray]:
+        """What windows and prompts share, as the model is fed it: padded normalized states,
+        actions, scaled return-to-go, cost-to-go in units of `unit`, timesteps and mask."""
+        fields = {
+            "states": self._pad(task, segment.states, segment.mask),
+            "actions": segment.actions,
+            "returns_to_go": segment.returns_to_go * self.reward_scale,
+            "costs_to_go": segment.costs_to_go / unit,
+            "timesteps": segment.timesteps,
+            "mask": segment.mask,
+        }
+        return {prefix + key: value for key, value in fields.items()}
+
     def task_batch(self, task: TaskData, n: int, context: int, prompt: int,
                     rng: np.random.Generator, split: str) -> dict[str, np.ndarray]:
         """`n` windows (and prompts) of one task."""
@@ -150,12 +170,7 @@ class MultiTaskData:
         dim_mask = np.zeros((n, self.state_dim), dtype=bool)
         dim_mask[:, : task.obs_dim] = True
         batch = {
-            "states": self._pad(task, w.states, w.mask),
-            "actions": w.actions,
-            "returns_to_go": w.returns_to_go * self.reward_scale,
-            "costs_to_go": w.costs_to_go / unit,
-            "timesteps": w.timesteps,
-            "mask": w.mask,
+            **self._conditioning(task, w, unit),
             "next_states": self._pad(task, w.next_states, w.mask),
             "next_valid": w.next_valid,
             "state_dim_mask": dim_mask,
@@ -164,15 +179,8 @@ class MultiTaskData:
             "step_costs": w.costs,
         }
         if prompt > 0:
-            p = sample_prompts(table, n, prompt, rng)
-            batch |= {
-                "prompt_states": self._pad(task, p.states, p.mask),
-                "prompt_actions": p.actions,
-                "prompt_returns_to_go": p.returns_to_go * self.reward_scale,
-                "prompt_costs_to_go": p.costs_to_go / unit,
-                "prompt_timesteps": p.timesteps,
-                "prompt_mask": p.mask,
-            }
+            batch |= self._conditioning(task, sample_prompts(table, n, prompt, rng), unit,
+                                        prefix="prompt_")
         return batch
 
     def normalization(self) -> list[dict]:
