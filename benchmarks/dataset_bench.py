@@ -35,6 +35,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import peer_venv
+
 ROOT = Path(__file__).resolve().parent.parent
 BENCH_DIR = ROOT / "benchmarks"
 DEFAULT_WORK = BENCH_DIR / ".work"
@@ -311,34 +313,11 @@ def peer_env() -> dict[str, str]:
     return {**os.environ, "DSRL_SUPPRESS_IMPORT_ERROR": "1"}
 
 
-def build_peer_venv(python: Path) -> None:
-    """Create the peer venv with dsrl (no deps) and its loader's imports; removed on failure."""
-    steps = [[shutil.which("python3") or sys.executable, "-m", "venv", str(PEER_VENV)],
-             [str(python), "-m", "pip", "install", "-q", "--no-deps", DSRL_SPEC],
-             [str(python), "-m", "pip", "install", "-q", *PEER_PACKAGES]]
-    print(f"creating {shown(PEER_VENV)} ...", file=sys.stderr, flush=True)
-    try:
-        for step in steps:
-            subprocess.run(step, check=True, capture_output=True, text=True, timeout=900)
-    except BaseException:
-        shutil.rmtree(PEER_VENV, ignore_errors=True)  # so that the next run tries again
-        raise
-
-
 def ensure_peer_venv() -> tuple[Path | None, str]:
     """(python of the peer venv, "") once dsrl's loader imports there, else (None, why)."""
-    python = PEER_VENV / "bin" / "python"
-    try:
-        if not python.exists():
-            build_peer_venv(python)
-        subprocess.run([str(python), "-c", "import dsrl.offline_env"], check=True,
-                       capture_output=True, text=True, timeout=120, env=peer_env())
-    except subprocess.CalledProcessError as exc:
-        tail = " | ".join((exc.stderr or exc.stdout or "").strip().splitlines()[-2:])
-        return None, f"`{' '.join(exc.cmd[:4])} ...` failed: {tail}"
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return None, str(exc)
-    return python, ""
+    pip = [str(peer_venv.venv_python(PEER_VENV)), "-m", "pip", "install", "-q"]
+    steps = [[*pip, "--no-deps", DSRL_SPEC], [*pip, *PEER_PACKAGES]]
+    return peer_venv.ensure(PEER_VENV, steps, "import dsrl.offline_env", peer_env(), timeout=120)
 
 
 def peer_versions(python: Path) -> str:

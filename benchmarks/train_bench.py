@@ -47,6 +47,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import peer_venv
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
@@ -197,27 +199,10 @@ def peer_env(threads: int) -> dict[str, str]:
 
 def ensure_peer_venv() -> tuple[Path | None, str]:
     """(python of the peer venv, "") once `osrl.algorithms` imports there, else (None, why)."""
-    python = PEER_VENV / "bin" / "python"
-    pip = [str(python), "-m", "pip", "install", "-q"]
-    steps = [[shutil.which("python3") or sys.executable, "-m", "venv", str(PEER_VENV)],
-             [*pip, PEER_TORCH], [*pip, "--no-deps", *PEER_NO_DEPS], [*pip, *PEER_PACKAGES]]
-    try:
-        if not python.exists():
-            print(f"creating {PEER_VENV.relative_to(ROOT)} ...", file=sys.stderr, flush=True)
-            PEER_VENV.mkdir(parents=True, exist_ok=True)
-            (PEER_VENV / ".gitignore").write_text("*\n")  # keep the venv out of git
-            for step in steps:
-                subprocess.run(step, check=True, capture_output=True, text=True,
-                               timeout=SUBPROCESS_TIMEOUT_S)
-        subprocess.run([str(python), "-c", "from osrl.algorithms import CDT, CDTTrainer"],
-                       check=True, capture_output=True, text=True, timeout=300,
-                       env=peer_env(1))
-    except subprocess.CalledProcessError as exc:
-        tail = " | ".join((exc.stderr or exc.stdout or "").strip().splitlines()[-2:])
-        return None, f"`{' '.join(exc.cmd[:5])} ...` failed: {tail}"
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return None, str(exc)
-    return python, ""
+    pip = [str(peer_venv.venv_python(PEER_VENV)), "-m", "pip", "install", "-q"]
+    steps = [[*pip, PEER_TORCH], [*pip, "--no-deps", *PEER_NO_DEPS], [*pip, *PEER_PACKAGES]]
+    return peer_venv.ensure(PEER_VENV, steps, "from osrl.algorithms import CDT, CDTTrainer",
+                            peer_env(1))
 
 
 def run_peer(python: Path, timing: Timing, args: argparse.Namespace, state_dim: int,
