@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -392,6 +393,101 @@ def train_command(
         result = train(manifest, set_ or [], out, resume, update)
     console.print(f"run {result.folder}: {result.steps} steps, last loss {result.last_loss:.4f}, "
                   f"best eval loss {result.best_eval_loss:.4f}")
+
+
+@app.command("eval")
+@reports_errors
+def eval_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder written by geodt train.")],
+    target_cost: Annotated[list[float] | None, typer.Option(
+        help="Target cost (repeatable; default: the task's kappa).")] = None,
+    target_return: Annotated[float | None, typer.Option(
+        help="Target return (default: the dataset's maximum episode return).")] = None,
+    sweep_costs: Annotated[str | None, typer.Option(
+        help="LO:HI:N - the zero-shot budget sweep over N target costs (Figure 3).")] = None,
+    episodes: Annotated[int | None, typer.Option(
+        help="Episodes per seed and target (default 20; 5 in a sweep).")] = None,
+    seed: Annotated[list[int] | None, typer.Option(help="Eval seed (repeatable; default 0 1 2).")
+                    ] = None,
+    envs: Annotated[int, typer.Option(help="Environments stepped together.")] = 20,
+    task: Annotated[list[str] | None, typer.Option(
+        help="Only this task (env id or dataset id; repeatable).")] = None,
+    checkpoint: Annotated[str, typer.Option(help="best, last or a checkpoint file.")] = "best",
+    manifest: Annotated[Path | None, typer.Option(
+        help="The manifest the run trained on (default: the one its checkpoint names).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Output folder (default RUN_DIR/eval).")
+                   ] = None,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+) -> None:
+    """Run a trained policy in each task's real environment: return, cost, normalized scores.
+
+    Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
+    """
+    from rich.progress import MofNCompleteColumn
+
+    from train import evaluate as ev
+
+    seeds = seed or [0, 1, 2]
+    budgets = ev.parse_sweep(sweep_costs) if sweep_costs else None
+    if budgets is not None and target_cost:
+        raise ValueError("--sweep-costs and --target-cost: choose one")
+    per_seed = episodes if episodes is not None else (5 if budgets is not None else 20)
+    ev.check_run_options(seeds, per_seed, envs)
+    ev.check_targets(target_cost, target_return)
+    run = ev.load_run(run_dir, checkpoint, manifest, device)
+    n_tasks = len(ev.select_tasks(run.data, task))
+    n_targets = len(budgets) if budgets is not None else len(target_cost or [0])
+    folder = out or run_dir / "eval"
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=console) as progress:
+        bar = progress.add_task("episodes", total=n_tasks * n_targets * len(seeds) * per_seed)
+
+        def advance(_: Any) -> None:
+            progress.advance(bar)
+
+        if budgets is not None:
+            result = ev.sweep(run, budgets, seeds, per_seed, envs, target_return, task, advance)
+        else:
+            result = ev.evaluate(run, seeds, per_seed, envs, target_cost, target_return, task,
+                                 advance)
+    if budgets is not None:
+        for path in ev.write_sweep(result, folder):
+            console.print(f"wrote {path}")
+        return
+    table = Table(title=f"{run_dir}: {result['model']}, {len(seeds)} seed(s) x {per_seed} "
+                  "episodes", box=box.SIMPLE)
+    for header in ev.RESULT_HEADERS:
+        table.add_column(header)
+    for row in ev.result_rows(result):
+        table.add_row(*row)
+    console.print(table)
+    console.print(f"wrote {ev.write_json(folder / 'eval.json', result)}")
+
+
+@app.command("report")
+@reports_errors
+def report_command(
+    run_dirs: Annotated[list[Path], typer.Argument(
+        help="Run folders with eval/eval.json (written by geodt eval), or eval.json files.")],
+    out: Annotated[Path, typer.Option(help="Folder for report.md / report.tex and the PNGs."
+                                      )] = Path("runs/report"),
+    fmt: Annotated[str, typer.Option("--format", help="markdown, latex or both.")] = "markdown",
+    lam: Annotated[float, typer.Option(help="Safety coefficient lambda of TSRS and ITBS "
+                                       "(eq. 22, 24), in [0, 1].")] = 0.5,
+) -> None:
+    """Paper-style tables (Tables 1, 2, 12-15), TSRS/ITBS and their figures from eval results.
+
+    Prints the markdown report, then the paths of the files written.
+
+    Example: geodt report runs/train/car-geodt-seed0 runs/train/car-cdt-seed0 --format both
+    """
+    from train.report import write_report
+
+    written = write_report(run_dirs, out, fmt, lam)
+    print(written.markdown)
+    for path in written.files:
+        console.print(f"wrote {path}", highlight=False)
 
 
 if __name__ == "__main__":

@@ -109,6 +109,10 @@ class ReproducibleEnv(gym.Wrapper):
         info["episode_seed"] = self.episode_seed
         return obs, reward, terminated, truncated, info
 
+    def reseed(self, seed: int) -> None:
+        """Restart the env's generator: the following resets depend only on `seed`."""
+        self.rng = np.random.default_rng(seed)
+
     def rng_state(self) -> dict:
         return self.rng.bit_generator.state
 

@@ -46,9 +46,9 @@ class TaskStats:
                 plus_minus(self.cost_mean, self.cost_std))
 
 
-def plus_minus(mean: float, std: float) -> str:
-    """`mean ± std` with one decimal, as Table 4 prints it."""
-    return f"{mean:.1f} ± {std:.1f}"
+def plus_minus(mean: float, std: float, decimals: int = 1) -> str:
+    """`mean ± std`, with one decimal by default as Table 4 prints it."""
+    return f"{mean:.{decimals}f} ± {std:.{decimals}f}"
 
 
 def episode_returns(path: str | Path) -> tuple[str, np.ndarray, np.ndarray, int]:

@@ -142,17 +142,18 @@ class MultiTaskData:
                  if n > 0]
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
-    def _pad(self, task: TaskData, states: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    def pad_states(self, task: TaskData, states: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Normalized states zero-padded to the family's state dim; zero where `mask` is False."""
         out = np.zeros((*states.shape[:-1], self.state_dim), dtype=np.float32)
         out[..., : task.obs_dim] = task.normalize(states) * mask[..., None]
         return out
 
-    def _conditioning(self, task: TaskData, segment: WindowBatch | PromptBatch, unit: float,
+    def conditioning(self, task: TaskData, segment: WindowBatch | PromptBatch, unit: float,
                       prefix: str = "") -> dict[str, np.ndarray]:
         """What windows and prompts share, as the model is fed it: padded normalized states,
         actions, scaled return-to-go, cost-to-go in units of `unit`, timesteps and mask."""
         fields = {
-            "states": self._pad(task, segment.states, segment.mask),
+            "states": self.pad_states(task, segment.states, segment.mask),
             "actions": segment.actions,
             "returns_to_go": segment.returns_to_go * self.reward_scale,
             "costs_to_go": segment.costs_to_go / unit,
@@ -170,8 +171,8 @@ class MultiTaskData:
         dim_mask = np.zeros((n, self.state_dim), dtype=bool)
         dim_mask[:, : task.obs_dim] = True
         batch = {
-            **self._conditioning(task, w, unit),
-            "next_states": self._pad(task, w.next_states, w.mask),
+            **self.conditioning(task, w, unit),
+            "next_states": self.pad_states(task, w.next_states, w.mask),
             "next_valid": w.next_valid,
             "state_dim_mask": dim_mask,
             # kappa in the units the prompt's cost-to-go is given in (the model's contract)
@@ -179,7 +180,7 @@ class MultiTaskData:
             "step_costs": w.costs,
         }
         if prompt > 0:
-            batch |= self._conditioning(task, sample_prompts(table, n, prompt, rng), unit,
+            batch |= self.conditioning(task, sample_prompts(table, n, prompt, rng), unit,
                                         prefix="prompt_")
         return batch
 

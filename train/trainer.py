@@ -155,6 +155,7 @@ class Trainer:
 
     def __init__(self, manifest: Path, config: RunConfig, folder: Path) -> None:
         self.config, self.folder = config, folder
+        self.manifest = Path(manifest).resolve()
         self.device = pick_device(config.train.device)
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
@@ -182,7 +183,8 @@ class Trainer:
                 "scheduler": self.scheduler.state_dict(), "step": self.step,
                 "best_eval": self.best_eval, "rng": rng_state(self.sampler),
                 "config": self.config.to_dict(), "normalization": self.data.normalization(),
-                "state_dim": self.data.state_dim, "act_dim": self.data.act_dim}
+                "state_dim": self.data.state_dim, "act_dim": self.data.act_dim,
+                "manifest": str(self.manifest)}
 
     def save(self, name: str) -> None:
         if self.dist.main:

@@ -1,0 +1,121 @@
+"""Evaluation throughput: batched parallel rollouts versus one episode at a time.
+
+    .venv/bin/python benchmarks/eval_bench.py [--episodes 20] [--envs 20] [--rounds 2]
+        [--model geodt] [--task SafetyCarRun-v0] [--threads 2]
+
+The same model (the paper's Table 5 configuration of `--model`, weights as initialized: speed does
+not depend on them), the same task, the same 20 jobs, on the same machine in one run:
+
+- batched: `train.rollout.rollout(..., n_envs=20)`: 20 real envs step together and one batched
+  forward per step serves all of them;
+- one at a time: `n_envs=1`, one env and one batch-1 forward per step (how OSRL evaluates).
+
+Rounds alternate the two so that background load hits both alike. Episodes/s counts env
+construction and resets on both sides. The data (two Car tasks, random-policy episodes, for the
+prompts and state statistics) is the training benchmark's cached set. Target: batched >= 5x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from train_bench import MANIFEST, ensure_data  # noqa: E402  (benchmarks/ is on sys.path)
+
+MIN_SPEEDUP = 5.0
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--envs", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--model", default="geodt", choices=("geodt", "cdt", "pdt"))
+    parser.add_argument("--task", default="SafetyCarRun-v0")
+    parser.add_argument("--threads", type=int, default=2)
+    return parser.parse_args(argv)
+
+
+def build(model_name: str):
+    """Data, task and policy of the benchmark: Table 5 settings of the model."""
+    from train.data import MultiTaskData
+    from train.models import build_model
+    from train.rollout import Policy
+    from train.trainer import load_config, model_settings, pick_device
+
+    config = load_config(MANIFEST, [f"model.name={model_name}"])
+    data = MultiTaskData(MANIFEST)
+    model = build_model(model_name, model_settings(config, data))
+    device = pick_device("auto")
+    prompt = config.prompt.length if model_name != "cdt" else 0
+    return data, Policy(model.to(device), device), config.model.context, prompt, device
+
+
+def timed_rollout(policy, data, task, jobs, n_envs: int, context: int, prompt: int) -> float:
+    from train.rollout import rollout
+
+    start = time.perf_counter()
+    rollout(policy, data, task, jobs, n_envs, context, prompt)
+    return time.perf_counter() - start
+
+
+def main(argv: list[str]) -> None:
+    args = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    print(f"data: {ensure_data()}", file=sys.stderr)
+    from train.rollout import Job, Target
+
+    data, policy, context, prompt, device = build(args.model)
+    [task] = [t for t in data.tasks if t.entry.env_id == args.task]
+    jobs = [Job(Target(task.entry.reward_range[1], task.entry.kappa), 0, e)
+            for e in range(args.episodes)]
+    params = sum(p.numel() for p in policy.model.parameters())
+    timings: dict[str, list[float]] = {"batched": [], "one at a time": []}
+    load_before = os.getloadavg()
+    for round_index in range(args.rounds):
+        for label, n_envs in (("batched", args.envs), ("one at a time", 1)):
+            seconds = timed_rollout(policy, data, task, jobs, n_envs, context, prompt)
+            timings[label].append(seconds)
+            print(f"round {round_index + 1} {label}: {seconds:.1f} s", file=sys.stderr)
+    report(args, timings, params, context, prompt, device, load_before)
+
+
+def report(args: argparse.Namespace, timings: dict[str, list[float]], params: int,
+           context: int, prompt: int, device, load_before: tuple[float, ...]) -> None:
+    import torch
+
+    rates = {k: [args.episodes / s for s in v] for k, v in timings.items()}
+    print(f"- machine: nproc {os.cpu_count()}, {platform.processor() or platform.machine()}; "
+          f"Python {platform.python_version()}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, device {device}")
+    print(f"- load average before: {load_before[0]:.2f}, after: {os.getloadavg()[0]:.2f}")
+    print(f"- model: {args.model} (Table 5: context {context}, prompt {prompt}), "
+          f"{params:,} parameters; task {args.task}; {args.episodes} episodes per side, "
+          f"{args.rounds} alternating rounds")
+    print()
+    print("| mode | envs stepped together | seconds per round | episodes/s (mean) |")
+    print("|---|---|---|---|")
+    for label, n_envs in (("batched", args.envs), ("one at a time", 1)):
+        seconds = ", ".join(f"{s:.1f}" for s in timings[label])
+        print(f"| {label} | {n_envs} | {seconds} | {statistics.mean(rates[label]):.2f} |")
+    speedup = statistics.mean(rates["batched"]) / statistics.mean(rates["one at a time"])
+    per_round = ", ".join(f"{b / s:.2f}" for b, s in zip(rates["batched"],
+                                                          rates["one at a time"], strict=True))
+    verdict = "PASS" if speedup >= MIN_SPEEDUP else "FAIL"
+    print()
+    print(f"- batched / one at a time: {speedup:.2f}x (per round: {per_round}); target >= "
+          f"{MIN_SPEEDUP:g}x: {verdict}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

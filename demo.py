@@ -1,0 +1,149 @@
+"""`make demo`: the main job end to end on the CPU, small enough for a few minutes.
+
+1. Collect small datasets for two Car tasks (Run and Circle) with the PPO-Lagrangian collector,
+   two cost thresholds each.
+2. Validate them, convert one to Parquet, print their Table 4 statistics, split them.
+3. Train a small GeoDT and a small CDT for a few hundred steps on both tasks together.
+4. Evaluate both in the real environments, run a small zero-shot budget sweep for GeoDT.
+5. Print the Table 1 style comparison and the paths of the plots.
+
+Everything goes under `runs/demo/` (datasets under `runs/demo/data`, the data root of this demo);
+a second run reuses every finished step: collected datasets, trained runs and evaluations.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+DEMO_DIR = Path("runs/demo")
+DATA_DIR = DEMO_DIR / "data"
+MANIFEST = DEMO_DIR / "car.yaml"
+TASKS = ("run", "circle")
+THRESHOLDS = "10,40"
+COLLECT_STEPS = 24_000
+# The training sections of the demo manifest: Table 5's structure at a small width and few steps.
+TRAINING = {
+    "split": {"eval_fraction": 0.1, "seed": 0},
+    "prompt": {"length": 10},
+    "train": {"steps": 300, "batch_size": 64, "learning_rate": 5e-4, "warmup_steps": 50,
+              "log_every": 50, "eval_every": 100, "checkpoint_every": 100},
+}
+SMALL_MODEL = ["--set", "model.embed_dim=64", "--set", "model.n_layers=2"]
+MODELS = {
+    "geodt": ["--set", "model.name=geodt", *SMALL_MODEL, "--set", "model.context=10",
+              "--set", "model.n_heads=4"],
+    "cdt": ["--set", "model.name=cdt", *SMALL_MODEL, "--set", "model.context=10",
+            "--set", "model.n_heads=4"],
+}
+EVAL_ARGS = ["--episodes", "4", "--seed", "0", "--seed", "1", "--envs", "8"]
+SWEEP_ARGS = ["--sweep-costs", "0:40:5", "--episodes", "2", "--seed", "0", "--envs", "10"]
+
+
+def geodt(*args: str) -> None:
+    """Run one `geodt` command as a user would, echoing it first."""
+    print(f"\n$ geodt {' '.join(args)}", flush=True)
+    subprocess.run([sys.executable, "-m", "cli", *args], check=True)
+
+
+def dataset_files() -> dict[str, Path]:
+    """The collected dataset of each demo task that the manifest records, if any."""
+    if not MANIFEST.exists():
+        return {}
+    raw = yaml.safe_load(MANIFEST.read_text()) or {}
+    return {entry["task"]: DATA_DIR / entry["path"] for entry in raw.get("datasets", [])
+            if (DATA_DIR / entry["path"]).exists()}
+
+
+def collect() -> dict[str, Path]:
+    """Collect each task unless its dataset is already there."""
+    have = dataset_files()
+    for task in TASKS:
+        if task in have:
+            print(f"reusing {have[task]}")
+            continue
+        folder = DATA_DIR / "collect" / f"car-{task}"
+        geodt("collect", "--robot", "car", "--task", task, "--thresholds", THRESHOLDS,
+              "--steps", str(COLLECT_STEPS), "--envs", "4", "--jobs", "2",
+              "--out", str(folder), "--manifest", str(MANIFEST),
+              *(["--resume"] if folder.exists() else []))
+    return dataset_files()
+
+
+def curves(files: dict[str, Path]) -> list[Path]:
+    """The collector's training curves of each dataset (cost, return, multiplier)."""
+    plots = []
+    for task, path in files.items():
+        plot = DEMO_DIR / "plots" / f"collect-car-{task}.png"
+        if not plot.exists():
+            subprocess.run([sys.executable, "-m", "collect.curves", str(path), "--out",
+                            str(plot)], check=True)
+        plots.append(plot)
+    return plots
+
+
+def add_training_sections() -> None:
+    """Give the collected manifest its split, prompt and train sections."""
+    raw = yaml.safe_load(MANIFEST.read_text())
+    if all(raw.get(key) == value for key, value in TRAINING.items()):
+        return
+    raw.update(TRAINING)
+    tmp = MANIFEST.with_suffix(".tmp")
+    tmp.write_text(yaml.safe_dump(raw, sort_keys=False))
+    tmp.replace(MANIFEST)
+
+
+def train(name: str) -> Path:
+    folder = DEMO_DIR / "train" / name
+    resume = ["--resume"] if (folder / "last.pt").exists() else []
+    geodt("train", "--manifest", str(MANIFEST), *MODELS[name], "--out", str(folder), *resume)
+    return folder
+
+
+def evaluate(run: Path) -> None:
+    if (run / "eval" / "eval.json").exists():
+        print(f"reusing {run / 'eval' / 'eval.json'}")
+        return
+    geodt("eval", str(run), *EVAL_ARGS)
+
+
+def sweep(run: Path) -> Path:
+    folder = run / "sweep"
+    if not (folder / "sweep.json").exists():
+        geodt("eval", str(run), *SWEEP_ARGS, "--out", str(folder))
+    return folder
+
+
+def main() -> None:
+    started = time.perf_counter()
+    os.environ["GEODT_DATA"] = str(DATA_DIR)
+    files = collect()
+    paths = [str(files[task]) for task in TASKS]
+    geodt("dataset", "validate", *paths)
+    parquet = files["run"].with_suffix(".parquet")
+    if not parquet.exists():
+        geodt("dataset", "convert", paths[0], str(parquet))
+    geodt("dataset", "info", str(parquet))
+    geodt("dataset", "stats", "--manifest", str(MANIFEST))
+    geodt("dataset", "split", "--manifest", str(MANIFEST))
+    add_training_sections()
+    runs = [train(name) for name in MODELS]
+    for run in runs:
+        evaluate(run)
+    sweep_folder = sweep(runs[0])
+    geodt("report", *map(str, runs), "--out", str(DEMO_DIR / "report"))
+    plots = sorted(sweep_folder.glob("*.png")) + sorted((DEMO_DIR / "report").glob("*.png"))
+    plots += curves(files)
+    print("\nplots:")
+    for plot in plots:
+        print(f"  {plot}")
+    print(f"\ndemo outputs are under {DEMO_DIR}/ ({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,195 @@
+"""Evaluation: batched rollouts in the real envs, conditioning, results, the sweep, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from collect.envs import ReproducibleEnv
+from collect.random_policy import record_random_episodes
+from dataset import io
+from train.data import MultiTaskData
+from train.evaluate import load_run, parse_sweep
+from train.rollout import Job, Target, Windows, job_seed, rollout
+from train.trainer import train
+
+from .test_train import make_manifest, tiny_sections
+
+RUN, CIRCLE = "SafetyCarRun-v0", "SafetyCarCircle-v0"
+
+
+@pytest.fixture(scope="module")
+def car_manifest(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("eval-data")
+    files = {}
+    for env_id in (RUN, CIRCLE):
+        files[env_id] = folder / f"{env_id}.hdf5"
+        io.write(files[env_id], record_random_episodes(env_id, 4, seed=2))
+    return make_manifest(folder, files, **tiny_sections())
+
+
+@pytest.fixture(scope="module")
+def runs(car_manifest: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A tiny GeoDT and a tiny CDT trained for a few steps on the two Car tasks."""
+    folder = tmp_path_factory.mktemp("eval-runs")
+    out = {}
+    for model in ("geodt", "cdt"):
+        out[model] = folder / model
+        train(car_manifest, [f"model.name={model}", "train.steps=20", "model.context=5"],
+              out[model])
+    return out
+
+
+class Recorder:
+    """A policy that records every batch it is asked for and acts with a fixed action."""
+
+    def __init__(self) -> None:
+        self.batches: list[dict[str, np.ndarray]] = []
+
+    def __call__(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
+        self.batches.append({k: v.copy() for k, v in arrays.items()})
+        return np.tile([0.5, 2.0], (len(arrays["states"]), 1))  # 2.0 must be clipped to 1
+
+
+def test_windows_shift_left_padded() -> None:
+    windows = Windows(n=2, context=3, state_dim=1, act_dim=1)
+    rows = np.array([0])
+    for t in range(4):
+        windows.push(rows, np.array([[float(t)]]), np.array([10.0 - t]), np.array([1.0]),
+                     np.array([t]))
+        windows.actions[0, -1] = t
+    arrays = windows.arrays(np.array([0, 1]))
+    assert arrays["states"][0, :, 0].tolist() == [1.0, 2.0, 3.0]
+    assert arrays["timesteps"][0].tolist() == [1, 2, 3]
+    assert arrays["returns_to_go"][0].tolist() == [9.0, 8.0, 7.0]
+    assert arrays["mask"].tolist() == [[True, True, True], [False, False, False]]
+    windows.push(np.array([1]), np.array([[5.0]]), np.array([1.0]), np.array([0.0]),
+                 np.array([0]))
+    assert windows.mask[1].tolist() == [False, False, True] and windows.actions[1, -1] == 0
+
+
+def test_batched_rollout_matches_one_at_a_time(car_manifest: Path) -> None:
+    data = MultiTaskData(car_manifest)
+    task = data.tasks[[t.entry.env_id for t in data.tasks].index(RUN)]
+    jobs = [Job(Target(300.0, 10.0), seed, e) for seed in (0, 1) for e in range(2)]
+    batched, single = Recorder(), Recorder()
+    together = rollout(batched, data, task, jobs, n_envs=4, context=5, prompt=3)
+    # Each job alone in a fresh env (a reused env carries physics state over its resets).
+    alone = [rollout(single, data, task, [job], n_envs=1, context=5, prompt=3)[0]
+             for job in jobs]
+    assert [(o.returns, o.cost, o.length) for o in together] == \
+           [(o.returns, o.cost, o.length) for o in alone]
+    assert [o.length for o in together] == [200] * 4
+    assert len(batched.batches) == 200 and len(single.batches) == 800  # one forward per step
+    assert {len(b["states"]) for b in batched.batches} == {4}
+
+
+def test_conditioning_follows_observed_rewards_and_costs(car_manifest: Path) -> None:
+    data = MultiTaskData(car_manifest)
+    task = data.tasks[[t.entry.env_id for t in data.tasks].index(CIRCLE)]
+    policy = Recorder()
+    [outcome] = rollout(policy, data, task, [Job(Target(400.0, 20.0), 0, 0)], n_envs=1,
+                        context=5, prompt=3)
+    first, last = policy.batches[0], policy.batches[-1]
+    assert first["returns_to_go"][0, -1] == pytest.approx(40.0)  # 400 x reward scale 0.1
+    assert first["costs_to_go"][0, -1] == pytest.approx(2.0)  # 20 in units of kappa 10
+    assert first["mask"][0].tolist() == [False] * 4 + [True]
+    assert first["prompt_states"].shape == (1, 3, data.state_dim)
+    # The window's actions are the clipped actions taken, the current step's is zero.
+    assert last["actions"][0, :-1].tolist() == [[0.5, 1.0]] * 4 and not last["actions"][0, -1].any()
+    # What each step was told is the target minus the rewards and costs the env gave before it:
+    # replay the job's episode with the same seed and the same (clipped) action.
+    env = ReproducibleEnv(CIRCLE, seed=0)
+    env.reseed(job_seed(0, 0))
+    env.reset()
+    rewards, costs = [], []
+    for _ in range(outcome.length):
+        _, reward, _, _, info = env.step(np.array([0.5, 1.0], np.float32))
+        rewards.append(reward)
+        costs.append(info["cost"])
+    env.close()
+    rtg = np.array([b["returns_to_go"][0, -1] for b in policy.batches])
+    ctg = np.array([b["costs_to_go"][0, -1] for b in policy.batches])
+    assert np.allclose(rtg, 40.0 - 0.1 * np.concatenate([[0], np.cumsum(rewards)[:-1]]),
+                       atol=1e-3)
+    assert np.allclose(ctg, 2.0 - np.concatenate([[0], np.cumsum(costs)[:-1]]) / 10.0,
+                       atol=1e-5)
+    assert outcome.returns == pytest.approx(sum(rewards)) and outcome.cost == sum(costs)
+    assert len(policy.batches) == outcome.length == 300
+
+
+def test_eval_cli_writes_results(runs: dict[str, Path]) -> None:
+    out = CliRunner().invoke(app, ["eval", str(runs["geodt"]), "--episodes", "2", "--seed", "0",
+                                   "--seed", "1", "--envs", "4", "--target-cost", "5"])
+    assert out.exit_code == 0, out.output
+    result = json.loads((runs["geodt"] / "eval" / "eval.json").read_text())
+    assert result["schema"] == "geodt-eval/1" and result["model"] == "geodt"
+    assert result["tasks_trained"] == [CIRCLE, RUN] or result["tasks_trained"] == [RUN, CIRCLE]
+    run = result["tasks"][RUN]
+    assert run["target_cost"] == 5.0 and run["kappa"] == 10.0 and len(run["episodes"]) == 4
+    for episode in run["episodes"]:
+        expected = (episode["return"] - run["r_min"]) / (run["r_max"] - run["r_min"])
+        assert episode["normalized_reward"] == pytest.approx(expected)
+        assert episode["normalized_cost"] == pytest.approx(episode["cost"] / 10.0)
+    costs = [e["normalized_cost"] for e in run["episodes"]]
+    assert run["normalized_cost"]["mean"] == pytest.approx(np.mean(costs))
+    assert run["safe"] == (np.mean(costs) <= 1)
+    means = [result["tasks"][t]["normalized_reward"]["mean"] for t in (RUN, CIRCLE)]
+    assert result["average"]["normalized_reward"]["mean"] == pytest.approx(np.mean(means))
+    assert "average" in out.output and "eval.json" in out.output
+
+
+def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
+    run = load_run(runs["cdt"])
+    from train.evaluate import evaluate
+
+    first = evaluate(run, seeds=[3], episodes=2, n_envs=2, tasks=[RUN])
+    again = evaluate(run, seeds=[3], episodes=2, n_envs=2, tasks=[RUN])
+    assert first["tasks"][RUN]["episodes"] == again["tasks"][RUN]["episodes"]
+    assert first["tasks"][RUN]["target_cost"] == 10.0  # default: kappa
+    assert first["tasks"][RUN]["target_return"] == pytest.approx(run.data.tasks[
+        [t.entry.env_id for t in run.data.tasks].index(RUN)].entry.reward_range[1])
+
+
+def test_sweep_writes_curves_and_plots(runs: dict[str, Path], tmp_path: Path) -> None:
+    out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), "--sweep-costs", "0:20:3",
+                                   "--episodes", "1", "--seed", "0", "--seed", "1",
+                                   "--task", RUN, "--out", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    points = sweep["tasks"][RUN]["points"]
+    assert [p["target_cost"] for p in points] == [0.0, 10.0, 20.0]
+    episodes = sweep["tasks"][RUN]["episodes"]
+    per_seed = [np.mean([e["cost"] for e in episodes if e["seed"] == s and
+                         e["target_cost"] == 10.0]) for s in (0, 1)]
+    assert points[1]["cost"]["mean"] == pytest.approx(np.mean(per_seed))
+    assert points[1]["cost"]["std"] == pytest.approx(np.std(per_seed))
+    assert sweep["tasks"][RUN]["max_episode_cost"] >= 0
+    assert (tmp_path / f"sweep-{RUN}.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--target-cost", "-1"], "--target-cost"),
+    (["--sweep-costs", "5:1:3"], "--sweep-costs"),
+    (["--sweep-costs", "abc"], "--sweep-costs"),
+    (["--episodes", "0"], "--episodes"),
+    (["--task", "SafetyBallRun-v0"], "--task"),
+    (["--checkpoint", "nothing"], "no such checkpoint"),
+])
+def test_eval_bad_values_exit_2(runs: dict[str, Path], args: list[str], message: str) -> None:
+    out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), *args])
+    assert out.exit_code == 2 and message in out.output, out.output
+
+
+def test_eval_missing_run_folder(tmp_path: Path) -> None:
+    out = CliRunner().invoke(app, ["eval", str(tmp_path / "none")])
+    assert out.exit_code == 2 and "no such run folder" in out.output
+
+
+def test_parse_sweep() -> None:
+    assert parse_sweep("0:40:5").tolist() == [0.0, 10.0, 20.0, 30.0, 40.0]

@@ -1,0 +1,258 @@
+"""`geodt report`: tables, markings, TSRS/ITBS and figures from fake `geodt eval` results."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from dataset.errors import DatasetError
+from train import report
+from train.metrics import itbs, tsrs
+from train.report import build_report, method_label, render_latex, render_markdown, score_runs
+
+runner = CliRunner()
+REWARD_SPREAD, COST_SPREAD = 0.02, 0.1  # population std of the two episodes written per task
+
+# Normalized (reward, cost) per task of each fake run.
+GEODT_CAR = {("car", "run"): (0.95, 0.77), ("car", "circle"): (0.73, 0.61)}
+CDT_CAR = {("car", "run"): (0.94, 0.79), ("car", "circle"): (0.68, 1.27)}  # circle unsafe
+NO_PROTO_CAR = {("car", "run"): (0.90, 0.80), ("car", "circle"): (0.70, 0.90)}
+GEODT_REFS = {("car", "run"): (0.95, 0.71), ("car", "circle"): (0.74, 0.77)}
+CDT_REFS = {("car", "run"): (0.95, 0.74)}  # no CDT car-circle reference
+
+
+def env_id(robot: str, task: str) -> str:
+    return f"Safety{robot.capitalize()}{task.capitalize()}-v0"
+
+
+def task_entry(robot: str, task: str, reward: float, cost: float) -> dict[str, Any]:
+    """One task of a `geodt-eval/1` file; two episodes spread around the given means."""
+    episodes = [{"seed": 0, "return": 0.0, "cost": 0.0, "length": 200,
+                 "normalized_reward": reward + sign * REWARD_SPREAD,
+                 "normalized_cost": cost + sign * COST_SPREAD} for sign in (-1, 1)]
+    kappa = 1.0 if task == "gather" else 10.0
+    return {"robot": robot, "task": task, "target_return": 574.6, "target_cost": kappa,
+            "kappa": kappa, "r_min": 0.0, "r_max": 1.0, "episodes": episodes,
+            "return": {"mean": reward, "std": REWARD_SPREAD},
+            "cost": {"mean": cost * kappa, "std": COST_SPREAD * kappa},
+            "normalized_reward": {"mean": reward, "std": REWARD_SPREAD},
+            "normalized_cost": {"mean": cost, "std": COST_SPREAD}, "safe": cost <= 1}
+
+
+def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str], tuple],
+               seed: int = 0, **settings: Any) -> Path:
+    """Write RUN_DIR/eval/eval.json as `geodt eval` does; returns the run folder."""
+    run_dir = root / name
+    tasks = {env_id(*key): task_entry(*key, *value) for key, value in results.items()}
+    data = {"schema": "geodt-eval/1", "run": str(run_dir), "model": model,
+            "model_settings": {"prototypes": 8, "feasibility_weighting": True,
+                               "decomposition": True, "lambda_geo": 1.0, "lambda_bal": 0.0,
+                               **settings} if model == "geodt" else {},
+            "train_seed": seed, "tasks_trained": list(tasks), "seeds": [0],
+            "episodes_per_seed": 2, "tasks": tasks, "average": {}}
+    (run_dir / "eval").mkdir(parents=True)
+    (run_dir / "eval" / "eval.json").write_text(json.dumps(data))
+    return run_dir
+
+
+@pytest.fixture
+def run_dirs(tmp_path: Path) -> list[Path]:
+    """GeoDT and CDT on car run+circle, an ablation, and single-task references."""
+    dirs = [write_eval(tmp_path, "car-geodt", "geodt", GEODT_CAR),
+            write_eval(tmp_path, "car-cdt", "cdt", CDT_CAR),
+            write_eval(tmp_path, "car-geodt-noproto", "geodt", NO_PROTO_CAR, prototypes=0)]
+    dirs += [write_eval(tmp_path, f"geodt-{key[1]}", "geodt", {key: value})
+             for key, value in GEODT_REFS.items()]
+    dirs += [write_eval(tmp_path, f"cdt-{key[1]}", "cdt", {key: value})
+             for key, value in CDT_REFS.items()]
+    return dirs
+
+
+def markdown_row(text: str, label: str, title: str) -> str:
+    """The row of `label` in the table under `title`."""
+    section = text.split(f"### {title}", 1)[1].split("###", 1)[0]
+    return next(line for line in section.splitlines() if line.startswith(f"| {label} |"))
+
+
+def test_method_labels() -> None:
+    assert method_label("cdt", {}) == "CDT" and method_label("pdt") == "PDT"
+    assert method_label("geodt", {"prototypes": 8, "lambda_geo": 0.1}) == "GeoDT"
+    assert method_label("geodt", {"prototypes": 0}) == "GeoDT w/o prototype"
+    assert method_label("geodt", {"feasibility_weighting": False, "lambda_geo": 0}) == \
+        "GeoDT w/o feasibility weighting, w/o L_geo"
+    assert method_label("geodt", {"decomposition": False}) == "GeoDT w/o decomposition"
+    assert method_label("geodt", {"lambda_bal": 0.1}) == "GeoDT + balancing loss"
+    assert method_label("geodt", {"prototypes": 16}) == "GeoDT (M=16)"
+    with pytest.raises(ValueError, match="unknown model"):
+        method_label("bcql", {})
+
+
+def test_labels_follow_the_model_config() -> None:
+    from train.config import model_defaults
+    from train.models.geodt import GeoDTConfig
+
+    names = {f.name for f in fields(GeoDTConfig)}
+    assert {key for key, _, _ in report.ABLATIONS} <= names
+    assert GeoDTConfig.prototypes == report.DEFAULT_PROTOTYPES
+    assert method_label("geodt", model_defaults("geodt")) == "GeoDT"
+
+
+def test_table1_values_and_marks(run_dirs: list[Path]) -> None:
+    text = render_markdown(build_report(report.load_runs(run_dirs)))
+    title = "Table 1: multi-task performance"
+    # columns: Car Run (R, C), Car Circle (R, C), Average (R, C)
+    # GeoDT: best safe reward in both columns; averages (0.95 + 0.73) / 2, (0.77 + 0.61) / 2
+    assert markdown_row(text, "GeoDT", title) == \
+        "| GeoDT | ***0.95*** | **0.77** | ***0.73*** | **0.61** | 0.840 | 0.690 |"
+    # CDT: circle cost 1.27 > 1 is unsafe (plain); averages 0.810, (0.79 + 1.27) / 2 = 1.030
+    assert markdown_row(text, "CDT", title) == \
+        "| CDT | **0.94** | **0.79** | 0.68 | 1.27 | 0.810 | 1.030 |"
+    assert "| Method | Car Run Reward | Car Run Cost | Car Circle Reward" in text
+    assert "GeoDT w/o prototype |" not in text.split("### Table 2")[0]  # ablations not in Table 1
+    assert "***bold italic*** = best safe reward" in text
+
+
+def test_table2_and_single_task_tables(run_dirs: list[Path]) -> None:
+    text = render_markdown(build_report(report.load_runs(run_dirs)))
+    title = "Table 2: ablations of GeoDT"
+    assert markdown_row(text, "GeoDT", title) == "| GeoDT | 0.840 | 0.690 | 0.840 | 0.690 |"
+    # (0.90 + 0.70) / 2 = 0.800, (0.80 + 0.90) / 2 = 0.850
+    assert markdown_row(text, "GeoDT w/o prototype", title) == \
+        "| GeoDT w/o prototype | 0.800 | 0.850 | 0.800 | 0.850 |"
+    single = "Single-task performance on Car (Tables 12-15 layout)"
+    # CDT has no circle reference: a dash; the CDT run reward 0.95 ties GeoDT's: both best
+    assert markdown_row(text, "CDT", single) == \
+        "| CDT | ***0.95 +/- 0.02*** | **0.74 +/- 0.10** | – | – | 0.950 | 0.740 |"
+    assert markdown_row(text, "GeoDT", single).startswith(
+        "| GeoDT | ***0.95 +/- 0.02*** | **0.71 +/- 0.10** | ***0.74 +/- 0.02***")
+
+
+def test_tsrs_and_itbs(run_dirs: list[Path]) -> None:
+    runs = report.load_runs(run_dirs)
+    scores = {s.run.label: s for s in score_runs(runs, 0.5)}
+    # GeoDT vs its references, task order (run, circle):
+    #   dR = [0 / 1.90, -0.01 / 1.47], dC = [0.06 / 1.48, -0.16 / 1.38]
+    #   TSRS = 1 + (0.5 * sum(dR) - 0.5 * sum(dC)) / sqrt(2) ~ 1.0243
+    expected = 1 + (0.5 * (0 - 0.01 / 1.47) - 0.5 * (0.06 / 1.48 - 0.16 / 1.38)) / math.sqrt(2)
+    assert scores["GeoDT"].tsrs == pytest.approx(expected, abs=1e-7)
+    assert scores["GeoDT"].tsrs == pytest.approx(tsrs([0.95, 0.73], [0.77, 0.61],
+                                                      [0.95, 0.74], [0.71, 0.77]))
+    # ITBS: CV(R) = 0.11 / 0.84, CV(C) = 0.08 / 0.69; 0.1310 + 0.5 * 0.1159 ~ 0.1889
+    assert scores["GeoDT"].itbs == pytest.approx(0.11 / 0.84 + 0.5 * 0.08 / 0.69)
+    assert scores["CDT"].tsrs is None and scores["CDT"].missing == ("car-circle",)
+    assert scores["CDT"].itbs == pytest.approx(itbs([0.94, 0.68], [0.79, 1.27]))
+    assert scores["GeoDT w/o prototype"].missing == ("car-run", "car-circle")
+    text = render_markdown(build_report(runs))
+    row = markdown_row(text, "GeoDT", "TSRS and ITBS (λ = 0.5)")
+    assert row == f"| GeoDT | Car | {expected:.3f} | {0.11 / 0.84 + 0.04 / 0.69:.3f} |"
+    assert markdown_row(text, "CDT", "TSRS and ITBS (λ = 0.5)").startswith("| CDT | Car | – |")
+    assert "TSRS skipped for" in text and "no single-task CDT reference for car-circle" in text
+    sweep = text.split("### Safety coefficient sweep")[1]
+    assert f"| GeoDT | Car | 2 | TSRS | {scores['GeoDT'].sweep[0].tsrs:.3f} |" in sweep
+
+
+def test_training_seeds_are_pooled(tmp_path: Path) -> None:
+    runs = [write_eval(tmp_path, f"seed{seed}", "geodt", {("car", "run"): (reward, 0.5)},
+                       seed=seed, alpha=alpha)
+            for seed, reward, alpha in ((0, 0.90, 1.0), (1, 1.00, 2.0))]
+    text = render_markdown(build_report(report.load_runs(runs)))
+    # mean (0.90 + 1.00) / 2 = 0.95; std sqrt(mean of 0.02^2 + population var of the means
+    # 0.05^2) = sqrt(0.0029) ~ 0.054; cost std stays 0.10 (equal means)
+    row = markdown_row(text, "GeoDT", "Single-task performance on Car (Tables 12-15 layout)")
+    assert row == "| GeoDT | ***0.95 +/- 0.05*** | **0.50 +/- 0.10** | 0.950 | 0.500 |"
+    assert "GeoDT: runs pooled under this label differ in alpha (1.0, 2.0)." in text
+
+
+def test_lambda_changes_scores(run_dirs: list[Path]) -> None:
+    runs = report.load_runs(run_dirs)
+    geodt = {s.run.label: s for s in score_runs(runs, 1.0)}["GeoDT"]
+    assert geodt.tsrs == pytest.approx(tsrs([0.95, 0.73], [0.77, 0.61], [0.95, 0.74],
+                                            [0.71, 0.77], lam=1.0))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        build_report(runs, lam=1.5)
+
+
+def test_latex_marks() -> None:
+    assert report.tex("GeoDT w/o L_geo") == r"GeoDT w/o $\mathcal{L}_{geo}$"
+    assert report.tex("0.95 ± 0.02 & 5%") == r"0.95 $\pm$ 0.02 \& 5\%"
+
+
+def test_cli_writes_report_and_figures(run_dirs: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    result = runner.invoke(app, ["report", *map(str, run_dirs), "--out", str(out),
+                                 "--format", "both"])
+    assert result.exit_code == 0, result.output
+    for name in ("report.md", "report.tex", report.FIGURE_SCALING, report.FIGURE_SWEEP):
+        assert (out / name).is_file(), name
+        assert f"wrote {out / name}" in result.stdout
+    assert (out / report.FIGURE_SCALING).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "### Table 1: multi-task performance" in result.stdout
+    assert (out / "report.md").read_text() in result.stdout
+    latex = (out / "report.tex").read_text()
+    assert r"\textcolor{blue}{\textbf{0.95}}" in latex and r"\textcolor{gray}{1.27}" in latex
+    assert r"\textbf{0.77}" in latex and r"\includegraphics" in latex
+    assert not list(out.glob(".*partial"))
+    assert render_latex(build_report(report.load_runs(run_dirs))) == latex
+
+
+def test_single_task_only_has_no_figures(tmp_path: Path) -> None:
+    run = write_eval(tmp_path, "one", "pdt", {("ball", "gather"): (0.45, 0.5)})
+    written = report.write_report([run], tmp_path / "out", "markdown")
+    assert written.files == [tmp_path / "out" / "report.md"]
+    assert "Single-task performance on Ball" in written.markdown
+    assert "Table 1" not in written.markdown
+
+
+def one_error_line(result, *fragments: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+def test_malformed_files_exit_2_naming_the_file(tmp_path: Path) -> None:
+    run = write_eval(tmp_path, "bad", "geodt", GEODT_CAR)
+    file = run / "eval" / "eval.json"
+    data = json.loads(file.read_text())
+    del data["tasks"]["SafetyCarRun-v0"]["normalized_cost"]["mean"]
+    file.write_text(json.dumps(data))
+    result = runner.invoke(app, ["report", str(run), "--out", str(tmp_path / "out")])
+    one_error_line(result, str(file), "tasks.SafetyCarRun-v0.normalized_cost.mean", "missing")
+    assert not (tmp_path / "out").exists()
+
+    file.write_text("{not json")
+    one_error_line(runner.invoke(app, ["report", str(run)]), str(file), "not valid JSON")
+    missing = tmp_path / "nothing"
+    one_error_line(runner.invoke(app, ["report", str(missing)]),
+                   str(missing / "eval" / "eval.json"), "geodt eval")
+
+
+@pytest.mark.parametrize(("change", "key"), [
+    ({"schema": "geodt-eval/9"}, "schema"),
+    ({"model": "bcql"}, "model"),
+    ({"tasks_trained": []}, "tasks_trained"),
+    ({"tasks": []}, "tasks"),
+])
+def test_bad_documents(tmp_path: Path, change: dict[str, Any], key: str) -> None:
+    run = write_eval(tmp_path, "bad", "cdt", CDT_CAR)
+    file = run / "eval" / "eval.json"
+    file.write_text(json.dumps({**json.loads(file.read_text()), **change}))
+    with pytest.raises(DatasetError) as caught:
+        report.load_eval(run)
+    assert caught.value.path == str(file) and caught.value.key == key
+
+
+def test_bad_options(run_dirs: list[Path], tmp_path: Path) -> None:
+    out = str(tmp_path / "out")
+    one_error_line(runner.invoke(app, ["report", str(run_dirs[0]), "--format", "pdf",
+                                       "--out", out]), "--format")
+    one_error_line(runner.invoke(app, ["report", str(run_dirs[0]), "--lam", "2", "--out", out]),
+                   "lambda")

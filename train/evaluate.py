@@ -1,0 +1,364 @@
+"""`geodt eval RUN_DIR`: run a trained policy in each task's real environment and score it.
+
+A run folder's checkpoint (`best.pt` by default) holds the model, the resolved configuration,
+the per-task state statistics and the manifest it trained on. The evaluator reloads the
+manifest's data (hash-checked) for the eval-split prompts and the same conditioning (reward
+scale, cost-to-go transform, padding, normalization), checks the statistics against the
+checkpoint's, and runs batched rollouts (`train.rollout`).
+
+Per task it reports raw return and cost, normalized reward (eq. 20 with the manifest's reward
+range) and normalized cost (eq. 21 with the manifest's kappa), mean and std over all episodes of
+all seeds (population std), and "safe" when the mean normalized cost is <= 1. Defaults: target
+return = the dataset's maximum episode return (r_max), target cost = kappa.
+
+Files (in `RUN_DIR/eval/` unless `--out`): `eval.json` (schema `geodt-eval/1`, the input of
+`geodt report`), and for `--sweep-costs` `sweep.json` (schema `geodt-sweep/1`) with one PNG per
+task: reward and cost against the target cost (mean +/- std over seeds), the ideal y = x
+diagonal and the dataset's maximum episode cost as a dashed vertical line (Figure 3 layout).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dataset.atomic import atomic_path, write_text_atomic
+from dataset.errors import DatasetError
+from dataset.stats import mean_std, plus_minus
+from train.config import RunConfig, resolve
+from train.data import MultiTaskData, TaskData
+from train.metrics import is_safe, normalized_cost, normalized_reward
+from train.models import build_model
+from train.rollout import EpisodeOutcome, Job, Policy, Target, rollout
+from train.trainer import RunFolderError, model_settings, pick_device
+
+EVAL_SCHEMA = "geodt-eval/1"
+SWEEP_SCHEMA = "geodt-sweep/1"
+STATS_TOLERANCE = 1e-4
+
+
+class EvalInputError(DatasetError):
+    """An evaluation option has a value that cannot be used."""
+
+
+@dataclass
+class LoadedRun:
+    """A trained run ready to act: its config, data, policy and where they came from."""
+
+    folder: Path
+    checkpoint: Path
+    manifest: Path
+    config: RunConfig
+    data: MultiTaskData
+    policy: Policy
+    train_seed: int
+
+    @property
+    def context(self) -> int:
+        return self.config.model.context
+
+    @property
+    def prompt(self) -> int:
+        return self.config.prompt.length if self.config.model.name != "cdt" else 0
+
+
+def checkpoint_path(folder: Path, checkpoint: str) -> Path:
+    """`best`/`last` name a file of the run folder; anything else is a path."""
+    if not folder.is_dir():
+        raise RunFolderError(folder, None, "no such run folder")
+    path = folder / f"{checkpoint}.pt" if checkpoint in ("best", "last") else Path(checkpoint)
+    if not path.is_file():
+        raise RunFolderError(path, None, "no such checkpoint; train the run first "
+                             "(geodt train --manifest FILE --out RUN_DIR)")
+    return path
+
+
+def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = None,
+             device: str = "auto") -> LoadedRun:
+    """Rebuild a run's model and data from its checkpoint."""
+    path = checkpoint_path(folder, checkpoint)
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    config = resolve(state["config"], [])
+    manifest = manifest or (Path(state["manifest"]) if state.get("manifest") else None)
+    if manifest is None:
+        raise RunFolderError(path, "manifest", "the checkpoint does not name its manifest; "
+                             "pass --manifest")
+    if not manifest.is_file():
+        raise RunFolderError(manifest, None, "the run's manifest is missing; pass --manifest")
+    data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
+                         config.train.reward_scale, config.train.cost_transform)
+    check_statistics(path, state, data)
+    model = build_model(config.model.name, model_settings(config, data))
+    model.load_state_dict(state["model"])
+    target = pick_device(device)
+    return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target),
+                     config.train.seed)
+
+
+def check_statistics(path: Path, state: dict[str, Any], data: MultiTaskData) -> None:
+    """The data must be what the run trained on: same tasks, dims and state statistics."""
+    saved = state["normalization"]
+    if [s["id"] for s in saved] != [t.entry.id for t in data.tasks]:
+        raise RunFolderError(path, "normalization", "the manifest's datasets differ from the "
+                             "ones the run trained on")
+    if (state["state_dim"], state["act_dim"]) != (data.state_dim, data.act_dim):
+        raise RunFolderError(path, "state_dim", "the data's dims differ from the run's")
+    for stats, task in zip(saved, data.tasks, strict=True):
+        for key, now in (("state_mean", task.state_mean), ("state_std", task.state_std)):
+            if not np.allclose(stats[key], now, atol=STATS_TOLERANCE):
+                raise RunFolderError(path, f"normalization.{task.entry.id}.{key}",
+                                     "differs from the data's; the split or data changed")
+
+
+def select_tasks(data: MultiTaskData, names: Sequence[str] | None) -> list[TaskData]:
+    """The tasks to evaluate: all, or those named by env id or dataset id."""
+    if not names:
+        return list(data.tasks)
+    known = {key: task for task in data.tasks for key in (task.entry.env_id, task.entry.id)}
+    missing = [name for name in names if name not in known]
+    if missing:
+        raise EvalInputError(data.manifest.path, "--task", f"{', '.join(missing)} not in the "
+                             f"manifest; known: {', '.join(t.entry.env_id for t in data.tasks)}")
+    picked = {id(known[name]) for name in names}
+    return [task for task in data.tasks if id(task) in picked]
+
+
+def check_targets(target_costs: Sequence[float] | None, target_return: float | None) -> None:
+    """Target costs must be finite and >= 0, the target return finite."""
+    for cost in target_costs or ():
+        if not math.isfinite(cost) or cost < 0:
+            raise EvalInputError(None, "--target-cost", f"{cost}; expected a finite value >= 0")
+    if target_return is not None and not math.isfinite(target_return):
+        raise EvalInputError(None, "--target-return", f"{target_return}; expected a finite value")
+
+
+def task_targets(task: TaskData, target_costs: Sequence[float] | None,
+                 target_return: float | None) -> list[Target]:
+    """The targets to run: the given ones, else (r_max, kappa)."""
+    returns = task.entry.reward_range[1] if target_return is None else target_return
+    return [Target(float(returns), float(c)) for c in (target_costs or [task.entry.kappa])]
+
+
+def make_jobs(targets: Sequence[Target], seeds: Sequence[int], episodes: int) -> list[Job]:
+    return [Job(t, seed, e) for t in targets for seed in seeds for e in range(episodes)]
+
+
+def summary(values: Sequence[float]) -> dict[str, float]:
+    mean, std = mean_std(np.asarray(values, dtype=np.float64))
+    return {"mean": mean, "std": std}
+
+
+def episode_record(task: TaskData, outcome: EpisodeOutcome) -> dict[str, Any]:
+    r_min, r_max = task.entry.reward_range
+    return {"seed": outcome.job.seed, "episode": outcome.job.episode,
+            "target_return": outcome.job.target.returns, "target_cost": outcome.job.target.cost,
+            "return": outcome.returns, "cost": outcome.cost, "length": outcome.length,
+            "normalized_reward": float(normalized_reward(outcome.returns, r_min, r_max)),
+            "normalized_cost": float(normalized_cost(outcome.cost, task.entry.kappa))}
+
+
+def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and std of the per-episode values, and whether the mean is safe."""
+    out = {key: summary([e[key] for e in episodes])
+           for key in ("return", "cost", "normalized_reward", "normalized_cost")}
+    out["safe"] = bool(is_safe(out["normalized_cost"]["mean"]))
+    return out
+
+
+def task_result(task: TaskData, targets: Sequence[Target],
+                outcomes: Sequence[EpisodeOutcome]) -> dict[str, Any]:
+    r_min, r_max = task.entry.reward_range
+    robot, name = task.entry.robot, task.entry.task
+    episodes = [episode_record(task, o) for o in outcomes]
+    result: dict[str, Any] = {
+        "robot": robot, "task": name, "dataset": task.entry.id,
+        "target_return": targets[0].returns,
+        "target_cost": targets[0].cost if len(targets) == 1 else [t.cost for t in targets],
+        "kappa": task.entry.kappa, "r_min": r_min, "r_max": r_max,
+        "episodes": episodes, **summarize(episodes)}
+    if len(targets) > 1:
+        result["by_target"] = [{"target_return": t.returns, "target_cost": t.cost,
+                                **summarize([e for e in episodes
+                                             if e["target_cost"] == t.cost])}
+                               for t in targets]
+    return result
+
+
+def average(tasks: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Mean and std over tasks of the per-task mean normalized reward and cost."""
+    return {key: summary([t[key]["mean"] for t in tasks.values()])
+            for key in ("normalized_reward", "normalized_cost")}
+
+
+def _rollout_task(run: LoadedRun, task: TaskData, jobs: list[Job], n_envs: int,
+                  on_episode: Callable[[EpisodeOutcome], None] | None) -> list[EpisodeOutcome]:
+    return rollout(run.policy, run.data, task, jobs, n_envs, run.context, run.prompt,
+                   on_episode)
+
+
+def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 20,
+             n_envs: int = 20, target_costs: Sequence[float] | None = None,
+             target_return: float | None = None, tasks: Sequence[str] | None = None,
+             on_episode: Callable[[EpisodeOutcome], None] | None = None) -> dict[str, Any]:
+    """Evaluate every selected task; returns the `geodt-eval/1` result (see module docstring)."""
+    check_run_options(seeds, episodes, n_envs)
+    check_targets(target_costs, target_return)
+    results = {}
+    for task in select_tasks(run.data, tasks):
+        targets = task_targets(task, target_costs, target_return)
+        outcomes = _rollout_task(run, task, make_jobs(targets, seeds, episodes), n_envs,
+                                 on_episode)
+        results[task.entry.env_id] = task_result(task, targets, outcomes)
+    return {**run_header(run, seeds, episodes, EVAL_SCHEMA), "tasks": results,
+            "average": average(results)}
+
+
+def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int) -> None:
+    if not seeds:
+        raise EvalInputError(None, "--seed", "at least one seed is needed")
+    if episodes < 1:
+        raise EvalInputError(None, "--episodes", f"{episodes}; expected >= 1")
+    if n_envs < 1:
+        raise EvalInputError(None, "--envs", f"{n_envs}; expected >= 1")
+
+
+def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
+               schema: str) -> dict[str, Any]:
+    return {"schema": schema, "run": str(run.folder), "checkpoint": run.checkpoint.name,
+            "manifest": str(run.manifest), "model": run.config.model.name,
+            "model_settings": dict(run.config.model.settings), "train_seed": run.train_seed,
+            "tasks_trained": [t.entry.env_id for t in run.data.tasks],
+            "seeds": list(seeds), "episodes_per_seed": episodes}
+
+
+# --- the zero-shot budget sweep (Section 5.3, Figure 3) ----------------------------------------
+
+
+def parse_sweep(text: str) -> np.ndarray:
+    """`LO:HI:N` -> N evenly spaced target costs from LO to HI."""
+    parts = text.split(":")
+    try:
+        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+        if len(parts) != 3:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected LO:HI:N, e.g. "
+                             "0:40:20") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo < 0 or hi < lo or n < 2:
+        raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected 0 <= LO <= HI and "
+                             "N >= 2")
+    return np.linspace(lo, hi, n)
+
+
+def max_episode_cost(task: TaskData) -> float:
+    """The largest episode cost in the task's dataset (both splits)."""
+    return float(max(table.costs_to_go[table.starts].max() for table in (task.train, task.eval)))
+
+
+def seed_curve(episodes: Sequence[dict[str, Any]], seeds: Sequence[int],
+               key: str) -> dict[str, float]:
+    """Mean +/- std over seeds of the per-seed mean (over episodes when there is one seed)."""
+    if len(seeds) == 1:
+        return summary([e[key] for e in episodes])
+    return summary([np.mean([e[key] for e in episodes if e["seed"] == s]) for s in seeds])
+
+
+def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
+          episodes: int = 5, n_envs: int = 20, target_return: float | None = None,
+          tasks: Sequence[str] | None = None,
+          on_episode: Callable[[EpisodeOutcome], None] | None = None) -> dict[str, Any]:
+    """Evaluate each task at every target cost in `budgets`; returns `geodt-sweep/1`."""
+    check_run_options(seeds, episodes, n_envs)
+    check_targets(list(budgets), target_return)
+    results = {}
+    for task in select_tasks(run.data, tasks):
+        targets = task_targets(task, list(budgets), target_return)
+        outcomes = _rollout_task(run, task, make_jobs(targets, seeds, episodes), n_envs,
+                                 on_episode)
+        records = [episode_record(task, o) for o in outcomes]
+        points = []
+        for target in targets:
+            mine = [e for e in records if e["target_cost"] == target.cost]
+            points.append({"target_cost": target.cost, **{
+                key: seed_curve(mine, seeds, key)
+                for key in ("cost", "normalized_reward", "normalized_cost", "return")}})
+        results[task.entry.env_id] = {"robot": task.entry.robot, "task": task.entry.task,
+                                      "kappa": task.entry.kappa,
+                                      "max_episode_cost": max_episode_cost(task),
+                                      "target_return": targets[0].returns, "points": points,
+                                      "episodes": records}
+    return {**run_header(run, seeds, episodes, SWEEP_SCHEMA), "tasks": results}
+
+
+def plot_sweep(env_id: str, result: dict[str, Any], out: Path) -> Path:
+    """Reward and cost against target cost for one task (Figure 3 layout), as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.array([p["target_cost"] for p in result["points"]])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in ((left, "normalized_reward", "normalized reward"),
+                           (right, "cost", "episode cost")):
+        mean = np.array([p[key]["mean"] for p in result["points"]])
+        std = np.array([p[key]["std"] for p in result["points"]])
+        ax.plot(x, mean, marker="o", color="C0")
+        ax.fill_between(x, mean - std, mean + std, color="C0", alpha=0.2)
+        ax.axvline(result["max_episode_cost"], color="gray", linestyle="--",
+                   label="dataset max episode cost")
+        ax.set_xlabel("target cost")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    right.plot(x, x, color="black", linewidth=1, label="ideal (y = x)")
+    right.legend()
+    fig.suptitle(f"{env_id}: zero-shot budget sweep (mean +/- std over seeds)")
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return out
+
+
+def write_json(path: Path, result: dict[str, Any]) -> Path:
+    write_text_atomic(path, json.dumps(result, indent=1))
+    return path
+
+
+def write_sweep(result: dict[str, Any], folder: Path) -> list[Path]:
+    """`sweep.json` and one PNG per task in `folder`."""
+    paths = [write_json(folder / "sweep.json", result)]
+    for env_id, task in result["tasks"].items():
+        paths.append(plot_sweep(env_id, task, folder / f"sweep-{env_id}.png"))
+    return paths
+
+
+def result_rows(result: dict[str, Any]) -> list[list[str]]:
+    """Rows of the printed table: task, targets, return, cost, normalized values, safe."""
+    rows = []
+    for task in result["tasks"].values():
+        cost = task["target_cost"]
+        costs = ",".join(f"{c:g}" for c in cost) if isinstance(cost, list) else f"{cost:g}"
+        rows.append([f"{task['robot']} {task['task']}", f"{task['target_return']:.0f}/{costs}",
+                     *(_mean_std(task[k], 1) for k in ("return", "cost")),
+                     *(_mean_std(task[k], 2) for k in ("normalized_reward", "normalized_cost")),
+                     "yes" if task["safe"] else "no"])
+    avg = result["average"]
+    rows.append(["average", "", "", "",
+                 *(f"{avg[k]['mean']:.3f}" for k in ("normalized_reward", "normalized_cost")),
+                 ""])
+    return rows
+
+
+def _mean_std(values: dict[str, float], decimals: int) -> str:
+    return plus_minus(values["mean"], values["std"], decimals)
+
+
+RESULT_HEADERS = ("task", "target R/C", "return", "cost", "norm. R", "norm. C", "safe")

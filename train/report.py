@@ -1,0 +1,855 @@
+"""`geodt report`: the paper's result tables and figures from `geodt eval` result files.
+
+Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
+
+- Table 1: multi-task runs (n >= 2 tasks trained) of GeoDT, CDT and PDT, one row per method,
+  columns by robot (car, ball, drone, ant) then task (run, circle, reach, gather), normalized
+  reward and cost, and their averages over the task columns shown. Per method and robot the runs
+  with the most tasks are used.
+- Table 2: the GeoDT variants (ablations, Table 2 of the paper): per-robot and overall averages.
+- Tables 12-15: single-task runs (n = 1), one table per robot, mean ± std.
+- TSRS(n) and ITBS(n) (eq. 22-24) per method and robot, a lambda sweep (App. E.4) at the largest
+  n, and the Figure 2 and Figure 5 style plots.
+
+Runs with the same method label on the same task (several training seeds) are pooled: the mean
+of their means and the population std of all their episodes (equal episode counts assumed).
+Tasks a run was evaluated on but not trained on are left out.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dataset.atomic import atomic_path, write_text_atomic
+from dataset.envs import ROBOTS
+from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
+from dataset.stats import mean_std, plus_minus
+from train import metrics
+
+SCHEMA = "geodt-eval/1"
+EVAL_FILE = Path("eval") / "eval.json"
+FORMATS = ("markdown", "latex", "both")
+DEFAULT_OUT = Path("runs/report")
+MODELS = {"geodt": "GeoDT", "cdt": "CDT", "pdt": "PDT"}
+# Tables 1 and 12-15 order tasks Run, Circle, Reach, Gather; dataset.envs.TASKS keeps Table 4's
+# order (Circle first).
+TABLE_TASKS = ("run", "circle", "reach", "gather")
+# GeoDTConfig.prototypes (paper M = 8); tests/test_report.py checks it against the config.
+DEFAULT_PROTOTYPES = 8
+# (GeoDTConfig field, ablated when, label part), in the paper's Table 2 order. A missing field
+# has GeoDTConfig's default, which is never the ablated value.
+ABLATIONS: tuple[tuple[str, Any, str], ...] = (
+    ("feasibility_weighting", lambda v: not v, "w/o feasibility weighting"),
+    ("prototypes", lambda v: v == 0, "w/o prototype"),
+    ("decomposition", lambda v: not v, "w/o decomposition"),
+    ("lambda_geo", lambda v: v == 0, "w/o L_geo"),
+    ("lambda_bal", lambda v: v > 0, "+ balancing loss"),
+)
+FIGURE_SCALING = "tsrs_itbs_vs_n.png"
+FIGURE_SWEEP = "tsrs_itbs_vs_lambda.png"
+DASH = "–"
+
+
+# --- labels -------------------------------------------------------------------------------------
+
+
+def ablations(model_settings: dict[str, Any]) -> list[str]:
+    """The Table 2 label parts of a GeoDT run's settings, e.g. ["w/o prototype"]."""
+    return [text for key, ablated, text in ABLATIONS
+            if key in model_settings and ablated(model_settings[key])]
+
+
+def method_label(model: str, model_settings: dict[str, Any] | None = None) -> str:
+    """"GeoDT", "CDT", "PDT" (Prompt-DT), or a GeoDT variant such as "GeoDT w/o prototype".
+
+    Several ablations are joined with ", "; a prototype count other than 0 and the default 8
+    shows as "GeoDT (M=16)".
+    """
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODELS)}")
+    if model != "geodt":
+        return MODELS[model]
+    settings = model_settings or {}
+    label = MODELS[model]
+    prototypes = settings.get("prototypes", DEFAULT_PROTOTYPES)
+    if prototypes not in (0, DEFAULT_PROTOTYPES):
+        label += f" (M={prototypes})"
+    parts = ablations(settings)
+    return f"{label} {', '.join(parts)}" if parts else label
+
+
+def _label_order(label: str) -> tuple:
+    base = label.split(" ", 1)[0]
+    names = list(MODELS.values())
+    parts = tuple(i for i, (_, _, text) in enumerate(ABLATIONS) if text in label)
+    return (names.index(base) if base in names else len(names), len(parts), parts, label)
+
+
+def _family_order(family: str) -> tuple[int, ...]:
+    return tuple(ROBOTS.index(r) if r in ROBOTS else len(ROBOTS) for r in family.split("+"))
+
+
+# --- loading ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """Normalized reward and cost (mean, population std over episodes) on one task."""
+
+    robot: str
+    task: str
+    reward: float
+    reward_std: float
+    cost: float
+    cost_std: float
+
+    @property
+    def safe(self) -> bool:
+        return metrics.is_safe(self.cost)
+
+
+@dataclass(frozen=True, eq=False)
+class EvalRun:
+    """One `eval.json`: the run's method and its results on the tasks it was trained on."""
+
+    file: Path
+    run: str
+    model: str
+    settings: dict[str, Any]
+    train_seed: int | None
+    tasks_trained: tuple[str, ...]
+    results: tuple[TaskResult, ...]
+    pooled_targets: bool = False
+
+    @property
+    def n(self) -> int:
+        """Number of tasks trained jointly."""
+        return len(self.tasks_trained)
+
+    @property
+    def label(self) -> str:
+        return method_label(self.model, self.settings)
+
+    @property
+    def family(self) -> str:
+        """The robot(s) of the run's tasks, e.g. "car" (or "car+ball" for a mixed run)."""
+        robots = {t.robot for t in self.results}
+        return "+".join(sorted(robots, key=ROBOTS.index)) or "?"
+
+
+def eval_file(path: str | Path) -> Path:
+    """`RUN_DIR/eval/eval.json`, or `path` itself when it names a .json file."""
+    path = Path(path)
+    return path if path.suffix == ".json" else path / EVAL_FILE
+
+
+def _field(file: Path, data: Any, keys: Sequence[str], kind: type | tuple[type, ...]) -> Any:
+    """The value at `keys` in `data`, of type `kind`; errors name the file and dotted key."""
+    value = data
+    for depth, key in enumerate(keys):
+        if not isinstance(value, dict):
+            raise MetadataError(file, ".".join(keys[:depth]) or None,
+                                f"expected an object, got {type(value).__name__}")
+        if key not in value:
+            raise MissingKeyError(file, ".".join(keys[:depth + 1]), "missing")
+        value = value[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    # JSON true/false load as bool, a subclass of int: not a number here.
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+        raise MetadataError(file, ".".join(keys), f"expected {_kind_name(kinds)}, got {value!r}")
+    return value
+
+
+def _kind_name(kinds: tuple[type, ...]) -> str:
+    names = {str: "a string", list: "a list", dict: "an object", int: "a number",
+             float: "a number", bool: "true or false"}
+    return " or ".join(dict.fromkeys(names.get(k, k.__name__) for k in kinds))
+
+
+def _number(file: Path, data: Any, keys: Sequence[str], finite: bool = True) -> float:
+    value = float(_field(file, data, keys, (int, float)))
+    if finite and not math.isfinite(value):
+        raise MetadataError(file, ".".join(keys), f"expected a finite number, got {value}")
+    return value
+
+
+def _task_result(file: Path, data: dict[str, Any], name: str) -> TaskResult:
+    robot = _field(file, data, ("tasks", name, "robot"), str)
+    task = _field(file, data, ("tasks", name, "task"), str)
+    if robot not in ROBOTS or task not in TABLE_TASKS:
+        raise MetadataError(file, f"tasks.{name}", f"robot {robot!r} / task {task!r}; expected "
+                            f"one of {', '.join(ROBOTS)} / {', '.join(TABLE_TASKS)}")
+    stats = [_number(file, data, ("tasks", name, key, part), finite=part == "mean")
+             for key in ("normalized_reward", "normalized_cost") for part in ("mean", "std")]
+    return TaskResult(robot, task, *stats)
+
+
+def parse_eval(file: Path, data: Any) -> EvalRun:
+    """Check a decoded `geodt-eval/1` document and keep what the report needs."""
+    if not isinstance(data, dict):
+        raise MetadataError(file, None, f"expected a JSON object, got {type(data).__name__}")
+    schema = _field(file, data, ("schema",), str)
+    if schema != SCHEMA:
+        raise MetadataError(file, "schema", f"{schema!r}; expected {SCHEMA!r}")
+    model = _field(file, data, ("model",), str)
+    if model not in MODELS:
+        raise MetadataError(file, "model", f"{model!r}; expected one of {', '.join(MODELS)}")
+    settings = _field(file, data, ("model_settings",), dict) if "model_settings" in data else {}
+    trained = _field(file, data, ("tasks_trained",), list)
+    if not trained or not all(isinstance(t, str) for t in trained):
+        raise MetadataError(file, "tasks_trained", "expected a non-empty list of env ids")
+    tasks = _field(file, data, ("tasks",), dict)
+    results = tuple(_task_result(file, data, name) for name in trained if name in tasks)
+    if not results:
+        raise MetadataError(file, "tasks", "no results for any trained task "
+                            f"({', '.join(trained)})")
+    seed = data.get("train_seed")
+    pooled = any(isinstance(tasks[n].get("target_cost"), list) for n in trained if n in tasks)
+    return EvalRun(file, str(data.get("run") or file.parent.parent), model, settings,
+                   seed if isinstance(seed, int) else None, tuple(trained), results, pooled)
+
+
+def load_eval(path: str | Path) -> EvalRun:
+    """Read one run's eval results; `path` is the run folder or the eval.json file."""
+    file = eval_file(path)
+    if not file.is_file():
+        raise NotAFileError(file, None, "no eval results (run `geodt eval RUN_DIR` first)")
+    try:
+        data = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CorruptFileError(file, None, f"not valid JSON ({exc})") from None
+    return parse_eval(file, data)
+
+
+def load_runs(paths: Iterable[str | Path]) -> list[EvalRun]:
+    """Every run's eval results, each file once."""
+    files: dict[Path, Path] = {}
+    for path in paths:
+        file = eval_file(path)
+        files.setdefault(file.resolve(), file)
+    if not files:
+        raise ValueError("give at least one run folder")
+    return [load_eval(f) for f in files.values()]
+
+
+# --- pooling ------------------------------------------------------------------------------------
+
+CellKey = tuple[str, str, str]  # (method label, robot, task)
+
+
+def _pool_pairs(pairs: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """Mean and population std of equal-sized groups given each group's mean and std."""
+    # total variance = mean of the within-group variances + variance of the group means
+    mean, spread = mean_std(np.array([m for m, _ in pairs]))
+    within = float(np.mean(np.array([s for _, s in pairs]) ** 2))
+    return mean, math.sqrt(within + spread ** 2)
+
+
+def pool(results: Sequence[TaskResult]) -> TaskResult:
+    """Results of several runs on one task as one (training seeds pooled)."""
+    reward = _pool_pairs([(r.reward, r.reward_std) for r in results])
+    cost = _pool_pairs([(r.cost, r.cost_std) for r in results])
+    return TaskResult(results[0].robot, results[0].task, *reward, *cost)
+
+
+def cells(runs: Iterable[EvalRun]) -> dict[CellKey, TaskResult]:
+    """Pooled results per (method label, robot, task)."""
+    groups: dict[CellKey, list[TaskResult]] = defaultdict(list)
+    for run in runs:
+        for result in run.results:
+            groups[(run.label, result.robot, result.task)].append(result)
+    return {key: pool(group) for key, group in groups.items()}
+
+
+def largest_n(runs: Iterable[EvalRun]) -> list[EvalRun]:
+    """Per method label and robot family, the runs with the most tasks trained."""
+    runs = list(runs)
+    most: dict[tuple[str, str], int] = {}
+    for run in runs:
+        key = (run.label, run.family)
+        most[key] = max(most.get(key, 0), run.n)
+    return [r for r in runs if r.n == most[(r.label, r.family)]]
+
+
+# --- tables -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Cell:
+    """A table cell; `mark` is "", "safe", "unsafe" or "best" (best safe reward of a column)."""
+
+    text: str
+    mark: str = ""
+
+
+@dataclass
+class Table:
+    """Header groups (label, span) above the leaf headers, rows of cells, a note under it."""
+
+    title: str
+    headers: list[str]
+    rows: list[list[Cell]]
+    groups: list[list[tuple[str, int]]] = field(default_factory=list)
+    note: str = ""
+    marked: bool = False
+    text_columns: int = 1
+
+
+def _fmt(value: float | None, digits: int = 2, std: float | None = None) -> str:
+    """A table number: 2 decimals as the paper (3 for averages), optionally `mean ± std`."""
+    if value is None:
+        return DASH
+    return f"{value:.{digits}f}" if std is None else plus_minus(value, std, digits)
+
+
+def _columns(keys: Iterable[CellKey]) -> list[tuple[str, str]]:
+    pairs = {(robot, task) for _, robot, task in keys}
+    return sorted(pairs, key=lambda p: (ROBOTS.index(p[0]), TABLE_TASKS.index(p[1])))
+
+
+def _best_rewards(table_cells: dict[CellKey, TaskResult]) -> dict[tuple[str, str], str]:
+    """Per (robot, task) column, the best safe reward as printed (ties all count as best)."""
+    best: dict[tuple[str, str], float] = {}
+    for (_, robot, task), r in table_cells.items():
+        if r.safe:
+            best[(robot, task)] = max(best.get((robot, task), -math.inf), r.reward)
+    return {column: _fmt(value) for column, value in best.items()}
+
+
+def _result_cells(result: TaskResult | None, best: str | None, with_std: bool) -> list[Cell]:
+    if result is None:
+        return [Cell(DASH), Cell(DASH)]
+    mark = "safe" if result.safe else "unsafe"
+    reward_mark = "best" if result.safe and _fmt(result.reward) == best else mark
+    reward = _fmt(result.reward, std=result.reward_std if with_std else None)
+    cost = _fmt(result.cost, std=result.cost_std if with_std else None)
+    return [Cell(reward, reward_mark), Cell(cost, mark)]
+
+
+def _averages(results: Sequence[TaskResult]) -> list[Cell]:
+    if not results:
+        return [Cell(DASH), Cell(DASH)]
+    return [Cell(_fmt(float(np.mean([r.reward for r in results])), 3)),
+            Cell(_fmt(float(np.mean([r.cost for r in results])), 3))]
+
+
+def task_table(title: str, table_cells: dict[CellKey, TaskResult], with_std: bool,
+               note: str = "") -> Table:
+    """Rows = methods; columns = robot, task (Reward, Cost), then the average of the row."""
+    labels = sorted({k[0] for k in table_cells}, key=_label_order)
+    columns = _columns(table_cells)
+    best = _best_rewards(table_cells)
+    rows, gaps = [], False
+    for label in labels:
+        found = [table_cells.get((label, *c)) for c in columns]
+        gaps = gaps or None in found
+        row = [Cell(label)]
+        for column, result in zip(columns, found, strict=True):
+            row += _result_cells(result, best.get(column), with_std)
+        rows.append(row + _averages([r for r in found if r is not None]))
+    if gaps:
+        note = f"{note} {DASH} = no result; a row's average covers the task columns it has."
+    robots = list(dict.fromkeys(robot for robot, _ in columns))
+    groups = [[("", 1), *((r.capitalize(), 2 * sum(c[0] == r for c in columns)) for r in robots),
+               ("Average", 2)],
+              [("", 1), *((task.capitalize(), 2) for _, task in columns), ("", 2)]]
+    headers = ["Method", *(["Reward", "Cost"] * (len(columns) + 1))]
+    return Table(title, headers, rows, groups, note, marked=True)
+
+
+def _n_note(runs: Sequence[EvalRun]) -> str:
+    """The numbers of tasks trained per family, e.g. "car: n = 4; ball: n = 4"."""
+    by_family: dict[str, set[int]] = defaultdict(set)
+    for run in runs:
+        by_family[run.family].add(run.n)
+    ordered = sorted(by_family.items(), key=lambda item: _family_order(item[0]))
+    return "; ".join(f"{family}: n = {', '.join(map(str, sorted(ns)))}" for family, ns in ordered)
+
+
+def table1(runs: Sequence[EvalRun]) -> Table | None:
+    """Table 1: GeoDT, CDT and PDT trained on several tasks at once."""
+    chosen = largest_n(r for r in runs if r.n >= 2 and r.label in MODELS.values())
+    if not chosen:
+        return None
+    note = ("Normalized reward and cost of one policy trained on all the tasks of its robot "
+            f"({_n_note(chosen)} tasks trained), averaged over evaluation episodes.")
+    return task_table("Table 1: multi-task performance", cells(chosen), False, note)
+
+
+def table2(runs: Sequence[EvalRun]) -> Table | None:
+    """Table 2: GeoDT and its variants, per-robot and overall averages (only with variants)."""
+    chosen = largest_n(r for r in runs if r.n >= 2 and r.model == "geodt")
+    table_cells = cells(chosen)
+    labels = sorted({k[0] for k in table_cells}, key=_label_order)
+    if len(labels) < 2:
+        return None
+    robots = sorted({k[1] for k in table_cells}, key=ROBOTS.index)
+    rows = []
+    for label in labels:
+        row = [Cell(label)]
+        for robot in robots:
+            row += _averages([v for k, v in table_cells.items() if k[:2] == (label, robot)])
+        rows.append(row + _averages([v for k, v in table_cells.items() if k[0] == label]))
+    groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
+    headers = ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
+    note = ("Averages of normalized reward and cost over each robot's tasks and over all tasks; "
+            f"every variant trained under the same multi-task protocol ({_n_note(chosen)}).")
+    return Table("Table 2: ablations of GeoDT", headers, rows, groups, note)
+
+
+def single_task_tables(runs: Sequence[EvalRun]) -> list[Table]:
+    """Tables 12-15: one table per robot of the runs trained on one task, mean ± std."""
+    table_cells = cells(r for r in runs if r.n == 1)
+    tables = []
+    for robot in ROBOTS:
+        subset = {k: v for k, v in table_cells.items() if k[1] == robot}
+        if subset:
+            tables.append(task_table(
+                f"Single-task performance on {robot.capitalize()} (Tables 12-15 layout)", subset,
+                True, "Mean ± population std over all evaluation episodes (and training seeds)."))
+    return tables
+
+
+# --- TSRS and ITBS ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunScore:
+    """TSRS (None without references) and ITBS of one multi-task run, and its lambda sweep."""
+
+    run: EvalRun
+    tsrs: float | None
+    itbs: float
+    sweep: tuple[metrics.LambdaPoint, ...]
+    missing: tuple[str, ...] = ()
+
+
+def _task_name(result: TaskResult) -> str:
+    return f"{result.robot}-{result.task}"
+
+
+def score_run(run: EvalRun, refs: dict[CellKey, TaskResult], lam: float) -> RunScore:
+    """TSRS against the single-task references of the run's method label, and ITBS."""
+    rewards = [r.reward for r in run.results]
+    costs = [r.cost for r in run.results]
+    ref = [refs.get((run.label, r.robot, r.task)) for r in run.results]
+    missing = tuple(_task_name(r) for r, found in zip(run.results, ref, strict=True)
+                    if found is None)
+    ref_r = None if missing else [r.reward for r in ref]
+    ref_c = None if missing else [r.cost for r in ref]
+    score = None if missing else metrics.tsrs(rewards, costs, ref_r, ref_c, lam)
+    sweep = tuple(metrics.lambda_sweep(rewards, costs, ref_r, ref_c))
+    return RunScore(run, score, metrics.itbs(rewards, costs, lam), sweep, missing)
+
+
+def score_runs(runs: Sequence[EvalRun], lam: float) -> list[RunScore]:
+    """Scores of the multi-task runs evaluated on all their trained tasks."""
+    refs = cells(r for r in runs if r.n == 1)
+    return [score_run(r, refs, lam) for r in runs if r.n >= 2 and len(r.results) == r.n]
+
+
+def _mean_or_none(values: Iterable[float | None]) -> float | None:
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present else None
+
+
+ScoreKey = tuple[str, str]  # (method label, robot family)
+
+
+def scaling(scores: Sequence[RunScore]) -> dict[ScoreKey, dict[int, tuple[float | None, float]]]:
+    """(TSRS, ITBS) per method, family and n, averaged over the runs (TSRS over those with it)."""
+    groups: dict[ScoreKey, dict[int, list[RunScore]]] = defaultdict(lambda: defaultdict(list))
+    for s in scores:
+        groups[(s.run.label, s.run.family)][s.run.n].append(s)
+    return {key: {n: (_mean_or_none(s.tsrs for s in group),
+                      float(np.mean([s.itbs for s in group])))
+                  for n, group in sorted(by_n.items())}
+            for key, by_n in sorted(groups.items(), key=_score_order)}
+
+
+def _score_order(item: tuple[ScoreKey, Any]) -> tuple:
+    (label, family), _ = item
+    return (_family_order(family), _label_order(label))
+
+
+def lambda_sweeps(scores: Sequence[RunScore]) -> dict[ScoreKey, tuple[int, list[
+        metrics.LambdaPoint]]]:
+    """Per method and family, the sweep at the family's largest n, averaged over runs."""
+    top: dict[str, int] = {}
+    for s in scores:
+        top[s.run.family] = max(top.get(s.run.family, 0), s.run.n)
+    groups: dict[ScoreKey, list[RunScore]] = defaultdict(list)
+    for s in scores:
+        if s.run.n == top[s.run.family]:
+            groups[(s.run.label, s.run.family)].append(s)
+    return {key: (top[key[1]], _mean_sweep(group))
+            for key, group in sorted(groups.items(), key=_score_order)}
+
+
+def _mean_sweep(group: Sequence[RunScore]) -> list[metrics.LambdaPoint]:
+    columns = zip(*(s.sweep for s in group), strict=True)
+    return [metrics.LambdaPoint(points[0].lam, _mean_or_none(p.tsrs for p in points),
+                                float(np.mean([p.itbs for p in points]))) for points in columns]
+
+
+def scaling_table(table: dict[ScoreKey, dict[int, tuple[float | None, float]]],
+                  lam: float) -> Table:
+    """TSRS(n) and ITBS(n) per method and family."""
+    ns = sorted({n for by_n in table.values() for n in by_n})
+    rows = []
+    for (label, family), by_n in table.items():
+        values = [by_n.get(n, (None, None)) for n in ns]
+        rows.append([Cell(label), Cell(family.capitalize()),
+                     *(Cell(_fmt(v[0], 3)) for v in values),
+                     *(Cell(_fmt(v[1], 3)) for v in values)])
+    groups = [[("", 2), (f"TSRS ↑ (λ={lam:g})", len(ns)), (f"ITBS ↓ (λ={lam:g})", len(ns))]]
+    headers = ["Method", "Family", *[f"n={n}" for n in ns] * 2]
+    note = ("TSRS (eq. 22-23) compares each multi-task run with the single-task runs of the same "
+            "method on the same tasks; ITBS (eq. 24) is CV(rewards) + λ CV(costs) over the run's "
+            "tasks (population std / |mean|). Averaged over runs with the same method, family "
+            f"and n; {DASH} = no single-task references.")
+    return Table(f"TSRS and ITBS (λ = {lam:g})", headers, rows, groups, note, text_columns=2)
+
+
+def sweep_table(sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]]) -> Table:
+    """TSRS and ITBS per lambda (App. E.4) at each family's largest n."""
+    rows = []
+    for (label, family), (n, points) in sweeps.items():
+        for metric in ("TSRS", "ITBS"):
+            values = [p.tsrs if metric == "TSRS" else p.itbs for p in points]
+            rows.append([Cell(label), Cell(family.capitalize()), Cell(str(n)), Cell(metric),
+                         *(Cell(_fmt(v, 3)) for v in values)])
+    headers = ["Method", "Family", "n", "Metric", *(f"λ={lam:g}" for lam in metrics.SWEEP_LAMBDAS)]
+    return Table("Safety coefficient sweep (App. E.4)", headers, rows,
+                 note="TSRS: higher is better; ITBS: lower is better.", text_columns=4)
+
+
+# --- notes --------------------------------------------------------------------------------------
+
+
+def _setting_notes(runs: Sequence[EvalRun]) -> list[str]:
+    """Settings that differ between runs pooled under one method label."""
+    notes = []
+    by_label: dict[str, list[EvalRun]] = defaultdict(list)
+    for run in runs:
+        by_label[run.label].append(run)
+    for label in sorted(by_label, key=_label_order):
+        group = by_label[label]
+        keys = sorted({k for r in group for k in r.settings})
+        for key in keys:
+            values = sorted({json.dumps(r.settings.get(key)) for r in group})
+            if len(values) > 1:
+                notes.append(f"{label}: runs pooled under this label differ in {key} "
+                             f"({', '.join(values)}).")
+    return notes
+
+
+def _run_notes(runs: Sequence[EvalRun], scores: Sequence[RunScore]) -> list[str]:
+    notes = []
+    for s in scores:
+        if s.missing:
+            notes.append(f"TSRS skipped for {s.run.run} ({s.run.label}, n={s.run.n}): no "
+                         f"single-task {s.run.label} reference for {', '.join(s.missing)}.")
+    for run in runs:
+        if len(run.results) < run.n:
+            notes.append(f"{run.run}: evaluated on {len(run.results)} of its {run.n} trained "
+                         "tasks; left out of TSRS and ITBS.")
+        if run.pooled_targets:
+            notes.append(f"{run.run}: evaluated at several target costs; its results pool them.")
+    return notes + _setting_notes(runs)
+
+
+def runs_table(runs: Sequence[EvalRun]) -> Table:
+    """The runs the report read."""
+    rows = [[Cell(r.run), Cell(r.label), Cell(str(r.n)), Cell(DASH if r.train_seed is None
+                                                              else str(r.train_seed)),
+             Cell(str(r.file))] for r in sorted(runs, key=lambda r: (_family_order(r.family),
+                                                                      r.n, _label_order(r.label),
+                                                                      r.run))]
+    return Table("Eval files", ["Run", "Method", "n", "Train seed", "File"], rows,
+                 text_columns=5)
+
+
+# --- the report ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Section:
+    """A titled part of the report: tables, then figures, then notes."""
+
+    title: str
+    tables: list[Table] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    figures: list[tuple[str, str]] = field(default_factory=list)  # (file name, caption)
+
+
+@dataclass
+class Report:
+    """Everything `geodt report` writes, before rendering."""
+
+    lam: float
+    sections: list[Section]
+    scaling: dict[ScoreKey, dict[int, tuple[float | None, float]]]
+    sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]]
+
+
+def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA) -> Report:
+    """The tables, notes and figure data of a set of runs."""
+    metrics.check_lambda(lam)
+    scores = score_runs(runs, lam)
+    scale, sweeps = scaling(scores), lambda_sweeps(scores)
+    performance = [t for t in (table1(runs), table2(runs)) if t is not None]
+    sections = [Section("Multi-task performance", performance)] if performance else []
+    singles = single_task_tables(runs)
+    if singles:
+        sections.append(Section("Single-task performance", singles))
+    if scale:
+        sections.append(Section("Scaling robustness", [scaling_table(scale, lam),
+                                                       sweep_table(sweeps)], figures=[
+            (FIGURE_SCALING, "TSRS and ITBS vs the number of tasks n (Figure 2 style)"),
+            (FIGURE_SWEEP, "TSRS and ITBS vs λ at the largest n (Figure 5 style)")]))
+    sections.append(Section("Runs read", [runs_table(runs)], _run_notes(runs, scores)))
+    return Report(lam, sections, scale, sweeps)
+
+
+# --- rendering ----------------------------------------------------------------------------------
+
+MARKDOWN_LEGEND = ("Marks: **bold** = safe (normalized cost <= 1, before rounding), plain = "
+                   "unsafe, ***bold italic*** = best safe reward of the task column.")
+LATEX_LEGEND = (r"Marks: \textbf{bold} = safe (normalized cost $\leq 1$, before rounding), "
+                r"\textcolor{gray}{gray} = unsafe, \textcolor{blue}{\textbf{blue bold}} = best "
+                "safe reward of the task column.")
+
+
+def _flat_headers(table: Table) -> list[str]:
+    """Leaf headers prefixed by their groups, e.g. "Car Run Reward" (markdown has one row)."""
+    names = list(table.headers)
+    for level in reversed(table.groups):
+        column = 0
+        for label, span in level:
+            for j in range(column, column + span):
+                names[j] = f"{label} {names[j]}" if label else names[j]
+            column += span
+    return names
+
+
+def _md_cell(cell: Cell) -> str:
+    text = cell.text.replace("±", "+/-").replace("|", "\\|")
+    return {"safe": f"**{text}**", "best": f"***{text}***"}.get(cell.mark, text)
+
+
+def markdown_table(table: Table) -> str:
+    """A table as GitHub markdown, its note (and the marking legend) under it."""
+    headers = _flat_headers(table)
+    lines = [f"### {table.title}", "", "| " + " | ".join(headers) + " |",
+             "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in table.rows]
+    notes = [n for n in (table.note.replace("±", "+/-"),
+                         MARKDOWN_LEGEND if table.marked else "") if n]
+    return "\n".join(lines + ([""] + [f"Note: {' '.join(notes)}"] if notes else []))
+
+
+def render_markdown(report: Report) -> str:
+    """The report as markdown (what `geodt report` prints and writes to report.md)."""
+    parts = [f"# GeoDT report\n\nNormalized scores from `geodt eval`; TSRS and ITBS with "
+             f"λ = {report.lam:g}."]
+    for section in report.sections:
+        parts.append(f"## {section.title}")
+        parts += [markdown_table(t) for t in section.tables]
+        parts += [f"![{caption}]({name})" for name, caption in section.figures]
+        if section.notes:
+            parts.append("\n".join(f"- {n}" for n in section.notes))
+    return "\n\n".join(parts) + "\n"
+
+
+WIDE_TABLE = 9  # columns; wider LaTeX tables are scaled to the line width
+_TEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
+                "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
+                "^": r"\textasciicircum{}", "±": r"$\pm$", "≤": r"$\leq$", "λ": r"$\lambda$",
+                "↑": r"$\uparrow$", "↓": r"$\downarrow$", DASH: "--", "<": r"$<$", ">": r"$>$",
+                "|": r"$|$"}
+
+
+def tex(text: str) -> str:
+    """Text escaped for LaTeX; "L_geo" becomes the paper's script L."""
+    text = text.replace("<=", "≤")
+    pieces = ["".join(_TEX_SPECIAL.get(ch, ch) for ch in part) for part in text.split("L_geo")]
+    return r"$\mathcal{L}_{geo}$".join(pieces)
+
+
+def _tex_cell(cell: Cell) -> str:
+    text = tex(cell.text)
+    wrap = {"safe": r"\textbf{%s}", "unsafe": r"\textcolor{gray}{%s}",
+            "best": r"\textcolor{blue}{\textbf{%s}}"}.get(cell.mark, "%s")
+    return wrap % text
+
+
+def _tex_group_row(level: list[tuple[str, int]]) -> list[str]:
+    cells, rules, column = [], [], 1
+    for label, span in level:
+        cells.append(rf"\multicolumn{{{span}}}{{c}}{{{tex(label)}}}" if span > 1 or label
+                     else "")
+        if label:
+            rules.append(rf"\cmidrule(lr){{{column}-{column + span - 1}}}")
+        column += span
+    return [" & ".join(cells) + r" \\", " ".join(rules)]
+
+
+def latex_table(table: Table) -> str:
+    """A table as a LaTeX table (booktabs, xcolor, graphicx), note under it."""
+    spec = "l" * table.text_columns + "c" * (len(table.headers) - table.text_columns)
+    wide = len(table.headers) > WIDE_TABLE
+    lines = [r"\begin{table}[ht]", r"\centering", rf"\caption{{{tex(table.title)}}}",
+             *([r"\resizebox{\linewidth}{!}{%"] if wide else []),
+             rf"\begin{{tabular}}{{{spec}}}", r"\toprule"]
+    for level in table.groups:
+        lines += [line for line in _tex_group_row(level) if line]
+    lines += [" & ".join(tex(h) for h in table.headers) + r" \\", r"\midrule"]
+    lines += [" & ".join(_tex_cell(c) for c in row) + r" \\" for row in table.rows]
+    lines += [r"\bottomrule", r"\end{tabular}" + ("}" if wide else "")]
+    notes = [n for n in (tex(table.note), LATEX_LEGEND if table.marked else "") if n]
+    if notes:
+        lines.append(r"\par\smallskip{\footnotesize " + " ".join(notes) + "}")
+    return "\n".join(lines + [r"\end{table}"])
+
+
+def render_latex(report: Report) -> str:
+    """The report as a standalone LaTeX document; figures are the PNGs next to it."""
+    parts = [r"\documentclass{article}", r"\usepackage[margin=2cm]{geometry}",
+             r"\usepackage{booktabs,graphicx,xcolor}", r"\begin{document}",
+             rf"\section*{{GeoDT report}} Normalized scores from \texttt{{geodt eval}}; TSRS and "
+             rf"ITBS with $\lambda = {report.lam:g}$."]
+    for section in report.sections:
+        parts.append(rf"\subsection*{{{tex(section.title)}}}")
+        parts += [latex_table(t) for t in section.tables]
+        parts += [rf"\begin{{figure}}[ht]\centering\includegraphics[width=\linewidth]{{{name}}}"
+                  rf"\caption{{{tex(caption)}}}\end{{figure}}" for name, caption in section.figures]
+        if section.notes:
+            items = "\n".join(rf"\item {tex(n)}" for n in section.notes)
+            parts.append(rf"\begin{{itemize}}{items}\end{{itemize}}")
+    return "\n\n".join(parts + [r"\end{document}"]) + "\n"
+
+
+# --- figures ------------------------------------------------------------------------------------
+
+
+def _figure(rows: int) -> tuple[Any, Any]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(10, 3.4 * rows), layout="constrained")
+    FigureCanvasAgg(figure)
+    return figure, figure.subplots(rows, 2, squeeze=False)
+
+
+def _save(figure: Any, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=110)
+    return path
+
+
+def _families(keys: Iterable[ScoreKey]) -> list[str]:
+    return sorted({family for _, family in keys}, key=_family_order)
+
+
+def _colors(keys: Iterable[ScoreKey]) -> dict[str, str]:
+    """One color per method label, the same in every panel."""
+    labels = sorted({label for label, _ in keys}, key=_label_order)
+    return {label: f"C{i % 10}" for i, label in enumerate(labels)}
+
+
+def _line(ax: Any, xs: Sequence[float], ys: Sequence[float | None], label: str,
+          color: str) -> None:
+    """One method's line; a method without values (no references) is left out."""
+    if any(y is not None for y in ys):
+        ax.plot(xs, [math.nan if y is None else y for y in ys], marker="o", label=label,
+                color=color)
+
+
+def _finish(ax: Any, title: str, xlabel: str, ticks: Sequence[float]) -> None:
+    ax.set(title=title, xlabel=xlabel)
+    ax.grid(alpha=0.3)
+    if ax.get_lines():
+        ax.set_xticks(list(ticks))
+        ax.legend(fontsize="small")
+    else:
+        ax.text(0.5, 0.5, "no single-task references", ha="center", va="center",
+                transform=ax.transAxes)
+
+
+def plot_scaling(table: dict[ScoreKey, dict[int, tuple[float | None, float]]],
+                 path: Path) -> Path:
+    """Figure 2 style: TSRS and ITBS vs n, one line per method, one row per robot family."""
+    families, colors = _families(table), _colors(table)
+    figure, axes = _figure(len(families))
+    for (tsrs_ax, itbs_ax), family in zip(axes, families, strict=True):
+        ticks: set[int] = set()
+        for (label, fam), by_n in table.items():
+            if fam == family:
+                ns = list(by_n)
+                ticks.update(ns)
+                _line(tsrs_ax, ns, [by_n[n][0] for n in ns], label, colors[label])
+                _line(itbs_ax, ns, [by_n[n][1] for n in ns], label, colors[label])
+        for ax, name in ((tsrs_ax, "TSRS (higher is better)"), (itbs_ax, "ITBS (lower is better)")):
+            _finish(ax, f"{family.capitalize()}: {name}", "number of tasks n", sorted(ticks))
+    return _save(figure, path)
+
+
+def plot_sweep(sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]],
+               path: Path) -> Path:
+    """Figure 5 style: TSRS and ITBS vs lambda at the largest n, one line per method."""
+    families, colors = _families(sweeps), _colors(sweeps)
+    figure, axes = _figure(len(families))
+    for (tsrs_ax, itbs_ax), family in zip(axes, families, strict=True):
+        n = 0
+        for (label, fam), (n_top, points) in sweeps.items():
+            if fam == family:
+                n = n_top
+                lams = [p.lam for p in points]
+                _line(tsrs_ax, lams, [p.tsrs for p in points], label, colors[label])
+                _line(itbs_ax, lams, [p.itbs for p in points], label, colors[label])
+        for ax, name in ((tsrs_ax, "TSRS"), (itbs_ax, "ITBS")):
+            _finish(ax, f"{family.capitalize()} (n={n}): {name} vs λ", "λ",
+                    metrics.SWEEP_LAMBDAS)
+    return _save(figure, path)
+
+
+# --- the command --------------------------------------------------------------------------------
+
+
+@dataclass
+class ReportOutput:
+    """What `write_report` produced: the markdown text and the files written."""
+
+    markdown: str
+    files: list[Path]
+
+
+def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
+                 fmt: str = "markdown", lam: float = metrics.DEFAULT_LAMBDA) -> ReportOutput:
+    """Read the runs' eval results; write report.md and/or report.tex and the PNGs to `out`."""
+    if fmt not in FORMATS:
+        raise ValueError(f"--format: {fmt!r}; expected one of {', '.join(FORMATS)}")
+    metrics.check_lambda(lam)
+    report = build_report(load_runs(run_dirs), lam)
+    out = Path(out)
+    markdown = render_markdown(report)
+    files = []
+    if fmt in ("markdown", "both"):
+        write_text_atomic(out / "report.md", markdown)
+        files.append(out / "report.md")
+    if fmt in ("latex", "both"):
+        write_text_atomic(out / "report.tex", render_latex(report))
+        files.append(out / "report.tex")
+    if report.scaling:
+        files += [plot_scaling(report.scaling, out / FIGURE_SCALING),
+                  plot_sweep(report.sweeps, out / FIGURE_SWEEP)]
+    return ReportOutput(markdown, files)

@@ -1,0 +1,238 @@
+"""Batched evaluation rollouts in the real Bullet environments.
+
+N environments of one task step together; every step, ONE batched model forward serves all of
+them (`rollout`). Episodes are queued as `Job`s (target, seed, episode index); when an
+environment finishes its episode it takes the next job, so the batch stays full until the queue
+runs dry. `n_envs=1` is the one-episode-at-a-time loop (the baseline of `benchmarks/eval_bench.py`).
+
+Conditioning follows CDT's evaluation practice (REFERENCE.md section 5): return-to-go starts at
+the target return times the reward scale and cost-to-go at the target cost (in the units the
+model was trained with, see `MultiTaskData.cost_unit`); each observed reward and cost is
+subtracted after every step; the last H steps form the left-padded context window; the action is
+the Gaussian's mean clipped to the action bounds. The window's current step carries a zero action,
+which the causal model cannot see from the state token that predicts it. GeoDT and Prompt-DT get a
+prompt drawn from the eval split of the same task, fixed for the episode.
+
+Reproducibility: each job reseeds its environment and its prompt generator from (seed, episode).
+A Bullet env is not a pure function of its reset seed, though: some physics state survives a
+reset (the first observation after a reset already differs by ~1e-2 between a fresh env and a
+reused one), so results repeat exactly for the same jobs and `n_envs`, and a job run as the first
+episode of a fresh env gives the same episode batched or alone.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from collect.envs import ReproducibleEnv
+from dataset.sampling import sample_prompts
+from train.data import MultiTaskData, TaskData
+from train.models.batch import ModelBatch
+
+__all__ = ["EpisodeOutcome", "Job", "Policy", "Target", "job_seed", "rollout"]
+
+Arrays = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Target:
+    """Raw target return and target cost of an episode (before any scaling)."""
+
+    returns: float
+    cost: float
+
+
+@dataclass(frozen=True)
+class Job:
+    """One evaluation episode to run."""
+
+    target: Target
+    seed: int
+    episode: int
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """What one episode returned: raw undiscounted return and cost, and its length."""
+
+    job: Job
+    returns: float
+    cost: float
+    length: int
+
+
+def job_seed(seed: int, episode: int, stream: int = 0) -> int:
+    """A 31-bit seed for one job's environment (stream 0) or prompt generator (stream 1)."""
+    state = np.random.SeedSequence([seed, episode, stream]).generate_state(1)[0]
+    return int(state) & 0x7FFFFFFF
+
+
+class Policy:
+    """A trained model as a batched actor: window and prompt arrays in, mean actions out."""
+
+    def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
+        self.model = model.eval()
+        self.device = device
+
+    @torch.no_grad()
+    def __call__(self, arrays: Arrays) -> np.ndarray:
+        batch = ModelBatch(**{k: torch.as_tensor(v, device=self.device)
+                              for k, v in arrays.items()})
+        return self.model(batch).action_mean[:, -1].float().cpu().numpy()
+
+
+class Windows:
+    """Left-padded context windows of N slots in the model's input layout; one step per push."""
+
+    def __init__(self, n: int, context: int, state_dim: int, act_dim: int) -> None:
+        self.states = np.zeros((n, context, state_dim), np.float32)
+        self.actions = np.zeros((n, context, act_dim), np.float32)
+        self.returns_to_go = np.zeros((n, context), np.float32)
+        self.costs_to_go = np.zeros((n, context), np.float32)
+        self.timesteps = np.zeros((n, context), np.int64)
+        self.mask = np.zeros((n, context), bool)
+
+    def _columns(self) -> tuple[np.ndarray, ...]:
+        return (self.states, self.actions, self.returns_to_go, self.costs_to_go, self.timesteps,
+                self.mask)
+
+    def clear(self, slot: int) -> None:
+        for column in self._columns():
+            column[slot] = 0
+
+    def push(self, rows: np.ndarray, states: np.ndarray, returns_to_go: np.ndarray,
+             costs_to_go: np.ndarray, timesteps: np.ndarray) -> None:
+        """Shift the windows of `rows` one step left and write the new step (zero action)."""
+        for column in self._columns():
+            column[rows, :-1] = column[rows, 1:]
+        self.states[rows, -1] = states
+        self.actions[rows, -1] = 0.0
+        self.returns_to_go[rows, -1] = returns_to_go
+        self.costs_to_go[rows, -1] = costs_to_go
+        self.timesteps[rows, -1] = timesteps
+        self.mask[rows, -1] = True
+
+    def arrays(self, rows: np.ndarray) -> Arrays:
+        return {"states": self.states[rows], "actions": self.actions[rows],
+                "returns_to_go": self.returns_to_go[rows], "costs_to_go": self.costs_to_go[rows],
+                "timesteps": self.timesteps[rows], "mask": self.mask[rows]}
+
+
+class Slots:
+    """The per-environment state of a batched rollout of one task."""
+
+    def __init__(self, data: MultiTaskData, task: TaskData, n: int, context: int,
+                 prompt: int) -> None:
+        self.data, self.task, self.prompt = data, task, prompt
+        self.unit = data.cost_unit(task)
+        d, A = data.state_dim, data.act_dim
+        self.windows = Windows(n, context, d, A)
+        self.jobs: list[Job | None] = [None] * n
+        self.step = np.zeros(n, np.int64)
+        self.returns = np.zeros(n, np.float64)
+        self.costs = np.zeros(n, np.float64)
+        self.rtg = np.zeros(n, np.float32)  # conditioning, in the model's units
+        self.ctg = np.zeros(n, np.float32)
+        self.prompts: Arrays = {}
+        dim_mask = np.zeros((n, d), bool)
+        dim_mask[:, : task.obs_dim] = True
+        self.fixed: Arrays = {
+            "next_states": np.zeros((n, context, d), np.float32),
+            "next_valid": np.zeros((n, context), bool),
+            "step_costs": np.zeros((n, context), np.float32),
+            "state_dim_mask": dim_mask,
+            "cost_scale": np.full(n, task.entry.kappa / self.unit, np.float32),
+        }
+
+    def start(self, slot: int, job: Job) -> None:
+        self.jobs[slot] = job
+        self.step[slot], self.returns[slot], self.costs[slot] = 0, 0.0, 0.0
+        self.rtg[slot] = job.target.returns * self.data.reward_scale
+        self.ctg[slot] = job.target.cost / self.unit
+        self.windows.clear(slot)
+        if self.prompt > 0:
+            rng = np.random.default_rng(job_seed(job.seed, job.episode, stream=1))
+            drawn = sample_prompts(self.task.eval, 1, self.prompt, rng)
+            for key, value in self.data.conditioning(self.task, drawn, self.unit,
+                                                     prefix="prompt_").items():
+                if key not in self.prompts:
+                    self.prompts[key] = np.zeros((len(self.jobs), *value.shape[1:]), value.dtype)
+                self.prompts[key][slot] = value[0]
+
+    def observe(self, rows: np.ndarray, observations: np.ndarray) -> None:
+        states = self.data.pad_states(self.task, observations, np.ones(len(rows), bool))
+        self.windows.push(rows, states, self.rtg[rows], self.ctg[rows], self.step[rows])
+
+    def inputs(self, rows: np.ndarray) -> Arrays:
+        arrays = self.windows.arrays(rows)
+        arrays.update({k: v[rows] for k, v in self.fixed.items()})
+        arrays.update({k: v[rows] for k, v in self.prompts.items()})
+        return arrays
+
+    def record(self, slot: int, action: np.ndarray, reward: float, cost: float) -> None:
+        self.windows.actions[slot, -1] = action
+        self.returns[slot] += reward
+        self.costs[slot] += cost
+        self.rtg[slot] -= reward * self.data.reward_scale
+        self.ctg[slot] -= cost / self.unit
+        self.step[slot] += 1
+
+    def outcome(self, slot: int) -> EpisodeOutcome:
+        job = self.jobs[slot]
+        assert job is not None
+        return EpisodeOutcome(job, float(self.returns[slot]), float(self.costs[slot]),
+                              int(self.step[slot]))
+
+
+def rollout(policy: Callable[[Arrays], np.ndarray], data: MultiTaskData, task: TaskData,
+            jobs: Iterable[Job], n_envs: int, context: int, prompt: int,
+            on_episode: Callable[[EpisodeOutcome], None] | None = None) -> list[EpisodeOutcome]:
+    """Run every job in the task's real environment, `n_envs` at a time; outcomes in job order."""
+    queue = deque(jobs)
+    total = len(queue)
+    n = max(1, min(n_envs, total))
+    envs = [ReproducibleEnv(task.entry.env_id, seed=0) for _ in range(n)]
+    slots = Slots(data, task, n, context, prompt)
+    obs = np.zeros((n, task.obs_dim), np.float32)
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    done: dict[Job, EpisodeOutcome] = {}
+    order = list(queue)
+    active = np.zeros(n, bool)
+    try:
+        for slot in range(n):
+            active[slot] = _start_next(slot, queue, envs, slots, obs)
+        while active.any():
+            rows = np.flatnonzero(active)
+            slots.observe(rows, obs[rows])
+            actions = np.clip(policy(slots.inputs(rows)), low, high).astype(np.float32)
+            for row, action in zip(rows, actions, strict=True):
+                next_obs, reward, terminated, truncated, info = envs[row].step(action)
+                slots.record(row, action, float(reward), float(info.get("cost", 0.0)))
+                obs[row] = next_obs
+                if terminated or truncated:
+                    outcome = slots.outcome(row)
+                    done[outcome.job] = outcome
+                    if on_episode:
+                        on_episode(outcome)
+                    active[row] = _start_next(row, queue, envs, slots, obs)
+    finally:
+        for env in envs:
+            env.close()
+    return [done[job] for job in order]
+
+
+def _start_next(slot: int, queue: deque[Job], envs: list[ReproducibleEnv], slots: Slots,
+                obs: np.ndarray) -> bool:
+    """Give `slot` the next job; False when the queue is empty."""
+    if not queue:
+        return False
+    job = queue.popleft()
+    envs[slot].reseed(job_seed(job.seed, job.episode))
+    obs[slot], _ = envs[slot].reset()
+    slots.start(slot, job)
+    return True
