@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -391,8 +392,10 @@ def train_command(
             progress.update(task, completed=step, description=text)
 
         result = train(manifest, set_ or [], out, resume, update)
-    console.print(f"run {result.folder}: {result.steps} steps, last loss {result.last_loss:.4f}, "
-                  f"best eval loss {result.best_eval_loss:.4f}")
+    last = "nothing left to train" if math.isnan(result.last_loss) else \
+        f"last loss {result.last_loss:.4f}"
+    console.print(f"run {result.folder}: {result.steps} steps, {last}, best eval loss "
+                  f"{result.best_eval_loss:.4f}")
 
 
 @app.command("eval")
@@ -458,7 +461,7 @@ def eval_command(
     table = Table(title=f"{run_dir}: {result['model']}, {len(seeds)} seed(s) x {per_seed} "
                   "episodes", box=box.SIMPLE)
     for header in ev.RESULT_HEADERS:
-        table.add_column(header)
+        table.add_column(header, no_wrap=True)
     for row in ev.result_rows(result):
         table.add_row(*row)
     console.print(table)

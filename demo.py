@@ -3,9 +3,11 @@
 1. Collect small datasets for two Car tasks (Run and Circle) with the PPO-Lagrangian collector,
    two cost thresholds each.
 2. Validate them, convert one to Parquet, print their Table 4 statistics, split them.
-3. Train a small GeoDT and a small CDT for a few hundred steps on both tasks together.
-4. Evaluate both in the real environments, run a small zero-shot budget sweep for GeoDT.
-5. Print the Table 1 style comparison and the paths of the plots.
+3. Train a small GeoDT and a small CDT for a few hundred steps on both tasks together, and each
+   on every task alone (the single-task references TSRS needs).
+4. Evaluate every run in the real environments, run a small zero-shot budget sweep for GeoDT.
+5. Print the report (Table 1 style comparison, single-task tables, TSRS and ITBS) and the paths
+   of the plots.
 
 Everything goes under `runs/demo/` (datasets under `runs/demo/data`, the data root of this demo);
 a second run reuses every finished step: collected datasets, trained runs and evaluations.
@@ -98,10 +100,23 @@ def add_training_sections() -> None:
     tmp.replace(MANIFEST)
 
 
-def train(name: str) -> Path:
-    folder = DEMO_DIR / "train" / name
+def single_task_manifest(task: str) -> Path:
+    """The demo manifest restricted to one task's dataset."""
+    raw = yaml.safe_load(MANIFEST.read_text())
+    raw["datasets"] = [entry for entry in raw["datasets"] if entry["task"] == task]
+    path = DEMO_DIR / f"car-{task}.yaml"
+    text = yaml.safe_dump(raw, sort_keys=False)
+    if not path.exists() or path.read_text() != text:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    return path
+
+
+def train(name: str, manifest: Path, label: str) -> Path:
+    folder = DEMO_DIR / "train" / label
     resume = ["--resume"] if (folder / "last.pt").exists() else []
-    geodt("train", "--manifest", str(MANIFEST), *MODELS[name], "--out", str(folder), *resume)
+    geodt("train", "--manifest", str(manifest), *MODELS[name], "--out", str(folder), *resume)
     return folder
 
 
@@ -132,7 +147,10 @@ def main() -> None:
     geodt("dataset", "stats", "--manifest", str(MANIFEST))
     geodt("dataset", "split", "--manifest", str(MANIFEST))
     add_training_sections()
-    runs = [train(name) for name in MODELS]
+    runs = [train(name, MANIFEST, name) for name in MODELS]
+    for task in TASKS:
+        alone = single_task_manifest(task)
+        runs += [train(name, alone, f"{name}-{task}") for name in MODELS]
     for run in runs:
         evaluate(run)
     sweep_folder = sweep(runs[0])

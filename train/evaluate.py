@@ -341,14 +341,15 @@ def write_sweep(result: dict[str, Any], folder: Path) -> list[Path]:
 
 
 def result_rows(result: dict[str, Any]) -> list[list[str]]:
-    """Rows of the printed table: task, targets, return, cost, normalized values, safe."""
+    """Rows of the printed table: task, targets, return and cost (mean ± std), mean normalized
+    reward and cost (as Table 1 prints them), safe."""
     rows = []
     for task in result["tasks"].values():
         cost = task["target_cost"]
         costs = ",".join(f"{c:g}" for c in cost) if isinstance(cost, list) else f"{cost:g}"
         rows.append([f"{task['robot']} {task['task']}", f"{task['target_return']:.0f}/{costs}",
                      *(_mean_std(task[k], 1) for k in ("return", "cost")),
-                     *(_mean_std(task[k], 2) for k in ("normalized_reward", "normalized_cost")),
+                     *(f"{task[k]['mean']:.2f}" for k in ("normalized_reward", "normalized_cost")),
                      "yes" if task["safe"] else "no"])
     avg = result["average"]
     rows.append(["average", "", "", "",
@@ -361,4 +362,4 @@ def _mean_std(values: dict[str, float], decimals: int) -> str:
     return plus_minus(values["mean"], values["std"], decimals)
 
 
-RESULT_HEADERS = ("task", "target R/C", "return", "cost", "norm. R", "norm. C", "safe")
+RESULT_HEADERS = ("task", "target", "return", "cost", "norm R", "norm C", "safe")

@@ -22,7 +22,7 @@ import json
 import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ from dataset.envs import ROBOTS
 from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
 from dataset.stats import mean_std, plus_minus
 from train import metrics
+from train.models.geodt import GeoDTConfig
 
 SCHEMA = "geodt-eval/1"
 EVAL_FILE = Path("eval") / "eval.json"
@@ -42,8 +43,8 @@ MODELS = {"geodt": "GeoDT", "cdt": "CDT", "pdt": "PDT"}
 # Tables 1 and 12-15 order tasks Run, Circle, Reach, Gather; dataset.envs.TASKS keeps Table 4's
 # order (Circle first).
 TABLE_TASKS = ("run", "circle", "reach", "gather")
-# GeoDTConfig.prototypes (paper M = 8); tests/test_report.py checks it against the config.
-DEFAULT_PROTOTYPES = 8
+# M of the paper, as GeoDTConfig sets it (the one place it is written down).
+DEFAULT_PROTOTYPES = {f.name: f.default for f in fields(GeoDTConfig)}["prototypes"]
 # (GeoDTConfig field, ablated when, label part), in the paper's Table 2 order. A missing field
 # has GeoDTConfig's default, which is never the ablated value.
 ABLATIONS: tuple[tuple[str, Any, str], ...] = (

@@ -16,19 +16,100 @@ Prefix. An optional prefix of P tokens (Prompt-DT's prompt, already embedded inc
 timestep embedding) is placed before the trajectory: every trajectory token may attend to every
 valid prefix token; prefix tokens attend causally among themselves and never to the trajectory.
 The prefix goes through the same LayerNorm + dropout.
+
+CPU training path. Dropout on the attention weights sends torch's CPU
+`scaled_dot_product_attention` to its slow unfused math kernel, and CPU dropout masks come from
+`bernoulli_`, which is slow too (about 20 ms for a (64, 8, 80, 80) tensor). So on the CPU in
+training mode with p > 0 (`uses_cpu_training_path`), attention is written out by hand
+(`manual_attention`) with an additive 0 / -inf bias built once per forward and shared by all
+layers, and every dropout (attention weights, residuals, embeddings) takes its mask from raw
+random bits (`keep_mask`, several times cheaper than `bernoulli_`). The model is the same: the
+same p in the same places, kept values scaled by 1 / (1 - p). On CUDA, where dropout is fast,
+and whenever dropout is off (eval mode, p = 0), the fused `F.scaled_dot_product_attention` and
+`nn.Dropout` run. Both paths draw from torch's generator, so runs stay seeded and reproducible.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["Block", "CausalSelfAttention", "CausalTransformer"]
+__all__ = ["Block", "CausalSelfAttention", "CausalTransformer", "FastDropout", "additive_bias",
+           "attention_mask", "keep_mask", "manual_attention", "uses_cpu_training_path"]
+
+
+def uses_cpu_training_path(x: Tensor, training: bool, p: float) -> bool:
+    """Whether the CPU training path (module docstring) applies to a tensor on x's device."""
+    return training and 0 < p < 1 and x.device.type == "cpu"
+
+
+# dtypes numpy can write the mask in directly (torch's own bool -> float cast is slow on the CPU)
+NUMPY_MASK_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bool)
+
+
+def keep_mask(shape: tuple[int, ...], p: float, dtype: torch.dtype = torch.float32) -> Tensor:
+    """Dropout keep mask of `shape` on the CPU, 1 (True) to keep and 0 (False) to drop: each
+    element is dropped with probability exactly round(p * 2**32) / 2**32, within 2**-33 (about
+    1.2e-10) of p.
+
+    Each element compares 32 uniformly random bits with a threshold. The bits come from numpy's
+    SFC64 generator (about twice as fast per bit as torch's CPU generator), seeded with 126 bits
+    drawn from torch's default generator, so `torch.manual_seed` fixes every mask and saved torch
+    RNG states resume them. numpy writes the comparison straight into `dtype`.
+    """
+    n = math.prod(shape)
+    seed = torch.empty(2, dtype=torch.int64).random_().tolist()  # two 63-bit draws
+    bits = np.random.SFC64(seed).random_raw((n + 1) // 2).view(np.int32)[:n]
+    threshold = round(p * 2**32) - 2**31
+    out = torch.empty(shape, dtype=dtype if dtype in NUMPY_MASK_DTYPES else torch.bool)
+    np.greater_equal(bits, threshold, out=out.numpy().reshape(n), casting="unsafe")
+    return out.to(dtype)
+
+
+class FastDropout(nn.Dropout):
+    """`nn.Dropout` whose mask on the CPU in training comes from `keep_mask` (not `bernoulli_`).
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not uses_cpu_training_path(x, self.training, self.p):
+            return super().forward(x)
+        return x * keep_mask(x.shape, self.p, x.dtype).mul_(1.0 / (1.0 - self.p))
+
+
+def attention_mask(valid: Tensor) -> Tensor:
+    """(B, 1, L, L) boolean "query may attend to key": causal, valid keys, always itself."""
+    L = valid.shape[1]
+    causal = torch.ones(L, L, dtype=torch.bool, device=valid.device).tril()
+    eye = torch.eye(L, dtype=torch.bool, device=valid.device)
+    return ((causal[None] & valid[:, None, :]) | eye[None])[:, None]
+
+
+def additive_bias(allowed: Tensor, dtype: torch.dtype) -> Tensor:
+    """The boolean mask as an additive bias: 0 where allowed, -inf elsewhere."""
+    return torch.zeros(allowed.shape, dtype=dtype, device=allowed.device)\
+        .masked_fill_(~allowed, float("-inf"))
+
+
+def manual_attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor, p: float) -> Tensor:
+    """softmax(q k^T / sqrt(d) + bias) with dropout p on the weights, times v.
+
+    What `F.scaled_dot_product_attention(q, k, v, bias, dropout_p=p)` computes, with the mask
+    from `keep_mask`. q, k, v (B, h, L, d); bias (B, 1, L, L) additive. The 1 / (1 - p) of the
+    kept weights is applied to the (smaller) output, which is the same product.
+    """
+    weights = torch.softmax((q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1) + bias, dim=-1)
+    if p == 0:
+        return weights @ v
+    return (weights * keep_mask(weights.shape, p, weights.dtype)) @ v * (1.0 / (1.0 - p))
 
 
 class CausalSelfAttention(nn.Module):
-    """Multi-head self-attention with a boolean (B, L, L) "may attend" mask."""
+    """Multi-head self-attention. `mask` (B, 1, L, L) is `attention_mask`'s boolean mask on the
+    fused path, or its `additive_bias` on the CPU training path."""
 
     def __init__(self, embed_dim: int, n_heads: int, dropout: float) -> None:
         super().__init__()
@@ -39,12 +120,15 @@ class CausalSelfAttention(nn.Module):
         self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
         self.proj = nn.Linear(embed_dim, embed_dim)
 
-    def forward(self, x: Tensor, allowed: Tensor) -> Tensor:
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         B, L, D = x.shape
-        q, k, v = self.qkv(x).view(B, L, 3, self.n_heads, D // self.n_heads).unbind(2)
-        out = F.scaled_dot_product_attention(
-            q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=allowed[:, None],
-            dropout_p=self.dropout if self.training else 0.0)
+        qkv = self.qkv(x).view(B, L, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # each (B, h, L, d)
+        if mask.dtype != torch.bool:  # the CausalTransformer chose the CPU training path
+            out = manual_attention(q, k, v, mask, self.dropout)
+        else:
+            out = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(out.transpose(1, 2).reshape(B, L, D))
 
 
@@ -58,10 +142,10 @@ class Block(nn.Module):
         self.ln2 = nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(nn.Linear(embed_dim, 4 * embed_dim), nn.GELU(),
                                  nn.Linear(4 * embed_dim, embed_dim))
-        self.drop = nn.Dropout(dropout)
+        self.drop = FastDropout(dropout)
 
-    def forward(self, x: Tensor, allowed: Tensor) -> Tensor:
-        x = x + self.drop(self.attn(self.ln1(x), allowed))
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        x = x + self.drop(self.attn(self.ln1(x), mask))
         return x + self.drop(self.mlp(self.ln2(x)))
 
 
@@ -76,9 +160,10 @@ class CausalTransformer(nn.Module):
                  max_timestep: int) -> None:
         super().__init__()
         self.max_timestep = max_timestep
+        self.dropout = dropout
         self.timestep_embedding = nn.Embedding(max_timestep, embed_dim)
         self.embed_ln = nn.LayerNorm(embed_dim)
-        self.embed_drop = nn.Dropout(dropout)
+        self.embed_drop = FastDropout(dropout)
         self.blocks = nn.ModuleList(Block(embed_dim, n_heads, dropout) for _ in range(n_layers))
         self.final_ln = nn.LayerNorm(embed_dim)
 
@@ -100,10 +185,9 @@ class CausalTransformer(nn.Module):
             P = prefix.shape[1]
             x = torch.cat([prefix, x], dim=1)
             valid = torch.cat([prefix_mask, valid], dim=1)
-        L = x.shape[1]
-        causal = torch.ones(L, L, dtype=torch.bool, device=x.device).tril()
-        eye = torch.eye(L, dtype=torch.bool, device=x.device)
-        allowed = (causal[None] & valid[:, None, :]) | eye[None]
+        allowed = attention_mask(valid)
+        if uses_cpu_training_path(x, self.training, self.dropout):
+            allowed = additive_bias(allowed, x.dtype)  # once per forward, shared by the layers
         x = self.embed_drop(self.embed_ln(x))
         for block in self.blocks:
             x = block(x, allowed)
