@@ -10,8 +10,12 @@ not depend on them), the same task, the same 20 jobs, on the same machine in one
   forward per step serves all of them;
 - one at a time: `n_envs=1`, one env and one batch-1 forward per step (how OSRL evaluates).
 
-Rounds alternate the two so that background load hits both alike. Episodes/s counts env
-construction and resets on both sides. The data (two Car tasks, random-policy episodes, for the
+Rounds alternate the two so that background load hits both alike. Building the envs (~0.15 s
+each: 20 for the batched side, 1 for the other) is timed apart from running the episodes (resets
+included); both figures are printed. `geodt eval` builds a task's envs once for all its seeds and
+targets (60 episodes by default), so the running figure is the one that rules there.
+
+The data (two Car tasks, random-policy episodes, for the
 prompts and state statistics) is the training benchmark's cached set. Target: batched >= 5x.
 """
 
@@ -59,12 +63,20 @@ def build(model_name: str):
     return data, Policy(model.to(device), device), config.model.context, prompt, device
 
 
-def timed_rollout(policy, data, task, jobs, n_envs: int, context: int, prompt: int) -> float:
-    from train.rollout import rollout
+def timed_rollout(policy, data, task, jobs, n_envs: int, context: int,
+                  prompt: int) -> tuple[float, float]:
+    """(seconds to build the envs, seconds to run the jobs on them)."""
+    from train.rollout import make_envs, rollout
 
     start = time.perf_counter()
-    rollout(policy, data, task, jobs, n_envs, context, prompt)
-    return time.perf_counter() - start
+    envs = make_envs(task.entry.env_id, n_envs)
+    built = time.perf_counter()
+    try:
+        rollout(policy, data, task, jobs, n_envs, context, prompt, envs=envs)
+    finally:
+        for env in envs:
+            env.close()
+    return built - start, time.perf_counter() - built
 
 
 def main(argv: list[str]) -> None:
@@ -81,20 +93,24 @@ def main(argv: list[str]) -> None:
             for e in range(args.episodes)]
     params = sum(p.numel() for p in policy.model.parameters())
     timings: dict[str, list[float]] = {"batched": [], "one at a time": []}
+    building: dict[str, list[float]] = {"batched": [], "one at a time": []}
     load_before = os.getloadavg()
     for round_index in range(args.rounds):
         for label, n_envs in (("batched", args.envs), ("one at a time", 1)):
-            seconds = timed_rollout(policy, data, task, jobs, n_envs, context, prompt)
+            build_s, seconds = timed_rollout(policy, data, task, jobs, n_envs, context, prompt)
             timings[label].append(seconds)
-            print(f"round {round_index + 1} {label}: {seconds:.1f} s", file=sys.stderr)
-    report(args, timings, params, context, prompt, device, load_before)
+            building[label].append(build_s)
+            print(f"round {round_index + 1} {label}: {build_s:.1f} s building envs, "
+                  f"{seconds:.1f} s running", file=sys.stderr)
+    report(args, timings, building, params, context, prompt, device, load_before)
 
 
-def report(args: argparse.Namespace, timings: dict[str, list[float]], params: int,
-           context: int, prompt: int, device, load_before: tuple[float, ...]) -> None:
+def report(args: argparse.Namespace, timings: dict[str, list[float]],
+           building: dict[str, list[float]], params: int, context: int, prompt: int, device,
+           load_before: tuple[float, ...]) -> None:
     import torch
 
-    rates = {k: [args.episodes / s for s in v] for k, v in timings.items()}
+    modes = (("batched", args.envs), ("one at a time", 1))
     print(f"- machine: nproc {os.cpu_count()}, {platform.processor() or platform.machine()}; "
           f"Python {platform.python_version()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, device {device}")
@@ -103,18 +119,30 @@ def report(args: argparse.Namespace, timings: dict[str, list[float]], params: in
           f"{params:,} parameters; task {args.task}; {args.episodes} episodes per side, "
           f"{args.rounds} alternating rounds")
     print()
-    print("| mode | envs stepped together | seconds per round | episodes/s (mean) |")
-    print("|---|---|---|---|")
-    for label, n_envs in (("batched", args.envs), ("one at a time", 1)):
-        seconds = ", ".join(f"{s:.1f}" for s in timings[label])
-        print(f"| {label} | {n_envs} | {seconds} | {statistics.mean(rates[label]):.2f} |")
-    speedup = statistics.mean(rates["batched"]) / statistics.mean(rates["one at a time"])
-    per_round = ", ".join(f"{b / s:.2f}" for b, s in zip(rates["batched"],
-                                                          rates["one at a time"], strict=True))
-    verdict = "PASS" if speedup >= MIN_SPEEDUP else "FAIL"
+    print("| mode | envs stepped together | seconds building envs | seconds running | "
+          "episodes/s running | episodes/s incl. building |")
+    print("|---|---|---|---|---|---|")
+    rates, with_build = {}, {}
+    for label, n_envs in modes:
+        run, build = timings[label], building[label]
+        rates[label] = [args.episodes / s for s in run]
+        with_build[label] = [args.episodes / (s + b) for s, b in zip(run, build, strict=True)]
+        print(f"| {label} | {n_envs} | {_join(build)} | {_join(run)} | "
+              f"{statistics.mean(rates[label]):.2f} | "
+              f"{statistics.mean(with_build[label]):.2f} |")
     print()
-    print(f"- batched / one at a time: {speedup:.2f}x (per round: {per_round}); target >= "
-          f"{MIN_SPEEDUP:g}x: {verdict}")
+    for name, values in (("running", rates), ("including env building", with_build)):
+        speedup = statistics.mean(values["batched"]) / statistics.mean(values["one at a time"])
+        per_round = ", ".join(f"{b / s:.2f}" for b, s in zip(values["batched"],
+                                                              values["one at a time"],
+                                                              strict=True))
+        verdict = "PASS" if speedup >= MIN_SPEEDUP else "FAIL"
+        print(f"- batched / one at a time, {name}: {speedup:.2f}x (per round: {per_round}); "
+              f"target >= {MIN_SPEEDUP:g}x: {verdict}")
+
+
+def _join(values: list[float]) -> str:
+    return ", ".join(f"{v:.1f}" for v in values)
 
 
 if __name__ == "__main__":

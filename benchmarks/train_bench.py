@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/train_bench.py [--steps 30] [--batch 64] [--context 20]
         [--skip-peer] [--rounds 2] [--big-steps 4] [--threads 2] [--profile 0]
+        [--peer-workers 0]
 
 Everything runs in one invocation on one machine, with the same torch thread count on both
 sides, and our and the peer's measurements interleaved round by round so that background load
@@ -11,11 +12,18 @@ hits all of them alike:
    (`osrl.algorithms.CDT` + `CDTTrainer.train_one_step`, osrl-lib 0.1.0 in the peer venv
    `benchmarks/.peer-osrl-venv`, run by `peer_osrl_cdt.py`) at the same batch, context and
    width (embed 128, 3 layers, 8 heads). Ours is timed over whole `trainer.train_step()` calls on
-   a manifest of real data, so it INCLUDES our data sampling; the peer has no access to that data
-   and is fed random tensors made before timing, so its figure EXCLUDES data loading, which
-   favours OSRL.
-2. GeoDT's step time against our CDT's, each at the same batch and its own Table 5 context and
-   prompt (GeoDT 20/20, CDT 10/0).
+   a manifest of real data, so it INCLUDES our data sampling. OSRL is measured twice:
+   - end to end: OSRL's own pipeline (`osrl.common.SequenceDataset` + a torch DataLoader at the
+     same batch, `--peer-workers` workers) over the same HDF5 files and the same train-split
+     episodes, a batch fetched inside every timed step, as OSRL's training script does. The
+     target is judged on this figure (both sides with their own data pipeline);
+   - model step only: `train_one_step` on random tensors made before timing (data loading
+     EXCLUDED), shown next to it and compared with our step minus its sampling seconds.
+2. GeoDT's step time against our CDT's at the same batch, (a) at equal context (our CDT at
+   `--context`, by default 20, GeoDT's Table 5 context): the geometry modules' overhead, on which
+   the target is judged; (b) each at its own Table 5 context and prompt (GeoDT 20/20, CDT 10/0),
+   shown next to it: Table 5 gives CDT context 10, half the tokens, which alone makes CDT's step
+   much shorter.
 3. The share of step time our runs spend sampling (`train_step` returns the sampling seconds).
 4. Samples/s at the paper's batch 512 for our CDT and GeoDT (fewer steps). The device is the
    trainer's `auto`: CUDA where present, else the CPU.
@@ -24,9 +32,9 @@ The data (generated once, cached under `benchmarks/.work/train/`): SafetyCarRun-
 SafetyCarCircle-v0, 20 random-policy episodes each (`collect.random_policy`), written with
 `dataset.io.write` and registered in a training manifest with `entry_for_file`/`upsert_entry`.
 
-Targets: our CDT >= 1.5x OSRL's samples/s; GeoDT <= 1.3x our CDT's step time; sampling < 10% of
-step time. The report is markdown on stdout (progress on stderr); the exit status is 0 whatever
-the outcome.
+Targets: our CDT >= 1.5x OSRL's samples/s (end to end); GeoDT <= 1.3x our CDT's step time (equal
+context); sampling < 10% of step time. The report is markdown on stdout (progress on stderr); the
+exit status is 0 whatever the outcome.
 """
 
 from __future__ import annotations
@@ -57,6 +65,7 @@ WORK = BENCH_DIR / ".work" / "train"
 MANIFEST = WORK / "car.yaml"
 PEER_VENV = BENCH_DIR / ".peer-osrl-venv"
 PEER_SCRIPT = BENCH_DIR / "peer_osrl_cdt.py"
+PEER_SPEC = WORK / "peer_data.json"  # the HDF5 files and train episodes fed to OSRL's pipeline
 
 TASKS = ("SafetyCarRun-v0", "SafetyCarCircle-v0")
 EPISODES = 20
@@ -68,11 +77,12 @@ PAPER_BATCH = 512
 
 # What osrl.algorithms needs to import, found by trying (osrl-lib 0.1.0 pins torch 1.13 and
 # more; the pins are ignored with --no-deps). fsrl is published on PyPI as fast-safe-rl.
-# OApackage (osrl.common.dataset's Pareto sampling) is left out: osrl only warns without it and
-# the training step does not use it.
+# OApackage (osrl.common.dataset's Pareto augmentation) is left out: osrl only warns without it,
+# and the peer turns that augmentation off (`augment_percent` 0 instead of the CDT config's 0.2).
 PEER_TORCH = "torch==2.13.0"
 PEER_NO_DEPS = ("osrl-lib==0.1.0", "fast-safe-rl==0.1.0")
-PEER_PACKAGES = ("numpy", "scipy", "gymnasium", "tqdm", "pyyaml", "tensorboard", "wandb")
+PEER_PACKAGES = ("numpy", "scipy", "gymnasium", "tqdm", "pyyaml", "tensorboard", "wandb",
+                 "h5py")  # h5py: reading the HDF5 files for OSRL's own data pipeline
 
 MIN_SPEEDUP_VS_OSRL = 1.5
 MAX_GEODT_RATIO = 1.3
@@ -121,12 +131,14 @@ class Timing:
     times: list[float] = field(default_factory=list)
     sampling: list[float] = field(default_factory=list)
     rounds: list[float] = field(default_factory=list)  # samples/s of each round
+    model_rounds: list[float] = field(default_factory=list)  # the same, sampling taken out
     error: str | None = None
 
     def add(self, times: list[float], sampling: list[float] | None = None) -> None:
         self.times += times
         self.sampling += sampling or []
         self.rounds.append(self.batch * len(times) / sum(times))
+        self.model_rounds.append(self.batch * len(times) / (sum(times) - sum(sampling or [])))
 
     @property
     def ok(self) -> bool:
@@ -148,6 +160,11 @@ class Timing:
     def sampling_share(self) -> float | None:
         return sum(self.sampling) / sum(self.times) if self.sampling else None
 
+    @property
+    def samples_per_s_without_sampling(self) -> float:
+        """Samples/s of the model step alone: the sampling seconds taken out."""
+        return self.batch * len(self.times) / (sum(self.times) - sum(self.sampling))
+
 
 @dataclass
 class Ours:
@@ -160,6 +177,7 @@ class Ours:
     timing: Timing = field(init=False)
     trainer: Any = None
     describe: str = ""
+    context: int = 0
 
     def __post_init__(self) -> None:
         self.timing = Timing(self.batch)
@@ -171,6 +189,7 @@ class Ours:
                                         f"train.batch_size={self.batch}"])
         self.trainer = Trainer(MANIFEST, config, folder / self.label.replace(" ", "-"))
         m = config.model.settings
+        self.context = m["context"]
         self.describe = (f"context {m['context']}, prompt {config.prompt.length}, embed "
                          f"{m['embed_dim']}, {m['n_layers']} layers, {m['n_heads']} heads, "
                          f"dropout {m['dropout']}")
@@ -205,22 +224,55 @@ def ensure_peer_venv() -> tuple[Path | None, str]:
                             peer_env(1))
 
 
+def ensure_peer_h5py(python: Path) -> str:
+    """"" once h5py imports in the peer venv (installed there with its pip if missing: venvs
+    built before the end-to-end measurement lack it), else why not."""
+    probe = [str(python), "-c", "import h5py"]
+    install = [str(python), "-m", "pip", "install", "-q", "h5py"]
+    try:
+        if subprocess.run(probe, capture_output=True, timeout=120).returncode == 0:
+            return ""
+        subprocess.run(install, check=True, capture_output=True, text=True,
+                       timeout=peer_venv.BUILD_TIMEOUT_S)
+        subprocess.run(probe, check=True, capture_output=True, timeout=120)
+    except subprocess.CalledProcessError as exc:
+        return f"h5py for the peer: `{' '.join(exc.cmd[:5])}` failed: {exc.stderr!s:.200}"
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"h5py for the peer: {exc}"
+    return ""
+
+
+def write_peer_spec(data: Any) -> Path:
+    """The data OSRL's pipeline reads: each task's HDF5 file and its train-split episodes (the
+    rows our sampler draws from), and the padded state dim."""
+    spec = {"state_dim": data.state_dim, "files": [
+        {"path": str(task.entry.resolved_path()),
+         "episodes": [[int(s), int(n)] for s, n in zip(task.train.starts, task.train.lengths,
+                                                       strict=True)]}
+        for task in data.tasks]}
+    PEER_SPEC.write_text(json.dumps(spec))
+    return PEER_SPEC
+
+
 def run_peer(python: Path, timing: Timing, args: argparse.Namespace, state_dim: int,
-             act_dim: int) -> dict:
-    """One peer process: `args.steps` timed OSRL CDT steps; returns its JSON report."""
+             act_dim: int, spec: Path | None = None) -> dict:
+    """One peer process: `args.steps` timed OSRL CDT steps, on random tensors or (with `spec`)
+    from OSRL's own data pipeline; returns its JSON report."""
     cmd = [str(python), str(PEER_SCRIPT), "--batch", str(args.batch), "--context",
            str(args.context), "--steps", str(args.steps), "--warmup", str(args.warmup),
            "--threads", str(args.threads), "--state-dim", str(state_dim), "--act-dim",
            str(act_dim), "--embed-dim", str(WIDTH["embed_dim"]), "--layers",
            str(WIDTH["n_layers"]), "--heads", str(WIDTH["n_heads"]), "--seed",
            str(len(timing.rounds))]
+    if spec is not None:
+        cmd += ["--data", str(spec), "--num-workers", str(args.peer_workers)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S,
                           env=peer_env(args.threads), cwd=ROOT)
     if proc.returncode != 0:
         tail = " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-3:])
         raise RuntimeError(f"peer exit {proc.returncode}: {tail}")
     report = json.loads(proc.stdout.strip().splitlines()[-1])
-    timing.add(report["times"])
+    timing.add(report["times"], report["fetch"] if spec is not None else None)
     return report
 
 
@@ -283,6 +335,16 @@ def verdict(ok: bool | None) -> str:
     return "n/a" if ok is None else ("PASS" if ok else "FAIL")
 
 
+def ratio_text(value: float | None, rounds: str = "") -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:.2f}x" + (f" (per round: {rounds})" if rounds else "")
+
+
+def per_round(a: list[float], b: list[float]) -> str:
+    return ", ".join(f"{x / y:.2f}" for x, y in zip(a, b, strict=False))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=30, help="timed steps per round")
@@ -295,6 +357,9 @@ def main() -> None:
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also cProfile N train_step calls of our CDT and GeoDT")
     parser.add_argument("--skip-peer", action="store_true", help="do not measure OSRL's CDT")
+    parser.add_argument("--peer-workers", type=int, default=0,
+                        help="DataLoader workers of OSRL's pipeline (OSRL's default is 8; 0 "
+                        "loads in the training process, as ours does)")
     args = parser.parse_args()
 
     load_before = load()
@@ -305,12 +370,15 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
 
+    osrl_data, osrl_random = Timing(args.batch), Timing(args.batch)
     peer_python, peer_note = None, "skipped (--skip-peer)"
     if not args.skip_peer:
         peer_python, why = ensure_peer_venv()
         if peer_python is None:
             peer_note = f"not measured: {why}"
             print(f"OSRL peer venv unavailable: {why}", file=sys.stderr)
+        else:
+            osrl_data.error = ensure_peer_h5py(peer_python) or None
 
     width = [f"model.{k}={v}" for k, v in WIDTH.items()]
     same = [*width, f"model.context={args.context}", "prompt.length=0"]
@@ -319,24 +387,33 @@ def main() -> None:
     geodt_t5 = Ours("GeoDT (Table 5)", "geodt", width, args.batch)
     cdt_big = Ours("our CDT (Table 5)", "cdt", width, PAPER_BATCH)
     geodt_big = Ours("GeoDT (Table 5)", "geodt", width, PAPER_BATCH)
-    osrl = Timing(args.batch)
     runs = [cdt_same, cdt_t5, geodt_t5]
     folder = WORK / "runs"
     for run in [*runs, cdt_big, geodt_big]:
         run.build(folder)
     data = cdt_same.trainer.data
     device = cdt_same.trainer.device
+    spec = write_peer_spec(data)
 
     peer_report: dict = {}
+    peer_data_report: dict = {}
     for r in range(args.rounds):
         print(f"round {r + 1}/{args.rounds} ...", file=sys.stderr, flush=True)
         cdt_same.run(args.steps, args.warmup)
-        if peer_python is not None and osrl.error is None:
+        for timing, peer_spec in ((osrl_data, spec), (osrl_random, None)):
+            if peer_python is None or timing.error is not None:
+                continue
             try:
-                peer_report = run_peer(peer_python, osrl, args, data.state_dim, data.act_dim)
-            except (RuntimeError, subprocess.TimeoutExpired, ValueError) as exc:
-                osrl.error = str(exc)
+                report = run_peer(peer_python, timing, args, data.state_dim, data.act_dim,
+                                  peer_spec)
+            except (RuntimeError, subprocess.TimeoutExpired, ValueError, KeyError) as exc:
+                timing.error = str(exc)
                 print(f"OSRL peer failed: {exc}", file=sys.stderr)
+                continue
+            if peer_spec is None:
+                peer_report = report
+            else:
+                peer_data_report = report
         cdt_t5.run(args.steps, args.warmup)
         geodt_t5.run(args.steps, args.warmup)
     print(f"batch {PAPER_BATCH} ...", file=sys.stderr, flush=True)
@@ -349,29 +426,41 @@ def main() -> None:
             profiles.append((run, profile_steps(run, args.profile)))
     load_after = load()
 
-    if peer_report:
-        peer_note = (f"`{PEER_VENV.relative_to(ROOT)}`: osrl-lib {peer_report['osrl']}, "
-                     f"fast-safe-rl {peer_report['fsrl']} (both `--no-deps`), torch "
-                     f"{peer_report['torch']}, device {peer_report['device']}, "
-                     f"{peer_report['threads']} threads, {peer_report['parameters']:,} "
-                     "parameters")
-    elif osrl.error:
-        peer_note = f"not measured: {osrl.error}"
-    if osrl.error:
-        osrl.times.clear()
+    report = peer_report or peer_data_report
+    if report:
+        h5py = peer_data_report.get("h5py")
+        peer_note = (f"`{PEER_VENV.relative_to(ROOT)}`: osrl-lib {report['osrl']}, "
+                     f"fast-safe-rl {report['fsrl']} (both `--no-deps`), torch "
+                     f"{report['torch']}" + (f", h5py {h5py}" if h5py else "") + ", device "
+                     f"{report['device']}, {report['threads']} threads, "
+                     f"{report['parameters']:,} parameters")
+    elif osrl_random.error or osrl_data.error:
+        peer_note = f"not measured: {osrl_random.error or osrl_data.error}"
+    for timing in (osrl_data, osrl_random):
+        if timing.error:
+            timing.times.clear()
     ours_params = sum(p.numel() for p in cdt_same.trainer.model.parameters())
 
     # --- ratios and targets
-    speedup = cdt_same.timing.samples_per_s / osrl.samples_per_s if osrl.ok else None
-    geo_ratio = geodt_t5.timing.step_s / cdt_t5.timing.step_s
+    ours = cdt_same.timing
+    speedup = ours.samples_per_s / osrl_data.samples_per_s if osrl_data.ok else None
+    model_speedup = (ours.samples_per_s_without_sampling / osrl_random.samples_per_s
+                     if osrl_random.ok else None)
+    equal_context = geodt_t5.context == cdt_same.context
     geo_same_ratio = geodt_t5.timing.step_s / cdt_same.timing.step_s
+    geo_t5_ratio = geodt_t5.timing.step_s / cdt_t5.timing.step_s
+    cdt_context_ratio = cdt_same.timing.step_s / cdt_t5.timing.step_s
     shares = [(run.label, run.timing.sampling_share) for run in runs]
-    per_round_speedup = ", ".join(f"{a / b:.2f}" for a, b in
-                                  zip(cdt_same.timing.rounds, osrl.rounds, strict=False))
-    per_round_geo = ", ".join(f"{b / a:.2f}" for a, b in
-                              zip(geodt_t5.timing.rounds, cdt_t5.timing.rounds, strict=True))
+    round_speedup = per_round(ours.rounds, osrl_data.rounds)
+    round_model = per_round(ours.model_rounds, osrl_random.rounds)
+    round_geo_same = per_round(cdt_same.timing.rounds, geodt_t5.timing.rounds)
+    round_geo_t5 = per_round(cdt_t5.timing.rounds, geodt_t5.timing.rounds)
+    workers = (f"{args.peer_workers} DataLoader workers" if args.peer_workers
+               else "DataLoader with 0 workers (loading in the training process, as ours)")
 
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    peer_config = (f"context {args.context}, embed {WIDTH['embed_dim']}, {WIDTH['n_layers']} "
+                   f"layers, {WIDTH['n_heads']} heads, dropout 0.1")
     lines = [
         "## Training throughput (`benchmarks/train_bench.py`)",
         "",
@@ -386,33 +475,45 @@ def main() -> None:
         f"{data.state_dim}, act dim {data.act_dim}); {data_note} under "
         f"`{WORK.relative_to(ROOT)}/`",
         f"- OSRL peer: {peer_note}",
-        f"- method: {args.rounds} interleaved rounds (our CDT, OSRL CDT, our CDT Table 5, "
-        f"GeoDT Table 5) of {args.steps} timed steps each after {args.warmup} untimed warmup "
-        f"steps per block; batch {PAPER_BATCH}: {args.big_steps} timed steps after 1 warmup. "
-        "samples/s = batch x steps / seconds of the timed steps.",
+        f"- method: {args.rounds} interleaved rounds (our CDT, OSRL CDT with its own data "
+        "pipeline, OSRL CDT on random tensors, our CDT Table 5, GeoDT Table 5) of "
+        f"{args.steps} timed steps each after {args.warmup} untimed warmup steps per block; "
+        f"batch {PAPER_BATCH}: {args.big_steps} timed steps after 1 warmup. samples/s = batch x "
+        "steps / seconds of the timed steps.",
         f"- ours: whole `Trainer.train_step()` (sampling from the real data included), "
-        f"{ours_params:,} parameters in our CDT (context {args.context}); OSRL: "
-        "`CDTTrainer.train_one_step` on random tensors made before timing, so OSRL's figure "
-        "EXCLUDES data loading, which favours OSRL",
+        f"{ours_params:,} parameters in our CDT (context {args.context}). OSRL end to end: "
+        "`next(loader)` + `CDTTrainer.train_one_step` per timed step, the loader being "
+        f"`osrl.common.SequenceDataset` (CDT config defaults; Pareto augmentation off: no "
+        f"OApackage) in a {workers}, over the same HDF5 files and train-split episodes "
+        f"(`{PEER_SPEC.relative_to(ROOT)}`). OSRL model step only: `train_one_step` on random "
+        "tensors made before timing (loading excluded); compared with our step minus its "
+        "sampling seconds.",
         "",
         f"### Side by side at batch {args.batch}",
         "",
         markdown(["run", "configuration", "batch", "mean step s", "median step s",
                   "samples/s", "sampling share", "samples/s per round"],
-                 [timing_row(cdt_same.label, cdt_same.describe, cdt_same.timing),
-                  timing_row("OSRL CDT (osrl-lib 0.1.0)",
-                             f"context {args.context}, embed {WIDTH['embed_dim']}, "
-                             f"{WIDTH['n_layers']} layers, {WIDTH['n_heads']} heads, "
-                             "dropout 0.1", osrl, "excluded"),
+                 [timing_row(cdt_same.label, cdt_same.describe, ours),
+                  timing_row("OSRL CDT (osrl-lib 0.1.0), own data pipeline", peer_config,
+                             osrl_data),
+                  timing_row("OSRL CDT (osrl-lib 0.1.0), random tensors", peer_config,
+                             osrl_random, "excluded"),
                   timing_row(cdt_t5.label, cdt_t5.describe, cdt_t5.timing),
                   timing_row(geodt_t5.label, geodt_t5.describe, geodt_t5.timing)]),
         "",
-        f"- our CDT / OSRL CDT samples/s (context {args.context}): "
-        + (f"{speedup:.2f}x (per round: {per_round_speedup})" if speedup is not None
-           else "n/a"),
-        f"- GeoDT / our CDT step time, each at its Table 5 context/prompt: {geo_ratio:.2f}x "
-        f"(per round: {per_round_geo}); GeoDT (Table 5) / our CDT at context {args.context}: "
-        f"{geo_same_ratio:.2f}x",
+        "- the sampling share of the OSRL pipeline row is its batch fetch (`next(loader)` and "
+        "the move to the device) over its step time",
+        f"- our CDT / OSRL CDT samples/s, end to end, each with its own data pipeline (context "
+        f"{args.context}): {ratio_text(speedup, round_speedup)}",
+        f"- our CDT / OSRL CDT samples/s, model step only (our sampling seconds taken out; "
+        f"OSRL on random tensors): {ratio_text(model_speedup, round_model)}",
+        f"- GeoDT (Table 5, context {geodt_t5.context}) / our CDT at context {cdt_same.context} "
+        f"step time{' (equal context)' if equal_context else ''}: {geo_same_ratio:.2f}x "
+        f"(per round: {round_geo_same})",
+        f"- GeoDT / our CDT step time, each at its Table 5 context/prompt (GeoDT "
+        f"{geodt_t5.context}, CDT {cdt_t5.context}): {geo_t5_ratio:.2f}x (per round: "
+        f"{round_geo_t5}); our CDT alone is {cdt_context_ratio:.2f}x slower at context "
+        f"{cdt_same.context} than at {cdt_t5.context}",
         "",
         f"### Paper's batch {PAPER_BATCH} on this machine ({device})",
         "",
@@ -421,7 +522,7 @@ def main() -> None:
                  [timing_row(cdt_big.label, cdt_big.describe, cdt_big.timing),
                   timing_row(geodt_big.label, geodt_big.describe, geodt_big.timing)]),
         "",
-        f"- GeoDT / our CDT step time at batch {PAPER_BATCH}: "
+        f"- GeoDT / our CDT step time at batch {PAPER_BATCH}, each at its Table 5 settings: "
         f"{geodt_big.timing.step_s / cdt_big.timing.step_s:.2f}x",
         "- on a GPU machine the same script reports these figures on CUDA (the trainer's "
         "device `auto` selects CUDA when present)"
@@ -431,13 +532,18 @@ def main() -> None:
         "### Targets",
         "",
         markdown(["target", "measured", "threshold", "result"], [
-            [f"our CDT samples/s vs OSRL's (batch {args.batch}, context {args.context})",
-             f"{speedup:.2f}x" if speedup is not None else "not measured",
+            [f"our CDT samples/s vs OSRL's, end to end with each side's own data pipeline "
+             f"(batch {args.batch}, context {args.context})",
+             (f"{speedup:.2f}x" if speedup is not None else "not measured")
+             + (f" (model step only: {model_speedup:.2f}x)" if model_speedup is not None
+                else ""),
              f">= {MIN_SPEEDUP_VS_OSRL}x",
              verdict(None if speedup is None else speedup >= MIN_SPEEDUP_VS_OSRL)],
-            [f"GeoDT step time vs our CDT's (batch {args.batch}, Table 5 each)",
-             f"{geo_ratio:.2f}x", f"<= {MAX_GEODT_RATIO}x",
-             verdict(geo_ratio <= MAX_GEODT_RATIO)],
+            [f"GeoDT step time vs our CDT's at {'equal' if equal_context else 'unequal'} "
+             f"context (batch {args.batch}, context {geodt_t5.context} / {cdt_same.context})",
+             f"{geo_same_ratio:.2f}x (Table 5 settings, CDT at context {cdt_t5.context}: "
+             f"{geo_t5_ratio:.2f}x)", f"<= {MAX_GEODT_RATIO}x",
+             verdict(geo_same_ratio <= MAX_GEODT_RATIO) if equal_context else "n/a"],
             *[[f"sampling share of step time, {label}", pct(share),
                f"< {MAX_SAMPLING_SHARE:.0%}", verdict(share < MAX_SAMPLING_SHARE)]
               for label, share in shares],

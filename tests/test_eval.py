@@ -35,10 +35,10 @@ def car_manifest(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def runs(car_manifest: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A tiny GeoDT and a tiny CDT trained for a few steps on the two Car tasks."""
+    """A tiny GeoDT, CDT and Prompt-DT trained for a few steps on the two Car tasks."""
     folder = tmp_path_factory.mktemp("eval-runs")
     out = {}
-    for model in ("geodt", "cdt"):
+    for model in ("geodt", "cdt", "pdt"):
         out[model] = folder / model
         train(car_manifest, [f"model.name={model}", "train.steps=20", "model.context=5"],
               out[model])
@@ -154,6 +154,16 @@ def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
     assert first["tasks"][RUN]["target_cost"] == 10.0  # default: kappa
     assert first["tasks"][RUN]["target_return"] == pytest.approx(run.data.tasks[
         [t.entry.env_id for t in run.data.tasks].index(RUN)].entry.reward_range[1])
+
+
+def test_prompt_dt_evaluates_with_eval_split_prompts(runs: dict[str, Path]) -> None:
+    from train.evaluate import evaluate
+
+    run = load_run(runs["pdt"])
+    assert run.prompt == 5 and run.config.model.name == "pdt"
+    result = evaluate(run, seeds=[0], episodes=1, n_envs=1, tasks=[RUN])
+    [episode] = result["tasks"][RUN]["episodes"]
+    assert episode["length"] == 200 and np.isfinite(episode["return"])
 
 
 def test_sweep_writes_curves_and_plots(runs: dict[str, Path], tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ from train.models import (
     count_parameters,
     parameter_groups,
     random_batch,
+    transformer,
 )
 from train.models.batch import PROMPT_FIELDS
 from train.models.context import (
@@ -31,6 +32,7 @@ from train.models.decomposition import (
     geometry_target,
 )
 from train.models.policy import policy_loss
+from train.models.transformer import FastDropout, keep_mask
 
 D_STATE, D_ACT, B, H, K = 6, 2, 3, 5, 4
 TINY = dict(state_dim=D_STATE, act_dim=D_ACT, embed_dim=16, n_layers=2, n_heads=2,
@@ -453,3 +455,141 @@ def test_table5_parameter_counts_are_stable() -> None:
     counts = {name: count_parameters(build_model(name, {"state_dim": 39, "act_dim": 2}))
               for name in ("geodt", "cdt", "pdt")}
     assert counts == {"geodt": 970_579, "cdt": 729_990, "pdt": 863_365}
+
+
+# ---------------------------------------------------------------- the CPU training path
+
+
+def path_masks() -> tuple[torch.Tensor, torch.Tensor]:
+    """`attention_mask` over a 4-token prefix + 8 trajectory tokens: sample 0 has its last 2
+    prefix tokens padded, sample 1 its first 4 trajectory tokens (left padding)."""
+    valid = torch.ones(3, 12, dtype=torch.bool)
+    valid[0, 2:4] = False
+    valid[1, 4:8] = False
+    allowed = transformer.attention_mask(valid)
+    return allowed, transformer.additive_bias(allowed, torch.float32)
+
+
+def test_manual_attention_equals_sdpa_without_dropout() -> None:
+    allowed, bias = path_masks()
+    g = torch.Generator().manual_seed(0)
+    qkv = [torch.randn(3, 2, 12, 8, generator=g, requires_grad=True) for _ in range(3)]
+    grad = torch.randn(3, 2, 12, 8, generator=g)
+    ours = transformer.manual_attention(*qkv, bias, 0.0)
+    ours_grads = torch.autograd.grad(ours, qkv, grad)
+    fused = torch.nn.functional.scaled_dot_product_attention(*qkv, attn_mask=allowed)
+    fused_grads = torch.autograd.grad(fused, qkv, grad)
+    assert torch.allclose(ours, fused, atol=1e-6)
+    for a, b in zip(ours_grads, fused_grads, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_cpu_training_path_equals_fused_path_at_p0(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The whole transformer (prefix, padded keys, shared bias) through the manual path, forced
+    at p = 0 in training mode, against the fused path in eval mode."""
+    torch.manual_seed(0)
+    model = transformer.CausalTransformer(16, 2, 2, dropout=0.0, max_timestep=50)
+    g = torch.Generator().manual_seed(1)
+    tokens, prefix = torch.randn(3, 2, 4, 16, generator=g), torch.randn(3, 4, 16, generator=g)
+    timesteps = torch.randint(0, 50, (3, 2), generator=g)
+    allowed, _ = path_masks()
+    prefix_mask, mask = allowed[:, 0, -1, :4].clone(), allowed[:, 0, -1, 4::4].clone()
+    assert not prefix_mask.all() and not mask.all()
+    fused = model.eval()(tokens, timesteps, mask, prefix, prefix_mask)
+    calls = []
+
+    def counted(*args: object) -> torch.Tensor:
+        calls.append(1)
+        return manual(*args)
+
+    manual = transformer.manual_attention
+    monkeypatch.setattr(transformer, "manual_attention", counted)
+    monkeypatch.setattr(transformer, "uses_cpu_training_path",
+                        lambda x, training, p: training and x.device.type == "cpu")
+    ours = model.train()(tokens, timesteps, mask, prefix, prefix_mask)
+    assert len(calls) == 2  # one per layer
+    assert torch.allclose(ours, fused, atol=1e-5)
+
+
+@pytest.mark.parametrize("p", [0.1, 0.5, 0.9])
+def test_keep_mask_drop_rate(p: float) -> None:
+    torch.manual_seed(0)
+    n = 2**24
+    exact = round(p * 2**32) / 2**32  # the mask's drop probability, by construction
+    assert abs(exact - p) <= 2**-33
+    mask = keep_mask((n,), p, torch.float64)
+    assert set(torch.unique(mask).tolist()) <= {0.0, 1.0}
+    dropped = 1.0 - mask.mean().item()
+    # 6 standard deviations of the drop rate of n independent draws (about 4e-4 at p = 0.5).
+    assert abs(dropped - exact) < 6 * math.sqrt(p * (1 - p) / n)
+
+
+def test_fast_dropout_scales_kept_values() -> None:
+    torch.manual_seed(0)
+    p, n = 0.1, 2**22
+    x = torch.ones(n, requires_grad=True)
+    drop = FastDropout(p).train()
+    y = drop(x)
+    assert torch.unique(y).tolist() == pytest.approx([0.0, 1 / (1 - p)])
+    assert abs(y.mean().item() - 1.0) < 6 * math.sqrt(p / (1 - p) / n)  # E[y] = x
+    y.sum().backward()
+    assert torch.equal(x.grad, y.detach())  # the gradient passes through the same mask
+    assert torch.equal(drop.eval()(x), x)
+
+
+def test_manual_attention_dropout_scales_kept_weights() -> None:
+    """With v = I the output is the dropped weight matrix: every allowed weight is either 0 or
+    its undropped value / (1 - p), and a fraction p of them is 0."""
+    torch.manual_seed(0)
+    p, L = 0.1, 16
+    valid = torch.rand(64, L) > 0.2
+    bias = transformer.additive_bias(transformer.attention_mask(valid), torch.float32)
+    q, k = torch.randn(64, 4, L, L), torch.randn(64, 4, L, L)
+    v = torch.eye(L).expand(64, 4, L, L)
+    w = transformer.manual_attention(q, k, v, bias, 0.0)
+    out = transformer.manual_attention(q, k, v, bias, p)
+    kept, allowed = out != 0, w > 0
+    assert not (kept & ~allowed).any()
+    assert torch.allclose(out[kept], w[kept] / (1 - p), rtol=1e-5, atol=0)
+    n = int(allowed.sum())
+    rate = 1 - kept[allowed].double().mean().item()
+    assert abs(rate - p) < 6 * math.sqrt(p * (1 - p) / n)
+
+
+def test_dropout_is_seeded() -> None:
+    model = tiny("cdt", dropout=0.1).train()
+    batch = make_batch()
+
+    def run(seed: int) -> torch.Tensor:
+        torch.manual_seed(seed)
+        return model(batch).action_mean
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.allclose(run(3), run(4))
+    assert not torch.allclose(run(3), model.eval()(batch).action_mean)
+
+
+@pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
+def test_padding_and_causality_with_dropout(name: str, overrides: dict) -> None:
+    """The existing padding and causality checks in training mode, dropout 0.1 (the CPU training
+    path); the same seed before each forward gives both the same dropout masks."""
+    model = tiny(name, dropout=0.1, **overrides).train()
+
+    def run(batch: ModelBatch) -> torch.Tensor:
+        torch.manual_seed(11)
+        return model(batch).action_mean
+
+    batch = make_batch()
+    real = batch.mask
+    assert torch.allclose(run(batch)[real], run(perturb_padding(batch))[real], atol=1e-5)
+    batch, t = make_batch(pad=False), 2
+    future = torch.zeros(B, H, dtype=torch.bool)
+    future[:, t + 1:] = True
+    g = torch.Generator().manual_seed(5)
+    acts = torch.where(future[..., None] | (torch.arange(H) == t)[None, :, None],
+                       torch.randn(batch.actions.shape, generator=g) * 3, batch.actions)
+    other = batch.replace(actions=acts, returns_to_go=torch.where(
+        future, batch.returns_to_go + 3, batch.returns_to_go))
+    a, b = run(batch), run(other)
+    assert torch.allclose(a[:, : t + 1], b[:, : t + 1], atol=1e-5)
+    assert not torch.allclose(a[:, t + 1], b[:, t + 1], atol=1e-4)

@@ -34,7 +34,7 @@ from dataset.sampling import sample_prompts
 from train.data import MultiTaskData, TaskData
 from train.models.batch import ModelBatch
 
-__all__ = ["EpisodeOutcome", "Job", "Policy", "Target", "job_seed", "rollout"]
+__all__ = ["EpisodeOutcome", "Job", "Policy", "Target", "job_seed", "make_envs", "rollout"]
 
 Arrays = dict[str, np.ndarray]
 
@@ -79,7 +79,7 @@ class Policy:
         self.model = model.eval()
         self.device = device
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def __call__(self, arrays: Arrays) -> np.ndarray:
         batch = ModelBatch(**{k: torch.as_tensor(v, device=self.device)
                               for k, v in arrays.items()})
@@ -189,14 +189,26 @@ class Slots:
                               int(self.step[slot]))
 
 
+def make_envs(env_id: str, n: int) -> list[ReproducibleEnv]:
+    """`n` environments of one task for `rollout` (building one takes ~0.15 s: reuse them)."""
+    return [ReproducibleEnv(env_id, seed=0) for _ in range(n)]
+
+
 def rollout(policy: Callable[[Arrays], np.ndarray], data: MultiTaskData, task: TaskData,
             jobs: Iterable[Job], n_envs: int, context: int, prompt: int,
-            on_episode: Callable[[EpisodeOutcome], None] | None = None) -> list[EpisodeOutcome]:
-    """Run every job in the task's real environment, `n_envs` at a time; outcomes in job order."""
+            on_episode: Callable[[EpisodeOutcome], None] | None = None,
+            envs: list[ReproducibleEnv] | None = None) -> list[EpisodeOutcome]:
+    """Run every job in the task's real environment, `n_envs` at a time; outcomes in job order.
+
+    `envs` (at least `n_envs` of the task) are used and left open; by default they are built
+    here and closed at the end.
+    """
     queue = deque(jobs)
-    total = len(queue)
-    n = max(1, min(n_envs, total))
-    envs = [ReproducibleEnv(task.entry.env_id, seed=0) for _ in range(n)]
+    n = max(1, min(n_envs, len(queue)))
+    owned = envs is None
+    envs = make_envs(task.entry.env_id, n) if envs is None else envs[:n]
+    if len(envs) < n or any(env.env_id != task.entry.env_id for env in envs):
+        raise ValueError(f"rollout needs {n} envs of {task.entry.env_id}")
     slots = Slots(data, task, n, context, prompt)
     obs = np.zeros((n, task.obs_dim), np.float32)
     low, high = envs[0].action_space.low, envs[0].action_space.high
@@ -221,8 +233,9 @@ def rollout(policy: Callable[[Arrays], np.ndarray], data: MultiTaskData, task: T
                         on_episode(outcome)
                     active[row] = _start_next(row, queue, envs, slots, obs)
     finally:
-        for env in envs:
-            env.close()
+        if owned:
+            for env in envs:
+                env.close()
     return [done[job] for job in order]
 
 

@@ -26,7 +26,8 @@ layers, and every dropout (attention weights, residuals, embeddings) takes its m
 random bits (`keep_mask`, several times cheaper than `bernoulli_`). The model is the same: the
 same p in the same places, kept values scaled by 1 / (1 - p). On CUDA, where dropout is fast,
 and whenever dropout is off (eval mode, p = 0), the fused `F.scaled_dot_product_attention` and
-`nn.Dropout` run. Both paths draw from torch's generator, so runs stay seeded and reproducible.
+`nn.Dropout` run. Both paths take their randomness from torch's default generator, so runs stay
+seeded and reproducible (the two paths draw different masks, so CPU and CUDA runs differ).
 """
 
 from __future__ import annotations
@@ -47,27 +48,23 @@ def uses_cpu_training_path(x: Tensor, training: bool, p: float) -> bool:
     return training and 0 < p < 1 and x.device.type == "cpu"
 
 
-# dtypes numpy can write the mask in directly (torch's own bool -> float cast is slow on the CPU)
-NUMPY_MASK_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bool)
-
-
 def keep_mask(shape: tuple[int, ...], p: float, dtype: torch.dtype = torch.float32) -> Tensor:
-    """Dropout keep mask of `shape` on the CPU, 1 (True) to keep and 0 (False) to drop: each
-    element is dropped with probability exactly round(p * 2**32) / 2**32, within 2**-33 (about
+    """Dropout keep mask of `shape` on the CPU, 1 to keep and 0 to drop: each element is dropped
+    independently with probability exactly round(p * 2**32) / 2**32, within 2**-33 (about
     1.2e-10) of p.
 
-    Each element compares 32 uniformly random bits with a threshold. The bits come from numpy's
-    SFC64 generator (about twice as fast per bit as torch's CPU generator), seeded with 126 bits
-    drawn from torch's default generator, so `torch.manual_seed` fixes every mask and saved torch
-    RNG states resume them. numpy writes the comparison straight into `dtype`.
+    Each element compares 32 uniformly random bits (an int32) with a threshold. The bits come from
+    numpy's SFC64 generator (about twice as fast per bit as torch's CPU generator), seeded with 126
+    bits drawn from torch's default generator, so `torch.manual_seed` fixes every mask and saved
+    torch RNG states resume them. numpy writes the float32 0/1 result over the bits in place
+    (torch's bool -> float cast is slow on the CPU).
     """
     n = math.prod(shape)
     seed = torch.empty(2, dtype=torch.int64).random_().tolist()  # two 63-bit draws
-    bits = np.random.SFC64(seed).random_raw((n + 1) // 2).view(np.int32)[:n]
-    threshold = round(p * 2**32) - 2**31
-    out = torch.empty(shape, dtype=dtype if dtype in NUMPY_MASK_DTYPES else torch.bool)
-    np.greater_equal(bits, threshold, out=out.numpy().reshape(n), casting="unsafe")
-    return out.to(dtype)
+    bits = np.random.SFC64(seed).random_raw((n + 1) // 2).view(np.int32)
+    keep = bits.view(np.float32)
+    np.greater_equal(bits, round(p * 2**32) - 2**31, out=keep, casting="unsafe")
+    return torch.from_numpy(keep[:n]).view(shape).to(dtype)
 
 
 class FastDropout(nn.Dropout):
@@ -95,15 +92,27 @@ def additive_bias(allowed: Tensor, dtype: torch.dtype) -> Tensor:
 
 
 def manual_attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor, p: float) -> Tensor:
-    """softmax(q k^T / sqrt(d) + bias) with dropout p on the weights, times v.
+    """softmax(q k^T / sqrt(d) + bias) with dropout p on the weights, times v: what
+    `F.scaled_dot_product_attention(q, k, v, bias, dropout_p=p)` computes, with masks from
+    `keep_mask`. q, k, v (B, h, L, d); bias (B, 1, L, L) additive and causal (-inf above the
+    diagonal, as `attention_mask` makes it).
 
-    What `F.scaled_dot_product_attention(q, k, v, bias, dropout_p=p)` computes, with the mask
-    from `keep_mask`. q, k, v (B, h, L, d); bias (B, 1, L, L) additive. The 1 / (1 - p) of the
-    kept weights is applied to the (smaller) output, which is the same product.
+    Causal attention is block lower-triangular: the first half of the queries sees no key of the
+    second half, so those rows are computed against the first half of the keys only, a quarter
+    less work on the L x L weights (their softmax is unchanged: the skipped keys weigh exactly 0).
     """
+    half = q.shape[-2] // 2
+    if half == 0:
+        return _attend(q, k, v, bias, p)
+    top = _attend(q[..., :half, :], k[..., :half, :], v[..., :half, :], bias[..., :half, :half], p)
+    return torch.cat([top, _attend(q[..., half:, :], k, v, bias[..., half:, :], p)], dim=-2)
+
+
+def _attend(q: Tensor, k: Tensor, v: Tensor, bias: Tensor, p: float) -> Tensor:
     weights = torch.softmax((q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1) + bias, dim=-1)
     if p == 0:
         return weights @ v
+    # The 1 / (1 - p) of the kept weights goes on the (smaller) output: the same product.
     return (weights * keep_mask(weights.shape, p, weights.dtype)) @ v * (1.0 / (1.0 - p))
 
 
@@ -123,10 +132,12 @@ class CausalSelfAttention(nn.Module):
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
         B, L, D = x.shape
         qkv = self.qkv(x).view(B, L, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # each (B, h, L, d)
         if mask.dtype != torch.bool:  # the CausalTransformer chose the CPU training path
+            # One copy to contiguous q, k, v (B, h, L, d) saves several inside the matmuls.
+            q, k, v = qkv.contiguous().unbind(0)
             out = manual_attention(q, k, v, mask, self.dropout)
         else:
+            q, k, v = qkv.unbind(0)
             out = F.scaled_dot_product_attention(
                 q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(out.transpose(1, 2).reshape(B, L, D))
