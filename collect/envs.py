@@ -73,7 +73,10 @@ def seed_global_modules(rng: np.random.Generator) -> int:
 class ReproducibleEnv(gym.Wrapper):
     """A Bullet env whose construction, resets and moving obstacles depend only on `seed`.
 
-    Every step's info carries `episode_seed`, the seed its episode's reset used.
+    Every step's info carries `episode_seed`, the seed its episode's reset used. The same seed
+    gives the same sequence of episodes; a single episode does not replay exactly from its
+    `episode_seed` in another env, because some physics state survives a reset (the first
+    observation after a reset differs by ~1e-2 between a fresh env and a reused one).
     """
 
     def __init__(self, env_id: str, seed: int) -> None:
@@ -110,7 +113,7 @@ class ReproducibleEnv(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
     def reseed(self, seed: int) -> None:
-        """Restart the env's generator: the following resets depend only on `seed`."""
+        """Restart the env's generator: the following resets draw from `seed` alone."""
         self.rng = np.random.default_rng(seed)
 
     def rng_state(self) -> dict:
