@@ -360,6 +360,14 @@ def collect_command(
                   f"{result.entry.content_hash}); manifest {manifest}")
 
 
+def counting_progress() -> Progress:
+    """A progress bar with a description, done/total and the time remaining."""
+    from rich.progress import MofNCompleteColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeRemainingColumn(), console=console)
+
+
 @app.command("train")
 @reports_errors
 def train_command(
@@ -375,15 +383,11 @@ def train_command(
 
     Example: geodt train --manifest manifests/car.yaml --set model.name=cdt --set train.steps=2000
     """
-    from rich.progress import MofNCompleteColumn
-
     from train.trainer import load_config, train
 
     config = load_config(manifest, set_ or [])
     console.print_json(json.dumps(config.to_dict()))
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeRemainingColumn())
-    with Progress(*columns, console=console) as progress:
+    with counting_progress() as progress:
         task = progress.add_task("train", total=config.train.steps)
 
         def update(step: int, total: int, terms: dict[str, float]) -> None:
@@ -426,8 +430,6 @@ def eval_command(
 
     Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
     """
-    from rich.progress import MofNCompleteColumn
-
     from train import evaluate as ev
 
     seeds = seed or [0, 1, 2]
@@ -441,9 +443,7 @@ def eval_command(
     n_tasks = len(ev.select_tasks(run.data, task))
     n_targets = len(budgets) if budgets is not None else len(target_cost or [0])
     folder = out or run_dir / "eval"
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeRemainingColumn())
-    with Progress(*columns, console=console) as progress:
+    with counting_progress() as progress:
         bar = progress.add_task("episodes", total=n_tasks * n_targets * len(seeds) * per_seed)
 
         def advance(_: Any) -> None:
