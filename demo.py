@@ -5,9 +5,10 @@
 2. Validate them, convert one to Parquet, print their Table 4 statistics, split them.
 3. Train a small GeoDT and a small CDT for a few hundred steps on both tasks together, and each
    on every task alone (the single-task references TSRS needs).
-4. Evaluate every run in the real environments, run a small zero-shot budget sweep for GeoDT.
-5. Print the report (Table 1 style comparison, single-task tables, TSRS and ITBS) and the paths
-   of the plots.
+4. Evaluate every run in the real environments; run a small zero-shot budget sweep for the
+   multi-task GeoDT and CDT.
+5. Print the report (Table 1 style comparison, single-task tables, TSRS and ITBS, the budget
+   sweeps of both methods on the same axes) and the paths of the plots.
 
 Everything goes under `runs/demo/` (datasets under `runs/demo/data`, the data root of this demo);
 a second run reuses every finished step: collected datasets, trained runs and evaluations.
@@ -127,11 +128,11 @@ def evaluate(run: Path) -> None:
     geodt("eval", str(run), *EVAL_ARGS)
 
 
-def sweep(run: Path) -> Path:
-    folder = run / "sweep"
-    if not (folder / "sweep.json").exists():
-        geodt("eval", str(run), *SWEEP_ARGS, "--out", str(folder))
-    return folder
+def sweep(run: Path) -> list[Path]:
+    """The budget sweep of a run (beside its eval.json, where `geodt report` finds it)."""
+    if not (run / "eval" / "sweep.json").exists():
+        geodt("eval", str(run), *SWEEP_ARGS)
+    return sorted((run / "eval").glob("sweep-*.png"))
 
 
 def main() -> None:
@@ -153,9 +154,9 @@ def main() -> None:
         runs += [train(name, alone, f"{name}-{task}") for name in MODELS]
     for run in runs:
         evaluate(run)
-    sweep_folder = sweep(runs[0])
+    plots = [plot for run in runs[: len(MODELS)] for plot in sweep(run)]
     geodt("report", *map(str, runs), "--out", str(DEMO_DIR / "report"))
-    plots = sorted(sweep_folder.glob("*.png")) + sorted((DEMO_DIR / "report").glob("*.png"))
+    plots += sorted((DEMO_DIR / "report").glob("*.png"))
     plots += curves(files)
     print("\nplots:")
     for plot in plots:

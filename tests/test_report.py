@@ -256,3 +256,39 @@ def test_bad_options(run_dirs: list[Path], tmp_path: Path) -> None:
                                        "--out", out]), "--format")
     one_error_line(runner.invoke(app, ["report", str(run_dirs[0]), "--lam", "2", "--out", out]),
                    "lambda")
+
+
+def write_sweep(run_dir: Path, model: str, cost_slope: float) -> Path:
+    """RUN_DIR/eval/sweep.json as `geodt eval --sweep-costs 0:20:3` writes it (points only)."""
+    points = [{"target_cost": c, "normalized_reward": {"mean": 0.5 + c / 100, "std": 0.01},
+               "cost": {"mean": cost_slope * c, "std": 1.0}} for c in (0.0, 10.0, 20.0)]
+    data = {"schema": "geodt-sweep/1", "model": model, "model_settings": {},
+            "tasks": {env_id("car", "run"): {"robot": "car", "task": "run", "points": points,
+                                             "max_episode_cost": 35.0}}}
+    path = run_dir / "eval" / "sweep.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_budget_sweeps_of_several_methods_share_a_figure(run_dirs: list[Path],
+                                                         tmp_path: Path) -> None:
+    write_sweep(run_dirs[0], "geodt", 0.9)
+    write_sweep(run_dirs[1], "cdt", 1.4)
+    curves = report.load_sweeps(run_dirs)
+    assert [(c.label, c.targets) for c in curves] == [("GeoDT", (0.0, 10.0, 20.0)),
+                                                      ("CDT", (0.0, 10.0, 20.0))]
+    assert curves[1].cost[2] == (28.0, 1.0) and curves[0].max_episode_cost == 35.0
+    out = runner.invoke(app, ["report", *map(str, run_dirs), "--out", str(tmp_path / "r")])
+    assert out.exit_code == 0, out.output
+    assert "## Zero-shot budget sweep" in out.output and "(GeoDT, CDT)" in out.output
+    assert (tmp_path / "r" / report.FIGURE_BUDGET).stat().st_size > 1000
+
+
+def test_malformed_sweep_names_file_and_key(run_dirs: list[Path], tmp_path: Path) -> None:
+    path = write_sweep(run_dirs[0], "geodt", 1.0)
+    data = json.loads(path.read_text())
+    del data["tasks"][env_id("car", "run")]["points"][1]["cost"]
+    path.write_text(json.dumps(data))
+    out = runner.invoke(app, ["report", str(run_dirs[0]), "--out", str(tmp_path / "r")])
+    assert out.exit_code == 2
+    assert "sweep.json" in out.output and "tasks.SafetyCarRun-v0.points.1.cost" in out.output

@@ -10,6 +10,8 @@ Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
 - Tables 12-15: single-task runs (n = 1), one table per robot, mean ± std.
 - TSRS(n) and ITBS(n) (eq. 22-24) per method and robot, a lambda sweep (App. E.4) at the largest
   n, and the Figure 2 and Figure 5 style plots.
+- Figure 3 style: the zero-shot budget sweeps of the runs that have `eval/sweep.json` (written by
+  `geodt eval --sweep-costs`), all methods on the same axes per task.
 
 Runs with the same method label on the same task (several training seeds) are pooled: the mean
 of their means and the population std of all their episodes (equal episode counts assumed).
@@ -54,6 +56,9 @@ ABLATIONS: tuple[tuple[str, Any, str], ...] = (
     ("lambda_geo", lambda v: v == 0, "w/o L_geo"),
     ("lambda_bal", lambda v: v > 0, "+ balancing loss"),
 )
+SWEEP_SCHEMA = "geodt-sweep/1"
+SWEEP_FILE = "sweep.json"  # next to eval.json, written by `geodt eval --sweep-costs`
+FIGURE_BUDGET = "budget_sweep.png"
 FIGURE_SCALING = "tsrs_itbs_vs_n.png"
 FIGURE_SWEEP = "tsrs_itbs_vs_lambda.png"
 DASH = "–"
@@ -152,20 +157,28 @@ def eval_file(path: str | Path) -> Path:
     return path if path.suffix == ".json" else path / EVAL_FILE
 
 
-def _field(file: Path, data: Any, keys: Sequence[str], kind: type | tuple[type, ...]) -> Any:
+Key = str | int  # an object key, or a list index
+
+
+def _dotted(keys: Sequence[Key]) -> str | None:
+    return ".".join(map(str, keys)) or None
+
+
+def _field(file: Path, data: Any, keys: Sequence[Key], kind: type | tuple[type, ...]) -> Any:
     """The value at `keys` in `data`, of type `kind`; errors name the file and dotted key."""
     value = data
     for depth, key in enumerate(keys):
-        if not isinstance(value, dict):
-            raise MetadataError(file, ".".join(keys[:depth]) or None,
-                                f"expected an object, got {type(value).__name__}")
-        if key not in value:
-            raise MissingKeyError(file, ".".join(keys[:depth + 1]), "missing")
+        container = list if isinstance(key, int) else dict
+        if not isinstance(value, container):
+            raise MetadataError(file, _dotted(keys[:depth]), f"expected "
+                                f"{_kind_name((container,))}, got {type(value).__name__}")
+        if (key not in value) if container is dict else not 0 <= key < len(value):
+            raise MissingKeyError(file, _dotted(keys[:depth + 1]), "missing")
         value = value[key]
     kinds = kind if isinstance(kind, tuple) else (kind,)
     # JSON true/false load as bool, a subclass of int: not a number here.
     if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
-        raise MetadataError(file, ".".join(keys), f"expected {_kind_name(kinds)}, got {value!r}")
+        raise MetadataError(file, _dotted(keys), f"expected {_kind_name(kinds)}, got {value!r}")
     return value
 
 
@@ -175,10 +188,10 @@ def _kind_name(kinds: tuple[type, ...]) -> str:
     return " or ".join(dict.fromkeys(names.get(k, k.__name__) for k in kinds))
 
 
-def _number(file: Path, data: Any, keys: Sequence[str], finite: bool = True) -> float:
+def _number(file: Path, data: Any, keys: Sequence[Key], finite: bool = True) -> float:
     value = float(_field(file, data, keys, (int, float)))
     if finite and not math.isfinite(value):
-        raise MetadataError(file, ".".join(keys), f"expected a finite number, got {value}")
+        raise MetadataError(file, _dotted(keys), f"expected a finite number, got {value}")
     return value
 
 
@@ -218,16 +231,65 @@ def parse_eval(file: Path, data: Any) -> EvalRun:
                    seed if isinstance(seed, int) else None, tuple(trained), results, pooled)
 
 
+def _read_json(file: Path) -> Any:
+    try:
+        return json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CorruptFileError(file, None, f"not valid JSON ({exc})") from None
+
+
 def load_eval(path: str | Path) -> EvalRun:
     """Read one run's eval results; `path` is the run folder or the eval.json file."""
     file = eval_file(path)
     if not file.is_file():
         raise NotAFileError(file, None, "no eval results (run `geodt eval RUN_DIR` first)")
-    try:
-        data = json.loads(file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CorruptFileError(file, None, f"not valid JSON ({exc})") from None
-    return parse_eval(file, data)
+    return parse_eval(file, _read_json(file))
+
+
+@dataclass(frozen=True)
+class SweepCurve:
+    """One run's zero-shot budget sweep on one task (Figure 3): per target cost, the mean and
+    std over seeds of normalized reward and of raw episode cost."""
+
+    label: str
+    robot: str
+    task: str
+    targets: tuple[float, ...]
+    reward: tuple[tuple[float, float], ...]
+    cost: tuple[tuple[float, float], ...]
+    max_episode_cost: float
+
+
+def parse_sweep(file: Path, data: Any) -> list[SweepCurve]:
+    """Check a decoded `geodt-sweep/1` document and keep its curves."""
+    schema = _field(file, data, ("schema",), str)
+    if schema != SWEEP_SCHEMA:
+        raise MetadataError(file, "schema", f"{schema!r}; expected {SWEEP_SCHEMA!r}")
+    model = _field(file, data, ("model",), str)
+    if model not in MODELS:
+        raise MetadataError(file, "model", f"{model!r}; expected one of {', '.join(MODELS)}")
+    label = method_label(model, data.get("model_settings") or {})
+    curves = []
+    for name in _field(file, data, ("tasks",), dict):
+        points = _field(file, data, ("tasks", name, "points"), list)
+        keys = [("tasks", name, "points", i) for i in range(len(points))]
+        curves.append(SweepCurve(
+            label, _field(file, data, ("tasks", name, "robot"), str),
+            _field(file, data, ("tasks", name, "task"), str),
+            tuple(_number(file, data, (*k, "target_cost")) for k in keys),
+            tuple((_number(file, data, (*k, "normalized_reward", "mean")),
+                   _number(file, data, (*k, "normalized_reward", "std"))) for k in keys),
+            tuple((_number(file, data, (*k, "cost", "mean")),
+                   _number(file, data, (*k, "cost", "std"))) for k in keys),
+            _number(file, data, ("tasks", name, "max_episode_cost"))))
+    return curves
+
+
+def load_sweeps(paths: Iterable[str | Path]) -> list[SweepCurve]:
+    """The budget-sweep curves of the runs that have a sweep.json beside their eval.json."""
+    files = dict.fromkeys(eval_file(p).parent / SWEEP_FILE for p in paths)
+    return [curve for file in files if file.is_file()
+            for curve in parse_sweep(file, _read_json(file))]
 
 
 def load_runs(paths: Iterable[str | Path]) -> list[EvalRun]:
@@ -600,10 +662,12 @@ class Report:
     sections: list[Section]
     scaling: dict[ScoreKey, dict[int, tuple[float | None, float]]]
     sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]]
+    curves: list[SweepCurve] = field(default_factory=list)
 
 
-def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA) -> Report:
-    """The tables, notes and figure data of a set of runs."""
+def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
+                 curves: Sequence[SweepCurve] = ()) -> Report:
+    """The tables, notes and figure data of a set of runs (and of their budget sweeps)."""
     metrics.check_lambda(lam)
     scores = score_runs(runs, lam)
     scale, sweeps = scaling(scores), lambda_sweeps(scores)
@@ -617,8 +681,15 @@ def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA) -
                                                        sweep_table(sweeps)], figures=[
             (FIGURE_SCALING, "TSRS and ITBS vs the number of tasks n (Figure 2 style)"),
             (FIGURE_SWEEP, "TSRS and ITBS vs λ at the largest n (Figure 5 style)")]))
+    if curves:
+        methods = ", ".join(dict.fromkeys(c.label for c in curves))
+        sections.append(Section("Zero-shot budget sweep", notes=[
+            f"From the runs' sweep.json ({methods}): normalized reward and episode cost against "
+            "the target cost, mean ± std over seeds; dashed: the dataset's largest episode cost; "
+            "black: the ideal y = x."],
+            figures=[(FIGURE_BUDGET, "Reward and cost vs target cost (Figure 3 style)")]))
     sections.append(Section("Runs read", [runs_table(runs)], _run_notes(runs, scores)))
-    return Report(lam, sections, scale, sweeps)
+    return Report(lam, sections, scale, sweeps, list(curves))
 
 
 # --- rendering ----------------------------------------------------------------------------------
@@ -823,6 +894,33 @@ def plot_sweep(sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]],
     return _save(figure, path)
 
 
+def plot_budget_sweep(curves: Sequence[SweepCurve], path: Path) -> Path:
+    """Figure 3 style: per task, normalized reward and episode cost against the target cost,
+    one line (mean ± std over seeds) per method."""
+    tasks = sorted({(c.robot, c.task) for c in curves},
+                   key=lambda rt: (ROBOTS.index(rt[0]), TABLE_TASKS.index(rt[1])))
+    colors = _colors((c.label, c.robot) for c in curves)
+    figure, axes = _figure(len(tasks))
+    for (reward_ax, cost_ax), (robot, task) in zip(axes, tasks, strict=True):
+        mine = [c for c in curves if (c.robot, c.task) == (robot, task)]
+        for curve in mine:
+            for ax, values in ((reward_ax, curve.reward), (cost_ax, curve.cost)):
+                mean, std = (np.array(v) for v in zip(*values, strict=True))
+                ax.plot(curve.targets, mean, marker="o", label=curve.label,
+                        color=colors[curve.label])
+                ax.fill_between(curve.targets, mean - std, mean + std, alpha=0.15,
+                                color=colors[curve.label])
+        top = max(max(c.targets) for c in mine)
+        cost_ax.plot([0, top], [0, top], color="black", linewidth=1, label="ideal (y = x)")
+        for ax, name in ((reward_ax, "normalized reward"), (cost_ax, "episode cost")):
+            ax.axvline(max(c.max_episode_cost for c in mine), color="gray", linestyle="--")
+            ax.set(title=f"{robot.capitalize()} {task.capitalize()}: {name}",
+                   xlabel="target cost")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize="small")
+    return _save(figure, path)
+
+
 # --- the command --------------------------------------------------------------------------------
 
 
@@ -840,7 +938,7 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
     if fmt not in FORMATS:
         raise ValueError(f"--format: {fmt!r}; expected one of {', '.join(FORMATS)}")
     metrics.check_lambda(lam)
-    report = build_report(load_runs(run_dirs), lam)
+    report = build_report(load_runs(run_dirs), lam, load_sweeps(run_dirs))
     out = Path(out)
     markdown = render_markdown(report)
     files = []
@@ -853,4 +951,6 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
     if report.scaling:
         files += [plot_scaling(report.scaling, out / FIGURE_SCALING),
                   plot_sweep(report.sweeps, out / FIGURE_SWEEP)]
+    if report.curves:
+        files.append(plot_budget_sweep(report.curves, out / FIGURE_BUDGET))
     return ReportOutput(markdown, files)
