@@ -206,16 +206,22 @@ def _task_result(file: Path, data: dict[str, Any], name: str) -> TaskResult:
     return TaskResult(robot, task, *stats)
 
 
-def parse_eval(file: Path, data: Any) -> EvalRun:
-    """Check a decoded `geodt-eval/1` document and keep what the report needs."""
+def _checked_header(file: Path, data: Any, schema: str) -> str:
+    """Check a result document's object, schema and model; returns the model name."""
     if not isinstance(data, dict):
         raise MetadataError(file, None, f"expected a JSON object, got {type(data).__name__}")
-    schema = _field(file, data, ("schema",), str)
-    if schema != SCHEMA:
-        raise MetadataError(file, "schema", f"{schema!r}; expected {SCHEMA!r}")
+    found = _field(file, data, ("schema",), str)
+    if found != schema:
+        raise MetadataError(file, "schema", f"{found!r}; expected {schema!r}")
     model = _field(file, data, ("model",), str)
     if model not in MODELS:
         raise MetadataError(file, "model", f"{model!r}; expected one of {', '.join(MODELS)}")
+    return model
+
+
+def parse_eval(file: Path, data: Any) -> EvalRun:
+    """Check a decoded `geodt-eval/1` document and keep what the report needs."""
+    model = _checked_header(file, data, SCHEMA)
     settings = _field(file, data, ("model_settings",), dict) if "model_settings" in data else {}
     trained = _field(file, data, ("tasks_trained",), list)
     if not trained or not all(isinstance(t, str) for t in trained):
@@ -262,12 +268,7 @@ class SweepCurve:
 
 def parse_sweep(file: Path, data: Any) -> list[SweepCurve]:
     """Check a decoded `geodt-sweep/1` document and keep its curves."""
-    schema = _field(file, data, ("schema",), str)
-    if schema != SWEEP_SCHEMA:
-        raise MetadataError(file, "schema", f"{schema!r}; expected {SWEEP_SCHEMA!r}")
-    model = _field(file, data, ("model",), str)
-    if model not in MODELS:
-        raise MetadataError(file, "model", f"{model!r}; expected one of {', '.join(MODELS)}")
+    model = _checked_header(file, data, SWEEP_SCHEMA)
     label = method_label(model, data.get("model_settings") or {})
     curves = []
     for name in _field(file, data, ("tasks",), dict):
