@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from train.models.batch import ModelBatch, ModelOutput
-from train.models.common import check_common_config, expand_dim_mask, masked_mean
+from train.models.common import SequenceModelConfig, expand_dim_mask, masked_mean
 from train.models.policy import GaussianPolicyHead
 from train.models.transformer import CausalTransformer
 
@@ -35,25 +35,14 @@ A_TOKEN = TOKENS.index("action")
 
 
 @dataclass
-class CDTConfig:
+class CDTConfig(SequenceModelConfig):
     """CDT hyperparameters; defaults from the paper's Table 5 (context 10, 8 heads) and OSRL."""
 
-    state_dim: int
-    act_dim: int
-    embed_dim: int = 128
-    n_layers: int = 3
-    n_heads: int = 8
     context: int = 10
-    dropout: float = 0.1
-    max_timestep: int = 1000
     cost_loss_weight: float = 0.02
-    cost_transform: str = "kappa"
-    init_temperature: float = 0.1
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
 
     def __post_init__(self) -> None:
-        check_common_config(self)
+        super().__post_init__()
         if self.cost_loss_weight < 0:
             raise ValueError(f"cost_loss_weight must be >= 0, got {self.cost_loss_weight}")
 

@@ -9,7 +9,7 @@ clipping.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from dataclasses import dataclass
 
 from torch import Tensor, nn
 
@@ -17,7 +17,8 @@ from train.models.batch import COST_TRANSFORMS
 
 __all__ = [
     "TEMPERATURE_PARAMETER",
-    "check_common_config",
+    "PromptedModelConfig",
+    "SequenceModelConfig",
     "count_parameters",
     "expand_dim_mask",
     "masked_mean",
@@ -119,25 +120,55 @@ def named_parameter_shapes(model: nn.Module) -> Iterator[tuple[str, tuple[int, .
 
 
 
-def check_common_config(config: object) -> None:
-    """Validate the fields every model config shares; raise ValueError naming the field."""
-    def get(name: str) -> Any:
-        return getattr(config, name)
+@dataclass
+class SequenceModelConfig:
+    """The fields every model config shares, with the paper's Table 5 defaults of GeoDT; a model
+    config subclasses it and redeclares the fields whose default differs (CDT's context 10,
+    Prompt-DT's 1 head). `cost_transform` names the transform the trainer applied to cost-to-go
+    (`batch.COST_TRANSFORMS`); the models record it, never apply it."""
 
-    for name in ("state_dim", "act_dim", "embed_dim", "n_layers", "n_heads", "context",
-                 "max_timestep"):
-        if not isinstance(get(name), int) or get(name) < 1:
-            raise ValueError(f"{name} must be a positive integer, got {get(name)!r}")
-    if get("embed_dim") % get("n_heads"):
-        raise ValueError(f"embed_dim ({get('embed_dim')}) must be divisible by n_heads "
-                         f"({get('n_heads')})")
-    if not 0.0 <= get("dropout") < 1.0:
-        raise ValueError(f"dropout must lie in [0, 1), got {get('dropout')}")
-    if get("init_temperature") <= 0:
-        raise ValueError(f"init_temperature must be > 0, got {get('init_temperature')}")
-    if not get("log_std_min") < get("log_std_max"):
-        raise ValueError(f"need log_std_min < log_std_max, got {get('log_std_min')}, "
-                         f"{get('log_std_max')}")
-    if get("cost_transform") not in COST_TRANSFORMS:
-        raise ValueError(f"cost_transform must be one of {COST_TRANSFORMS}, "
-                         f"got {get('cost_transform')!r}")
+    state_dim: int
+    act_dim: int
+    embed_dim: int = 128
+    n_layers: int = 3
+    n_heads: int = 8
+    context: int = 20
+    dropout: float = 0.1
+    max_timestep: int = 1000
+    cost_transform: str = "kappa"
+    init_temperature: float = 0.1
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        """Validate the shared fields; raise ValueError naming the field."""
+        for name in ("state_dim", "act_dim", "embed_dim", "n_layers", "n_heads", "context",
+                     "max_timestep"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.embed_dim % self.n_heads:
+            raise ValueError(f"embed_dim ({self.embed_dim}) must be divisible by n_heads "
+                             f"({self.n_heads})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
+        if self.init_temperature <= 0:
+            raise ValueError(f"init_temperature must be > 0, got {self.init_temperature}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"need log_std_min < log_std_max, got {self.log_std_min}, "
+                             f"{self.log_std_max}")
+        if self.cost_transform not in COST_TRANSFORMS:
+            raise ValueError(f"cost_transform must be one of {COST_TRANSFORMS}, "
+                             f"got {self.cost_transform!r}")
+
+
+@dataclass
+class PromptedModelConfig(SequenceModelConfig):
+    """A model config with a prompt of `prompt` (K) steps."""
+
+    prompt: int = 20
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.prompt, int) or self.prompt < 1:
+            raise ValueError(f"prompt must be a positive integer, got {self.prompt!r}")

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from train.models.batch import ModelBatch, ModelOutput
-from train.models.common import check_common_config, masked_mean, mlp
+from train.models.common import PromptedModelConfig, masked_mean, mlp
 from train.models.context import (
     WEIGHTINGS,
     GeometryAwareContext,
@@ -61,8 +61,9 @@ X_TOKEN = TOKENS.index("z")
 
 
 @dataclass
-class GeoDTConfig:
-    """Hyperparameters of GeoDT; defaults are the paper's Table 5 and Section 4.
+class GeoDTConfig(PromptedModelConfig):
+    """Hyperparameters of GeoDT; defaults are the paper's Table 5 and Section 4 (the shared
+    transformer and policy fields are `SequenceModelConfig`'s).
 
     `context` (H) and `prompt` (K) are the window and prompt lengths the trainer samples (the
     model itself accepts any length). `prototypes` is M (paper default 8; 0 removes the memory;
@@ -73,21 +74,10 @@ class GeoDTConfig:
     of the per-step NLL's changes without dominating it. `lambda_bal` weights the optional
     balancing loss (eq. 36; App. E.3 found it does not help, so 0 by default).
     `geo_normalization`: "magnitude" (default, the collapse guard) or "none" (raw eq. 6).
-    `cost_transform`: the name of the transform the trainer applied to cost-to-go before the
-    batch was made (`batch.COST_TRANSFORMS`); recorded here for checkpoints, never applied by the
-    model. `init_temperature`, `log_std_min`/`log_std_max`: the policy head (policy.py).
+    `init_temperature`, `log_std_min`/`log_std_max`: the policy head (policy.py).
     `hidden_dim` (None = embed_dim): width of the gate, f_psi and the other MLPs' hidden layers.
     """
 
-    state_dim: int
-    act_dim: int
-    embed_dim: int = 128
-    n_layers: int = 3
-    n_heads: int = 8
-    context: int = 20
-    prompt: int = 20
-    dropout: float = 0.1
-    max_timestep: int = 1000
     decomposition: bool = True
     feasibility_weighting: bool = True
     prototypes: int = 8
@@ -96,16 +86,10 @@ class GeoDTConfig:
     alpha: float = 1.0
     weighting: str = "multiplicative"
     geo_normalization: str = "magnitude"
-    cost_transform: str = "kappa"
-    init_temperature: float = 0.1
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
     hidden_dim: int | None = None
 
     def __post_init__(self) -> None:
-        check_common_config(self)
-        if not isinstance(self.prompt, int) or self.prompt < 1:
-            raise ValueError(f"prompt must be a positive integer, got {self.prompt!r}")
+        super().__post_init__()
         if self.prototypes < 0 or self.prototypes == 1:
             raise ValueError(f"prototypes must be 0 (no memory) or >= 2, got {self.prototypes}")
         if self.lambda_geo < 0 or self.lambda_bal < 0:

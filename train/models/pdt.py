@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from train.models.batch import ModelBatch, ModelOutput
-from train.models.common import check_common_config, expand_dim_mask
+from train.models.common import PromptedModelConfig, expand_dim_mask
 from train.models.policy import GaussianPolicyHead
 from train.models.transformer import CausalTransformer
 
@@ -30,28 +30,11 @@ __all__ = ["PromptDT", "PromptDTConfig"]
 
 
 @dataclass
-class PromptDTConfig:
+class PromptDTConfig(PromptedModelConfig):
     """Prompt-DT hyperparameters; defaults: the paper's Table 5 (1 head, context 20, prompt 20)."""
 
-    state_dim: int
-    act_dim: int
-    embed_dim: int = 128
-    n_layers: int = 3
     n_heads: int = 1
-    context: int = 20
-    prompt: int = 20
-    dropout: float = 0.1
-    max_timestep: int = 1000
     use_cost: bool = False
-    cost_transform: str = "kappa"
-    init_temperature: float = 0.1
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
-
-    def __post_init__(self) -> None:
-        check_common_config(self)
-        if not isinstance(self.prompt, int) or self.prompt < 1:
-            raise ValueError(f"prompt must be a positive integer, got {self.prompt!r}")
 
     @property
     def tokens(self) -> tuple[str, ...]:
