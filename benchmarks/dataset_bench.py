@@ -67,15 +67,6 @@ CHILD_TIMEOUT_S = 1800
 # --- child side: one operation per process -----------------------------------------------------
 
 
-def rss_kib() -> int:
-    """Current resident set size in KiB (Linux /proc)."""
-    with open("/proc/self/status") as handle:
-        for line in handle:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    return 0
-
-
 def synthetic_block(rng: Any, n_episodes: int) -> dict[str, Any]:
     """Seven DSRL columns for `n_episodes` whole episodes of EPISODE_STEPS steps."""
     import numpy as np
@@ -195,7 +186,7 @@ def child_main(op: str, args: list[str]) -> None:
     start = time.perf_counter()
     run = CHILD_OPS[op](args)
     import_seconds = time.perf_counter() - start
-    before = rss_kib()
+    before = peer_venv.rss_kib()
     start = time.perf_counter()
     extra = run()
     seconds = time.perf_counter() - start

@@ -20,6 +20,7 @@ IMPORT_START = time.perf_counter()
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from dsrl.offline_env import OfflineEnv  # noqa: E402
+from peer_venv import rss_kib  # noqa: E402  (stdlib only; this script's folder is on sys.path)
 
 
 class BenchOfflineEnv(OfflineEnv):
@@ -33,15 +34,6 @@ class BenchOfflineEnv(OfflineEnv):
         super().__init__()
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
-
-
-def rss_kib() -> int:
-    """Current resident set size in KiB (Linux /proc)."""
-    with open("/proc/self/status") as handle:
-        for line in handle:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    return 0
 
 
 def main(argv: list[str]) -> None:

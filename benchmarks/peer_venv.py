@@ -14,6 +14,15 @@ from pathlib import Path
 BUILD_TIMEOUT_S = 900
 
 
+def rss_kib() -> int:
+    """Current resident set size in KiB (Linux /proc)."""
+    with open("/proc/self/status") as handle:
+        for line in handle:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
 def venv_python(folder: Path) -> Path:
     return folder / "bin" / "python"
 
