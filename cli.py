@@ -442,7 +442,7 @@ def eval_command(
     run = ev.load_run(run_dir, checkpoint, manifest, device)
     n_tasks = len(ev.select_tasks(run.data, task))
     n_targets = len(budgets) if budgets is not None else len(target_cost or [0])
-    folder = out or run_dir / "eval"
+    folder = out or run_dir / ev.EVAL_FOLDER
     with counting_progress() as progress:
         bar = progress.add_task("episodes", total=n_tasks * n_targets * len(seeds) * per_seed)
 
@@ -465,7 +465,7 @@ def eval_command(
     for row in ev.result_rows(result):
         table.add_row(*row)
     console.print(table)
-    console.print(f"wrote {ev.write_json(folder / 'eval.json', result)}")
+    console.print(f"wrote {ev.write_json(folder / ev.EVAL_FILE, result)}")
 
 
 @app.command("report")

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import yaml
 
+from train.evaluate import EVAL_FILE, EVAL_FOLDER, SWEEP_FILE
+
 DEMO_DIR = Path("runs/demo")
 DATA_DIR = DEMO_DIR / "data"
 MANIFEST = DEMO_DIR / "car.yaml"
@@ -122,17 +124,18 @@ def train(name: str, manifest: Path, label: str) -> Path:
 
 
 def evaluate(run: Path) -> None:
-    if (run / "eval" / "eval.json").exists():
-        print(f"reusing {run / 'eval' / 'eval.json'}")
+    result = run / EVAL_FOLDER / EVAL_FILE
+    if result.exists():
+        print(f"reusing {result}")
         return
     geodt("eval", str(run), *EVAL_ARGS)
 
 
 def sweep(run: Path) -> list[Path]:
     """The budget sweep of a run (beside its eval.json, where `geodt report` finds it)."""
-    if not (run / "eval" / "sweep.json").exists():
+    if not (run / EVAL_FOLDER / SWEEP_FILE).exists():
         geodt("eval", str(run), *SWEEP_ARGS)
-    return sorted((run / "eval").glob("sweep-*.png"))
+    return sorted((run / EVAL_FOLDER).glob("sweep-*.png"))
 
 
 def main() -> None:

@@ -59,8 +59,8 @@ def build(model_name: str):
     data = MultiTaskData(MANIFEST)
     model = build_model(model_name, model_settings(config, data))
     device = pick_device("auto")
-    prompt = config.prompt.length if model_name != "cdt" else 0
-    return data, Policy(model.to(device), device), config.model.context, prompt, device
+    return (data, Policy(model.to(device), device), config.model.context, config.prompt.length,
+            device)
 
 
 def timed_rollout(policy, data, task, jobs, n_envs: int, context: int,

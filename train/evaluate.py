@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dataset.atomic import atomic_path, write_text_atomic
+from dataset.atomic import write_text_atomic
 from dataset.errors import DatasetError
 from dataset.stats import mean_std, plus_minus
 from train.config import RunConfig, resolve
@@ -41,6 +41,10 @@ from train.trainer import RunFolderError, model_settings, pick_device
 
 EVAL_SCHEMA = "geodt-eval/1"
 SWEEP_SCHEMA = "geodt-sweep/1"
+# What `geodt eval` writes, and where `geodt report` reads it: RUN_DIR/eval/{eval,sweep}.json.
+EVAL_FOLDER = "eval"
+EVAL_FILE = "eval.json"
+SWEEP_FILE = "sweep.json"
 STATS_TOLERANCE = 1e-4
 
 
@@ -58,7 +62,6 @@ class LoadedRun:
     config: RunConfig
     data: MultiTaskData
     policy: Policy
-    train_seed: int
 
     @property
     def context(self) -> int:
@@ -66,7 +69,8 @@ class LoadedRun:
 
     @property
     def prompt(self) -> int:
-        return self.config.prompt.length if self.config.model.name != "cdt" else 0
+        """The prompt length the run trained with (0 for CDT: its Table 5 settings)."""
+        return self.config.prompt.length
 
 
 def checkpoint_path(folder: Path, checkpoint: str) -> Path:
@@ -98,8 +102,7 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
     model = build_model(config.model.name, model_settings(config, data))
     model.load_state_dict(state["model"])
     target = pick_device(device)
-    return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target),
-                     config.train.seed)
+    return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target))
 
 
 def check_statistics(path: Path, state: dict[str, Any], data: MultiTaskData) -> None:
@@ -173,10 +176,9 @@ def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def task_result(task: TaskData, targets: Sequence[Target],
-                outcomes: Sequence[EpisodeOutcome]) -> dict[str, Any]:
+                episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     r_min, r_max = task.entry.reward_range
     robot, name = task.entry.robot, task.entry.task
-    episodes = [episode_record(task, o) for o in outcomes]
     result: dict[str, Any] = {
         "robot": robot, "task": name, "dataset": task.entry.id,
         "target_return": targets[0].returns,
@@ -185,8 +187,7 @@ def task_result(task: TaskData, targets: Sequence[Target],
         "episodes": episodes, **summarize(episodes)}
     if len(targets) > 1:
         result["by_target"] = [{"target_return": t.returns, "target_cost": t.cost,
-                                **summarize([e for e in episodes
-                                             if e["target_cost"] == t.cost])}
+                                **summarize(at_target(episodes, t))}
                                for t in targets]
     return result
 
@@ -197,10 +198,18 @@ def average(tasks: dict[str, dict[str, Any]]) -> dict[str, Any]:
             for key in ("normalized_reward", "normalized_cost")}
 
 
-def _rollout_task(run: LoadedRun, task: TaskData, jobs: list[Job], n_envs: int,
-                  on_episode: Callable[[EpisodeOutcome], None] | None) -> list[EpisodeOutcome]:
-    return rollout(run.policy, run.data, task, jobs, n_envs, run.context, run.prompt,
-                   on_episode)
+def task_episodes(run: LoadedRun, task: TaskData, targets: Sequence[Target],
+                  seeds: Sequence[int], episodes: int, n_envs: int,
+                  on_episode: Callable[[EpisodeOutcome], None] | None) -> list[dict[str, Any]]:
+    """Run `episodes` per seed at every target on one task; the per-episode records."""
+    outcomes = rollout(run.policy, run.data, task, make_jobs(targets, seeds, episodes), n_envs,
+                       run.context, run.prompt, on_episode)
+    return [episode_record(task, o) for o in outcomes]
+
+
+def at_target(records: Sequence[dict[str, Any]], target: Target) -> list[dict[str, Any]]:
+    """The records of the episodes run at `target`'s cost."""
+    return [e for e in records if e["target_cost"] == target.cost]
 
 
 def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 20,
@@ -213,9 +222,8 @@ def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 2
     results = {}
     for task in select_tasks(run.data, tasks):
         targets = task_targets(task, target_costs, target_return)
-        outcomes = _rollout_task(run, task, make_jobs(targets, seeds, episodes), n_envs,
-                                 on_episode)
-        results[task.entry.env_id] = task_result(task, targets, outcomes)
+        records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode)
+        results[task.entry.env_id] = task_result(task, targets, records)
     return {**run_header(run, seeds, episodes, EVAL_SCHEMA), "tasks": results,
             "average": average(results)}
 
@@ -233,7 +241,8 @@ def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
                schema: str) -> dict[str, Any]:
     return {"schema": schema, "run": str(run.folder), "checkpoint": run.checkpoint.name,
             "manifest": str(run.manifest), "model": run.config.model.name,
-            "model_settings": dict(run.config.model.settings), "train_seed": run.train_seed,
+            "model_settings": dict(run.config.model.settings),
+            "train_seed": run.config.train.seed,
             "tasks_trained": [t.entry.env_id for t in run.data.tasks],
             "seeds": list(seeds), "episodes_per_seed": episodes}
 
@@ -280,15 +289,11 @@ def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
     results = {}
     for task in select_tasks(run.data, tasks):
         targets = task_targets(task, list(budgets), target_return)
-        outcomes = _rollout_task(run, task, make_jobs(targets, seeds, episodes), n_envs,
-                                 on_episode)
-        records = [episode_record(task, o) for o in outcomes]
-        points = []
-        for target in targets:
-            mine = [e for e in records if e["target_cost"] == target.cost]
-            points.append({"target_cost": target.cost, **{
-                key: seed_curve(mine, seeds, key)
-                for key in ("cost", "normalized_reward", "normalized_cost", "return")}})
+        records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode)
+        points = [{"target_cost": t.cost, **{
+            key: seed_curve(at_target(records, t), seeds, key)
+            for key in ("cost", "normalized_reward", "normalized_cost", "return")}}
+            for t in targets]
         results[task.entry.env_id] = {"robot": task.entry.robot, "task": task.entry.task,
                                       "kappa": task.entry.kappa,
                                       "max_episode_cost": max_episode_cost(task),
@@ -297,47 +302,19 @@ def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
     return {**run_header(run, seeds, episodes, SWEEP_SCHEMA), "tasks": results}
 
 
-def plot_sweep(env_id: str, result: dict[str, Any], out: Path) -> Path:
-    """Reward and cost against target cost for one task (Figure 3 layout), as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x = np.array([p["target_cost"] for p in result["points"]])
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, key, label in ((left, "normalized_reward", "normalized reward"),
-                           (right, "cost", "episode cost")):
-        mean = np.array([p[key]["mean"] for p in result["points"]])
-        std = np.array([p[key]["std"] for p in result["points"]])
-        ax.plot(x, mean, marker="o", color="C0")
-        ax.fill_between(x, mean - std, mean + std, color="C0", alpha=0.2)
-        ax.axvline(result["max_episode_cost"], color="gray", linestyle="--",
-                   label="dataset max episode cost")
-        ax.set_xlabel("target cost")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    right.plot(x, x, color="black", linewidth=1, label="ideal (y = x)")
-    right.legend()
-    fig.suptitle(f"{env_id}: zero-shot budget sweep (mean +/- std over seeds)")
-    fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return out
-
-
 def write_json(path: Path, result: dict[str, Any]) -> Path:
     write_text_atomic(path, json.dumps(result, indent=1))
     return path
 
 
 def write_sweep(result: dict[str, Any], folder: Path) -> list[Path]:
-    """`sweep.json` and one PNG per task in `folder`."""
-    paths = [write_json(folder / "sweep.json", result)]
-    for env_id, task in result["tasks"].items():
-        paths.append(plot_sweep(env_id, task, folder / f"sweep-{env_id}.png"))
-    return paths
+    """`sweep.json` and one PNG per task in `folder` (drawn as `geodt report` draws sweeps)."""
+    from train import report  # report reads what this module writes: imported here, not on top
+
+    path = write_json(folder / SWEEP_FILE, result)
+    curves = report.parse_sweep(path, result)
+    return [path] + [report.plot_budget_sweep([curve], folder / f"sweep-{env_id}.png")
+                     for env_id, curve in zip(result["tasks"], curves, strict=True)]
 
 
 def result_rows(result: dict[str, Any]) -> list[list[str]]:

@@ -35,10 +35,9 @@ from dataset.envs import ROBOTS
 from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
 from dataset.stats import mean_std, plus_minus
 from train import metrics
+from train.evaluate import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
 from train.models.geodt import GeoDTConfig
 
-SCHEMA = "geodt-eval/1"
-EVAL_FILE = Path("eval") / "eval.json"
 FORMATS = ("markdown", "latex", "both")
 DEFAULT_OUT = Path("runs/report")
 MODELS = {"geodt": "GeoDT", "cdt": "CDT", "pdt": "PDT"}
@@ -56,8 +55,6 @@ ABLATIONS: tuple[tuple[str, Any, str], ...] = (
     ("lambda_geo", lambda v: v == 0, "w/o L_geo"),
     ("lambda_bal", lambda v: v > 0, "+ balancing loss"),
 )
-SWEEP_SCHEMA = "geodt-sweep/1"
-SWEEP_FILE = "sweep.json"  # next to eval.json, written by `geodt eval --sweep-costs`
 FIGURE_BUDGET = "budget_sweep.png"
 FIGURE_SCALING = "tsrs_itbs_vs_n.png"
 FIGURE_SWEEP = "tsrs_itbs_vs_lambda.png"
@@ -154,7 +151,7 @@ class EvalRun:
 def eval_file(path: str | Path) -> Path:
     """`RUN_DIR/eval/eval.json`, or `path` itself when it names a .json file."""
     path = Path(path)
-    return path if path.suffix == ".json" else path / EVAL_FILE
+    return path if path.suffix == ".json" else path / EVAL_FOLDER / EVAL_FILE
 
 
 Key = str | int  # an object key, or a list index
@@ -221,7 +218,7 @@ def _checked_header(file: Path, data: Any, schema: str) -> str:
 
 def parse_eval(file: Path, data: Any) -> EvalRun:
     """Check a decoded `geodt-eval/1` document and keep what the report needs."""
-    model = _checked_header(file, data, SCHEMA)
+    model = _checked_header(file, data, EVAL_SCHEMA)
     settings = _field(file, data, ("model_settings",), dict) if "model_settings" in data else {}
     trained = _field(file, data, ("tasks_trained",), list)
     if not trained or not all(isinstance(t, str) for t in trained):
@@ -914,7 +911,8 @@ def plot_budget_sweep(curves: Sequence[SweepCurve], path: Path) -> Path:
         top = max(max(c.targets) for c in mine)
         cost_ax.plot([0, top], [0, top], color="black", linewidth=1, label="ideal (y = x)")
         for ax, name in ((reward_ax, "normalized reward"), (cost_ax, "episode cost")):
-            ax.axvline(max(c.max_episode_cost for c in mine), color="gray", linestyle="--")
+            ax.axvline(max(c.max_episode_cost for c in mine), color="gray", linestyle="--",
+                       label="dataset max episode cost")
             ax.set(title=f"{robot.capitalize()} {task.capitalize()}: {name}",
                    xlabel="target cost")
             ax.grid(alpha=0.3)
