@@ -125,6 +125,16 @@ def test_output_shapes(name: str, overrides: dict) -> None:
         assert torch.equal(model(no_prompt).action_mean, out.action_mean)
 
 
+@pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
+def test_last_only_equals_the_full_forward_at_the_last_step(name: str, overrides: dict) -> None:
+    model = tiny(name, **overrides).eval()
+    batch = make_batch()
+    full, last = model(batch), model(batch, last_only=True)
+    assert last.action_mean.shape == last.action_log_std.shape == (B, 1, D_ACT)
+    torch.testing.assert_close(last.action_mean[:, 0], full.action_mean[:, -1])
+    torch.testing.assert_close(last.action_log_std[:, 0], full.action_log_std[:, -1])
+
+
 def test_geodt_output_fields() -> None:
     model = tiny("geodt").eval()
     out = model(make_batch())

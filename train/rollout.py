@@ -73,7 +73,8 @@ def job_seed(seed: int, episode: int, stream: int = 0) -> int:
 
 
 class Policy:
-    """A trained model as a batched actor: window and prompt arrays in, mean actions out."""
+    """A trained model as a batched actor: window and prompt arrays in, mean actions out (the
+    model's `last_only` forward: only the last step's action is computed)."""
 
     def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
         self.model = model.eval()
@@ -83,7 +84,7 @@ class Policy:
     def __call__(self, arrays: Arrays) -> np.ndarray:
         batch = ModelBatch(**{k: torch.as_tensor(v, device=self.device)
                               for k, v in arrays.items()})
-        return self.model(batch).action_mean[:, -1].float().cpu().numpy()
+        return self.model(batch, last_only=True).action_mean[:, -1].float().cpu().numpy()
 
 
 class Windows:

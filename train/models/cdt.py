@@ -67,7 +67,9 @@ class CDT(nn.Module):
                                          config.log_std_max, config.init_temperature)
         self.cost_head = nn.Linear(D, 1) if config.cost_loss_weight > 0 else None
 
-    def forward(self, batch: ModelBatch) -> ModelOutput:
+    def forward(self, batch: ModelBatch, last_only: bool = False) -> ModelOutput:
+        """The model's outputs; `last_only`: the action distribution of the last step alone
+        (B,1,A) and no cost logits, computed with less work (what acting needs)."""
         dims = expand_dim_mask(batch.state_dim_mask, batch.states)
         states = batch.states * dims.to(batch.states.dtype)
         tokens = torch.stack([
@@ -76,6 +78,10 @@ class CDT(nn.Module):
             self.embed_state(states),
             self.embed_action(batch.actions),
         ], dim=2)
+        if last_only:
+            hidden = self.transformer(tokens, batch.timesteps, batch.mask, last=X_TOKEN)
+            mean, log_std = self.policy(hidden)
+            return ModelOutput(action_mean=mean, action_log_std=log_std)
         hidden = self.transformer(tokens, batch.timesteps, batch.mask)
         mean, log_std = self.policy(hidden[:, :, X_TOKEN])
         cost_logits = None if self.cost_head is None \

@@ -141,7 +141,9 @@ class GeoDT(nn.Module):
         self.policy = GaussianPolicyHead(D, A, config.log_std_min, config.log_std_max,
                                          config.init_temperature)
 
-    def forward(self, batch: ModelBatch) -> ModelOutput:
+    def forward(self, batch: ModelBatch, last_only: bool = False) -> ModelOutput:
+        """The model's outputs; `last_only`: the action distribution of the last step alone
+        (B,1,A), computed with less work (what acting needs, `CausalTransformer.forward`)."""
         batch.require_prompt("GeoDT")
         B, H = batch.states.shape[:2]
         window = decompose(self.gate, batch.states, batch.state_dim_mask)
@@ -156,8 +158,9 @@ class GeoDT(nn.Module):
             z,
             self.embed_action(batch.actions),
         ], dim=2)
-        hidden = self.transformer(tokens, batch.timesteps, batch.mask)
-        mean, log_std = self.policy(hidden[:, :, X_TOKEN])
+        hidden = self.transformer(tokens, batch.timesteps, batch.mask,
+                                  last=X_TOKEN if last_only else None)
+        mean, log_std = self.policy(hidden if last_only else hidden[:, :, X_TOKEN])
         return ModelOutput(action_mean=mean, action_log_std=log_std, gate=window.gate,
                            s_geo=window.s_geo, c_geo=ctx.c_geo, beta=ctx.beta,
                            feasibility=ctx.weights, prompt_attention=ctx.attention)

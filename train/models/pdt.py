@@ -80,7 +80,9 @@ class PromptDT(nn.Module):
         parts.append(getattr(self, prefix + "action")(actions))
         return torch.stack(parts, dim=2)
 
-    def forward(self, batch: ModelBatch) -> ModelOutput:
+    def forward(self, batch: ModelBatch, last_only: bool = False) -> ModelOutput:
+        """The model's outputs; `last_only`: the action distribution of the last step alone
+        (B,1,A), computed with less work (what acting needs)."""
         batch.require_prompt("PromptDT")
         B, K = batch.prompt_mask.shape
         n = len(self.config.tokens)
@@ -94,8 +96,9 @@ class PromptDT(nn.Module):
         prefix_mask = batch.prompt_mask[:, :, None].expand(B, K, n).reshape(B, K * n)
         tokens = self._tokens(batch.returns_to_go, batch.costs_to_go, batch.states,
                               batch.actions, batch.state_dim_mask, prompt=False)
-        hidden = self.transformer(tokens, batch.timesteps, batch.mask, prefix, prefix_mask)
-        mean, log_std = self.policy(hidden[:, :, self.x_token])
+        hidden = self.transformer(tokens, batch.timesteps, batch.mask, prefix, prefix_mask,
+                                  last=self.x_token if last_only else None)
+        mean, log_std = self.policy(hidden if last_only else hidden[:, :, self.x_token])
         return ModelOutput(action_mean=mean, action_log_std=log_std)
 
     def loss(self, batch: ModelBatch) -> tuple[Tensor, dict[str, Tensor]]:

@@ -129,7 +129,10 @@ class CausalSelfAttention(nn.Module):
         self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
         self.proj = nn.Linear(embed_dim, embed_dim)
 
-    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, mask: Tensor, query: int | None = None) -> Tensor:
+        """(B, L, D) outputs; with `query`, only that position's (B, 1, D) (see `Block`)."""
+        if query is not None:
+            return self._attend_one(x, mask, query)
         B, L, D = x.shape
         qkv = self.qkv(x).view(B, L, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
         if mask.dtype != torch.bool:  # the CausalTransformer chose the CPU training path
@@ -141,6 +144,21 @@ class CausalSelfAttention(nn.Module):
             out = F.scaled_dot_product_attention(
                 q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(out.transpose(1, 2).reshape(B, L, D))
+
+    def _attend_one(self, x: Tensor, mask: Tensor, query: int) -> Tensor:
+        """Attention output of position `query` alone: its query against the keys up to it (the
+        later ones are causally hidden, so leaving them out changes nothing)."""
+        B, _, D = x.shape
+        heads, L = self.n_heads, query + 1
+        weight, bias = self.qkv.weight, self.qkv.bias
+        q = F.linear(x[:, query:L], weight[:D], bias[:D])
+        kv = F.linear(x[:, :L], weight[D:], bias[D:])
+        q = q.view(B, 1, heads, D // heads).transpose(1, 2)
+        k, v = kv.view(B, L, 2, heads, D // heads).permute(2, 0, 3, 1, 4).unbind(0)
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask[..., query:L, :L],
+            dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(B, 1, D))
 
 
 class Block(nn.Module):
@@ -155,8 +173,11 @@ class Block(nn.Module):
                                  nn.Linear(4 * embed_dim, embed_dim))
         self.drop = FastDropout(dropout)
 
-    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
-        x = x + self.drop(self.attn(self.ln1(x), mask))
+    def forward(self, x: Tensor, mask: Tensor, query: int | None = None) -> Tensor:
+        """(B, L, D) outputs; with `query`, the (B, 1, D) output of that position alone: all
+        positions still give keys and values, but one query and one MLP row are computed."""
+        attended = self.drop(self.attn(self.ln1(x), mask, query))
+        x = x + attended if query is None else x[:, query:query + 1] + attended
         return x + self.drop(self.mlp(self.ln2(x)))
 
 
@@ -184,8 +205,15 @@ class CausalTransformer(nn.Module):
         return self.timestep_embedding(steps)
 
     def forward(self, tokens: Tensor, timesteps: Tensor, mask: Tensor,
-                prefix: Tensor | None = None, prefix_mask: Tensor | None = None) -> Tensor:
-        """`tokens` (B,H,n,D), `timesteps` (B,H) long, `mask` (B,H) bool; prefix (B,P,D), (B,P)."""
+                prefix: Tensor | None = None, prefix_mask: Tensor | None = None,
+                last: int | None = None) -> Tensor:
+        """`tokens` (B,H,n,D), `timesteps` (B,H) long, `mask` (B,H) bool; prefix (B,P,D), (B,P).
+
+        Returns (B,H,n,D); with `last` (a token index within a step), only the output of that
+        token of the last step, (B,1,D): what acting needs. The final block then computes that one
+        position's query and MLP row (keys and values still come from every position), so most of
+        its work is skipped and the result is the same.
+        """
         B, H, n, D = tokens.shape
         x = (tokens + self.embed_timesteps(timesteps, mask)[:, :, None, :]).reshape(B, H * n, D)
         valid = mask[:, :, None].expand(B, H, n).reshape(B, H * n)
@@ -200,7 +228,9 @@ class CausalTransformer(nn.Module):
         if uses_cpu_training_path(x, self.training, self.dropout):
             allowed = additive_bias(allowed, x.dtype)  # once per forward, shared by the layers
         x = self.embed_drop(self.embed_ln(x))
-        for block in self.blocks:
+        for block in self.blocks[:-1]:
             x = block(x, allowed)
-        x = self.final_ln(x)
+        if last is not None:
+            return self.final_ln(self.blocks[-1](x, allowed, query=P + (H - 1) * n + last))
+        x = self.final_ln(self.blocks[-1](x, allowed))
         return x[:, P:].reshape(B, H, n, D)
