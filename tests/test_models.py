@@ -525,8 +525,8 @@ def test_cpu_training_path_equals_fused_path_at_p0(monkeypatch: pytest.MonkeyPat
 def test_keep_mask_drop_rate(p: float) -> None:
     torch.manual_seed(0)
     n = 2**24
-    exact = round(p * 2**32) / 2**32  # the mask's drop probability, by construction
-    assert abs(exact - p) <= 2**-33
+    exact = round(p * 2**16) / 2**16  # the mask's drop probability, by construction
+    assert abs(exact - p) <= 2**-17
     mask = keep_mask((n,), p, torch.float64)
     assert set(torch.unique(mask).tolist()) <= {0.0, 1.0}
     dropped = 1.0 - mask.mean().item()

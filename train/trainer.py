@@ -164,7 +164,8 @@ class Trainer:
         self.model = build_model(config.model.name, model_settings(config, self.data))
         self.model.to(self.device)
         groups = parameter_groups(self.model, config.train.weight_decay)
-        self.optimizer = torch.optim.AdamW(groups, lr=config.train.learning_rate)
+        # One fused kernel per step instead of a loop over parameters (CPU and CUDA).
+        self.optimizer = torch.optim.AdamW(groups, lr=config.train.learning_rate, fused=True)
         # The entropy temperature stays out of clipping: its gradient would dominate the norm.
         self.clipped = [p for g in groups if g["name"] != "temperature" for p in g["params"]]
         self.scheduler = warmup_schedule(self.optimizer, config.train.warmup_steps)
