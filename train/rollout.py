@@ -32,6 +32,7 @@ import torch
 from collect.envs import ReproducibleEnv
 from dataset.sampling import sample_prompts
 from train.data import MultiTaskData, TaskData
+from train.memory import reuse_freed_memory
 from train.models.batch import ModelBatch
 
 __all__ = ["EpisodeOutcome", "Job", "Policy", "Target", "job_seed", "make_envs", "rollout"]
@@ -79,6 +80,7 @@ class Policy:
     def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
         self.model = model.eval()
         self.device = device
+        reuse_freed_memory()
 
     @torch.inference_mode()
     def __call__(self, arrays: Arrays) -> np.ndarray:

@@ -29,6 +29,7 @@ from dataset.errors import DatasetError
 from dataset.manifest import parse_manifest
 from train.config import RunConfig, resolve
 from train.data import MultiTaskData
+from train.memory import reuse_freed_memory
 from train.models import build_model, config_class, parameter_groups
 from train.models.batch import ModelBatch
 from train.seeding import restore_rng_state, rng_state, seed_everything
@@ -157,6 +158,7 @@ class Trainer:
         self.config, self.folder = config, folder
         self.manifest = Path(manifest).resolve()
         self.device = pick_device(config.train.device)
+        reuse_freed_memory()
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
         self.data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
