@@ -7,6 +7,10 @@ to every token of a step, applies LayerNorm + dropout to the embedded sequence, 
 blocks (x + Attn(LN(x)), x + MLP(LN(x)), MLP width 4D, GELU) and a final LayerNorm. It returns
 the outputs in the same (B, H, n, D) layout.
 
+Acting. With `last` (a token index within a step), `forward` returns only that token's output at
+the last step, and the final block computes just that position's query and MLP row: the same
+result for less work (`geodt eval` reads its actions this way).
+
 Masks. Attention is causal over the token sequence; keys on padded steps (`mask` False) are
 hidden from every query. Every token may always attend to itself, so a padded query (which has no
 visible key under left padding) gets a defined output instead of NaN; padded tokens are never
@@ -53,13 +57,12 @@ def keep_mask(shape: tuple[int, ...], p: float, dtype: torch.dtype = torch.float
     independently with probability exactly round(p * 2**16) / 2**16, within 2**-17 (about
     7.6e-6) of p (p = 0.1 drops with probability 0.1000061).
 
-    Each element compares 16 uniformly random bits with a threshold: half the bits of a 32-bit
-    comparison, which made masks 1.35-1.6x slower to draw (measured) for a precision dropout
-    does not need.
-    The bits come from numpy's SFC64 generator (about twice as fast per bit as torch's CPU
-    generator), seeded with 126 bits drawn from torch's default generator, so `torch.manual_seed`
-    fixes every mask and saved torch RNG states resume them. numpy writes the 0/1 result straight
-    into the float tensor (torch's bool -> float cast is slow on the CPU).
+    Each element compares 16 uniformly random bits with a threshold (32 bits made masks 1.35-1.6x
+    slower to draw, for a precision dropout does not need). The bits come from numpy's SFC64
+    generator (about twice as fast per bit as torch's CPU generator), seeded with 126 bits drawn
+    from torch's default generator, so `torch.manual_seed` fixes every mask and saved torch RNG
+    states resume them. numpy writes the 0/1 result straight into the float tensor (torch's
+    bool -> float cast is slow on the CPU).
     """
     n = math.prod(shape)
     seed = torch.empty(2, dtype=torch.int64).random_().tolist()  # two 63-bit draws
