@@ -79,8 +79,8 @@ class CDT(nn.Module):
             self.embed_action(batch.actions),
         ], dim=2)
         if last_only:
-            hidden = self.transformer(tokens, batch.timesteps, batch.mask, last=X_TOKEN)
-            mean, log_std = self.policy(hidden)
+            mean, log_std = self.policy(self.transformer.token_outputs(
+                X_TOKEN, tokens, batch.timesteps, batch.mask, last_only=True))
             return ModelOutput(action_mean=mean, action_log_std=log_std)
         hidden = self.transformer(tokens, batch.timesteps, batch.mask)
         mean, log_std = self.policy(hidden[:, :, X_TOKEN])

@@ -158,9 +158,8 @@ class GeoDT(nn.Module):
             z,
             self.embed_action(batch.actions),
         ], dim=2)
-        hidden = self.transformer(tokens, batch.timesteps, batch.mask,
-                                  last=X_TOKEN if last_only else None)
-        mean, log_std = self.policy(hidden if last_only else hidden[:, :, X_TOKEN])
+        mean, log_std = self.policy(self.transformer.token_outputs(
+            X_TOKEN, tokens, batch.timesteps, batch.mask, last_only))
         return ModelOutput(action_mean=mean, action_log_std=log_std, gate=window.gate,
                            s_geo=window.s_geo, c_geo=ctx.c_geo, beta=ctx.beta,
                            feasibility=ctx.weights, prompt_attention=ctx.attention)

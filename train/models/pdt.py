@@ -96,9 +96,8 @@ class PromptDT(nn.Module):
         prefix_mask = batch.prompt_mask[:, :, None].expand(B, K, n).reshape(B, K * n)
         tokens = self._tokens(batch.returns_to_go, batch.costs_to_go, batch.states,
                               batch.actions, batch.state_dim_mask, prompt=False)
-        hidden = self.transformer(tokens, batch.timesteps, batch.mask, prefix, prefix_mask,
-                                  last=self.x_token if last_only else None)
-        mean, log_std = self.policy(hidden if last_only else hidden[:, :, self.x_token])
+        mean, log_std = self.policy(self.transformer.token_outputs(
+            self.x_token, tokens, batch.timesteps, batch.mask, last_only, prefix, prefix_mask))
         return ModelOutput(action_mean=mean, action_log_std=log_std)
 
     def loss(self, batch: ModelBatch) -> tuple[Tensor, dict[str, Tensor]]:

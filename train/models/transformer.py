@@ -235,7 +235,16 @@ class CausalTransformer(nn.Module):
         x = self.embed_drop(self.embed_ln(x))
         for block in self.blocks[:-1]:
             x = block(x, allowed)
-        if last is not None:
-            return self.final_ln(self.blocks[-1](x, allowed, query=P + (H - 1) * n + last))
-        x = self.final_ln(self.blocks[-1](x, allowed))
-        return x[:, P:].reshape(B, H, n, D)
+        query = None if last is None else P + (H - 1) * n + last
+        x = self.final_ln(self.blocks[-1](x, allowed, query))
+        return x if last is not None else x[:, P:].reshape(B, H, n, D)
+
+    def token_outputs(self, token: int, tokens: Tensor, timesteps: Tensor, mask: Tensor,
+                      last_only: bool = False, prefix: Tensor | None = None,
+                      prefix_mask: Tensor | None = None) -> Tensor:
+        """The outputs of token `token` (an index within a step) at every step, (B,H,D), or with
+        `last_only` at the last step alone, (B,1,D), computed with less work (`forward`'s `last`).
+        """
+        if last_only:
+            return self.forward(tokens, timesteps, mask, prefix, prefix_mask, last=token)
+        return self.forward(tokens, timesteps, mask, prefix, prefix_mask)[:, :, token]
