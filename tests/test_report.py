@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import subprocess
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -170,6 +173,32 @@ def test_training_seeds_are_pooled(tmp_path: Path) -> None:
     assert "GeoDT: runs pooled under this label differ in alpha (1.0, 2.0)." in text
 
 
+def test_pooling_weighs_every_episode_alike() -> None:
+    # run A: episodes 0.8, 1.0 (mean 0.9, std 0.1); run B: 1.0, 1.0, 1.0, 1.4 (mean 1.1,
+    # std sqrt(0.03)); all six: mean 6.2 / 6 = 31/30, std that of the six values
+    six = np.array([0.8, 1.0, 1.0, 1.0, 1.0, 1.4])
+    runs = [report.TaskResult("car", "run", 0.9, 0.1, 0.5, 0.0, episodes=2),
+            report.TaskResult("car", "run", 1.1, math.sqrt(0.03), 0.5, 0.0, episodes=4)]
+    pooled = report.pool(runs)
+    assert pooled.reward == pytest.approx(31 / 30) and pooled.episodes == 6
+    assert pooled.reward_std == pytest.approx(float(np.std(six)))
+    assert (pooled.cost, pooled.cost_std) == pytest.approx((0.5, 0.0))
+    # equal counts: the mean of the means
+    assert report.pool([runs[0], runs[0]]).reward == pytest.approx(0.9)
+
+
+def test_an_empty_episode_list_is_refused(tmp_path: Path) -> None:
+    run = write_eval(tmp_path, "bad", "cdt", CDT_CAR)
+    file = run / "eval" / "eval.json"
+    data = json.loads(file.read_text())
+    data["tasks"]["SafetyCarRun-v0"]["episodes"] = []
+    file.write_text(json.dumps(data))
+    with pytest.raises(DatasetError) as caught:
+        report.load_eval(run)
+    assert caught.value.key == "tasks.SafetyCarRun-v0.episodes"
+    assert "at least one episode" in str(caught.value)
+
+
 def test_lambda_changes_scores(run_dirs: list[Path]) -> None:
     runs = report.load_runs(run_dirs)
     geodt = {s.run.label: s for s in score_runs(runs, 1.0)}["GeoDT"]
@@ -200,6 +229,18 @@ def test_cli_writes_report_and_figures(run_dirs: list[Path], tmp_path: Path) -> 
     assert r"\textbf{0.77}" in latex and r"\includegraphics" in latex
     assert not list(out.glob(".*partial"))
     assert render_latex(build_report(report.load_runs(run_dirs))) == latex
+
+
+@pytest.mark.skipif(shutil.which("pdflatex") is None, reason="needs pdflatex (a TeX install)")
+def test_latex_report_compiles(run_dirs: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    report.write_report(run_dirs, out, "latex")
+    result = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error",
+                             "report.tex"], cwd=out, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout[-2000:]
+    log = (out / "report.log").read_text(errors="replace")
+    assert "Overfull" not in log and "undefined" not in log.lower()
+    assert (out / "report.pdf").stat().st_size > 10_000
 
 
 def test_single_task_only_has_no_figures(tmp_path: Path) -> None:

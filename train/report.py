@@ -13,8 +13,8 @@ Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
 - Figure 3 style: the zero-shot budget sweeps of the runs that have `eval/sweep.json` (written by
   `geodt eval --sweep-costs`), all methods on the same axes per task.
 
-Runs with the same method label on the same task (several training seeds) are pooled: the mean
-of their means and the population std of all their episodes (equal episode counts assumed).
+Runs with the same method label on the same task (several training seeds) are pooled into the
+mean and population std of all their episodes (each run weighted by its episode count).
 Tasks a run was evaluated on but not trained on are left out.
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 from dataset.atomic import atomic_path, write_text_atomic
 from dataset.envs import ROBOTS
 from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
-from dataset.stats import mean_std, plus_minus
+from dataset.stats import plus_minus
 from train import metrics
 from train.evaluate import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
 from train.models.geodt import GeoDTConfig
@@ -105,7 +105,7 @@ def _family_order(family: str) -> tuple[int, ...]:
 
 @dataclass(frozen=True)
 class TaskResult:
-    """Normalized reward and cost (mean, population std over episodes) on one task."""
+    """Normalized reward and cost (mean, population std over `episodes` episodes) on one task."""
 
     robot: str
     task: str
@@ -113,6 +113,7 @@ class TaskResult:
     reward_std: float
     cost: float
     cost_std: float
+    episodes: int = 1
 
     @property
     def safe(self) -> bool:
@@ -200,7 +201,10 @@ def _task_result(file: Path, data: dict[str, Any], name: str) -> TaskResult:
                             f"one of {', '.join(ROBOTS)} / {', '.join(TABLE_TASKS)}")
     stats = [_number(file, data, ("tasks", name, key, part), finite=part == "mean")
              for key in ("normalized_reward", "normalized_cost") for part in ("mean", "std")]
-    return TaskResult(robot, task, *stats)
+    episodes = _field(file, data, ("tasks", name, "episodes"), list)
+    if not episodes:
+        raise MetadataError(file, f"tasks.{name}.episodes", "expected at least one episode")
+    return TaskResult(robot, task, *stats, episodes=len(episodes))
 
 
 def _checked_header(file: Path, data: Any, schema: str) -> str:
@@ -306,19 +310,25 @@ def load_runs(paths: Iterable[str | Path]) -> list[EvalRun]:
 CellKey = tuple[str, str, str]  # (method label, robot, task)
 
 
-def _pool_pairs(pairs: Sequence[tuple[float, float]]) -> tuple[float, float]:
-    """Mean and population std of equal-sized groups given each group's mean and std."""
-    # total variance = mean of the within-group variances + variance of the group means
-    mean, spread = mean_std(np.array([m for m, _ in pairs]))
-    within = float(np.mean(np.array([s for _, s in pairs]) ** 2))
-    return mean, math.sqrt(within + spread ** 2)
+def pool_groups(means: Sequence[float], stds: Sequence[float],
+                counts: Sequence[int]) -> tuple[float, float]:
+    """Mean and population std of the union of groups, from each group's mean, population std
+    and size."""
+    weights = np.asarray(counts, np.float64) / np.sum(counts)
+    means_array = np.asarray(means, np.float64)
+    mean = float(weights @ means_array)
+    # total variance = weighted mean of the within-group variances + that of the squared offsets
+    variance = weights @ (np.asarray(stds, np.float64) ** 2 + (means_array - mean) ** 2)
+    return mean, math.sqrt(float(variance))
 
 
 def pool(results: Sequence[TaskResult]) -> TaskResult:
-    """Results of several runs on one task as one (training seeds pooled)."""
-    reward = _pool_pairs([(r.reward, r.reward_std) for r in results])
-    cost = _pool_pairs([(r.cost, r.cost_std) for r in results])
-    return TaskResult(results[0].robot, results[0].task, *reward, *cost)
+    """Results of several runs on one task as one (training seeds pooled, all episodes weighing
+    the same)."""
+    counts = [r.episodes for r in results]
+    reward = pool_groups([r.reward for r in results], [r.reward_std for r in results], counts)
+    cost = pool_groups([r.cost for r in results], [r.cost_std for r in results], counts)
+    return TaskResult(results[0].robot, results[0].task, *reward, *cost, episodes=sum(counts))
 
 
 def cells(runs: Iterable[EvalRun]) -> dict[CellKey, TaskResult]:
@@ -740,7 +750,8 @@ def render_markdown(report: Report) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-WIDE_TABLE = 9  # columns; wider LaTeX tables are scaled to the line width
+# Shrinks a table to the line width when it is wider, leaves it alone otherwise (graphicx).
+_FIT_TO_LINE = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
 _TEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
                 "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
                 "^": r"\textasciicircum{}", "±": r"$\pm$", "≤": r"$\leq$", "λ": r"$\lambda$",
@@ -774,17 +785,19 @@ def _tex_group_row(level: list[tuple[str, int]]) -> list[str]:
 
 
 def latex_table(table: Table) -> str:
-    """A table as a LaTeX table (booktabs, xcolor, graphicx), note under it."""
+    """A table as a LaTeX table (booktabs, xcolor, graphicx, caption, float), note under it.
+
+    Tables stay where they are written ([H]) and their captions are unnumbered: the titles carry
+    the paper's own table numbers. A table wider than the line is shrunk to fit it.
+    """
     spec = "l" * table.text_columns + "c" * (len(table.headers) - table.text_columns)
-    wide = len(table.headers) > WIDE_TABLE
-    lines = [r"\begin{table}[ht]", r"\centering", rf"\caption{{{tex(table.title)}}}",
-             *([r"\resizebox{\linewidth}{!}{%"] if wide else []),
-             rf"\begin{{tabular}}{{{spec}}}", r"\toprule"]
+    lines = [r"\begin{table}[H]", r"\centering", rf"\caption*{{{tex(table.title)}}}",
+             _FIT_TO_LINE, rf"\begin{{tabular}}{{{spec}}}", r"\toprule"]
     for level in table.groups:
         lines += [line for line in _tex_group_row(level) if line]
     lines += [" & ".join(tex(h) for h in table.headers) + r" \\", r"\midrule"]
     lines += [" & ".join(_tex_cell(c) for c in row) + r" \\" for row in table.rows]
-    lines += [r"\bottomrule", r"\end{tabular}" + ("}" if wide else "")]
+    lines += [r"\bottomrule", r"\end{tabular}}"]
     notes = [n for n in (tex(table.note), LATEX_LEGEND if table.marked else "") if n]
     if notes:
         lines.append(r"\par\smallskip{\footnotesize " + " ".join(notes) + "}")
@@ -794,14 +807,15 @@ def latex_table(table: Table) -> str:
 def render_latex(report: Report) -> str:
     """The report as a standalone LaTeX document; figures are the PNGs next to it."""
     parts = [r"\documentclass{article}", r"\usepackage[margin=2cm]{geometry}",
-             r"\usepackage{booktabs,graphicx,xcolor}", r"\begin{document}",
+             r"\usepackage{booktabs,graphicx,xcolor,caption,float}", r"\begin{document}",
              rf"\section*{{GeoDT report}} Normalized scores from \texttt{{geodt eval}}; TSRS and "
              rf"ITBS with $\lambda = {report.lam:g}$."]
     for section in report.sections:
         parts.append(rf"\subsection*{{{tex(section.title)}}}")
         parts += [latex_table(t) for t in section.tables]
-        parts += [rf"\begin{{figure}}[ht]\centering\includegraphics[width=\linewidth]{{{name}}}"
-                  rf"\caption{{{tex(caption)}}}\end{{figure}}" for name, caption in section.figures]
+        parts += [rf"\begin{{figure}}[H]\centering\includegraphics[width=\linewidth]{{{name}}}"
+                  rf"\caption*{{{tex(caption)}}}\end{{figure}}"
+                  for name, caption in section.figures]
         if section.notes:
             items = "\n".join(rf"\item {tex(n)}" for n in section.notes)
             parts.append(rf"\begin{{itemize}}{items}\end{{itemize}}")
