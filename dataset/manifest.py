@@ -11,6 +11,7 @@ fields, duplicate ids, missing files and (when verifying) content or byte hash m
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -266,20 +267,75 @@ def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float
         reward_range=[float(reward_range[0]), float(reward_range[1])], **extra)
 
 
-def save_manifest(manifest: Manifest) -> None:
-    """Write a manifest atomically."""
-    text = yaml.safe_dump(manifest.to_dict(), sort_keys=False)
-    write_text_atomic(manifest.path, text)
+def save_manifest(manifest: Manifest, previous: str | None = None) -> None:
+    """Write a manifest atomically. With `previous` (the file's text before the change), only
+    its top-level `datasets:` block is rewritten, so comments and layout elsewhere survive."""
+    write_text_atomic(manifest.path, manifest_text(manifest, previous))
+
+
+def manifest_text(manifest: Manifest, previous: str | None = None) -> str:
+    """The manifest as YAML text, keeping everything of `previous` outside its `datasets:`
+    block; the whole manifest is dumped anew when `previous` has no such block or the spliced
+    text would not read back as the same manifest."""
+    whole = _dump(manifest.to_dict())
+    block = _datasets_block(previous.splitlines(keepends=True)) if previous else None
+    if block is None:
+        return whole
+    lines, (start, end) = previous.splitlines(keepends=True), block
+    datasets = [e.to_dict() for e in [*manifest.datasets, *manifest.pending]]
+    spliced = "".join(lines[:start]) + _dump({"datasets": datasets}) + "".join(lines[end:])
+    try:
+        same = parse_manifest(spliced, manifest.path).to_dict() == manifest.to_dict()
+    except ManifestError:
+        same = False
+    return spliced if same else whole
+
+
+class _ManifestDumper(yaml.SafeDumper):
+    """The layout of the shipped manifests: list items indented under their key, lists of
+    numbers (reward ranges) on one line."""
+
+    def increase_indent(self, flow: bool = False, indentless: bool = False) -> None:
+        super().increase_indent(flow, False)
+
+
+def _represent_list(dumper: yaml.SafeDumper, values: list) -> yaml.Node:
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", values,
+                                     flow_style=bool(values) and numbers)
+
+
+_ManifestDumper.add_representer(list, _represent_list)
+
+
+def _dump(data: dict[str, Any]) -> str:
+    return yaml.dump(data, Dumper=_ManifestDumper, sort_keys=False)
+
+
+def _datasets_block(lines: list[str]) -> tuple[int, int] | None:
+    """[start, end) of the lines of the top-level `datasets:` block (its trailing comment and
+    blank lines excluded: they belong to what follows), or None."""
+    start = next((i for i, line in enumerate(lines)
+                  if re.fullmatch(r"datasets:[ \t]*(#.*)?\n?", line)), None)
+    if start is None:
+        return None
+    end = start + 1
+    while end < len(lines) and (not lines[end].strip() or lines[end][0] in " \t#-"):
+        end += 1
+    while end > start + 1 and (not lines[end - 1].strip() or lines[end - 1][0] == "#"):
+        end -= 1
+    return start, end
 
 
 def upsert_entry(manifest_path: str | Path, entry: DatasetEntry) -> Manifest:
     """Add `entry` to a manifest (created if missing), replacing an entry with the same id."""
     manifest_path = Path(manifest_path)
-    if manifest_path.exists():
-        manifest = parse_manifest(manifest_path.read_text(), manifest_path)
+    previous = manifest_path.read_text() if manifest_path.exists() else None
+    if previous is not None:
+        manifest = parse_manifest(previous, manifest_path)
     else:
         manifest = Manifest(manifest_path, [], {})
     manifest.datasets = [e for e in manifest.datasets if e.id != entry.id] + [entry]
     manifest.pending = [e for e in manifest.pending if e.id != entry.id]
-    save_manifest(manifest)
+    save_manifest(manifest, previous)
     return manifest

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from dataset.errors import HashMismatchError, ManifestError
-from dataset.manifest import entry_for_file, load_manifest, upsert_entry
+from dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
 from dataset.model import Trajectories
 
 
@@ -106,3 +106,41 @@ def test_upsert_replaces_same_id(manifest_path: Path, ball_file: Path) -> None:
     manifest = load_manifest(manifest_path)
     assert [e.id for e in manifest.datasets] == ["ball-run", "second"]
     assert manifest.entry("ball-run").kappa == 5.0
+
+
+COMMENTED = """\
+# Training manifest: a header comment that says how to get the data.
+version: 1
+split:
+  eval_fraction: 0.1   # App. C.3
+datasets:
+  - id: ball-reach     # collected later
+    env_id: SafetyBallReach-v0
+    robot: ball
+    task: reach
+
+# the training settings
+train:
+  steps: 100   # short
+"""
+
+
+def test_upsert_keeps_comments_outside_the_datasets_block(tmp_path: Path, ball_file: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GEODT_DATA", str(tmp_path))
+    path = tmp_path / "m.yaml"
+    path.write_text(COMMENTED)
+    upsert_entry(path, entry_for_file(ball_file, "ball-run"))
+    text = path.read_text()
+    for kept in ("# Training manifest: a header comment", "eval_fraction: 0.1   # App. C.3",
+                 "\n# the training settings\ntrain:\n  steps: 100   # short\n"):
+        assert kept in text
+    manifest = parse_manifest(text, path)  # load_manifest refuses the pending entry
+    assert [e.id for e in manifest.datasets] == ["ball-run"]
+    assert [e.id for e in manifest.pending] == ["ball-reach"]
+    assert manifest.sections == {"split": {"eval_fraction": 0.1}, "train": {"steps": 100}}
+    # a datasets list in flow style cannot be spliced: the whole manifest is written anew
+    path.write_text("# gone\ndatasets: []\n")
+    upsert_entry(path, entry_for_file(ball_file, "ball-run"))
+    assert "# gone" not in path.read_text()
+    assert [e.id for e in load_manifest(path).datasets] == ["ball-run"]
