@@ -417,6 +417,9 @@ def eval_command(
     seed: Annotated[list[int] | None, typer.Option(help="Eval seed (repeatable; default 0 1 2).")
                     ] = None,
     envs: Annotated[int, typer.Option(help="Environments stepped together.")] = 20,
+    env_workers: Annotated[int, typer.Option(
+        help="Worker processes that step a share of the envs (0: all in this process; "
+             "worth it on machines with more than 2 cores).")] = 0,
     task: Annotated[list[str] | None, typer.Option(
         help="Only this task (env id or dataset id; repeatable).")] = None,
     checkpoint: Annotated[str, typer.Option(help="best, last or a checkpoint file.")] = "best",
@@ -437,7 +440,7 @@ def eval_command(
     if budgets is not None and target_cost:
         raise ValueError("--sweep-costs and --target-cost: choose one")
     per_seed = episodes if episodes is not None else (5 if budgets is not None else 20)
-    ev.check_run_options(seeds, per_seed, envs)
+    ev.check_run_options(seeds, per_seed, envs, env_workers)
     ev.check_targets(target_cost, target_return)
     run = ev.load_run(run_dir, checkpoint, manifest, device)
     n_tasks = len(ev.select_tasks(run.data, task))
@@ -450,10 +453,11 @@ def eval_command(
             progress.advance(bar)
 
         if budgets is not None:
-            result = ev.sweep(run, budgets, seeds, per_seed, envs, target_return, task, advance)
+            result = ev.sweep(run, budgets, seeds, per_seed, envs, target_return, task, advance,
+                              env_workers)
         else:
             result = ev.evaluate(run, seeds, per_seed, envs, target_cost, target_return, task,
-                                 advance)
+                                 advance, env_workers)
     if budgets is not None:
         for path in ev.write_sweep(result, folder):
             console.print(f"wrote {path}")

@@ -63,7 +63,7 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str,
 
 def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
     """Total steps/s of `processes` copies of `fn(seed=...)` run at once (forkserver workers)."""
-    from collect.sweep import environment, worker_threads
+    from collect.workers import environment, worker_threads
 
     context = multiprocessing.get_context("forkserver")
     # Both sides run in workers set up as the collector sets up its own (BLAS threads capped).

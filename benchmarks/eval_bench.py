@@ -1,14 +1,16 @@
 """Evaluation throughput: batched parallel rollouts versus one episode at a time.
 
     .venv/bin/python benchmarks/eval_bench.py [--episodes 20] [--envs 20] [--rounds 2]
-        [--model geodt] [--task SafetyCarRun-v0] [--threads 2]
+        [--model geodt] [--task SafetyCarRun-v0] [--threads 2] [--env-workers W]
 
 The same model (the paper's Table 5 configuration of `--model`, weights as initialized: speed does
 not depend on them), the same task, the same 20 jobs, on the same machine in one run:
 
 - batched: `train.rollout.rollout(..., n_envs=20)`: 20 real envs step together and one batched
   forward per step serves all of them;
-- one at a time: `n_envs=1`, one env and one batch-1 forward per step (how OSRL evaluates).
+- one at a time: `n_envs=1`, one env and one batch-1 forward per step (how OSRL evaluates);
+- with `--env-workers W > 0`, a third side: batched as above, with W of the envs' blocks stepped
+  in worker processes (`train.envgroup.EnvGroup`; the forward stays in this process).
 
 Rounds alternate the two so that background load hits both alike. Building the envs (~0.15 s
 each: 20 for the batched side, 1 for the other) is timed apart from running the episodes (resets
@@ -35,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 from train_bench import MANIFEST, ensure_data  # noqa: E402  (benchmarks/ is on sys.path)
 
 MIN_SPEEDUP = 5.0
+BASELINE = "one at a time"
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -45,7 +48,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--model", default="geodt", choices=("geodt", "cdt", "pdt"))
     parser.add_argument("--task", default="SafetyCarRun-v0")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--env-workers", type=int, default=0)
     return parser.parse_args(argv)
+
+
+def modes(args: argparse.Namespace) -> list[tuple[str, int, int]]:
+    """(label, envs stepped together, env worker processes) of each side."""
+    sides = [("batched", args.envs, 0)]
+    if args.env_workers > 0:
+        sides.append((f"batched, {args.env_workers} env workers", args.envs, args.env_workers))
+    return [*sides, (BASELINE, 1, 0)]
 
 
 def build(model_name: str):
@@ -63,20 +75,16 @@ def build(model_name: str):
             device)
 
 
-def timed_rollout(policy, data, task, jobs, n_envs: int, context: int,
+def timed_rollout(policy, data, task, jobs, n_envs: int, workers: int, context: int,
                   prompt: int) -> tuple[float, float]:
     """(seconds to build the envs, seconds to run the jobs on them)."""
     from train.rollout import make_envs, rollout
 
     start = time.perf_counter()
-    envs = make_envs(task.entry.env_id, n_envs)
-    built = time.perf_counter()
-    try:
+    with make_envs(task.entry.env_id, n_envs, workers) as envs:
+        built = time.perf_counter()
         rollout(policy, data, task, jobs, n_envs, context, prompt, envs=envs)
-    finally:
-        for env in envs:
-            env.close()
-    return built - start, time.perf_counter() - built
+        return built - start, time.perf_counter() - built
 
 
 def main(argv: list[str]) -> None:
@@ -92,12 +100,13 @@ def main(argv: list[str]) -> None:
     jobs = [Job(Target(task.entry.reward_range[1], task.entry.kappa), 0, e)
             for e in range(args.episodes)]
     params = sum(p.numel() for p in policy.model.parameters())
-    timings: dict[str, list[float]] = {"batched": [], "one at a time": []}
-    building: dict[str, list[float]] = {"batched": [], "one at a time": []}
+    timings: dict[str, list[float]] = {label: [] for label, _, _ in modes(args)}
+    building: dict[str, list[float]] = {label: [] for label, _, _ in modes(args)}
     load_before = os.getloadavg()
     for round_index in range(args.rounds):
-        for label, n_envs in (("batched", args.envs), ("one at a time", 1)):
-            build_s, seconds = timed_rollout(policy, data, task, jobs, n_envs, context, prompt)
+        for label, n_envs, workers in modes(args):
+            build_s, seconds = timed_rollout(policy, data, task, jobs, n_envs, workers, context,
+                                             prompt)
             timings[label].append(seconds)
             building[label].append(build_s)
             print(f"round {round_index + 1} {label}: {build_s:.1f} s building envs, "
@@ -110,7 +119,6 @@ def report(args: argparse.Namespace, timings: dict[str, list[float]],
            load_before: tuple[float, ...]) -> None:
     import torch
 
-    modes = (("batched", args.envs), ("one at a time", 1))
     print(f"- machine: nproc {os.cpu_count()}, {platform.processor() or platform.machine()}; "
           f"Python {platform.python_version()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, device {device}")
@@ -119,26 +127,26 @@ def report(args: argparse.Namespace, timings: dict[str, list[float]],
           f"{params:,} parameters; task {args.task}; {args.episodes} episodes per side, "
           f"{args.rounds} alternating rounds")
     print()
-    print("| mode | envs stepped together | seconds building envs | seconds running | "
-          "episodes/s running | episodes/s incl. building |")
-    print("|---|---|---|---|---|---|")
+    print("| mode | envs stepped together | env workers | seconds building envs | "
+          "seconds running | episodes/s running | episodes/s incl. building |")
+    print("|---|---|---|---|---|---|---|")
     rates, with_build = {}, {}
-    for label, n_envs in modes:
+    for label, n_envs, workers in modes(args):
         run, build = timings[label], building[label]
         rates[label] = [args.episodes / s for s in run]
         with_build[label] = [args.episodes / (s + b) for s, b in zip(run, build, strict=True)]
-        print(f"| {label} | {n_envs} | {_join(build)} | {_join(run)} | "
+        print(f"| {label} | {n_envs} | {workers} | {_join(build)} | {_join(run)} | "
               f"{statistics.mean(rates[label]):.2f} | "
               f"{statistics.mean(with_build[label]):.2f} |")
     print()
-    for name, values in (("running", rates), ("including env building", with_build)):
-        speedup = statistics.mean(values["batched"]) / statistics.mean(values["one at a time"])
-        per_round = ", ".join(f"{b / s:.2f}" for b, s in zip(values["batched"],
-                                                              values["one at a time"],
-                                                              strict=True))
-        verdict = "PASS" if speedup >= MIN_SPEEDUP else "FAIL"
-        print(f"- batched / one at a time, {name}: {speedup:.2f}x (per round: {per_round}); "
-              f"target >= {MIN_SPEEDUP:g}x: {verdict}")
+    for label, _, _ in modes(args)[:-1]:
+        for name, values in (("running", rates), ("including env building", with_build)):
+            speedup = statistics.mean(values[label]) / statistics.mean(values[BASELINE])
+            per_round = ", ".join(f"{b / s:.2f}" for b, s in zip(values[label], values[BASELINE],
+                                                                  strict=True))
+            verdict = "PASS" if speedup >= MIN_SPEEDUP else "FAIL"
+            print(f"- {label} / {BASELINE}, {name}: {speedup:.2f}x (per round: {per_round}); "
+                  f"target >= {MIN_SPEEDUP:g}x: {verdict}")
 
 
 def _join(values: list[float]) -> str:

@@ -15,17 +15,16 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
+from collect.workers import environment, worker_threads
 from dataset import io
 from dataset.atomic import write_text_atomic
 from dataset.envs import ROBOTS, TASK_FACTS, TASKS
@@ -146,31 +145,6 @@ def _poll(jobs: list[JobSpec]) -> list[dict]:
             states.append({"run_id": job.run_id, "label": job.label(), "timesteps": 0,
                            "total": job.total_steps})
     return states
-
-
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def worker_threads(threads: int) -> dict[str, str]:
-    """Environment that caps a worker's BLAS/OpenMP threads: jobs running side by side would
-    otherwise each start one thread per core and slow each other down (measured: 0.63 -> 0.75
-    of raw env speed on BallReach with two jobs on two cores)."""
-    return {name: os.environ.get(name, str(threads)) for name in THREAD_VARIABLES}
-
-
-@contextmanager
-def environment(values: dict[str, str]) -> Iterator[None]:
-    """Set environment variables for the duration (inherited by processes started inside)."""
-    saved = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def run_local(jobs: list[JobSpec], workers: int, resume: bool,

@@ -89,6 +89,21 @@ def test_batched_rollout_matches_one_at_a_time(car_manifest: Path) -> None:
     assert {len(b["states"]) for b in batched.batches} == {4}
 
 
+def test_env_workers_give_the_same_episodes(car_manifest: Path) -> None:
+    data = MultiTaskData(car_manifest)
+    task = data.tasks[[t.entry.env_id for t in data.tasks].index(RUN)]
+    jobs = [Job(Target(300.0, 10.0), 0, e) for e in range(4)]  # 4 jobs on 3 envs: one reuse
+
+    def steer(arrays: dict[str, np.ndarray]) -> np.ndarray:  # acts on what each env observed
+        return np.tanh(arrays["states"][:, -1, :2] * 3.0)
+
+    here = rollout(steer, data, task, jobs, n_envs=3, context=5, prompt=3)
+    spread = rollout(steer, data, task, jobs, n_envs=3, context=5, prompt=3, env_workers=2)
+    assert [(o.job, o.returns, o.cost, o.length) for o in here] == \
+           [(o.job, o.returns, o.cost, o.length) for o in spread]
+    assert len({o.returns for o in here}) == 4  # the episodes differ from each other
+
+
 def test_conditioning_follows_observed_rewards_and_costs(car_manifest: Path) -> None:
     data = MultiTaskData(car_manifest)
     task = data.tasks[[t.entry.env_id for t in data.tasks].index(CIRCLE)]
@@ -125,7 +140,8 @@ def test_conditioning_follows_observed_rewards_and_costs(car_manifest: Path) -> 
 
 def test_eval_cli_writes_results(runs: dict[str, Path]) -> None:
     out = CliRunner().invoke(app, ["eval", str(runs["geodt"]), "--episodes", "2", "--seed", "0",
-                                   "--seed", "1", "--envs", "4", "--target-cost", "5"])
+                                   "--seed", "1", "--envs", "4", "--env-workers", "1",
+                                   "--target-cost", "5"])
     assert out.exit_code == 0, out.output
     result = json.loads((runs["geodt"] / "eval" / "eval.json").read_text())
     assert result["schema"] == "geodt-eval/1" and result["model"] == "geodt"
@@ -188,6 +204,7 @@ def test_sweep_writes_curves_and_plots(runs: dict[str, Path], tmp_path: Path) ->
     (["--sweep-costs", "5:1:3"], "--sweep-costs"),
     (["--sweep-costs", "abc"], "--sweep-costs"),
     (["--episodes", "0"], "--episodes"),
+    (["--env-workers", "-1"], "--env-workers"),
     (["--task", "SafetyBallRun-v0"], "--task"),
     (["--checkpoint", "nothing"], "no such checkpoint"),
 ])

@@ -200,10 +200,12 @@ def average(tasks: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 def task_episodes(run: LoadedRun, task: TaskData, targets: Sequence[Target],
                   seeds: Sequence[int], episodes: int, n_envs: int,
-                  on_episode: Callable[[EpisodeOutcome], None] | None) -> list[dict[str, Any]]:
-    """Run `episodes` per seed at every target on one task; the per-episode records."""
+                  on_episode: Callable[[EpisodeOutcome], None] | None,
+                  env_workers: int = 0) -> list[dict[str, Any]]:
+    """Run `episodes` per seed at every target on one task (`n_envs` envs, `env_workers` of
+    them in worker processes); the per-episode records."""
     outcomes = rollout(run.policy, run.data, task, make_jobs(targets, seeds, episodes), n_envs,
-                       run.context, run.prompt, on_episode)
+                       run.context, run.prompt, on_episode, env_workers=env_workers)
     return [episode_record(task, o) for o in outcomes]
 
 
@@ -215,26 +217,33 @@ def at_target(records: Sequence[dict[str, Any]], target: Target) -> list[dict[st
 def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 20,
              n_envs: int = 20, target_costs: Sequence[float] | None = None,
              target_return: float | None = None, tasks: Sequence[str] | None = None,
-             on_episode: Callable[[EpisodeOutcome], None] | None = None) -> dict[str, Any]:
-    """Evaluate every selected task; returns the `geodt-eval/1` result (see module docstring)."""
-    check_run_options(seeds, episodes, n_envs)
+             on_episode: Callable[[EpisodeOutcome], None] | None = None,
+             env_workers: int = 0) -> dict[str, Any]:
+    """Evaluate every selected task; returns the `geodt-eval/1` result (see module docstring).
+    `n_envs` envs step together, `env_workers` of them in worker processes (`EnvGroup`)."""
+    check_run_options(seeds, episodes, n_envs, env_workers)
     check_targets(target_costs, target_return)
     results = {}
     for task in select_tasks(run.data, tasks):
         targets = task_targets(task, target_costs, target_return)
-        records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode)
+        records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode,
+                                env_workers)
         results[task.entry.env_id] = task_result(task, targets, records)
     return {**run_header(run, seeds, episodes, EVAL_SCHEMA), "tasks": results,
             "average": average(results)}
 
 
-def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int) -> None:
+def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
+                      env_workers: int = 0) -> None:
+    """Refuse run options out of range, naming the command-line option."""
     if not seeds:
         raise EvalInputError(None, "--seed", "at least one seed is needed")
     if episodes < 1:
         raise EvalInputError(None, "--episodes", f"{episodes}; expected >= 1")
     if n_envs < 1:
         raise EvalInputError(None, "--envs", f"{n_envs}; expected >= 1")
+    if env_workers < 0:
+        raise EvalInputError(None, "--env-workers", f"{env_workers}; expected >= 0")
 
 
 def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
@@ -282,14 +291,16 @@ def seed_curve(episodes: Sequence[dict[str, Any]], seeds: Sequence[int],
 def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
           episodes: int = 5, n_envs: int = 20, target_return: float | None = None,
           tasks: Sequence[str] | None = None,
-          on_episode: Callable[[EpisodeOutcome], None] | None = None) -> dict[str, Any]:
+          on_episode: Callable[[EpisodeOutcome], None] | None = None,
+          env_workers: int = 0) -> dict[str, Any]:
     """Evaluate each task at every target cost in `budgets`; returns `geodt-sweep/1`."""
-    check_run_options(seeds, episodes, n_envs)
+    check_run_options(seeds, episodes, n_envs, env_workers)
     check_targets(list(budgets), target_return)
     results = {}
     for task in select_tasks(run.data, tasks):
         targets = task_targets(task, list(budgets), target_return)
-        records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode)
+        records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode,
+                                env_workers)
         points = [{"target_cost": t.cost, **{
             key: seed_curve(at_target(records, t), seeds, key)
             for key in ("cost", "normalized_reward", "normalized_cost", "return")}}

@@ -1,9 +1,10 @@
 """Batched evaluation rollouts in the real Bullet environments.
 
 N environments of one task step together; every step, ONE batched model forward serves all of
-them (`rollout`). Episodes are queued as `Job`s (target, seed, episode index); when an
-environment finishes its episode it takes the next job, so the batch stays full until the queue
-runs dry. `n_envs=1` is the one-episode-at-a-time loop (the baseline of `benchmarks/eval_bench.py`).
+them (`rollout`; the envs are an `EnvGroup`, optionally stepped in worker processes). Episodes
+are queued as `Job`s (target, seed, episode index); when an environment finishes its episode it
+takes the next job, so the batch stays full until the queue runs dry. `n_envs=1` is the
+one-episode-at-a-time loop (the baseline of `benchmarks/eval_bench.py`).
 
 Conditioning follows CDT's evaluation practice (REFERENCE.md section 5): return-to-go starts at
 the target return times the reward scale and cost-to-go at the target cost (in the units the
@@ -29,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from collect.envs import ReproducibleEnv
 from dataset.sampling import sample_prompts
 from train.data import MultiTaskData, TaskData
+from train.envgroup import EnvGroup
 from train.memory import reuse_freed_memory
 from train.models.batch import ModelBatch
 
@@ -192,63 +193,70 @@ class Slots:
                               int(self.step[slot]))
 
 
-def make_envs(env_id: str, n: int) -> list[ReproducibleEnv]:
-    """`n` environments of one task for `rollout` (building one takes ~0.15 s: reuse them)."""
-    return [ReproducibleEnv(env_id, seed=0) for _ in range(n)]
+def make_envs(env_id: str, n: int, workers: int = 0) -> EnvGroup:
+    """`n` environments of one task for `rollout`, `workers` of them in worker processes
+    (`EnvGroup`; building one env takes ~0.15 s: reuse them)."""
+    return EnvGroup(env_id, n, workers)
 
 
 def rollout(policy: Callable[[Arrays], np.ndarray], data: MultiTaskData, task: TaskData,
             jobs: Iterable[Job], n_envs: int, context: int, prompt: int,
             on_episode: Callable[[EpisodeOutcome], None] | None = None,
-            envs: list[ReproducibleEnv] | None = None) -> list[EpisodeOutcome]:
+            envs: EnvGroup | None = None, env_workers: int = 0) -> list[EpisodeOutcome]:
     """Run every job in the task's real environment, `n_envs` at a time; outcomes in job order.
 
     `envs` (at least `n_envs` of the task) are used and left open; by default they are built
-    here and closed at the end.
+    here (`env_workers` of them in worker processes, see `EnvGroup`) and closed at the end.
     """
     queue = deque(jobs)
     n = max(1, min(n_envs, len(queue)))
     owned = envs is None
-    envs = make_envs(task.entry.env_id, n) if envs is None else envs[:n]
-    if len(envs) < n or any(env.env_id != task.entry.env_id for env in envs):
-        raise ValueError(f"rollout needs {n} envs of {task.entry.env_id}")
+    envs = make_envs(task.entry.env_id, n, env_workers) if envs is None else envs
+    try:
+        if envs.n < n or envs.env_id != task.entry.env_id:
+            raise ValueError(f"rollout needs {n} envs of {task.entry.env_id}, got {envs.n} of "
+                             f"{envs.env_id}")
+        return _run(policy, data, task, queue, envs, n, context, prompt, on_episode)
+    finally:
+        if owned:
+            envs.close()
+
+
+def _run(policy: Callable[[Arrays], np.ndarray], data: MultiTaskData, task: TaskData,
+         queue: deque[Job], envs: EnvGroup, n: int, context: int, prompt: int,
+         on_episode: Callable[[EpisodeOutcome], None] | None) -> list[EpisodeOutcome]:
+    """`rollout`'s loop: one batched forward and one `EnvGroup.step` per step."""
     slots = Slots(data, task, n, context, prompt)
     obs = np.zeros((n, task.obs_dim), np.float32)
-    low, high = envs[0].action_space.low, envs[0].action_space.high
     done: dict[Job, EpisodeOutcome] = {}
     order = list(queue)
     active = np.zeros(n, bool)
-    try:
-        for slot in range(n):
-            active[slot] = _start_next(slot, queue, envs, slots, obs)
-        while active.any():
-            rows = np.flatnonzero(active)
-            slots.observe(rows, obs[rows])
-            actions = np.clip(policy(slots.inputs(rows)), low, high).astype(np.float32)
-            for row, action in zip(rows, actions, strict=True):
-                next_obs, reward, terminated, truncated, info = envs[row].step(action)
-                slots.record(row, action, float(reward), float(info.get("cost", 0.0)))
-                obs[row] = next_obs
-                if terminated or truncated:
-                    outcome = slots.outcome(row)
-                    done[outcome.job] = outcome
-                    if on_episode:
-                        on_episode(outcome)
-                    active[row] = _start_next(row, queue, envs, slots, obs)
-    finally:
-        if owned:
-            for env in envs:
-                env.close()
+    for slot in range(n):
+        active[slot] = _start_next(slot, queue, envs, slots, obs)
+    while active.any():
+        rows = np.flatnonzero(active)
+        slots.observe(rows, obs[rows])
+        actions = np.clip(policy(slots.inputs(rows)), envs.action_low,
+                          envs.action_high).astype(np.float32)
+        result = envs.step(rows, actions)
+        obs[rows] = result.observations
+        for i, row in enumerate(rows):
+            slots.record(row, actions[i], float(result.rewards[i]), float(result.costs[i]))
+            if result.done[i]:
+                outcome = slots.outcome(row)
+                done[outcome.job] = outcome
+                if on_episode:
+                    on_episode(outcome)
+                active[row] = _start_next(row, queue, envs, slots, obs)
     return [done[job] for job in order]
 
 
-def _start_next(slot: int, queue: deque[Job], envs: list[ReproducibleEnv], slots: Slots,
+def _start_next(slot: int, queue: deque[Job], envs: EnvGroup, slots: Slots,
                 obs: np.ndarray) -> bool:
     """Give `slot` the next job; False when the queue is empty."""
     if not queue:
         return False
     job = queue.popleft()
-    envs[slot].reseed(job_seed(job.seed, job.episode))
-    obs[slot], _ = envs[slot].reset()
+    obs[slot] = envs.reset(slot, job_seed(job.seed, job.episode))
     slots.start(slot, job)
     return True

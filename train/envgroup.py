@@ -1,0 +1,202 @@
+"""The environments of one task stepped together, in this process and optionally in workers.
+
+`EnvGroup(env_id, n, workers)` holds `n` `ReproducibleEnv`s. With `workers=0` they all live in
+this process and `step` runs them one after another. With `workers=W > 0` they are split into
+W + 1 contiguous blocks of (nearly) equal size: this process keeps the first and steps it
+itself, each of W worker processes (started with forkserver, as the collector's are, one
+BLAS/OpenMP thread each) builds and owns one of the others. `step` sends every worker its envs'
+actions, steps its own block meanwhile, and returns all results in row order. The model forward
+of a rollout stays in the calling process, so one batched forward still serves all n envs.
+
+The envs are the same objects in the same states either way (each env's generator, physics and
+simulated clock are its own), so a rollout gives the same episodes with or without workers.
+
+When workers pay: Bullet holds the GIL while it steps, so threads cannot step envs side by side;
+processes can, at the price of a message per worker and step and of the workers' start (they
+import the envs: about 2 s). Measured on a 2-core machine they do not pay (docs/benchmarks.md);
+they are meant for machines with more cores, where the serial env steps are what is left of
+an evaluation step once the forward is batched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import traceback
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from collect.envs import ReproducibleEnv
+from collect.workers import environment, worker_threads
+
+__all__ = ["EnvGroup", "StepResult"]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one `EnvGroup.step` returned for its rows, in row order."""
+
+    observations: np.ndarray  # (rows, obs_dim) float32
+    rewards: np.ndarray  # (rows,) float64
+    costs: np.ndarray  # (rows,) float64: info["cost"], 0 when absent
+    done: np.ndarray  # (rows,) bool: terminated or truncated
+
+
+def _step_envs(envs: list[ReproducibleEnv], rows: np.ndarray, actions: np.ndarray) -> StepResult:
+    """Step `envs[rows[i]]` with `actions[i]`, one after another."""
+    observations, rewards, costs, done = [], [], [], []
+    for row, action in zip(rows, actions, strict=True):
+        obs, reward, terminated, truncated, info = envs[row].step(action)
+        observations.append(obs)
+        rewards.append(float(reward))
+        costs.append(float(info.get("cost", 0.0)))
+        done.append(bool(terminated or truncated))
+    return StepResult(np.asarray(observations, np.float32).reshape(len(rows), -1),
+                      np.asarray(rewards, np.float64), np.asarray(costs, np.float64),
+                      np.asarray(done, bool))
+
+
+def _reset_env(env: ReproducibleEnv, seed: int) -> np.ndarray:
+    env.reseed(seed)
+    obs, _ = env.reset()
+    return np.asarray(obs, np.float32)
+
+
+def _serve(connection: Connection, env_id: str, count: int) -> None:
+    """A worker's loop: build `count` envs, then answer step, reset and close requests."""
+    envs: list[ReproducibleEnv] = []
+    try:
+        envs = [ReproducibleEnv(env_id, seed=0) for _ in range(count)]
+        space = envs[0].action_space
+        connection.send(("ok", (space.low, space.high)))
+        while True:
+            command, args = connection.recv()
+            if command == "close":
+                break
+            if command == "step":
+                connection.send(("ok", _step_envs(envs, *args)))
+            else:
+                slot, seed = args
+                connection.send(("ok", _reset_env(envs[slot], seed)))
+    except Exception:  # the caller re-raises it with this traceback
+        with contextlib.suppress(OSError):
+            connection.send(("error", traceback.format_exc()))
+    finally:
+        for env in envs:
+            env.close()
+        connection.close()
+
+
+class EnvGroup:
+    """`n` envs of `env_id` stepped together (see the module docstring); a context manager."""
+
+    def __init__(self, env_id: str, n: int, workers: int = 0) -> None:
+        if n < 1 or workers < 0:
+            raise ValueError(f"an EnvGroup needs n >= 1 and workers >= 0, got {n}, {workers}")
+        self.env_id, self.n = env_id, n
+        bounds = np.linspace(0, n, min(workers, n - 1) + 2).round().astype(int)
+        blocks = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        self.local = len(blocks[0])  # rows [0, local) are stepped in this process
+        self.blocks: list[range] = []  # the workers' rows
+        self.connections: list[Connection] = []
+        self.processes: list[Any] = []
+        self.envs = [ReproducibleEnv(env_id, seed=0) for _ in range(self.local)]
+        space = self.envs[0].action_space
+        self.action_low, self.action_high = space.low, space.high
+        try:
+            self._start_workers([b for b in blocks[1:] if len(b)])
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def workers(self) -> int:
+        """Number of worker processes."""
+        return len(self.processes)
+
+    def _start_workers(self, blocks: list[range]) -> None:
+        context = multiprocessing.get_context("forkserver")
+        with environment(worker_threads(1)):
+            for block in blocks:
+                parent, child = context.Pipe()
+                process = context.Process(target=_serve, args=(child, self.env_id, len(block)),
+                                          daemon=True)
+                process.start()
+                child.close()
+                self.blocks.append(block)
+                self.connections.append(parent)
+                self.processes.append(process)
+        for connection in self.connections:
+            self._receive(connection)  # the worker's envs are built
+
+    def _send(self, connection: Connection, message: tuple) -> None:
+        try:
+            connection.send(message)
+        except OSError as error:  # the pipe broke: the worker is gone
+            raise RuntimeError(f"an env worker of {self.env_id} exited unexpectedly") from error
+
+    def _receive(self, connection: Connection) -> Any:
+        try:
+            status, answer = connection.recv()
+        except (EOFError, OSError) as error:  # closed or reset: the worker is gone
+            raise RuntimeError(f"an env worker of {self.env_id} exited unexpectedly") from error
+        if status == "error":
+            raise RuntimeError(f"an env worker of {self.env_id} failed:\n{answer}")
+        return answer
+
+    def reset(self, slot: int, seed: int) -> np.ndarray:
+        """Reseed env `slot` with `seed` and reset it; its first observation (float32)."""
+        if slot < self.local:
+            return _reset_env(self.envs[slot], seed)
+        worker = next(w for w, block in enumerate(self.blocks) if slot in block)
+        self._send(self.connections[worker], ("reset", (slot - self.blocks[worker].start, seed)))
+        return self._receive(self.connections[worker])
+
+    def step(self, rows: np.ndarray, actions: np.ndarray) -> StepResult:
+        """Step env `rows[i]` with `actions[i]`; the results in the order of `rows`."""
+        asked = []
+        for connection, block in zip(self.connections, self.blocks, strict=True):
+            mine = (rows >= block.start) & (rows < block.stop)
+            if mine.any():
+                self._send(connection, ("step", (rows[mine] - block.start, actions[mine])))
+                asked.append((connection, mine))
+        here = rows < self.local
+        parts = [(here, _step_envs(self.envs, rows[here], actions[here]))] if here.any() else []
+        parts += [(mine, self._receive(connection)) for connection, mine in asked]
+        return parts[0][1] if len(parts) == 1 else _merge(parts, len(rows))
+
+    def close(self) -> None:
+        """Close every env and stop the workers."""
+        for env in self.envs:
+            env.close()
+        self.envs = []
+        for connection in self.connections:
+            with contextlib.suppress(OSError):  # a worker that already died
+                connection.send(("close", ()))
+            connection.close()
+        for process in self.processes:
+            process.join(timeout=10)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        self.connections, self.processes, self.blocks = [], [], []
+
+    def __enter__(self) -> EnvGroup:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _merge(parts: list[tuple[np.ndarray, StepResult]], n: int) -> StepResult:
+    """The blocks' results put back in row order (`parts`: each block's row mask and result)."""
+    width = parts[0][1].observations.shape[1]
+    merged = StepResult(np.empty((n, width), np.float32), np.empty(n), np.empty(n),
+                        np.empty(n, bool))
+    for mine, part in parts:
+        for name in ("observations", "rewards", "costs", "done"):
+            getattr(merged, name)[mine] = getattr(part, name)
+    return merged
