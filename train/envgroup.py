@@ -103,14 +103,18 @@ class EnvGroup:
         self.blocks: list[range] = []  # the workers' rows
         self.connections: list[Connection] = []
         self.processes: list[Any] = []
-        self.envs = [ReproducibleEnv(env_id, seed=0) for _ in range(self.local)]
-        space = self.envs[0].action_space
-        self.action_low, self.action_high = space.low, space.high
+        self.envs: list[ReproducibleEnv] = []
         try:
             self._start_workers([b for b in blocks[1:] if len(b)])
+            # built while the workers build theirs
+            self.envs = [ReproducibleEnv(env_id, seed=0) for _ in range(self.local)]
+            for connection in self.connections:
+                self._receive(connection)  # the worker's envs are built
         except BaseException:
             self.close()
             raise
+        space = self.envs[0].action_space
+        self.action_low, self.action_high = space.low, space.high
 
     @property
     def workers(self) -> int:
@@ -129,8 +133,6 @@ class EnvGroup:
                 self.blocks.append(block)
                 self.connections.append(parent)
                 self.processes.append(process)
-        for connection in self.connections:
-            self._receive(connection)  # the worker's envs are built
 
     def _send(self, connection: Connection, message: tuple) -> None:
         try:
