@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import signal
 import traceback
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -66,7 +67,11 @@ def _reset_env(env: ReproducibleEnv, seed: int) -> np.ndarray:
 
 
 def _serve(connection: Connection, env_id: str, count: int) -> None:
-    """A worker's loop: build `count` envs, then answer step, reset and close requests."""
+    """A worker's loop: build `count` envs, then answer step, reset and close requests.
+
+    Ctrl-C is left to the calling process, which closes the workers; a worker whose caller is
+    gone sees its pipe end and exits."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     envs: list[ReproducibleEnv] = []
     try:
         envs = [ReproducibleEnv(env_id, seed=0) for _ in range(count)]
