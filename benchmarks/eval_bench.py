@@ -12,8 +12,8 @@ not depend on them), the same task, the same 20 jobs, on the same machine in one
 - with `--env-workers W > 0`, a third side: batched as above, with W of the envs' blocks stepped
   in worker processes (`train.envgroup.EnvGroup`; the forward stays in this process).
 
-Rounds alternate the two so that background load hits both alike. Building the envs (~0.15 s
-each: 20 for the batched side, 1 for the other) is timed apart from running the episodes (resets
+Rounds alternate the sides so that background load hits both alike. Building the envs (~0.15 s
+each: 20 for a batched side, 1 for the other) is timed apart from running the episodes (resets
 included); both figures are printed. `geodt eval` builds a task's envs once for all its seeds and
 targets (60 episodes by default), so the running figure is the one that rules there.
 
@@ -54,9 +54,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def modes(args: argparse.Namespace) -> list[tuple[str, int, int]]:
     """(label, envs stepped together, env worker processes) of each side."""
+    from train.envgroup import worker_count
+
     sides = [("batched", args.envs, 0)]
-    if args.env_workers > 0:
-        sides.append((f"batched, {args.env_workers} env workers", args.envs, args.env_workers))
+    workers = worker_count(args.envs, args.env_workers)
+    if workers > 0:
+        sides.append((f"batched, {workers} env workers", args.envs, workers))
     return [*sides, (BASELINE, 1, 0)]
 
 

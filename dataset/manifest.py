@@ -116,6 +116,7 @@ class Manifest:
     sections: dict[str, Any]
     version: int = MANIFEST_VERSION
     pending: list[PendingEntry] = field(default_factory=list)
+    order: list[str] = field(default_factory=list)  # the ids as the file lists them
 
     def require_complete(self) -> None:
         """Refuse a manifest that still names datasets nobody has produced."""
@@ -131,9 +132,17 @@ class Manifest:
         raise ManifestError(self.path, dataset_id, f"no dataset with this id; ids: "
                             f"{[e.id for e in self.datasets]}")
 
+    def ordered_entries(self) -> list[DatasetEntry | PendingEntry]:
+        """Every entry, complete or pending, in the file's order; ids new to the file last (a
+        dataset produced for a pending entry keeps that entry's place, so the task order does
+        not depend on the order the datasets were produced in)."""
+        place = {dataset_id: i for i, dataset_id in enumerate(self.order)}
+        return sorted([*self.datasets, *self.pending],
+                      key=lambda e: place.get(e.id, len(place)))
+
     def to_dict(self) -> dict[str, Any]:
         return {"version": self.version, **self.sections,
-                "datasets": [e.to_dict() for e in [*self.datasets, *self.pending]]}
+                "datasets": [e.to_dict() for e in self.ordered_entries()]}
 
 
 _PENDING_KEYS = {f.name for f in fields(PendingEntry)}
@@ -200,7 +209,7 @@ def parse_manifest(text: str, path: Path) -> Manifest:
     if duplicate:
         raise ManifestError(path, duplicate, "dataset id used twice")
     sections = {k: v for k, v in raw.items() if k not in ("version", "datasets")}
-    return Manifest(path, entries, sections, version, pending)
+    return Manifest(path, entries, sections, version, pending, ids)
 
 
 def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
@@ -278,12 +287,13 @@ def manifest_text(manifest: Manifest, previous: str | None = None) -> str:
     block; the whole manifest is dumped anew when `previous` has no such block or the spliced
     text would not read back as the same manifest."""
     whole = _dump(manifest.to_dict())
-    block = _datasets_block(previous.splitlines(keepends=True)) if previous else None
+    lines = previous.splitlines(keepends=True) if previous else []
+    block = _datasets_block(lines)
     if block is None:
         return whole
-    lines, (start, end) = previous.splitlines(keepends=True), block
-    datasets = [e.to_dict() for e in [*manifest.datasets, *manifest.pending]]
-    spliced = "".join(lines[:start]) + _dump({"datasets": datasets}) + "".join(lines[end:])
+    start, end = block
+    datasets = _dump({"datasets": manifest.to_dict()["datasets"]})
+    spliced = "".join(lines[:start]) + datasets + "".join(lines[end:])
     try:
         same = parse_manifest(spliced, manifest.path).to_dict() == manifest.to_dict()
     except ManifestError:
@@ -337,5 +347,6 @@ def upsert_entry(manifest_path: str | Path, entry: DatasetEntry) -> Manifest:
         manifest = Manifest(manifest_path, [], {})
     manifest.datasets = [e for e in manifest.datasets if e.id != entry.id] + [entry]
     manifest.pending = [e for e in manifest.pending if e.id != entry.id]
+    manifest.datasets = [e for e in manifest.ordered_entries() if isinstance(e, DatasetEntry)]
     save_manifest(manifest, previous)
     return manifest

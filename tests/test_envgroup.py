@@ -31,10 +31,14 @@ def test_workers_step_the_same_envs_the_same_way() -> None:
         assert spread.workers == 2 and spread.local == 1
         assert [list(b) for b in spread.blocks] == [[1], [2]]
         got = drive(spread, 30)
-        # a subset of rows, out of the workers' block order, keeps the caller's order
-        rows = np.array([2, 0])
-        part = spread.step(rows, np.zeros((2, 2), np.float32))
-        assert part.observations.shape == (2, expected[0][0].shape[1])
+        # rows out of block order come back in the caller's order
+        rows, actions = np.array([2, 0]), np.array([[0.3, -0.2], [-0.5, 0.9]], np.float32)
+        part = spread.step(rows, actions)
+    with EnvGroup(RUN, 3) as again:
+        drive(again, 30)
+        same = again.step(rows, actions)
+    for name in ("observations", "rewards", "costs", "done"):
+        np.testing.assert_array_equal(getattr(part, name), getattr(same, name))
     for want, have in zip(expected, got, strict=True):
         for a, b in zip(want, have, strict=True):
             np.testing.assert_array_equal(a, b)
@@ -47,17 +51,40 @@ def test_more_workers_than_envs_leave_none_idle() -> None:
         assert (group.local, group.workers) == (1, 1)
 
 
-def test_a_failing_worker_is_reported_with_its_traceback() -> None:
+def test_a_failing_worker_is_reported_with_its_traceback_and_closes_the_group() -> None:
+    with EnvGroup(RUN, 3, workers=2) as group:
+        rows = np.arange(3)
+        for slot in rows:
+            group.reset(slot, slot)
+        actions = np.zeros((3, 2), np.float32)
+        actions[1] = np.nan  # Bullet refuses it in worker 1; worker 2's reply is left unread
+        with pytest.raises(RuntimeError, match="(?s)failed:.*Traceback"):
+            group.step(rows, actions)
+        assert group.closed and not group.processes
+        with pytest.raises(RuntimeError, match="is closed"):
+            group.reset(2, 5)
+
+
+def test_a_vanished_worker_is_named() -> None:
     with EnvGroup(RUN, 2, workers=1) as group:
-        with pytest.raises(RuntimeError, match="(?s)failed:.*ValueError: expected non-negative"):
-            group.reset(1, -1)  # a negative seed: numpy refuses it in the worker
+        group.processes[0].kill()
+        group.processes[0].join()
         with pytest.raises(RuntimeError, match="exited unexpectedly"):
-            group.reset(1, 0)  # the worker ended with its error
-        np.testing.assert_array_equal(group.reset(0, 3), group.reset(0, 3))  # ours still run
+            group.reset(1, 0)
+        assert group.closed
 
 
-def test_bad_sizes_are_refused() -> None:
+def test_bad_sizes_and_rows_are_refused() -> None:
     with pytest.raises(ValueError, match="n >= 1 and workers >= 0"):
         EnvGroup(RUN, 0)
     with pytest.raises(ValueError, match="n >= 1 and workers >= 0"):
         EnvGroup(RUN, 2, workers=-1)
+    with EnvGroup(RUN, 2) as group:
+        for rows in ([0, 5], [-1], [], [1, 1]):
+            with pytest.raises(ValueError, match="distinct rows in \\[0, 2\\)"):
+                group.step(np.array(rows, int), np.zeros((len(rows), 2), np.float32))
+        with pytest.raises(ValueError, match="one action per row"):
+            group.step(np.array([0, 1]), np.zeros((1, 2), np.float32))
+        with pytest.raises(ValueError, match="slot 2 is out of range"):
+            group.reset(2, 0)
+        assert not group.closed  # refused before anything was sent

@@ -118,6 +118,10 @@ datasets:
     env_id: SafetyBallReach-v0
     robot: ball
     task: reach
+  - id: ball-run
+    env_id: SafetyBallRun-v0
+    robot: ball
+    task: run
 
 # the training settings
 train:
@@ -138,6 +142,9 @@ def test_upsert_keeps_comments_outside_the_datasets_block(tmp_path: Path, ball_f
     manifest = parse_manifest(text, path)  # load_manifest refuses the pending entry
     assert [e.id for e in manifest.datasets] == ["ball-run"]
     assert [e.id for e in manifest.pending] == ["ball-reach"]
+    # the produced dataset keeps the place of its pending entry: the task order is the file's
+    assert [e.id for e in manifest.ordered_entries()] == ["ball-reach", "ball-run"]
+    assert text.index("id: ball-reach") < text.index("id: ball-run")
     assert manifest.sections == {"split": {"eval_fraction": 0.1}, "train": {"steps": 100}}
     # a datasets list in flow style cannot be spliced: the whole manifest is written anew
     path.write_text("# gone\ndatasets: []\n")

@@ -13,9 +13,14 @@ simulated clock are its own), so a rollout gives the same episodes with or witho
 
 When workers pay: Bullet holds the GIL while it steps, so threads cannot step envs side by side;
 processes can, at the price of a message per worker and step and of the workers' start (they
-import the envs: about 2 s). Measured on a 2-core machine they do not pay (docs/benchmarks.md);
-they are meant for machines with more cores, where the serial env steps are what is left of
-an evaluation step once the forward is batched.
+import the envs first; the figures are in docs/benchmarks.md). Measured on a 2-core machine they
+do not pay; they are meant for machines with more cores, where the serial env steps are what is
+left of an evaluation step once the forward is batched.
+
+An error in `step` or `reset` (a worker's, or Ctrl-C while replies are pending) closes the group:
+the workers' pipes may hold unread replies, so it cannot be used on. The one-thread cap reaches
+the workers through the forkserver's environment, so it holds when this module starts the
+forkserver (as `geodt eval` does); a forkserver started earlier keeps its own settings.
 """
 
 from __future__ import annotations
@@ -24,16 +29,20 @@ import contextlib
 import multiprocessing
 import signal
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any
+from multiprocessing.process import BaseProcess
+from typing import Any, TypeVar
 
 import numpy as np
 
 from collect.envs import ReproducibleEnv
 from collect.workers import environment, worker_threads
 
-__all__ = ["EnvGroup", "StepResult"]
+__all__ = ["EnvGroup", "StepResult", "worker_count"]
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -95,6 +104,12 @@ def _serve(connection: Connection, env_id: str, count: int) -> None:
         connection.close()
 
 
+def worker_count(n: int, workers: int) -> int:
+    """How many worker processes `EnvGroup(env_id, n, workers)` starts: every block, this
+    process's included, gets at least one env."""
+    return max(0, min(workers, n - 1))
+
+
 class EnvGroup:
     """`n` envs of `env_id` stepped together (see the module docstring); a context manager."""
 
@@ -102,15 +117,15 @@ class EnvGroup:
         if n < 1 or workers < 0:
             raise ValueError(f"an EnvGroup needs n >= 1 and workers >= 0, got {n}, {workers}")
         self.env_id, self.n = env_id, n
-        bounds = np.linspace(0, n, min(workers, n - 1) + 2).round().astype(int)
+        bounds = np.linspace(0, n, worker_count(n, workers) + 2).round().astype(int)
         blocks = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
         self.local = len(blocks[0])  # rows [0, local) are stepped in this process
         self.blocks: list[range] = []  # the workers' rows
         self.connections: list[Connection] = []
-        self.processes: list[Any] = []
+        self.processes: list[BaseProcess] = []
         self.envs: list[ReproducibleEnv] = []
         try:
-            self._start_workers([b for b in blocks[1:] if len(b)])
+            self._start_workers(blocks[1:])
             # built while the workers build theirs
             self.envs = [ReproducibleEnv(env_id, seed=0) for _ in range(self.local)]
             for connection in self.connections:
@@ -139,23 +154,43 @@ class EnvGroup:
                 self.connections.append(parent)
                 self.processes.append(process)
 
-    def _send(self, connection: Connection, message: tuple) -> None:
+    def _talk(self, action: Callable[[Connection], T], connection: Connection) -> T:
+        """`action(connection)` (a send or a receive), a vanished worker said as such."""
         try:
-            connection.send(message)
-        except OSError as error:  # the pipe broke: the worker is gone
+            return action(connection)
+        except (EOFError, OSError) as error:  # the pipe broke or closed: the worker is gone
             raise RuntimeError(f"an env worker of {self.env_id} exited unexpectedly") from error
 
+    def _send(self, connection: Connection, message: tuple) -> None:
+        self._talk(lambda c: c.send(message), connection)
+
     def _receive(self, connection: Connection) -> Any:
-        try:
-            status, answer = connection.recv()
-        except (EOFError, OSError) as error:  # closed or reset: the worker is gone
-            raise RuntimeError(f"an env worker of {self.env_id} exited unexpectedly") from error
+        status, answer = self._talk(Connection.recv, connection)
         if status == "error":
             raise RuntimeError(f"an env worker of {self.env_id} failed:\n{answer}")
         return answer
 
+    def _closing_on_error(self, call: Callable[[], T]) -> T:
+        """`call()`; on any error the group is closed first (see the module docstring)."""
+        if self.closed:
+            raise RuntimeError(f"this EnvGroup of {self.env_id} is closed")
+        try:
+            return call()
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def closed(self) -> bool:
+        return not self.envs
+
     def reset(self, slot: int, seed: int) -> np.ndarray:
         """Reseed env `slot` with `seed` and reset it; its first observation (float32)."""
+        if not 0 <= slot < self.n:
+            raise ValueError(f"slot {slot} is out of range for {self.n} envs")
+        return self._closing_on_error(lambda: self._reset(slot, seed))
+
+    def _reset(self, slot: int, seed: int) -> np.ndarray:
         if slot < self.local:
             return _reset_env(self.envs[slot], seed)
         worker = next(w for w, block in enumerate(self.blocks) if slot in block)
@@ -163,7 +198,16 @@ class EnvGroup:
         return self._receive(self.connections[worker])
 
     def step(self, rows: np.ndarray, actions: np.ndarray) -> StepResult:
-        """Step env `rows[i]` with `actions[i]`; the results in the order of `rows`."""
+        """Step env `rows[i]` with `actions[i]`; the results in the order of `rows` (distinct
+        row indices in [0, n), at least one)."""
+        rows = np.asarray(rows)
+        if (rows.ndim != 1 or not len(rows) or len(actions) != len(rows)
+                or rows.min() < 0 or rows.max() >= self.n or len(np.unique(rows)) < len(rows)):
+            raise ValueError(f"step needs distinct rows in [0, {self.n}) and one action per "
+                             f"row, got rows {rows.tolist()} and {len(actions)} actions")
+        return self._closing_on_error(lambda: self._step(rows, actions))
+
+    def _step(self, rows: np.ndarray, actions: np.ndarray) -> StepResult:
         asked = []
         for connection, block in zip(self.connections, self.blocks, strict=True):
             mine = (rows >= block.start) & (rows < block.stop)

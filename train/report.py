@@ -113,7 +113,7 @@ class TaskResult:
     reward_std: float
     cost: float
     cost_std: float
-    episodes: int = 1
+    episodes: int
 
     @property
     def safe(self) -> bool:
