@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from cli import app
@@ -15,6 +16,7 @@ from collect.random_policy import record_random_episodes
 from dataset import io
 from train.data import MultiTaskData
 from train.evaluate import load_run, parse_sweep
+from train.models.batch import ModelBatch
 from train.rollout import Job, Target, Windows, job_seed, rollout
 from train.trainer import train
 
@@ -220,3 +222,30 @@ def test_eval_missing_run_folder(tmp_path: Path) -> None:
 
 def test_parse_sweep() -> None:
     assert parse_sweep("0:40:5").tolist() == [0.0, 10.0, 20.0, 30.0, 40.0]
+
+
+def test_geodt_acts_the_same_with_its_prompt_context_reused(runs: dict[str, Path]) -> None:
+    run = load_run(runs["geodt"])
+    task = run.data.tasks[[t.entry.env_id for t in run.data.tasks].index(RUN)]
+    model = run.policy.model
+    encoded = []
+    original = model.encode_prompt
+
+    def counting(batch):
+        encoded.append(len(batch.states))
+        return original(batch)
+
+    def fresh(arrays: dict[str, np.ndarray]) -> np.ndarray:  # the context computed every step
+        batch = ModelBatch(**{k: torch.as_tensor(v) for k, v in arrays.items()})
+        with torch.inference_mode():
+            return model(batch, last_only=True).action_mean[:, -1].numpy()
+
+    jobs = [Job(Target(300.0, 10.0), 0, e) for e in range(3)]  # 3 jobs on 2 envs
+    model.encode_prompt = counting
+    reused = rollout(run.policy, run.data, task, jobs, 2, run.context, run.prompt)
+    del model.encode_prompt
+    again = rollout(fresh, run.data, task, jobs, 2, run.context, run.prompt)
+    assert [(o.returns, o.cost) for o in reused] == [(o.returns, o.cost) for o in again]
+    # one encoding per change of the prompts: the first two jobs together, then the third alone
+    # (every episode lasts 200 steps, so both envs finish together and one goes idle)
+    assert encoded == [2, 1] and [o.length for o in reused] == [200] * 3

@@ -26,6 +26,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -76,18 +77,37 @@ def job_seed(seed: int, episode: int, stream: int = 0) -> int:
 
 class Policy:
     """A trained model as a batched actor: window and prompt arrays in, mean actions out (the
-    model's `last_only` forward: only the last step's action is computed)."""
+    model's `last_only` forward: only the last step's action is computed).
+
+    A model with `encode_prompt` (GeoDT) gets its prompt context computed once and reused for
+    as long as the prompt inputs it reads (`PROMPT_INPUTS`) come in unchanged, byte for byte:
+    an episode's prompt is fixed, so this skips the prompt's encoders on nearly every step (the
+    reused context is the one the same inputs gave, so the actions do not change).
+    """
 
     def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
         self.model = model.eval()
         self.device = device
+        self._prompt_key: tuple | None = None
+        self._prompt_context: Any = None
         reuse_freed_memory()
 
     @torch.inference_mode()
     def __call__(self, arrays: Arrays) -> np.ndarray:
         batch = ModelBatch(**{k: torch.as_tensor(v, device=self.device)
                               for k, v in arrays.items()})
-        return self.model(batch, last_only=True).action_mean[:, -1].float().cpu().numpy()
+        extra = {}
+        if hasattr(self.model, "encode_prompt"):
+            extra["prompt_context"] = self._prompt_context_for(arrays, batch)
+        out = self.model(batch, last_only=True, **extra)
+        return out.action_mean[:, -1].float().cpu().numpy()
+
+    def _prompt_context_for(self, arrays: Arrays, batch: ModelBatch) -> Any:
+        key = tuple((arrays[k].dtype.str, arrays[k].shape, arrays[k].tobytes())
+                    for k in self.model.PROMPT_INPUTS)
+        if key != self._prompt_key:
+            self._prompt_key, self._prompt_context = key, self.model.encode_prompt(batch)
+        return self._prompt_context
 
 
 class Windows:

@@ -38,6 +38,7 @@ from train.models.batch import ModelBatch, ModelOutput
 from train.models.common import PromptedModelConfig, masked_mean, mlp
 from train.models.context import (
     WEIGHTINGS,
+    ContextOutput,
     GeometryAwareContext,
     prototype_balancing_loss,
     prototype_usage_stats,
@@ -141,15 +142,28 @@ class GeoDT(nn.Module):
         self.policy = GaussianPolicyHead(D, A, config.log_std_min, config.log_std_max,
                                          config.init_temperature)
 
-    def forward(self, batch: ModelBatch, last_only: bool = False) -> ModelOutput:
+    # The batch fields `encode_prompt` reads: equal fields give an equal context.
+    PROMPT_INPUTS = ("prompt_states", "prompt_mask", "prompt_costs_to_go", "cost_scale",
+                     "state_dim_mask")
+
+    def encode_prompt(self, batch: ModelBatch) -> ContextOutput:
+        """c_geo and what produced it (eq. 3-4 on the prompt, then eq. 7-13), from the fields
+        in `PROMPT_INPUTS` alone."""
+        batch.require_prompt("GeoDT")
+        prompt = decompose(self.gate, batch.prompt_states, batch.state_dim_mask)
+        return self.context(prompt.s_geo, batch.prompt_mask, batch.prompt_costs_to_go,
+                            batch.cost_scale)
+
+    def forward(self, batch: ModelBatch, last_only: bool = False,
+                prompt_context: ContextOutput | None = None) -> ModelOutput:
         """The model's outputs; `last_only`: the action distribution of the last step alone
-        (B,1,A), computed with less work (what acting needs, `CausalTransformer.forward`)."""
+        (B,1,A), computed with less work (what acting needs, `CausalTransformer.forward`).
+        `prompt_context`: `encode_prompt`'s result for this batch's prompt, when the caller
+        already has it (an episode's prompt is fixed, so acting encodes it once)."""
         batch.require_prompt("GeoDT")
         B, H = batch.states.shape[:2]
         window = decompose(self.gate, batch.states, batch.state_dim_mask)
-        prompt = decompose(self.gate, batch.prompt_states, batch.state_dim_mask)
-        ctx = self.context(prompt.s_geo, batch.prompt_mask, batch.prompt_costs_to_go,
-                           batch.cost_scale)
+        ctx = self.encode_prompt(batch) if prompt_context is None else prompt_context
         z_sem = self.semantic_encoder(window.s_sem)
         z = self.fusion(torch.cat([z_sem, ctx.c_geo[:, None, :].expand(B, H, -1)], dim=-1))
         tokens = torch.stack([
