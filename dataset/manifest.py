@@ -286,19 +286,19 @@ def manifest_text(manifest: Manifest, previous: str | None = None) -> str:
     """The manifest as YAML text, keeping everything of `previous` outside its `datasets:`
     block; the whole manifest is dumped anew when `previous` has no such block or the spliced
     text would not read back as the same manifest."""
-    whole = _dump(manifest.to_dict())
+    wanted = manifest.to_dict()
     lines = previous.splitlines(keepends=True) if previous else []
     block = _datasets_block(lines)
     if block is None:
-        return whole
+        return _dump(wanted)
     start, end = block
-    datasets = _dump({"datasets": manifest.to_dict()["datasets"]})
+    datasets = _dump({"datasets": wanted["datasets"]})
     spliced = "".join(lines[:start]) + datasets + "".join(lines[end:])
     try:
-        same = parse_manifest(spliced, manifest.path).to_dict() == manifest.to_dict()
+        same = parse_manifest(spliced, manifest.path).to_dict() == wanted
     except ManifestError:
         same = False
-    return spliced if same else whole
+    return spliced if same else _dump(wanted)
 
 
 class _ManifestDumper(yaml.SafeDumper):

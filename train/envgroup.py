@@ -84,8 +84,7 @@ def _serve(connection: Connection, env_id: str, count: int) -> None:
     envs: list[ReproducibleEnv] = []
     try:
         envs = [ReproducibleEnv(env_id, seed=0) for _ in range(count)]
-        space = envs[0].action_space
-        connection.send(("ok", (space.low, space.high)))
+        connection.send(("ok", None))  # built
         while True:
             command, args = connection.recv()
             if command == "close":

@@ -88,6 +88,7 @@ class Policy:
     def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
         self.model = model.eval()
         self.device = device
+        self._encodes_prompt = hasattr(model, "encode_prompt")
         self._prompt_key: tuple | None = None
         self._prompt_context: Any = None
         reuse_freed_memory()
@@ -97,7 +98,7 @@ class Policy:
         batch = ModelBatch(**{k: torch.as_tensor(v, device=self.device)
                               for k, v in arrays.items()})
         extra = {}
-        if hasattr(self.model, "encode_prompt"):
+        if self._encodes_prompt:
             extra["prompt_context"] = self._prompt_context_for(arrays, batch)
         out = self.model(batch, last_only=True, **extra)
         return out.action_mean[:, -1].float().cpu().numpy()
@@ -198,13 +199,16 @@ class Slots:
         arrays.update({k: v[rows] for k, v in self.prompts.items()})
         return arrays
 
-    def record(self, slot: int, action: np.ndarray, reward: float, cost: float) -> None:
-        self.windows.actions[slot, -1] = action
-        self.returns[slot] += reward
-        self.costs[slot] += cost
-        self.rtg[slot] -= reward * self.data.reward_scale
-        self.ctg[slot] -= cost / self.unit
-        self.step[slot] += 1
+    def record(self, rows: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+               costs: np.ndarray) -> None:
+        """After a step of `rows`: the actions taken, the rewards and costs observed."""
+        self.windows.actions[rows, -1] = actions
+        self.returns[rows] += rewards
+        self.costs[rows] += costs
+        # The conditioning is float32: each term is rounded to float32 before it is subtracted.
+        self.rtg[rows] -= (rewards * self.data.reward_scale).astype(np.float32)
+        self.ctg[rows] -= (costs / self.unit).astype(np.float32)
+        self.step[rows] += 1
 
     def outcome(self, slot: int) -> EpisodeOutcome:
         job = self.jobs[slot]
@@ -260,14 +264,13 @@ def _run(policy: Callable[[Arrays], np.ndarray], data: MultiTaskData, task: Task
                           envs.action_high).astype(np.float32)
         result = envs.step(rows, actions)
         obs[rows] = result.observations
-        for i, row in enumerate(rows):
-            slots.record(row, actions[i], float(result.rewards[i]), float(result.costs[i]))
-            if result.done[i]:
-                outcome = slots.outcome(row)
-                done[outcome.job] = outcome
-                if on_episode:
-                    on_episode(outcome)
-                active[row] = _start_next(row, queue, envs, slots, obs)
+        slots.record(rows, actions, result.rewards, result.costs)
+        for row in rows[result.done]:
+            outcome = slots.outcome(row)
+            done[outcome.job] = outcome
+            if on_episode:
+                on_episode(outcome)
+            active[row] = _start_next(row, queue, envs, slots, obs)
     return [done[job] for job in order]
 
 
