@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
+import signal
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +40,9 @@ DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
 }
 DEFAULT_STEPS = 1_000_000
 BACKENDS = ("local", "ray")
+# Seconds an interrupted sweep waits for its workers to stop by themselves (measured: 0.6-0.8 s
+# after Ctrl-C in a terminal for two Car runs).
+INTERRUPT_GRACE_S = 5.0
 ProgressFn = Callable[[list[dict]], None]
 
 
@@ -154,8 +159,29 @@ def run_local(jobs: list[JobSpec], workers: int, resume: bool,
     with environment(worker_threads(jobs[0].torch_threads)), \
             ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = [pool.submit(run_job, job, resume) for job in jobs]
-        _wait(futures, jobs, progress, lambda f: f.done())
+        try:
+            _wait(futures, jobs, progress, lambda f: f.done())
+        except KeyboardInterrupt:
+            _interrupt_workers(pool, futures)
+            raise
         return [f.result() for f in futures]
+
+
+def _interrupt_workers(pool: ProcessPoolExecutor, futures: list[Future],
+                       grace: float = INTERRUPT_GRACE_S) -> None:
+    """Stop the runs as Ctrl-C in a terminal does (it reaches the workers too: each commits
+    nothing partial and returns). An interrupt sent to this process alone (`kill -INT`) would
+    otherwise leave the pool's exit waiting for every run to finish, so after `grace` seconds
+    the workers still running get the interrupt from here."""
+    for future in futures:
+        future.cancel()
+    running = [f for f in futures if not f.done()]
+    if not running or wait(running, timeout=grace).not_done == set():
+        return
+    # ProcessPoolExecutor has no public handle on its processes before Python 3.14.
+    for process in list(getattr(pool, "_processes", {}).values()):
+        if process.is_alive():
+            os.kill(process.pid, signal.SIGINT)
 
 
 def run_ray(jobs: list[JobSpec], workers: int, resume: bool,

@@ -100,6 +100,49 @@ def test_kill_and_resume(tmp_path: Path) -> None:
     assert (out / "runs" / "limit-5-seed-0" / "logs" / "attempt-1" / "progress.csv").exists()
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job starts ignoring it
+
+
+def test_interrupt_of_main_process_stops_workers(tmp_path: Path) -> None:
+    """`kill -INT` to the collector alone (not its process group, as Ctrl-C would) stops the
+    runs in its worker processes too instead of waiting for them to finish."""
+    out = tmp_path / "sweep"
+    args = [*_collect_args(out, 1_000_000), "--thresholds", "5,10", "--jobs", "2"]
+    proc = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_default_sigint)
+    progress = [out / "runs" / f"limit-{t}-seed-0" / "progress.json" for t in (5, 10)]
+    deadline = time.time() + 120
+    while time.time() < deadline and not all(p.exists() for p in progress):
+        time.sleep(0.1)
+    assert all(p.exists() for p in progress), "both runs should have started"
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL) if proc.poll() is None else None
+    assert proc.returncode == 130 and "interrupted" in stderr
+    assert not any((out / "runs" / f"limit-{t}-seed-0" / "done.json").exists() for t in (5, 10))
+    deadline = time.time() + 10
+    while time.time() < deadline and _live_members(proc.pid):
+        time.sleep(0.1)
+    assert _live_members(proc.pid) == []  # no worker is left running
+
+
+def _live_members(group: int) -> list[int]:
+    """Processes of a process group that are not zombies (from /proc)."""
+    members = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            members.append(int(stat.parent.name))
+    return members
+
+
 def test_sweep_merges_filters_and_summarizes(tmp_path: Path) -> None:
     spec = SweepSpec(robot="ball", task="run", out=tmp_path / "s", thresholds=[2.0, 30.0],
                      steps=512, n_envs=2, jobs=2, ppo=TINY, grid_filter=GridFilter(
