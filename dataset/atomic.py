@@ -55,7 +55,7 @@ def _replace(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write a small text file atomically."""
+def write_text_atomic(path: str | os.PathLike, text: str, newline: str | None = None) -> None:
+    """Write a small text file atomically; `newline` as in `open` (None: the platform's)."""
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text, newline=newline)

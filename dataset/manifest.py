@@ -278,8 +278,11 @@ def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float
 
 def save_manifest(manifest: Manifest, previous: str | None = None) -> None:
     """Write a manifest atomically. With `previous` (the file's text before the change), only
-    its top-level `datasets:` block is rewritten, so comments and layout elsewhere survive."""
-    write_text_atomic(manifest.path, manifest_text(manifest, previous))
+    its top-level `datasets:` block is rewritten, so comments and layout elsewhere survive.
+    A file with Windows line endings keeps them."""
+    path = manifest.path
+    crlf = path.is_file() and b"\r\n" in path.read_bytes()
+    write_text_atomic(path, manifest_text(manifest, previous), newline="\r\n" if crlf else None)
 
 
 def manifest_text(manifest: Manifest, previous: str | None = None) -> str:

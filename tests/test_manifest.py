@@ -146,6 +146,12 @@ def test_upsert_keeps_comments_outside_the_datasets_block(tmp_path: Path, ball_f
     assert [e.id for e in manifest.ordered_entries()] == ["ball-reach", "ball-run"]
     assert text.index("id: ball-reach") < text.index("id: ball-run")
     assert manifest.sections == {"split": {"eval_fraction": 0.1}, "train": {"steps": 100}}
+    # Windows line endings stay
+    path.write_bytes(COMMENTED.replace("\n", "\r\n").encode())
+    upsert_entry(path, entry_for_file(ball_file, "ball-run"))
+    raw = path.read_bytes()
+    assert b"eval_fraction: 0.1   # App. C.3\r\n" in raw
+    assert raw.count(b"\n") == raw.count(b"\r\n")
     # a datasets list in flow style cannot be spliced: the whole manifest is written anew
     path.write_text("# gone\ndatasets: []\n")
     upsert_entry(path, entry_for_file(ball_file, "ball-run"))
