@@ -138,6 +138,7 @@ def check_targets(target_costs: Sequence[float] | None, target_return: float | N
     for cost in target_costs or ():
         if not math.isfinite(cost) or cost < 0:
             raise EvalInputError(None, "--target-cost", f"{cost}; expected a finite value >= 0")
+    _refuse_repeats("--target-cost", target_costs or ())
     if target_return is not None and not math.isfinite(target_return):
         raise EvalInputError(None, "--target-return", f"{target_return}; expected a finite value")
 
@@ -238,12 +239,21 @@ def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
     """Refuse run options out of range, naming the command-line option."""
     if not seeds:
         raise EvalInputError(None, "--seed", "at least one seed is needed")
+    _refuse_repeats("--seed", seeds)
     if episodes < 1:
         raise EvalInputError(None, "--episodes", f"{episodes}; expected >= 1")
     if n_envs < 1:
         raise EvalInputError(None, "--envs", f"{n_envs}; expected >= 1")
     if env_workers < 0:
         raise EvalInputError(None, "--env-workers", f"{env_workers}; expected >= 0")
+
+
+def _refuse_repeats(option: str, values: Sequence[float]) -> None:
+    """A repeated seed or target would run the same episodes twice and count them twice."""
+    repeated = sorted({v for v in values if list(values).count(v) > 1})
+    if repeated:
+        raise EvalInputError(None, option, f"{', '.join(f'{v:g}' for v in repeated)} given more "
+                             "than once; expected distinct values")
 
 
 def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
@@ -269,8 +279,8 @@ def parse_sweep(text: str) -> np.ndarray:
     except (ValueError, IndexError):
         raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected LO:HI:N, e.g. "
                              "0:40:20") from None
-    if not (math.isfinite(lo) and math.isfinite(hi)) or lo < 0 or hi < lo or n < 2:
-        raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected 0 <= LO <= HI and "
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo < 0 or hi <= lo or n < 2:
+        raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected 0 <= LO < HI and "
                              "N >= 2")
     return np.linspace(lo, hi, n)
 
