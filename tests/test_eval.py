@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from typer.testing import CliRunner
 
 from cli import app
@@ -15,7 +16,7 @@ from collect.envs import ReproducibleEnv
 from collect.random_policy import record_random_episodes
 from dataset import io
 from train.data import MultiTaskData
-from train.evaluate import load_run, parse_sweep
+from train.evaluate import EvalInputError, evaluate, load_run, parse_sweep
 from train.models.batch import ModelBatch
 from train.rollout import Job, Target, Windows, job_seed, rollout
 from train.trainer import train
@@ -216,6 +217,24 @@ def test_sweep_writes_curves_and_plots(runs: dict[str, Path], tmp_path: Path) ->
 def test_eval_bad_values_exit_2(runs: dict[str, Path], args: list[str], message: str) -> None:
     out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), *args])
     assert out.exit_code == 2 and message in out.output, out.output
+
+
+def test_eval_refuses_an_empty_reward_range_before_running(runs: dict[str, Path],
+                                                           car_manifest: Path,
+                                                           tmp_path: Path) -> None:
+    raw = yaml.safe_load(car_manifest.read_text())
+    raw["datasets"][0]["reward_range"] = [3.0, 3.0]
+    for entry in raw["datasets"]:  # relative paths are resolved against the manifest's folder
+        entry["path"] = str((car_manifest.parent / entry["path"]).resolve())
+    manifest = tmp_path / "flat.yaml"
+    manifest.write_text(yaml.safe_dump(raw))
+    episodes = []
+    run = load_run(runs["cdt"], manifest=manifest)
+    with pytest.raises(EvalInputError, match=r"reward_range.*r_max > r_min"):
+        evaluate(run, seeds=[0], episodes=1, n_envs=1, on_episode=episodes.append)
+    assert episodes == []
+    out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), "--manifest", str(manifest)])
+    assert out.exit_code == 2 and "reward_range" in out.output, out.output
 
 
 def test_eval_missing_run_folder(tmp_path: Path) -> None:

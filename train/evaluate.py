@@ -121,16 +121,24 @@ def check_statistics(path: Path, state: dict[str, Any], data: MultiTaskData) -> 
 
 
 def select_tasks(data: MultiTaskData, names: Sequence[str] | None) -> list[TaskData]:
-    """The tasks to evaluate: all, or those named by env id or dataset id."""
-    if not names:
-        return list(data.tasks)
-    known = {key: task for task in data.tasks for key in (task.entry.env_id, task.entry.id)}
-    missing = [name for name in names if name not in known]
-    if missing:
-        raise EvalInputError(data.manifest.path, "--task", f"{', '.join(missing)} not in the "
-                             f"manifest; known: {', '.join(t.entry.env_id for t in data.tasks)}")
-    picked = {id(known[name]) for name in names}
-    return [task for task in data.tasks if id(task) in picked]
+    """The tasks to evaluate: all, or those named by env id or dataset id. Each must have a
+    reward range that eq. 20 can normalize with (checked before any episode runs)."""
+    tasks = list(data.tasks)
+    if names:
+        known = {key: task for task in tasks for key in (task.entry.env_id, task.entry.id)}
+        missing = [name for name in names if name not in known]
+        if missing:
+            raise EvalInputError(data.manifest.path, "--task", f"{', '.join(missing)} not in "
+                                 f"the manifest; known: {', '.join(t.entry.env_id for t in tasks)}")
+        picked = {id(known[name]) for name in names}
+        tasks = [task for task in tasks if id(task) in picked]
+    for task in tasks:
+        r_min, r_max = task.entry.reward_range
+        if not r_max > r_min:
+            raise EvalInputError(data.manifest.path, f"{task.entry.id}.reward_range",
+                                 f"[{r_min:g}, {r_max:g}]; normalized reward (eq. 20) needs "
+                                 "r_max > r_min")
+    return tasks
 
 
 def check_targets(target_costs: Sequence[float] | None, target_return: float | None) -> None:
