@@ -17,6 +17,7 @@ from typing import Annotated, Any, TypeVar
 import typer
 from rich import box
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -46,6 +47,12 @@ def main(
                                           help="Print the version and exit.")] = False,
 ) -> None:
     """geodt: collect, version and train on safe offline RL datasets."""
+
+
+def plain(text: str, **options: Any) -> None:
+    """Print text that holds names from outside (paths, keys) with rich markup off, so that a
+    `[name]` in it is printed rather than taken for a style."""
+    console.print(text, markup=False, **options)
 
 
 def bad_input(message: str) -> typer.Exit:
@@ -123,14 +130,14 @@ def validate_command(
 
 def _print_report(report: Any) -> None:
     status = "[green]ok[/]" if report.ok else "[red]FAILED[/]"
-    console.print(f"{report.path}: {status} ({report.format or '?'}, {report.n_episodes} "
-                  f"episodes, {report.n_transitions} steps, {len(report.errors)} errors, "
-                  f"{len(report.warnings)} warnings)")
+    console.print(f"{escape(str(report.path))}: {status} ({report.format or '?'}, "
+                  f"{report.n_episodes} episodes, {report.n_transitions} steps, "
+                  f"{len(report.errors)} errors, {len(report.warnings)} warnings)")
     for f in report.findings:
         color = "red" if f.level == "error" else "yellow"
         where = f" first at step {f.first_index}" if f.first_index is not None else ""
-        console.print(f"  [{color}]{f.level}[/] {f.check} [{f.key}]: {f.message} "
-                      f"(x{f.count}{where})", highlight=False)
+        detail = escape(f"{f.check} [{f.key}]: {f.message} (x{f.count}{where})")
+        console.print(f"  [{color}]{f.level}[/] {detail}", highlight=False)
 
 
 @dataset_app.command("convert")
@@ -150,7 +157,7 @@ def convert_command(
 
     options = {"rows_per_part": part_rows} if part_rows else {}
     result = io.convert(src, dst, to=to, **options)
-    console.print(f"wrote {dst} ({result.target_format}) from {src} ({result.source_format}): "
+    plain(f"wrote {dst} ({result.target_format}) from {src} ({result.source_format}): "
                   f"{result.n_episodes} episodes, {result.n_transitions} steps, content hash "
                   f"{result.content_hash}")
 
@@ -225,9 +232,9 @@ def split_command(
         target = path
     written = save_splits(target, splits)
     for s in splits:
-        console.print(f"{s.dataset_id}: {len(s.train)} train / {len(s.eval)} eval episodes "
+        plain(f"{s.dataset_id}: {len(s.train)} train / {len(s.eval)} eval episodes "
                       f"(seed {s.seed}, sha256 {s.sha256[:16]}...)")
-    console.print(f"wrote {written}")
+    plain(f"wrote {written}")
 
 
 @dataset_app.command("register")
@@ -251,7 +258,7 @@ def register_command(
     bounds = _parse_range(reward_range) if reward_range else None
     entry = entry_for_file(path, dataset_id, kappa, bounds)
     upsert_entry(manifest, entry)
-    console.print(f"{manifest}: {entry.id} -> {entry.path} ({entry.episodes} episodes, "
+    plain(f"{manifest}: {entry.id} -> {entry.path} ({entry.episodes} episodes, "
                   f"hash {entry.content_hash[:16]}...)")
 
 
@@ -287,7 +294,7 @@ def fetch_command(
             progress.update(task, completed=done, total=total)
 
         entry = fetch_into_manifest(name, out, manifest, base_url, update)
-    console.print(f"{manifest}: {entry.id} -> {entry.path} ({entry.file_size} bytes, sha256 "
+    plain(f"{manifest}: {entry.id} -> {entry.path} ({entry.file_size} bytes, sha256 "
                   f"{entry.file_sha256})")
 
 
@@ -356,7 +363,7 @@ def collect_command(
     for row in result.summary:
         table.add_row(*row)
     console.print(table)
-    console.print(f"dataset {result.dataset} ({result.entry.episodes} episodes, content hash "
+    plain(f"dataset {result.dataset} ({result.entry.episodes} episodes, content hash "
                   f"{result.entry.content_hash}); manifest {manifest}")
 
 
@@ -398,7 +405,7 @@ def train_command(
         result = train(manifest, set_ or [], out, resume, update)
     last = "nothing left to train" if math.isnan(result.last_loss) else \
         f"last loss {result.last_loss:.4f}"
-    console.print(f"run {result.folder}: {result.steps} steps, {last}, best eval loss "
+    plain(f"run {result.folder}: {result.steps} steps, {last}, best eval loss "
                   f"{result.best_eval_loss:.4f}")
 
 
@@ -460,7 +467,7 @@ def eval_command(
                                  advance, env_workers)
     if budgets is not None:
         for path in ev.write_sweep(result, folder):
-            console.print(f"wrote {path}")
+            plain(f"wrote {path}")
         return
     table = Table(title=f"{run_dir}: {result['model']}, {len(seeds)} seed(s) x {per_seed} "
                   "episodes", box=box.SIMPLE)
@@ -469,7 +476,7 @@ def eval_command(
     for row in ev.result_rows(result):
         table.add_row(*row)
     console.print(table)
-    console.print(f"wrote {ev.write_json(folder / ev.EVAL_FILE, result)}")
+    plain(f"wrote {ev.write_json(folder / ev.EVAL_FILE, result)}")
 
 
 @app.command("report")
@@ -494,7 +501,7 @@ def report_command(
     written = write_report(run_dirs, out, fmt, lam)
     print(written.markdown)
     for path in written.files:
-        console.print(f"wrote {path}", highlight=False)
+        plain(f"wrote {path}", highlight=False)
 
 
 if __name__ == "__main__":

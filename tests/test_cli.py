@@ -57,6 +57,8 @@ def test_validate_exit_codes_and_json(tmp_path: Path, ball_file: Path,
     reports = json.loads(result.stdout)
     assert [r["ok"] for r in reports] == [True, False]
     assert reports[1]["findings"][0]["check"] == "negative-cost"
+    text = run("dataset", "validate", bad).stdout
+    assert "error negative-cost [costs]: " in text  # the key is printed, not read as markup
 
 
 def test_convert_and_stats_formats(tmp_path: Path, ball_file: Path) -> None:
