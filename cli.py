@@ -147,7 +147,8 @@ def convert_command(
     dst: Annotated[Path, typer.Argument(help="Destination (format from its extension).")],
     to: Annotated[str | None, typer.Option(help="Destination format name.")] = None,
     part_rows: Annotated[int | None, typer.Option(
-        help="Parquet only: write a folder of parts of about this many rows each.")] = None,
+        help="Parquet only: write a folder of parts of whole episodes, at most this many rows each "
+             "(a longer episode gets a part alone).")] = None,
 ) -> None:
     """Convert losslessly between formats (hdf5, parquet, mcap), streaming episode chunks.
 

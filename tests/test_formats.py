@@ -8,6 +8,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from dataset import io
@@ -119,6 +120,23 @@ def test_parquet_parts_folder(tmp_path: Path, ball_run: Trajectories) -> None:
     assert sorted(p.name for p in path.iterdir()) == [
         "_geodt.json", "part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]
     assert io.read(path).n_episodes == 3
+
+
+@pytest.mark.parametrize("chunk_rows, part_rows, part_episodes", [
+    (300, 100, [1, 1, 1]),  # one chunk split into parts
+    (300, 250, [2, 1]),     # a part takes the episodes that fit
+    (100, 200, [2, 1]),     # small chunks gathered into parts
+    (200, 50, [1, 1, 1]),   # an episode longer than a part gets a part of its own
+    (100, 1000, [3]),
+])
+def test_parquet_parts_follow_part_rows_not_chunks(tmp_path: Path, ball_run: Trajectories,
+                                                   chunk_rows: int, part_rows: int,
+                                                   part_episodes: list[int]) -> None:
+    path = tmp_path / "ball.parquet"
+    io.write(path, ball_run.chunks(chunk_rows), rows_per_part=part_rows)
+    parts = sorted(path.glob("part-*.parquet"))
+    assert [pq.read_metadata(p).num_rows for p in parts] == [100 * n for n in part_episodes]
+    assert content_hash(io.read(path)) == content_hash(ball_run)
 
 
 def test_duckdb_and_polars_read_parquet_without_our_code(tmp_path: Path,

@@ -290,24 +290,47 @@ def _write_parts(folder: Path, chunks: Iterable[Trajectories], rows_per_part: in
     rows = episodes = 0
     meta = None
     try:
-        for chunk in chunks:
-            meta = chunk.meta
-            if writer is not None and writer.rows >= rows_per_part:
-                writer.close()
-                writer = None
-            if writer is None:
+        for starts_part, piece in _part_pieces(chunks, rows_per_part):
+            meta = piece.meta
+            if starts_part:
+                if writer is not None:
+                    writer.close()
                 parts.append(f"part-{len(parts):05d}.parquet")
-                writer = _PartWriter(folder / parts[-1], chunk)
+                writer = _PartWriter(folder / parts[-1], piece)
             else:
-                writer.append(chunk)
-            rows += chunk.n_transitions
-            episodes += chunk.n_episodes
+                assert writer is not None
+                writer.append(piece)
+            rows += piece.n_transitions
+            episodes += piece.n_episodes
     finally:
         if writer is not None:
             writer.close()
     if not parts:
         raise ValueError("no episodes to write")
     return _summary(meta, rows, episodes, parts)
+
+
+def _part_pieces(chunks: Iterable[Trajectories],
+                 rows_per_part: int) -> Iterator[tuple[bool, Trajectories]]:
+    """Whole-episode pieces of `chunks`, each flagged when it starts a new part. A part takes
+    episodes while they fit in `rows_per_part` rows (at least one: a longer episode gets a part
+    of its own), whatever the size of the chunks they come in."""
+    filled: int | None = None  # rows in the current part
+    for chunk in chunks:
+        ends, first = chunk.ends, 0
+        while first < chunk.n_episodes:
+            base = int(ends[first - 1]) if first else 0
+            room = 0 if filled is None else rows_per_part - filled
+            stop = int(np.searchsorted(ends, base + room, side="right"))
+            starts_part = stop <= first
+            if starts_part:
+                stop = max(first + 1, int(np.searchsorted(ends, base + rows_per_part,
+                                                          side="right")))
+                filled = 0
+            piece = chunk.select_episodes(first, stop)
+            filled = (filled or 0) + piece.n_transitions
+            yield starts_part, piece
+            first = stop
 
 
 register(ParquetFormat())
