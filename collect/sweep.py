@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
+from collect.lagrange import MULTIPLIERS
 from collect.workers import environment, worker_threads
 from dataset import io
 from dataset.atomic import write_text_atomic
@@ -107,6 +108,8 @@ class SweepSpec:
             (len(self.seeds) > 0, "no seeds"),
             (self.backend in BACKENDS, f"--backend {self.backend!r}; expected local or ray"),
             (self.schedule is None or min(self.schedule) >= 0, "--schedule must be >= 0"),
+            (self.lagrangian in MULTIPLIERS, f"--lagrangian {self.lagrangian!r}; expected one "
+             f"of {', '.join(MULTIPLIERS)}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -194,7 +194,10 @@ def test_ray_backend(tmp_path: Path) -> None:
     (["--robot", "car", "--task", "run", "--thresholds", ""], "--thresholds"),
     (["--robot", "car", "--task", "run", "--steps", "-5"], "--steps"),
     (["--robot", "car", "--task", "run", "--thresholds", "a,b"], "--thresholds"),
+    (["--robot", "car", "--task", "run", "--lagrangian", "foo"], "--lagrangian 'foo'"),
 ])
-def test_bad_options_exit_2(args: list[str], fragment: str) -> None:
-    result = CliRunner().invoke(app, ["collect", *args])
+def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    result = CliRunner().invoke(app, ["collect", *args, "--out", str(out)])
     assert result.exit_code == 2 and fragment in result.stderr
+    assert not out.exists()  # refused before any run folder is made
