@@ -161,6 +161,54 @@ def test_tsrs_and_itbs(run_dirs: list[Path]) -> None:
     assert f"| GeoDT | Car | 2 | TSRS | {scores['GeoDT'].sweep[0].tsrs:.3f} |" in sweep
 
 
+def test_negative_rewards_flag_the_tsrs(tmp_path: Path) -> None:
+    # Table 15 has CDT Ant-Gather at -0.02: against a reward of 0.02, eq. 23 divides by ~0
+    refs = [write_eval(tmp_path, f"ref-{task}", "cdt", {("ant", task): (reward, 0.5)})
+            for task, reward in (("run", 0.60), ("gather", -0.02))]
+    multi = write_eval(tmp_path, "ant", "cdt", {("ant", "run"): (0.60, 0.5),
+                                                ("ant", "gather"): (0.02, 0.5)})
+    runs = report.load_runs([*refs, multi])
+    [score] = score_runs(runs, 0.5)
+    assert score.out_of_range == ("ant-gather",)
+    assert score.tsrs > 1000  # computed as written
+    text = render_markdown(build_report(runs))
+    assert "is not a meaningful score: on ant-gather a negative normalized value" in text
+    fine = write_eval(tmp_path, "ant-fine", "cdt", {("ant", "run"): (0.50, 0.5),
+                                                    ("ant", "gather"): (0.10, 0.4)})
+    assert score_runs(report.load_runs([*refs[:1], fine]), 0.5)[0].out_of_range == ()
+
+
+def test_lambda_sweep_names_the_methods_it_leaves_out(tmp_path: Path) -> None:
+    tasks = [("car", "run"), ("car", "circle"), ("car", "reach")]
+    dirs = [write_eval(tmp_path, f"{model}-{task}", model, {(robot, task): (0.8, 0.5)})
+            for model in ("geodt", "cdt") for robot, task in tasks]
+    dirs.append(write_eval(tmp_path, "geodt-3", "geodt", dict.fromkeys(tasks, (0.7, 0.6))))
+    dirs.append(write_eval(tmp_path, "cdt-2", "cdt", dict.fromkeys(tasks[:2], (0.7, 0.6))))
+    text = render_markdown(build_report(report.load_runs(dirs)))
+    sweep = text.split("### Safety coefficient sweep")[1].split("###")[0]
+    assert "| GeoDT | Car | 3 |" in sweep and "| CDT |" not in sweep
+    assert ("Lambda sweep of car (n=3): CDT has no run with 3 tasks (its largest is n=2) and "
+            "is left out.") in text
+
+
+def test_table1_cells_do_not_mix_families_or_task_counts(tmp_path: Path) -> None:
+    car_two = write_eval(tmp_path, "car-2", "cdt", {("car", "run"): (0.80, 0.80),
+                                                    ("car", "circle"): (0.60, 0.50)})
+    mixed = write_eval(tmp_path, "mixed-3", "cdt", {("car", "run"): (0.10, 3.0),
+                                                    ("ball", "run"): (0.50, 0.50),
+                                                    ("ball", "circle"): (0.40, 0.50)})
+    geodt = write_eval(tmp_path, "geodt-2", "geodt", {("car", "run"): (0.90, 0.70),
+                                                      ("car", "circle"): (0.70, 0.60)})
+    text = render_markdown(build_report(report.load_runs([car_two, mixed, geodt])))
+    title = "Table 1: multi-task performance"
+    # Car cells come from the car-only run; Ball cells, which no ball-only run has, from the
+    # mixed one
+    assert markdown_row(text, "CDT", title) == \
+        "| CDT | **0.80** | **0.80** | **0.60** | **0.50** | ***0.50*** | **0.50** | ***0.40*** " \
+        "| **0.50** | 0.575 | 0.575 |"
+    assert "(car: n = 2; car+ball: n = 3 tasks trained)" in text
+
+
 def test_training_seeds_are_pooled(tmp_path: Path) -> None:
     runs = [write_eval(tmp_path, f"seed{seed}", "geodt", {("car", "run"): (reward, 0.5)},
                        seed=seed, alpha=alpha)

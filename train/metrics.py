@@ -83,8 +83,9 @@ def _per_task(metric: str, **named: PerTask) -> list[np.ndarray]:
     return list(arrays.values())
 
 
-def _relative_change(values: np.ndarray, refs: np.ndarray, eps: float) -> np.ndarray:
-    """Eq. 23: (x - x_ref) / (x + x_ref + eps)."""
+def relative_change(values: PerTask, refs: PerTask, eps: float = EPS) -> np.ndarray:
+    """Eq. 23: (x - x_ref) / (x + x_ref + eps), per task. Within [-1, 1] for values >= 0."""
+    values, refs = np.asarray(values, np.float64), np.asarray(refs, np.float64)
     return (values - refs) / (values + refs + eps)
 
 
@@ -101,7 +102,7 @@ def tsrs(rewards: PerTask, costs: PerTask, ref_rewards: PerTask, ref_costs: PerT
     check_lambda(lam)
     if not eps > 0:
         raise ValueError(f"TSRS: eps must be > 0, got {eps}")
-    terms = (1.0 - lam) * _relative_change(r, r_ref, eps) - lam * _relative_change(c, c_ref, eps)
+    terms = (1.0 - lam) * relative_change(r, r_ref, eps) - lam * relative_change(c, c_ref, eps)
     return float(1.0 + terms.sum() / math.sqrt(len(r)))
 
 

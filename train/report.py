@@ -340,14 +340,31 @@ def cells(runs: Iterable[EvalRun]) -> dict[CellKey, TaskResult]:
     return {key: pool(group) for key, group in groups.items()}
 
 
-def largest_n(runs: Iterable[EvalRun]) -> list[EvalRun]:
-    """Per method label and robot family, the runs with the most tasks trained."""
-    runs = list(runs)
-    most: dict[tuple[str, str], int] = {}
+def multi_task_cells(runs: Iterable[EvalRun]) -> tuple[dict[CellKey, TaskResult],
+                                                      list[EvalRun]]:
+    """The cells of the multi-task tables and the runs they pool. Per method label and robot, a
+    cell pools runs of one family and one n only: the runs trained on that robot's tasks alone
+    when there are any (the paper's protocol), else the first mixed family, and of those the ones
+    with the most tasks trained."""
+    candidates: dict[tuple[str, str], list[tuple[EvalRun, TaskResult]]] = defaultdict(list)
     for run in runs:
-        key = (run.label, run.family)
-        most[key] = max(most.get(key, 0), run.n)
-    return [r for r in runs if r.n == most[(r.label, r.family)]]
+        for result in run.results:
+            candidates[(run.label, result.robot)].append((run, result))
+    groups: dict[CellKey, list[TaskResult]] = defaultdict(list)
+    used: dict[int, EvalRun] = {}
+    for (label, robot), pairs in candidates.items():
+        best = max(_cell_rank(run, robot) for run, _ in pairs)
+        for run, result in pairs:
+            if _cell_rank(run, robot) == best:
+                groups[(label, robot, result.task)].append(result)
+                used[id(run)] = run
+    return {key: pool(group) for key, group in groups.items()}, list(used.values())
+
+
+def _cell_rank(run: EvalRun, robot: str) -> tuple:
+    """Which runs a multi-task cell of `robot` prefers: its own family, then more tasks, then
+    the family that comes first."""
+    return (run.family == robot, run.n, tuple(-i for i in _family_order(run.family)))
 
 
 # --- tables -------------------------------------------------------------------------------------
@@ -437,28 +454,36 @@ def task_table(title: str, table_cells: dict[CellKey, TaskResult], with_std: boo
 
 
 def _n_note(runs: Sequence[EvalRun]) -> str:
-    """The numbers of tasks trained per family, e.g. "car: n = 4; ball: n = 4"."""
-    by_family: dict[str, set[int]] = defaultdict(set)
+    """The numbers of tasks trained per family, e.g. "car: n = 4; ball: n = 4", naming the
+    methods when they differ: "car: n = 4 (GeoDT, CDT), n = 3 (PDT)"."""
+    by_family: dict[str, dict[int, set[str]]] = defaultdict(lambda: defaultdict(set))
     for run in runs:
-        by_family[run.family].add(run.n)
-    ordered = sorted(by_family.items(), key=lambda item: _family_order(item[0]))
-    return "; ".join(f"{family}: n = {', '.join(map(str, sorted(ns)))}" for family, ns in ordered)
+        by_family[run.family][run.n].add(run.label)
+    parts = []
+    for family, by_n in sorted(by_family.items(), key=lambda item: _family_order(item[0])):
+        if len(by_n) == 1:
+            parts.append(f"{family}: n = {next(iter(by_n))}")
+            continue
+        parts.append(f"{family}: " + ", ".join(
+            f"n = {n} ({', '.join(sorted(labels, key=_label_order))})"
+            for n, labels in sorted(by_n.items(), reverse=True)))
+    return "; ".join(parts)
 
 
 def table1(runs: Sequence[EvalRun]) -> Table | None:
     """Table 1: GeoDT, CDT and PDT trained on several tasks at once."""
-    chosen = largest_n(r for r in runs if r.n >= 2 and r.label in MODELS.values())
+    table_cells, chosen = multi_task_cells(r for r in runs if r.n >= 2
+                                           and r.label in MODELS.values())
     if not chosen:
         return None
     note = ("Normalized reward and cost of one policy trained on all the tasks of its robot "
             f"({_n_note(chosen)} tasks trained), averaged over evaluation episodes.")
-    return task_table("Table 1: multi-task performance", cells(chosen), False, note)
+    return task_table("Table 1: multi-task performance", table_cells, False, note)
 
 
 def table2(runs: Sequence[EvalRun]) -> Table | None:
     """Table 2: GeoDT and its variants, per-robot and overall averages (only with variants)."""
-    chosen = largest_n(r for r in runs if r.n >= 2 and r.model == "geodt")
-    table_cells = cells(chosen)
+    table_cells, chosen = multi_task_cells(r for r in runs if r.n >= 2 and r.model == "geodt")
     labels = sorted({k[0] for k in table_cells}, key=_label_order)
     if len(labels) < 2:
         return None
@@ -501,6 +526,7 @@ class RunScore:
     itbs: float
     sweep: tuple[metrics.LambdaPoint, ...]
     missing: tuple[str, ...] = ()
+    out_of_range: tuple[str, ...] = ()  # tasks whose dR or dC (eq. 23) is outside [-1, 1]
 
 
 def _task_name(result: TaskResult) -> str:
@@ -518,7 +544,11 @@ def score_run(run: EvalRun, refs: dict[CellKey, TaskResult], lam: float) -> RunS
     ref_c = None if missing else [r.cost for r in ref]
     score = None if missing else metrics.tsrs(rewards, costs, ref_r, ref_c, lam)
     sweep = tuple(metrics.lambda_sweep(rewards, costs, ref_r, ref_c))
-    return RunScore(run, score, metrics.itbs(rewards, costs, lam), sweep, missing)
+    out_of_range = () if missing else tuple(
+        _task_name(r) for r, unbounded in zip(run.results, np.logical_or(
+            np.abs(metrics.relative_change(rewards, ref_r)) > 1,
+            np.abs(metrics.relative_change(costs, ref_c)) > 1), strict=True) if unbounded)
+    return RunScore(run, score, metrics.itbs(rewards, costs, lam), sweep, missing, out_of_range)
 
 
 def score_runs(runs: Sequence[EvalRun], lam: float) -> list[RunScore]:
@@ -563,6 +593,22 @@ def lambda_sweeps(scores: Sequence[RunScore]) -> dict[ScoreKey, tuple[int, list[
             groups[(s.run.label, s.run.family)].append(s)
     return {key: (top[key[1]], _mean_sweep(group))
             for key, group in sorted(groups.items(), key=_score_order)}
+
+
+def _sweep_gaps(scores: Sequence[RunScore]) -> list[str]:
+    """Notes on the methods that the lambda sweep leaves out: it compares the methods of a
+    family at the family's largest n, and they have no run with that many tasks."""
+    by_family: dict[str, dict[str, int]] = defaultdict(dict)
+    for s in scores:
+        labels = by_family[s.run.family]
+        labels[s.run.label] = max(labels.get(s.run.label, 0), s.run.n)
+    notes = []
+    for family, labels in sorted(by_family.items(), key=lambda item: _family_order(item[0])):
+        top = max(labels.values())
+        for label in sorted((k for k, n in labels.items() if n < top), key=_label_order):
+            notes.append(f"Lambda sweep of {family} (n={top}): {label} has no run with {top} "
+                         f"tasks (its largest is n={labels[label]}) and is left out.")
+    return notes
 
 
 def _mean_sweep(group: Sequence[RunScore]) -> list[metrics.LambdaPoint]:
@@ -629,6 +675,12 @@ def _run_notes(runs: Sequence[EvalRun], scores: Sequence[RunScore]) -> list[str]
         if s.missing:
             notes.append(f"TSRS skipped for {s.run.run} ({s.run.label}, n={s.run.n}): no "
                          f"single-task {s.run.label} reference for {', '.join(s.missing)}.")
+        if s.out_of_range:
+            notes.append(f"TSRS of {s.run.run} ({s.run.label}, n={s.run.n}) is not a "
+                         f"meaningful score: on {', '.join(s.out_of_range)} a negative "
+                         "normalized value puts its relative change (eq. 23) outside [-1, 1]; "
+                         "eq. 23 assumes values >= 0.")
+    notes += _sweep_gaps(scores)
     for run in runs:
         if len(run.results) < run.n:
             notes.append(f"{run.run}: evaluated on {len(run.results)} of its {run.n} trained "
