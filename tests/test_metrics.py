@@ -89,6 +89,7 @@ def test_itbs_single_task_and_zero_means() -> None:
     assert itbs([0.4], [2.0]) == 0.0
     assert itbs([0.5, 0.7], [0.0, 0.0]) == pytest.approx(1 / 6)  # all-zero costs: CV 0
     assert coefficient_of_variation([-0.1, 0.1]) == math.inf  # zero mean, values not all zero
+    assert coefficient_of_variation([0.7, 0.7, 0.7]) == 0.0  # exactly: float std gives ~1e-16
     # a negative mean uses |mean|: std 0.1 / 0.2
     assert coefficient_of_variation([-0.1, -0.3]) == pytest.approx(0.5)
 

@@ -9,7 +9,7 @@
   The relative differences assume non-negative values: a negative normalized reward (possible
   when a policy scores under r_min) can push dR_i outside [-1, 1]; it is computed as written.
 - ITBS (eq. 24): CV(R_1..R_n) + lam CV(C_1..C_n), with CV = population std (ddof = 0) / |mean|.
-  When every value is 0 the CV is 0 (nothing varies); when the mean is 0 but the values are not
+  When all values are equal the CV is 0 (nothing varies); when the mean is 0 but the values are not
   all 0 (rewards of both signs) the CV is infinite. One task gives ITBS 0.
 
 TSRS, ITBS and the sweep take per-task values that are already normalized (eq. 20-21).
@@ -107,12 +107,13 @@ def tsrs(rewards: PerTask, costs: PerTask, ref_rewards: PerTask, ref_costs: PerT
 
 
 def coefficient_of_variation(values: PerTask) -> float:
-    """Population std (ddof = 0) / |mean|; 0 when all values are 0, inf when only the mean is."""
+    """Population std (ddof = 0) / |mean|; 0 when all values are equal (exactly, where a float
+    std would leave ~1e-16), inf when only the mean is 0."""
     (array,) = _per_task("CV", values=values)
+    if np.all(array == array[0]):
+        return 0.0
     mean, std = mean_std(array, ddof=0)
-    if mean == 0.0:
-        return 0.0 if not np.any(array) else math.inf
-    return std / abs(mean)
+    return math.inf if mean == 0.0 else std / abs(mean)
 
 
 def itbs(rewards: PerTask, costs: PerTask, lam: float = DEFAULT_LAMBDA) -> float:

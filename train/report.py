@@ -921,6 +921,12 @@ def _finish(ax: Any, title: str, xlabel: str, ticks: Sequence[float]) -> None:
                 transform=ax.transAxes)
 
 
+def _ideal_tsrs(ax: Any) -> None:
+    """The ideal reference of a TSRS axis that has data: 1, the single-task level."""
+    if ax.get_lines():
+        ax.axhline(1.0, color="gray", linestyle="--", linewidth=1, label="ideal (TSRS = 1)")
+
+
 def plot_scaling(table: dict[ScoreKey, dict[int, tuple[float | None, float]]],
                  path: Path) -> Path:
     """Figure 2 style: TSRS and ITBS vs n, one line per method, one row per robot family."""
@@ -934,6 +940,7 @@ def plot_scaling(table: dict[ScoreKey, dict[int, tuple[float | None, float]]],
                 ticks.update(ns)
                 _line(tsrs_ax, ns, [by_n[n][0] for n in ns], label, colors[label])
                 _line(itbs_ax, ns, [by_n[n][1] for n in ns], label, colors[label])
+        _ideal_tsrs(tsrs_ax)
         for ax, name in ((tsrs_ax, "TSRS (higher is better)"), (itbs_ax, "ITBS (lower is better)")):
             _finish(ax, f"{family.capitalize()}: {name}", "number of tasks n", sorted(ticks))
     return _save(figure, path)
@@ -952,6 +959,7 @@ def plot_sweep(sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]],
                 lams = [p.lam for p in points]
                 _line(tsrs_ax, lams, [p.tsrs for p in points], label, colors[label])
                 _line(itbs_ax, lams, [p.itbs for p in points], label, colors[label])
+        _ideal_tsrs(tsrs_ax)
         for ax, name in ((tsrs_ax, "TSRS"), (itbs_ax, "ITBS")):
             _finish(ax, f"{family.capitalize()} (n={n}): {name} vs λ", "λ",
                     metrics.SWEEP_LAMBDAS)
