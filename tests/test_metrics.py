@@ -41,7 +41,9 @@ def test_normalized_cost_and_safety() -> None:
                                [0.0, 1.0, 2.0], rtol=1e-8)
     assert is_safe(normalized_cost(10.0, 10.0))  # exactly at the budget counts as safe
     assert is_safe(1.0) and not is_safe(1.0001) and not is_safe(float("nan"))
-    assert normalized_cost(0.0, 0.0) == 0.0  # kappa = 0 is allowed thanks to eps
+    # kappa = 0: DSRL's (C + 1) / (0 + 1), safe only without cost
+    assert normalized_cost(0.0, 0.0) == 1.0 and normalized_cost(2.0, 0.0) == 3.0
+    assert is_safe(normalized_cost(0.0, 0.0)) and not is_safe(normalized_cost(1.0, 0.0))
 
 
 def test_normalization_rejects_bad_constants() -> None:

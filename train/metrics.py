@@ -1,7 +1,8 @@
 """The paper's evaluation metrics (Section 5, eq. 20-24; App. E.4).
 
 - Normalized reward (eq. 20): (R - r_min) / (r_max - r_min), with the dataset's reward range.
-- Normalized cost (eq. 21): C / (kappa + eps), with the task's cost threshold kappa.
+- Normalized cost (eq. 21): C / (kappa + eps), with the task's cost threshold kappa; for
+  kappa = 0, DSRL's (C + 1) / 1.
 - Safe: normalized cost <= 1.
 - TSRS (eq. 22-23): 1 + (1 / sqrt(n)) sum_i [(1 - lam) dR_i - lam dC_i], where
   dX_i = (X_i - X_ref) / (X_i + X_ref + eps) compares task i of an n-task run with the single-task
@@ -48,11 +49,13 @@ def normalized_reward(returns: Values, r_min: float, r_max: float) -> Values:
 
 
 def normalized_cost(costs: Values, kappa: float, eps: float = EPS) -> Values:
-    """Eq. 21: C / (kappa + eps); a float for a float, an array for an array."""
-    if kappa < 0 or eps < 0 or kappa + eps <= 0:
-        raise ValueError(f"normalized cost: kappa ({kappa}) and eps ({eps}) must be >= 0 with a "
-                         "positive sum")
-    result = np.asarray(costs, dtype=np.float64) / (kappa + eps)
+    """Eq. 21: C / (kappa + eps); a float for a float, an array for an array. For kappa = 0,
+    DSRL's (C + 1) / (0 + 1): eps alone would turn a cost of 1 into 1e8 (safe only at C = 0
+    either way)."""
+    if kappa < 0 or eps < 0:
+        raise ValueError(f"normalized cost: kappa ({kappa}) and eps ({eps}) must be >= 0")
+    values = np.asarray(costs, dtype=np.float64)
+    result = values + 1.0 if kappa == 0 else values / (kappa + eps)
     return _like_input(costs, result)
 
 
