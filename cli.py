@@ -156,6 +156,12 @@ def convert_command(
     """
     from dataset import io
 
+    if part_rows is not None:
+        if part_rows < 1:
+            raise bad_input(f"--part-rows: {part_rows}; expected >= 1")
+        target = io.detect(dst, to).name
+        if target != "parquet":
+            raise bad_input(f"--part-rows: {dst} is {target}; parts are for Parquet only")
     options = {"rows_per_part": part_rows} if part_rows else {}
     result = io.convert(src, dst, to=to, **options)
     plain(f"wrote {dst} ({result.target_format}) from {src} ({result.source_format}): "

@@ -13,6 +13,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from dataset.errors import NotAFileError
+
 
 def temporary_sibling(path: Path) -> Path:
     """A unique hidden name next to `path`."""
@@ -34,7 +36,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     it was.
     """
     final = Path(path)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise NotAFileError(final.parent, None, "not a folder; cannot write "
+                            f"{final.name} in it") from None
     tmp = temporary_sibling(final)
     try:
         yield tmp
@@ -45,6 +51,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def _replace(tmp: Path, final: Path) -> None:
+    if final.is_dir() and not tmp.is_dir():
+        raise NotAFileError(final, None, "is a folder; give a file name to write")
     if tmp.is_dir() and final.exists():
         # A folder cannot replace an existing one in one rename: move the old one aside first.
         old = temporary_sibling(final)

@@ -7,13 +7,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import dataset.formats.hdf5  # noqa: F401  (registers the format)
 import dataset.formats.mcap  # noqa: F401
 import dataset.formats.parquet  # noqa: F401
+from dataset.errors import CorruptFileError, DatasetError
 from dataset.formats import DEFAULT_CHUNK_ROWS, FileSummary, Format, format_for_path
+from dataset.formats.base import short_reason
 from dataset.hashing import ContentHasher
 from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories
 
@@ -23,22 +26,51 @@ def detect(path: str | Path, fmt: str | None = None) -> Format:
     return format_for_path(path, fmt)
 
 
+# What a reader can raise on input it did not foresee (metadata of an odd type, say).
+_UNFORESEEN = (TypeError, AttributeError, KeyError, IndexError, ValueError, UnicodeError)
+
+
+@contextmanager
+def reading(path: str | Path) -> Iterator[None]:
+    """Make every error of reading `path` a DatasetError that names it: a reader's own errors
+    get the path when they lack one, anything unforeseen becomes a CorruptFileError."""
+    try:
+        yield
+    except DatasetError as exc:
+        if exc.path is not None:
+            raise
+        raise type(exc)(path, exc.key, exc.reason) from exc
+    except _UNFORESEEN as exc:
+        raise CorruptFileError(path, None, "cannot be read as a dataset "
+                               f"({short_reason(exc)})") from exc
+
+
+def _guarded(path: str | Path, chunks: Iterable[Trajectories]) -> Iterator[Trajectories]:
+    with reading(path):
+        yield from chunks
+
+
 def summary(path: str | Path, fmt: str | None = None) -> FileSummary:
     """Metadata and stored layout of a file, without reading its arrays."""
-    return detect(path, fmt).summary(Path(path))
+    source = detect(path, fmt)
+    with reading(path):
+        return source.summary(Path(path))
 
 
 def iter_chunks(path: str | Path, columns: Sequence[str] = COLUMN_NAMES,
                 rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
                 fmt: str | None = None) -> Iterator[Trajectories]:
     """Stream a dataset as chunks of whole episodes."""
-    return detect(path, fmt).iter_chunks(Path(path), columns, rows_per_chunk)
+    source = detect(path, fmt)
+    return _guarded(path, source.iter_chunks(Path(path), columns, rows_per_chunk))
 
 
 def read(path: str | Path, columns: Sequence[str] = COLUMN_NAMES,
          fmt: str | None = None) -> Trajectories:
     """Load a dataset (or a projection of its columns) into memory."""
-    return detect(path, fmt).read(Path(path), columns)
+    source = detect(path, fmt)
+    with reading(path):
+        return source.read(Path(path), columns)
 
 
 def write(path: str | Path, data: Trajectories | Iterable[Trajectories],
@@ -80,7 +112,6 @@ def convert(src: str | Path, dst: str | Path, to: str | None = None,
     """Stream `src` into `dst` chunk by chunk (memory bounded by one chunk for Parquet/MCAP)."""
     source, target = detect(src), detect(dst, to)
     if Path(src).resolve() == Path(dst).resolve():
-        from dataset.errors import DatasetError
         raise DatasetError(dst, None, "destination is the source file")
     hasher = ContentHasher()
     counts = {"episodes": 0, "rows": 0, "bytes": 0}
@@ -92,7 +123,7 @@ def convert(src: str | Path, dst: str | Path, to: str | None = None,
             counts["bytes"] += sum(v.nbytes for v in chunk.columns.values())
             yield chunk
 
-    chunks = source.iter_chunks(Path(src), COLUMN_NAMES, rows_per_chunk)
+    chunks = iter_chunks(src, COLUMN_NAMES, rows_per_chunk, source.name)
     target.write(Path(dst), counted(hashed(chunks, hasher)), **options)
     return ConversionResult(source.name, target.name, counts["episodes"], counts["rows"],
                             hasher.hexdigest(), counts["bytes"])
@@ -122,7 +153,7 @@ def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
     meta, fields = None, []
     obs_dim = act_dim = 0
     lowest, highest = math.inf, -math.inf
-    for chunk in hashed(source.iter_chunks(Path(path)), hasher):
+    for chunk in hashed(iter_chunks(path, fmt=source.name), hasher):
         returns = chunk.episode_sums("rewards")
         lowest, highest = min(lowest, float(returns.min())), max(highest, float(returns.max()))
         meta, fields = chunk.meta, list(chunk.episode_meta)
@@ -131,6 +162,6 @@ def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
         episodes += chunk.n_episodes
         rows += chunk.n_transitions
     if meta is None:
-        meta = source.summary(Path(path)).meta
+        meta = summary(path, source.name).meta
     return DatasetInfo(str(path), source.name, meta, episodes, rows, obs_dim, act_dim,
                        hasher.hexdigest(), fields, (lowest, highest))

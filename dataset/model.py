@@ -57,6 +57,15 @@ def toolkit_version() -> str:
         return "0+unknown"
 
 
+_NUMBER = (int, float)
+# The JSON types each DatasetMeta key accepts (bools are refused where numbers are expected).
+_META_TYPES: dict[str, tuple[type, ...]] = {
+    "env_id": (str,), "robot": (str,), "task": (str,), "obs_dim": (int,), "act_dim": (int,),
+    "max_episode_steps": (int, type(None)), "action_low": _NUMBER, "action_high": _NUMBER,
+    "source": (str,), "toolkit_version": (str,), "format_version": (int,), "extra": (dict,),
+}
+
+
 @dataclass
 class DatasetMeta:
     """Dataset-level metadata. Keys are locked: unknown keys go under `extra`."""
@@ -97,13 +106,23 @@ class DatasetMeta:
         if unknown:
             raise MetadataError(path, "metadata",
                                 f"unknown keys {unknown}; expected {sorted(known)}")
+        for key, value in data.items():
+            want = _META_TYPES[key]
+            if isinstance(value, bool) or not isinstance(value, want):
+                names = " or ".join("null" if t is type(None) else t.__name__ for t in want)
+                raise MetadataError(path, f"metadata.{key}",
+                                    f"{value!r} ({type(value).__name__}); expected {names}")
+        version = data.get("format_version", FORMAT_VERSION)
+        if not 1 <= version <= FORMAT_VERSION:
+            raise MetadataError(path, "metadata.format_version",
+                                f"{version}; this version reads 1 to {FORMAT_VERSION}")
         return cls(**dict(data))
 
     @classmethod
     def from_json(cls, text: str | bytes, path: str | None = None) -> DatasetMeta:
         try:
             data = json.loads(text)
-        except (ValueError, UnicodeDecodeError) as exc:
+        except (ValueError, TypeError) as exc:  # TypeError: stored as neither text nor bytes
             raise MetadataError(path, "metadata", f"not valid JSON ({exc})") from exc
         if not isinstance(data, dict):
             raise MetadataError(path, "metadata", "expected a JSON object")
@@ -157,6 +176,11 @@ class Trajectories:
 
     def __post_init__(self) -> None:
         self._ends = episode_ends(self.columns["terminals"], self.columns["timeouts"])
+        for name, values in self.episode_meta.items():
+            if np.ndim(values) != 1 or len(values) != len(self._ends):
+                raise ShapeError(None, f"episode_meta.{name}",
+                                 f"shape {np.shape(values)}; expected one value per episode "
+                                 f"({len(self._ends)},)")
 
     @property
     def n_transitions(self) -> int:
@@ -263,14 +287,20 @@ def episode_meta_to_jsonable(episode_meta: Mapping[str, np.ndarray]) -> dict[str
     return {k: np.asarray(v).tolist() for k, v in episode_meta.items()}
 
 
-def episode_meta_from_lists(data: Mapping[str, list]) -> dict[str, np.ndarray]:
-    """Inverse of `episode_meta_to_jsonable`: strings become object arrays, numbers keep kind."""
+def episode_meta_from_lists(data: Mapping[str, list],
+                            path: str | None = None) -> dict[str, np.ndarray]:
+    """Inverse of `episode_meta_to_jsonable`: strings become object arrays, numbers keep kind.
+    A field must hold one string per episode or one number (or bool) per episode."""
     out: dict[str, np.ndarray] = {}
     for key, values in data.items():
         if values and all(isinstance(v, str) for v in values):
             out[key] = np.array(values, dtype=object)
-        else:
+        elif all(isinstance(v, int | float) for v in values):
             out[key] = np.asarray(values)
+        else:
+            kinds = sorted({type(v).__name__ for v in values})
+            raise MetadataError(path, f"episode_meta.{key}", f"values of types {kinds}; "
+                                "expected one string or one number per episode")
     return out
 
 

@@ -86,6 +86,8 @@ def validate_file(path: str | Path) -> FileReport:
                 ERROR, "open-episode", "terminals|timeouts",
                 "the last step ends no episode (neither terminal nor timeout)",
                 first_index=report.n_transitions - 1))
+        if report.n_transitions == 0:
+            report.findings.append(Finding(ERROR, "empty", "", "the file holds no steps"))
     except DatasetError as exc:
         report.findings.append(Finding(ERROR, type(exc).__name__, exc.key or "", exc.reason))
     report.findings = _merge(report.findings)
@@ -109,6 +111,7 @@ class _Limits:
 
 
 def _layout_findings(summary: FileSummary) -> Iterator[Finding]:
+    yield from _metadata_findings(summary)
     facts = task_facts(summary.meta.env_id)
     for name, stored in summary.columns.items():
         want = COLUMN_SPECS[name].dtype
@@ -126,6 +129,21 @@ def _layout_findings(summary: FileSummary) -> Iterator[Finding]:
         if got != (dim,):
             yield Finding(ERROR, "dims", name,
                           f"per-step shape {got}; {summary.meta.env_id} has ({dim},)")
+
+
+def _metadata_findings(summary: FileSummary) -> Iterator[Finding]:
+    """The dataset metadata against the stored columns, and an env id the checks can use."""
+    meta = summary.meta
+    for key, column in (("obs_dim", "observations"), ("act_dim", "actions")):
+        stored = summary.columns[column].shape[1:]
+        recorded = getattr(meta, key)
+        if recorded and stored != (recorded,):
+            yield Finding(ERROR, "metadata", f"metadata.{key}",
+                          f"{recorded}, but {column} are stored with shape {stored}")
+    if task_facts(meta.env_id) is None:
+        what = "no env id" if not meta.env_id else f"env id {meta.env_id!r} is not a known task"
+        yield Finding(WARNING, "env-id", "metadata.env_id",
+                      f"{what}; the checks against the env's spaces and time limit are skipped")
 
 
 def _count(mask: np.ndarray) -> tuple[int, int | None]:

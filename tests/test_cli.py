@@ -155,3 +155,26 @@ def test_interrupted_write_leaves_nothing(tmp_path: Path, ball_run: Trajectories
     with pytest.raises(KeyboardInterrupt):
         io.write(dst, interrupted())
     assert leftovers(tmp_path) == []
+
+
+def test_convert_refuses_a_folder_or_a_file_as_destination(tmp_path: Path,
+                                                          ball_file: Path) -> None:
+    (tmp_path / "folder.hdf5").mkdir()
+    one_error_line(run("dataset", "convert", ball_file, tmp_path / "folder.hdf5"), "is a folder")
+    (tmp_path / "afile").write_text("x")
+    one_error_line(run("dataset", "convert", ball_file, tmp_path / "afile" / "x.mcap"),
+                   "not a folder")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["afile", "folder.hdf5", ball_file.name])
+    assert list((tmp_path / "folder.hdf5").iterdir()) == []
+
+
+@pytest.mark.parametrize("dst, rows, fragment", [
+    ("x.parquet", "-5", "--part-rows: -5; expected >= 1"),
+    ("x.mcap", "100", "parts are for Parquet only"),
+])
+def test_convert_checks_part_rows(tmp_path: Path, ball_file: Path, dst: str, rows: str,
+                                  fragment: str) -> None:
+    one_error_line(run("dataset", "convert", ball_file, tmp_path / dst, "--part-rows", rows),
+                   fragment)
+    assert not (tmp_path / dst).exists()

@@ -12,9 +12,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from dataset import io
+from dataset.errors import MetadataError, ShapeError
 from dataset.formats import format_names
 from dataset.hashing import content_hash
-from dataset.model import COLUMN_NAMES, Trajectories
+from dataset.model import COLUMN_NAMES, Trajectories, episode_meta_from_lists
 from tests.conftest import write_raw_hdf5
 
 # (name, extension, write options): the folder-of-parts Parquet layout is its own case.
@@ -177,3 +178,14 @@ def test_projection_reads_only_summary_columns(ball_file: Path) -> None:
     data = io.read(ball_file, columns=("rewards", "costs"))
     assert set(data.columns) == {"rewards", "costs", "terminals", "timeouts"}
     assert data.n_episodes == 3
+
+
+@pytest.mark.parametrize("values", [["zero", 1, 2], [[1, 2], [3]], [{"a": 1}, {"a": 2}]])
+def test_episode_fields_must_be_all_strings_or_all_numbers(values: list) -> None:
+    with pytest.raises(MetadataError, match="episode_meta.field: values of types"):
+        episode_meta_from_lists({"field": values}, "f.mcap")
+
+
+def test_episode_fields_must_match_the_episodes(ball_run: Trajectories) -> None:
+    with pytest.raises(ShapeError, match=r"episode_meta.env_seed: shape \(2,\)"):
+        Trajectories(ball_run.columns, ball_run.meta, {"env_seed": np.arange(2)})

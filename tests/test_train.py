@@ -55,6 +55,23 @@ def tiny_sections(model: str = "geodt", steps: int = 40, **train) -> dict:
             "prompt": {"length": 5}}
 
 
+@pytest.mark.parametrize("key, value, error", [
+    ("content_hash", "0" * 64, HashMismatchError),
+    ("episodes", 999, ManifestError),
+    ("obs_dim", 9, ManifestError),
+    ("env_id", "SafetyAntRun-v0", ManifestError),
+])
+def test_a_wrong_entry_stops_before_any_split_is_saved(tmp_path: Path, car_files, key: str,
+                                                       value, error: type) -> None:
+    manifest = make_manifest(tmp_path, car_files)
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"][1][key] = value
+    manifest.write_text(yaml.safe_dump(raw))
+    with pytest.raises(error, match=rf"{raw['datasets'][1]['id']}\.{key}"):
+        MultiTaskData(manifest)
+    assert not manifest.with_name("car.splits.json").exists()
+
+
 def test_batches_mix_tasks_equally_with_padded_dims(tmp_path: Path, car_files) -> None:
     data = MultiTaskData(make_manifest(tmp_path, car_files))
     assert (data.state_dim, data.act_dim) == (8, 2)

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from cli import app
 from dataset import io
-from dataset.model import Trajectories
+from dataset.errors import DatasetError
+from dataset.model import Trajectories, episode_ends, with_meta
 from dataset.validate import ERROR, WARNING, validate_file
 from tests.conftest import copy_columns, write_raw_hdf5
 
@@ -23,7 +28,9 @@ def planted(tmp_path: Path, data: Trajectories, plant: Callable[[dict], None]) -
     columns = copy_columns(data)
     plant(columns)
     path = tmp_path / "defect.hdf5"
-    io.write(path, Trajectories(columns, data.meta, data.episode_meta))
+    # a plant that moves episode boundaries leaves the per-episode fields behind
+    same = len(episode_ends(columns["terminals"], columns["timeouts"])) == data.n_episodes
+    io.write(path, Trajectories(columns, data.meta, data.episode_meta if same else {}))
     return path
 
 
@@ -106,7 +113,8 @@ def test_dims_differ_from_env(tmp_path: Path, ball_run: Trajectories) -> None:
     columns["next_observations"] = columns["next_observations"][:, :6]
     report = validate_file(raw(tmp_path, ball_run, columns))
     assert {(f.level, f.check, f.key) for f in report.findings} == {
-        (ERROR, "dims", "observations"), (ERROR, "dims", "next_observations")}
+        (ERROR, "dims", "observations"), (ERROR, "dims", "next_observations"),
+        (ERROR, "metadata", "metadata.obs_dim")}  # the metadata still says 7
 
 
 def test_float64_stored_is_a_warning(tmp_path: Path, ball_run: Trajectories) -> None:
@@ -124,3 +132,59 @@ def test_flags_outside_zero_one_are_an_error(tmp_path: Path, ball_run: Trajector
     report = validate_file(raw(tmp_path, ball_run, columns))
     assert (ERROR, "DTypeError") in {(f.level, f.check) for f in report.findings}
     assert not report.ok
+
+
+def test_metadata_is_checked_against_the_data(tmp_path: Path, ball_run: Trajectories) -> None:
+    path = tmp_path / "meta.hdf5"
+    io.write(path, with_meta(ball_run, obs_dim=9, env_id="Nope-v0"))
+    assert {(f.level, f.check, f.key) for f in validate_file(path).findings} == {
+        (ERROR, "metadata", "metadata.obs_dim"), (WARNING, "env-id", "metadata.env_id")}
+
+
+def test_an_empty_file_is_an_error(tmp_path: Path, ball_run: Trajectories) -> None:
+    empty = {name: values[:0] for name, values in ball_run.columns.items()}
+    path = raw(tmp_path, ball_run, empty)
+    report = validate_file(path)
+    assert not report.ok and ("error", "empty") in {(f.level, f.check) for f in report.findings}
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"env_id": 5}, "metadata.env_id"),
+    ({"obs_dim": "7"}, "metadata.obs_dim"),
+    ({"obs_dim": True}, "metadata.obs_dim"),
+    ({"format_version": 2}, "metadata.format_version"),
+])
+def test_metadata_of_the_wrong_type_is_named(tmp_path: Path, ball_run: Trajectories,
+                                             change: dict, key: str) -> None:
+    path = tmp_path / "typed.hdf5"
+    io.write(path, ball_run)
+    with h5py.File(path, "r+") as f:
+        meta = json.loads(f.attrs["geodt_meta"])
+        f.attrs["geodt_meta"] = json.dumps({**meta, **change})
+    with pytest.raises(DatasetError, match=key) as caught:
+        io.read(path)
+    assert caught.value.path == str(path)
+    assert [f.key for f in validate_file(path).findings] == [key]
+
+
+@pytest.mark.parametrize("damage", ["group-as-dataset", "meta-as-bytes", "short-field"])
+def test_odd_hdf5_metadata_is_one_error_naming_the_file(tmp_path: Path, ball_run: Trajectories,
+                                                         damage: str) -> None:
+    path = tmp_path / "odd.hdf5"
+    io.write(path, ball_run)
+    with h5py.File(path, "r+") as f:
+        if damage == "group-as-dataset":
+            del f["geodt_episodes"]
+            f["geodt_episodes"] = np.arange(ball_run.n_episodes)
+        elif damage == "meta-as-bytes":
+            f.attrs["geodt_meta"] = np.void(b"\xff\xfe{")
+        else:
+            del f["geodt_episodes/env_seed"]
+            f["geodt_episodes/env_seed"] = np.arange(ball_run.n_episodes - 1)
+    with pytest.raises(DatasetError) as caught:
+        io.read(path)
+    assert caught.value.path == str(path)
+    result = CliRunner().invoke(app, ["dataset", "info", str(path)])
+    assert result.exit_code == 2 and str(path) in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not validate_file(path).ok

@@ -24,6 +24,7 @@ from dataset import io
 from dataset.errors import HashMismatchError, ManifestError
 from dataset.hashing import content_hash
 from dataset.manifest import DatasetEntry, Manifest, how_to_get, load_manifest
+from dataset.model import Trajectories
 from dataset.sampling import (
     EpisodeTable,
     PromptBatch,
@@ -55,8 +56,9 @@ class TaskData:
         return (states - self.state_mean) / self.state_std
 
 
-def load_task(entry: DatasetEntry, split: Split) -> TaskData:
-    """Read one dataset, verify its content hash, and build its split tables."""
+def load_task(entry: DatasetEntry, split: Split, manifest_path: Path | None = None) -> TaskData:
+    """Read one dataset, verify its content hash and the entry's counts, and build its split
+    tables."""
     path = entry.resolved_path()
     data = io.read(path, fmt=entry.format)
     actual = content_hash(data)
@@ -65,6 +67,7 @@ def load_task(entry: DatasetEntry, split: Split) -> TaskData:
                                 f"content hash {actual[:16]}... differs from the manifest's "
                                 f"{entry.content_hash[:16]}...; "
                                 f"{how_to_get(entry.id, entry.robot, entry.task)}")
+    check_entry_matches(entry, data, manifest_path)
     train = EpisodeTable.from_trajectories(data, np.asarray(split.train, dtype=np.int64))
     held_out = split.eval or split.train  # a one-episode dataset evaluates on its train episode
     evaluation = EpisodeTable.from_trajectories(data, np.asarray(held_out, dtype=np.int64))
@@ -76,14 +79,32 @@ def load_task(entry: DatasetEntry, split: Split) -> TaskData:
                     std.astype(np.float32))
 
 
+def check_entry_matches(entry: DatasetEntry, data: Trajectories,
+                        manifest_path: Path | None) -> None:
+    """The manifest entry's env, counts and dims against the file it names (a right hash with
+    a wrong count would make splits and batches for other data)."""
+    found = {"env_id": data.meta.env_id or entry.env_id, "episodes": data.n_episodes,
+             "transitions": data.n_transitions,
+             "obs_dim": data.columns["observations"].shape[1],
+             "act_dim": data.columns["actions"].shape[1]}
+    for key, value in found.items():
+        recorded = getattr(entry, key)
+        if recorded != value:
+            raise ManifestError(manifest_path, f"{entry.id}.{key}",
+                                f"{recorded!r}, but {entry.resolved_path()} holds {value!r}")
+
+
 def _steps_of(table: EpisodeTable) -> np.ndarray:
     offsets = np.arange(table.n_steps) - np.repeat(table.cum_lengths - table.lengths,
                                                    table.lengths)
     return np.repeat(table.starts, table.lengths) + offsets
 
 
-def splits_for(manifest: Manifest, eval_fraction: float, seed: int) -> dict[str, Split]:
-    """Each dataset's persisted split; missing ones are made with the seed and saved.
+def splits_for(manifest: Manifest, eval_fraction: float,
+               seed: int) -> tuple[dict[str, Split], bool]:
+    """Each dataset's persisted split, missing ones made with the seed; and whether any was
+    made (the caller saves them once the data is verified, so a wrong manifest leaves no split
+    file behind).
 
     A split made for other data (its content hash differs) stops the run: re-split explicitly.
     """
@@ -96,9 +117,7 @@ def splits_for(manifest: Manifest, eval_fraction: float, seed: int) -> dict[str,
             splits[entry.id] = make_split(entry.id, entry.content_hash, entry.episodes,
                                           eval_fraction, seed)
             made = True
-    if made:
-        save_splits(manifest.path, list(splits.values()))
-    return splits
+    return splits, made
 
 
 class MultiTaskData:
@@ -110,9 +129,11 @@ class MultiTaskData:
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
         if not manifest.datasets:
             raise ManifestError(manifest.path, "datasets", "a training manifest needs datasets")
-        splits = splits_for(manifest, eval_fraction, split_seed)
+        splits, made = splits_for(manifest, eval_fraction, split_seed)
         self.manifest = manifest
-        self.tasks = [load_task(e, splits[e.id]) for e in manifest.datasets]
+        self.tasks = [load_task(e, splits[e.id], manifest.path) for e in manifest.datasets]
+        if made:
+            save_splits(manifest.path, list(splits.values()))
         act_dims = {t.entry.act_dim for t in self.tasks}
         if len(act_dims) > 1:
             raise ManifestError(manifest.path, "datasets", f"tasks have different action dims "

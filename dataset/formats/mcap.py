@@ -576,8 +576,8 @@ class _ChunkAssembler:
     def _build(self) -> Trajectories:
         columns = {n: np.concatenate([e[n] for e in self.pending]) for n in self.names}
         lists = {k: [m[k] for m in self.pending_meta] for k in self.record.episode_fields}
-        chunk = Trajectories(columns, self.record.meta, episode_meta_from_lists(lists),
-                             self.first)
+        episode_meta = episode_meta_from_lists(lists, str(self.path))
+        chunk = Trajectories(columns, self.record.meta, episode_meta, self.first)
         self._reset()
         return chunk
 
