@@ -1,10 +1,12 @@
 """`geodt dataset validate`: errors versus warnings, per file.
 
-Errors make a file unusable or wrong (missing keys, unequal lengths, wrong dims, non-finite values,
-an open last episode, episodes longer than the time limit, timeouts away from the time limit,
+Errors make a file unusable or wrong (missing keys, unequal lengths, wrong dims, metadata of the
+wrong type or with dims that disagree with the data, no steps at all, non-finite values, an open
+last episode, episodes longer than the time limit, timeouts away from the time limit,
 `next_observations` that disagree with the next step, negative costs). Warnings flag what loads but
 deserves a look (stored dtypes that get cast, non-binary step costs on a Bullet task, actions
-outside the bounds, a step both terminal and timed out).
+outside the bounds, a step both terminal and timed out, an env id that is missing or unknown, so
+the checks against the env are skipped).
 """
 
 from __future__ import annotations
