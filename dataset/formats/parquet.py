@@ -8,7 +8,9 @@ metadata key `geodt` holds the dataset metadata and the list of episode fields; 
 (`<file>.json`, or `_geodt.json` inside a folder of parts) repeats it for people and tools.
 
 A dataset is one `.parquet` file, or for large data a folder named `*.parquet` holding
-`part-00000.parquet`, `part-00001.parquet`, ... in episode order (`rows_per_part`).
+`part-00000.parquet`, `part-00001.parquet`, ... in episode order (`rows_per_part`). A folder's
+sidecar is the record its parts are checked against on every read (names, rows, episodes). Every
+page carries a CRC, verified on read.
 """
 
 from __future__ import annotations
@@ -22,7 +24,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dataset.atomic import atomic_path, write_text_atomic
-from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
+from dataset.errors import (
+    CorruptFileError,
+    MetadataError,
+    MissingKeyError,
+    NotAFileError,
+    ShapeError,
+)
 from dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     FileSummary,
@@ -48,6 +56,7 @@ SCHEMA_KEY = b"geodt"
 EPISODE_PREFIX = "ep_"
 PART_GLOB = "part-*.parquet"
 FOLDER_SIDECAR = "_geodt.json"
+SIDECAR_COUNTS = ("n_transitions", "n_episodes")
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 1  # zstd level 1 keeps conversion fast; the gain from higher levels is small
 ROW_GROUP_ROWS = 1 << 17
@@ -57,27 +66,147 @@ def _sidecar_path(path: Path) -> Path:
     return path / FOLDER_SIDECAR if path.is_dir() else path.with_name(path.name + ".json")
 
 
-def _part_files(path: Path) -> list[Path]:
+def _dataset_parts(path: Path) -> tuple[list[Path], dict | None]:
+    """The part files of a dataset in episode order, and its folder sidecar (None for a file).
+
+    A folder's parts must be exactly those its sidecar lists: a part deleted, or one added by
+    hand, is an error naming the folder and the part.
+    """
     if path.is_dir():
-        parts = sorted(path.glob(PART_GLOB))
-        if not parts:
-            raise NotAFileError(path, None, f"folder holds no {PART_GLOB} files")
-        return parts
+        sidecar = _folder_sidecar(path)
+        return _listed_parts(path, sidecar["parts"]), sidecar
     if not path.exists():
         raise NotAFileError(path, None, "no such file or folder")
-    return [path]
+    return [path], None
+
+
+def _folder_sidecar(folder: Path) -> dict:
+    side = folder / FOLDER_SIDECAR
+    if not side.is_file():
+        if not any(folder.glob(PART_GLOB)):
+            raise NotAFileError(folder, None, f"folder holds no {PART_GLOB} files")
+        # Every folder this code writes has one; without it a lost part would go unnoticed.
+        raise MissingKeyError(folder, FOLDER_SIDECAR,
+                              "sidecar missing; it lists the parts and counts the folder holds")
+    try:
+        info = json.loads(side.read_text())
+    except (OSError, ValueError) as exc:
+        raise MetadataError(side, None, f"not valid JSON ({short_reason(exc)})") from exc
+    if not isinstance(info, dict):
+        raise MetadataError(side, None, "expected a JSON object")
+    _check_sidecar_keys(side, info)
+    return info
+
+
+def _check_sidecar_keys(side: Path, info: dict) -> None:
+    for key in SIDECAR_COUNTS:
+        if key not in info:
+            raise MissingKeyError(side, key, "missing")
+        if not isinstance(info[key], int) or isinstance(info[key], bool) or info[key] < 0:
+            raise MetadataError(side, key, f"{info[key]!r}; expected a count")
+    parts = info.get("parts")
+    if parts is None:
+        raise MissingKeyError(side, "parts", "missing")
+    if not isinstance(parts, list) or not parts or not all(isinstance(p, str) for p in parts):
+        raise MetadataError(side, "parts", "expected a non-empty list of file names")
+    if len(set(parts)) != len(parts):
+        raise MetadataError(side, "parts", "lists a part twice")
+
+
+def _listed_parts(folder: Path, listed: list[str]) -> list[Path]:
+    present = {p.name for p in folder.glob(PART_GLOB)}
+    for name in listed:
+        if name not in present:
+            raise MissingKeyError(folder, name, f"part listed in {FOLDER_SIDECAR} is missing")
+    extra = sorted(present - set(listed))
+    if extra:
+        raise CorruptFileError(folder, extra[0], f"part not listed in {FOLDER_SIDECAR} "
+                               "(added by hand, or from another dataset?)")
+    return [folder / name for name in listed]
 
 
 def _open(part: Path) -> pq.ParquetFile:
     try:
-        return pq.ParquetFile(part)
+        # Pages written without a checksum (files from before checksums) are not checked.
+        return pq.ParquetFile(part, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as exc:
         raise CorruptFileError(part, None,
             f"not a readable Parquet file ({short_reason(exc)})") from exc
 
 
-def _schema_info(pf: pq.ParquetFile, part: Path) -> tuple[DatasetMeta, list[str]]:
-    raw = (pf.schema_arrow.metadata or {}).get(SCHEMA_KEY)
+def _footers(parts: list[Path]) -> list[tuple[pq.FileMetaData, pa.Schema]]:
+    """Each part's footer, read one at a time so that no file stays open."""
+    footers = []
+    for part in parts:
+        with _open(part) as pf:
+            footers.append((pf.metadata, pf.schema_arrow))
+    return footers
+
+
+def _check_folder(parts: list[Path],
+                  sidecar: dict | None) -> list[tuple[pq.FileMetaData, pa.Schema]]:
+    """Each part's footer, once a folder's parts are checked against each other and its sidecar
+    (the episode count is checked as the episodes stream)."""
+    footers = _footers(parts)
+    if sidecar is not None:
+        _check_same_columns(parts, [schema for _, schema in footers])
+        rows = sum(meta.num_rows for meta, _ in footers)
+        _check_count(parts[0].parent, "n_transitions", sidecar, rows, "rows")
+        _check_episode_order(parts, [meta for meta, _ in footers])
+    return footers
+
+
+def _check_count(folder: Path, key: str, sidecar: dict, found: int, what: str) -> None:
+    if sidecar[key] != found:
+        raise CorruptFileError(folder / FOLDER_SIDECAR, key,
+                               f"records {sidecar[key]} {what}; the parts hold {found}")
+
+
+def _check_same_columns(parts: list[Path], schemas: list[pa.Schema]) -> None:
+    """A part from another dataset (other dims or dtypes) is refused by name."""
+    for part, schema in zip(parts[1:], schemas[1:], strict=True):
+        for name in COLUMN_NAMES:
+            ours, first = _field_type(schema, name), _field_type(schemas[0], name)
+            if first is not None and ours != first:
+                stored = "missing" if ours is None else f"stored as {ours}"
+                raise ShapeError(part, name, f"{stored}; {parts[0].name} stores {first}")
+
+
+def _field_type(schema: pa.Schema, name: str) -> pa.DataType | None:
+    index = schema.get_field_index(name)
+    return schema.field(index).type if index >= 0 else None
+
+
+def _check_episode_order(parts: list[Path], metas: list[pq.FileMetaData]) -> None:
+    """Each part's episode ids go on from the part before: a swapped part is refused."""
+    previous: tuple[str, int] | None = None
+    for part, meta in zip(parts, metas, strict=True):
+        span = _episode_span(meta, part)
+        if span is None:
+            continue
+        if previous is not None and span[0] != previous[1] + 1:
+            raise CorruptFileError(part, "episode_id",
+                f"starts at episode {span[0]}, but {previous[0]} ends at episode {previous[1]} "
+                "(parts out of order, or from another dataset?)")
+        previous = (part.name, span[1])
+
+
+def _episode_span(meta: pq.FileMetaData, part: Path) -> tuple[int, int] | None:
+    """First and last `episode_id` of a part, from the row group statistics."""
+    if meta.num_rows == 0:
+        return None
+    paths = [meta.schema.column(i).path for i in range(meta.num_columns)]
+    if "episode_id" not in paths:
+        raise MissingKeyError(part, "episode_id", "required column missing")
+    index = paths.index("episode_id")
+    stats = [meta.row_group(r).column(index).statistics for r in range(meta.num_row_groups)]
+    if not all(s is not None and s.has_min_max for s in stats):
+        return None  # we always write them: a part without them is not ours to order
+    return min(s.min for s in stats), max(s.max for s in stats)
+
+
+def _schema_info(schema: pa.Schema, part: Path) -> tuple[DatasetMeta, list[str]]:
+    raw = (schema.metadata or {}).get(SCHEMA_KEY)
     if raw is None:
         raise MissingKeyError(part, "schema metadata 'geodt'", "not a geodt Parquet dataset")
     try:
@@ -117,11 +246,11 @@ class ParquetFormat(Format):
     description = "Parquet, one row per step; a file or a folder of parts"
 
     def summary(self, path: Path) -> FileSummary:
-        parts = _part_files(path)
-        files = [_open(p) for p in parts]
-        meta, _ = _schema_info(files[0], parts[0])
-        schema = files[0].schema_arrow
-        n = sum(f.metadata.num_rows for f in files)
+        parts, sidecar = _dataset_parts(path)
+        footers = _check_folder(parts, sidecar)
+        schema = footers[0][1]
+        meta, _ = _schema_info(schema, parts[0])
+        n = sum(part_meta.num_rows for part_meta, _ in footers)
         columns = {}
         for name in COLUMN_NAMES:
             if schema.get_field_index(name) < 0:
@@ -151,14 +280,15 @@ class ParquetFormat(Format):
         self, path: Path, columns: Sequence[str], batch_rows: int
     ) -> Iterator[Trajectories]:
         """Blocks of whole episodes; a batch's unfinished last episode waits for the next one."""
-        parts = _part_files(path)
+        parts, sidecar = _dataset_parts(path)
+        footers = _check_folder(parts, sidecar)
         names = columns_with_flags(columns, path)
-        meta, episode_fields = _schema_info(_open(parts[0]), parts[0])
+        meta, episode_fields = _schema_info(footers[0][1], parts[0])
         wanted = [*names, *[EPISODE_PREFIX + f for f in episode_fields]]
         carry: dict[str, np.ndarray] | None = None
         first_episode = 0
         for part in parts:
-            for batch in _batches(_open(part), part, wanted, batch_rows):
+            for batch in _batches(part, wanted, batch_rows):
                 cols = {n: _to_numpy(n, batch.column(n), part) for n in names}
                 eps = {f: _episode_values(batch.column(EPISODE_PREFIX + f)) for f in episode_fields}
                 cols = {**cols, **{EPISODE_PREFIX + f: v for f, v in eps.items()}}
@@ -174,31 +304,37 @@ class ParquetFormat(Format):
                     first_episode += block.n_episodes
                     yield block
         if carry is not None:
-            yield _block(carry, names, episode_fields, meta, first_episode, parts[-1])
+            block = _block(carry, names, episode_fields, meta, first_episode, parts[-1])
+            first_episode += block.n_episodes
+            yield block
+        if sidecar is not None:
+            _check_count(path, "n_episodes", sidecar, first_episode, "episodes")
 
     def write(self, path: Path, chunks: Iterable[Trajectories], rows_per_part: int | None = None,
               **options: object) -> None:
         with atomic_path(path) as tmp:
             if rows_per_part:
                 tmp.mkdir()
-                summary = _write_parts(tmp, chunks, rows_per_part)
-                write_text_atomic(tmp / FOLDER_SIDECAR, json.dumps(summary, indent=1))
+                totals, parts = _write_parts(tmp, chunks, rows_per_part)
+                write_text_atomic(tmp / FOLDER_SIDECAR, totals.sidecar(parts))
             else:
-                summary = _write_file(tmp, chunks)
+                totals = _write_file(tmp, chunks)
         if not rows_per_part:
-            write_text_atomic(_sidecar_path(path), json.dumps(summary, indent=1))
+            # The sidecar names the final file, not the temporary one written above.
+            write_text_atomic(_sidecar_path(path), totals.sidecar([path.name]))
 
 
-def _batches(pf: pq.ParquetFile, part: Path, wanted: list[str],
-             batch_rows: int) -> Iterator[pa.RecordBatch]:
-    schema_names = set(pf.schema_arrow.names)
-    missing = [c for c in wanted if c not in schema_names]
-    if missing:
-        raise MissingKeyError(part, missing[0], "required column missing")
-    try:
-        yield from pf.iter_batches(batch_size=batch_rows, columns=wanted)
-    except (pa.ArrowException, OSError) as exc:
-        raise CorruptFileError(part, None, f"cannot decode ({short_reason(exc)})") from exc
+def _batches(part: Path, wanted: list[str], batch_rows: int) -> Iterator[pa.RecordBatch]:
+    with _open(part) as pf:
+        schema_names = set(pf.schema_arrow.names)
+        missing = [c for c in wanted if c not in schema_names]
+        if missing:
+            raise MissingKeyError(part, missing[0], "required column missing")
+        try:
+            yield from pf.iter_batches(batch_size=batch_rows, columns=wanted)
+        except (pa.ArrowException, OSError) as exc:
+            # A page checksum mismatch surfaces here as an OSError from Arrow.
+            raise CorruptFileError(part, None, f"cannot decode ({short_reason(exc)})") from exc
 
 
 def _block(cols: dict[str, np.ndarray], names: list[str], episode_fields: list[str],
@@ -214,9 +350,10 @@ def _join(blocks: list[Trajectories]) -> Trajectories:
     return blocks[0] if len(blocks) == 1 else concatenate(blocks)
 
 
-def _table(chunk: Trajectories) -> pa.Table:
+def _table(chunk: Trajectories, first_episode: int) -> pa.Table:
     arrays: dict[str, pa.Array] = {
-        "episode_id": pa.array(chunk.episode_ids()),
+        "episode_id": pa.array(np.repeat(np.arange(chunk.n_episodes, dtype=np.int64)
+                                         + first_episode, chunk.lengths)),
         "t": pa.array(chunk.step_in_episode().astype(np.int32)),
     }
     for name in COLUMN_NAMES:
@@ -229,22 +366,26 @@ def _table(chunk: Trajectories) -> pa.Table:
     return pa.table(arrays)
 
 
+def _geodt_info(chunk: Trajectories) -> dict:
+    """What the schema metadata holds; the sidecars repeat it with the counts and parts."""
+    return {"format": "geodt-parquet", "meta": chunk.meta.to_dict(),
+            "episode_fields": list(chunk.episode_meta)}
+
+
 def _schema_metadata(chunk: Trajectories) -> dict[bytes, bytes]:
-    info = {"meta": chunk.meta.to_dict(), "episode_fields": list(chunk.episode_meta),
-            "format": "geodt-parquet"}
-    return {SCHEMA_KEY: json.dumps(info, sort_keys=True).encode()}
+    return {SCHEMA_KEY: json.dumps(_geodt_info(chunk), sort_keys=True).encode()}
 
 
 class _PartWriter:
     """One Parquet file written chunk by chunk."""
 
-    def __init__(self, path: Path, first: Trajectories) -> None:
-        table = _table(first)
+    def __init__(self, path: Path, first: Trajectories, first_episode: int) -> None:
+        table = _table(first, first_episode)
         schema = table.schema.with_metadata(_schema_metadata(first))
         self.writer = pq.ParquetWriter(
             path, schema, compression=COMPRESSION, compression_level=COMPRESSION_LEVEL,
             use_dictionary=[EPISODE_PREFIX + k for k in first.episode_meta],
-            write_statistics=["episode_id", "t"],
+            write_statistics=["episode_id", "t"], write_page_checksum=True,
         )
         self.rows = 0
         self._write(table)
@@ -254,60 +395,79 @@ class _PartWriter:
                                 row_group_size=ROW_GROUP_ROWS)
         self.rows += table.num_rows
 
-    def append(self, chunk: Trajectories) -> None:
-        self._write(_table(chunk))
+    def append(self, chunk: Trajectories, first_episode: int) -> None:
+        self._write(_table(chunk, first_episode))
 
     def close(self) -> None:
         self.writer.close()
 
 
-def _summary(meta: DatasetMeta | None, rows: int, episodes: int, parts: list[str]) -> dict:
-    return {"format": "geodt-parquet", "meta": meta.to_dict() if meta else None,
-            "n_transitions": rows, "n_episodes": episodes, "parts": parts}
+class _Totals:
+    """What has been written so far. Episode ids go on from the first chunk's `first_episode`
+    whatever the later chunks say, so the parts of a folder always number on."""
+
+    def __init__(self) -> None:
+        self.info: dict | None = None
+        self.rows = self.episodes = self.first_episode = 0
+
+    def episode_id(self, chunk: Trajectories) -> int:
+        """The id that the first episode of `chunk`, the next one written, takes."""
+        return chunk.first_episode if self.info is None else self.first_episode + self.episodes
+
+    def add(self, chunk: Trajectories) -> None:
+        if self.info is None:
+            self.info, self.first_episode = _geodt_info(chunk), chunk.first_episode
+        self.rows += chunk.n_transitions
+        self.episodes += chunk.n_episodes
+
+    def sidecar(self, parts: list[str]) -> str:
+        """The sidecar's JSON text: the schema metadata, the counts and the part names."""
+        assert self.info is not None
+        return json.dumps({**self.info, "n_transitions": self.rows,
+                           "n_episodes": self.episodes, "parts": parts}, indent=1)
 
 
-def _write_file(path: Path, chunks: Iterable[Trajectories]) -> dict:
+def _write_file(path: Path, chunks: Iterable[Trajectories]) -> _Totals:
     writer: _PartWriter | None = None
-    episodes, meta = 0, None
+    totals = _Totals()
     try:
         for chunk in chunks:
             if writer is None:
-                writer, meta = _PartWriter(path, chunk), chunk.meta
+                writer = _PartWriter(path, chunk, totals.episode_id(chunk))
             else:
-                writer.append(chunk)
-            episodes += chunk.n_episodes
+                writer.append(chunk, totals.episode_id(chunk))
+            totals.add(chunk)
     finally:
         if writer is not None:
             writer.close()
     if writer is None:
         raise ValueError("no episodes to write")
-    return _summary(meta, writer.rows, episodes, [path.name])
+    return totals
 
 
-def _write_parts(folder: Path, chunks: Iterable[Trajectories], rows_per_part: int) -> dict:
+def _write_parts(folder: Path, chunks: Iterable[Trajectories],
+                 rows_per_part: int) -> tuple[_Totals, list[str]]:
     writer: _PartWriter | None = None
     parts: list[str] = []
-    rows = episodes = 0
-    meta = None
+    totals = _Totals()
     try:
         for starts_part, piece in _part_pieces(chunks, rows_per_part):
-            meta = piece.meta
+            first = totals.episode_id(piece)
             if starts_part:
                 if writer is not None:
                     writer.close()
                 parts.append(f"part-{len(parts):05d}.parquet")
-                writer = _PartWriter(folder / parts[-1], piece)
+                writer = _PartWriter(folder / parts[-1], piece, first)
             else:
                 assert writer is not None
-                writer.append(piece)
-            rows += piece.n_transitions
-            episodes += piece.n_episodes
+                writer.append(piece, first)
+            totals.add(piece)
     finally:
         if writer is not None:
             writer.close()
     if not parts:
         raise ValueError("no episodes to write")
-    return _summary(meta, rows, episodes, parts)
+    return totals, parts
 
 
 def _part_pieces(chunks: Iterable[Trajectories],
