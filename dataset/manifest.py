@@ -4,12 +4,14 @@ A manifest has a `version`, a list `datasets`, and optional sections that later 
 (`split`, `prompt`, `model`, `train`). Relative dataset paths resolve against the data root:
 `./data` unless the environment variable `GEODT_DATA` names another folder.
 
-Loading refuses, naming the manifest, the entry and the field: unknown keys, wrong types, missing
-fields, duplicate ids, missing files and (when verifying) content or byte hash mismatches.
+Loading refuses, naming the manifest, the entry and the field: bytes that are not UTF-8, unknown
+keys, wrong types, missing fields, values out of range (`check_entry_values`), duplicate ids,
+missing files and (when verifying) content or byte hash mismatches.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from dataclasses import asdict, dataclass, field, fields
@@ -21,7 +23,7 @@ import yaml
 from dataset import io
 from dataset.atomic import write_text_atomic
 from dataset.envs import default_kappa
-from dataset.errors import HashMismatchError, ManifestError
+from dataset.errors import HashMismatchError, ManifestError, ShapeError
 from dataset.hashing import file_sha256
 
 MANIFEST_VERSION = 1
@@ -167,13 +169,52 @@ def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry | Pending
             want = " or ".join(t.__name__ for t in _TYPES[key])
             raise ManifestError(path, f"{where}.{key}",
                                 f"expected {want}, got {type(value).__name__} {value!r}")
-    rng = raw["reward_range"]
-    if len(rng) != 2 or not all(isinstance(v, int | float) for v in rng) or rng[0] > rng[1]:
-        raise ManifestError(path, f"{where}.reward_range",
-                            f"expected [r_min, r_max] with r_min <= r_max, got {rng!r}")
-    if len(raw["content_hash"]) != 64:
-        raise ManifestError(path, f"{where}.content_hash", "expected 64 hex digits")
+    check_entry_values(raw, path, where)
     return DatasetEntry(**raw)
+
+
+# Smallest accepted value of each count (every episode has at least one step).
+_MINIMUM = {"episodes": 1, "transitions": 1, "obs_dim": 1, "act_dim": 1, "file_size": 0}
+
+
+def check_entry_values(raw: dict[str, Any], path: Path | None, where: str) -> None:
+    """Refuse values of the right type that cannot be right: an empty id, a count below its
+    minimum, a negative or non-finite kappa, a malformed reward range or hash."""
+    _check_id(raw["id"], path, where)
+    for key, minimum in _MINIMUM.items():
+        if key in raw and raw[key] < minimum:
+            raise ManifestError(path, f"{where}.{key}",
+                                f"expected an integer >= {minimum}, got {raw[key]!r}")
+    if raw["transitions"] < raw["episodes"]:
+        raise ManifestError(path, f"{where}.transitions", f"{raw['transitions']} steps for "
+                            f"{raw['episodes']} episodes; every episode has at least one step")
+    _check_kappa(raw["kappa"], path, where)
+    _check_reward_range(raw["reward_range"], path, where)
+    for key in ("content_hash", "file_sha256"):
+        if key in raw and not re.fullmatch(r"[0-9a-f]{64}", raw[key]):
+            raise ManifestError(path, f"{where}.{key}", "expected 64 lowercase hex digits")
+
+
+def _check_id(value: str, path: Path | None, where: str) -> None:
+    if not value.strip():
+        raise ManifestError(path, f"{where}.id", "expected a non-empty id")
+
+
+def _check_kappa(value: Any, path: Path | None, where: str) -> None:
+    if not math.isfinite(value) or value < 0:
+        raise ManifestError(path, f"{where}.kappa", f"expected a finite number >= 0, got {value!r}")
+
+
+def _check_reward_range(rng: Any, path: Path | None, where: str) -> None:
+    # r_min == r_max stays allowed here (a one-episode dataset); evaluation refuses it later.
+    pair = isinstance(rng, list) and len(rng) == 2 and all(_finite_number(v) for v in rng)
+    if not pair or rng[0] > rng[1]:
+        raise ManifestError(path, f"{where}.reward_range", f"expected [r_min, r_max], two finite "
+                            f"numbers with r_min <= r_max, got {rng!r}")
+
+
+def _finite_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _pending_from_dict(raw: dict, path: Path, where: str) -> PendingEntry:
@@ -181,6 +222,14 @@ def _pending_from_dict(raw: dict, path: Path, where: str) -> PendingEntry:
         if not isinstance(raw.get(key), str):
             raise ManifestError(path, f"{where}.{key}", "a pending dataset needs id, env_id, "
                                 "robot and task as strings")
+    _check_id(raw["id"], path, where)
+    kappa, rng = raw.get("kappa"), raw.get("reward_range")
+    if kappa is not None:
+        if isinstance(kappa, bool) or not isinstance(kappa, int | float):
+            raise ManifestError(path, f"{where}.kappa", f"expected a number, got {kappa!r}")
+        _check_kappa(kappa, path, where)
+    if rng is not None:
+        _check_reward_range(rng, path, where)
     return PendingEntry(**raw)
 
 
@@ -196,8 +245,11 @@ def parse_manifest(text: str, path: Path) -> Manifest:
     if unknown:
         raise ManifestError(path, unknown[0], f"unknown key; allowed: {sorted(TOP_LEVEL_KEYS)}")
     version = raw.get("version", MANIFEST_VERSION)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise ManifestError(path, "version", f"expected an integer, got {version!r}")
     if version != MANIFEST_VERSION:
-        raise ManifestError(path, "version", f"version {version!r}; expected {MANIFEST_VERSION}")
+        raise ManifestError(path, "version", f"version {version!r}; this toolkit reads "
+                            f"version {MANIFEST_VERSION}")
     items = raw.get("datasets", [])
     if not isinstance(items, list):
         raise ManifestError(path, "datasets", f"expected a list, got {type(items).__name__}")
@@ -206,7 +258,7 @@ def parse_manifest(text: str, path: Path) -> Manifest:
     pending = [e for e in parsed if isinstance(e, PendingEntry)]
     ids = [e.id for e in parsed]
     duplicate = next((i for i in ids if ids.count(i) > 1), None)
-    if duplicate:
+    if duplicate is not None:
         raise ManifestError(path, duplicate, "dataset id used twice")
     sections = {k: v for k, v in raw.items() if k not in ("version", "datasets")}
     return Manifest(path, entries, sections, version, pending, ids)
@@ -217,7 +269,7 @@ def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
     path = Path(path)
     if not path.is_file():
         raise ManifestError(path, None, "no such manifest file")
-    manifest = parse_manifest(path.read_text(), path)
+    manifest = parse_manifest(read_manifest_text(path), path)
     manifest.require_complete()
     for entry in manifest.datasets:
         if not entry.resolved_path().exists():
@@ -227,6 +279,23 @@ def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
         if verify:
             verify_entry(entry, path)
     return manifest
+
+
+def read_manifest_text(path: Path) -> str:
+    """A manifest's text, decoded as UTF-8 with universal newlines (as `Path.read_text` reads
+    it); bytes that are not UTF-8 are refused naming the byte, its offset and its line."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ManifestError(path, None, f"cannot read ({exc.strerror})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise ManifestError(path, None, f"not valid UTF-8: byte 0x{data[exc.start]:02x} at "
+                            f"offset {exc.start} (line {line}); save the file as UTF-8"
+                            ) from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")
 
 
 def verify_entry(entry: DatasetEntry, manifest_path: Path | None = None) -> None:
@@ -262,10 +331,13 @@ def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float
     The reward range defaults to the minimum and maximum per-trajectory return in the data.
     """
     described = io.info(path)  # one pass: hash, counts, dims and the return range
+    if described.n_episodes == 0:
+        raise ShapeError(path, "episodes", f"the file holds no episodes "
+                         f"({described.n_transitions} steps); a manifest entry needs at least one")
     if reward_range is None:
         reward_range = described.return_range
     meta = described.meta
-    return DatasetEntry(
+    entry = DatasetEntry(
         id=dataset_id or Path(path).name.split(".")[0],
         path=stored_path(path),
         format=described.format, env_id=meta.env_id, robot=meta.robot, task=meta.task,
@@ -274,6 +346,9 @@ def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float
         act_dim=described.act_dim,
         kappa=float(kappa if kappa is not None else default_kappa(meta.task)),
         reward_range=[float(reward_range[0]), float(reward_range[1])], **extra)
+    # A given kappa or reward range, or NaN returns, would make a manifest no load accepts.
+    check_entry_values(entry.to_dict(), Path(path), entry.id)
+    return entry
 
 
 def save_manifest(manifest: Manifest, previous: str | None = None) -> None:
@@ -343,7 +418,7 @@ def _datasets_block(lines: list[str]) -> tuple[int, int] | None:
 def upsert_entry(manifest_path: str | Path, entry: DatasetEntry) -> Manifest:
     """Add `entry` to a manifest (created if missing), replacing an entry with the same id."""
     manifest_path = Path(manifest_path)
-    previous = manifest_path.read_text() if manifest_path.exists() else None
+    previous = read_manifest_text(manifest_path) if manifest_path.exists() else None
     if previous is not None:
         manifest = parse_manifest(previous, manifest_path)
     else:

@@ -7,10 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from typer.testing import CliRunner
 
-from dataset.errors import HashMismatchError, ManifestError
+from cli import app
+from dataset.errors import HashMismatchError, ManifestError, ShapeError
 from dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
 from dataset.model import Trajectories
+from tests.conftest import write_raw_hdf5
 
 
 @pytest.fixture
@@ -56,12 +59,137 @@ def test_gather_kappa_is_one(tmp_path: Path, ball_file: Path) -> None:
     (lambda m: m["datasets"][0].update(reward_range=[5, 1]), "reward_range"),
     (lambda m: m.update(extras=1), "extras"),
     (lambda m: m["datasets"].append(dict(m["datasets"][0])), "ball-run"),
-], ids=["unknown-key", "wrong-type", "missing-key", "bad-range", "unknown-top-level", "dup-id"])
+    (lambda m: m["datasets"][0].update(kappa=float("nan")), "kappa"),
+    (lambda m: m["datasets"][0].update(kappa=-1), "kappa"),
+    (lambda m: m["datasets"][0].update(kappa=float("inf")), "kappa"),
+    (lambda m: m["datasets"][0].update(reward_range=[float("nan")] * 2), "reward_range"),
+    (lambda m: m["datasets"][0].update(reward_range=[True, 2]), "reward_range"),
+    (lambda m: m["datasets"][0].update(reward_range=[1]), "reward_range"),
+    (lambda m: m["datasets"][0].update(reward_range=[0, float("inf")]), "reward_range"),
+    (lambda m: m.update(version=True), "version"),
+    (lambda m: m.update(version=1.0), "version"),
+    (lambda m: m.update(version=2), "version"),
+    (lambda m: m["datasets"][0].update(id=""), ".id"),
+    (lambda m: m["datasets"][0].update(id="  "), ".id"),
+    (lambda m: m["datasets"][0].update(episodes=0), "episodes"),
+    (lambda m: m["datasets"][0].update(transitions=0), "transitions"),
+    (lambda m: m["datasets"][0].update(transitions=2), "transitions"),  # fewer than episodes
+    (lambda m: m["datasets"][0].update(obs_dim=0), "obs_dim"),
+    (lambda m: m["datasets"][0].update(act_dim=-1), "act_dim"),
+    (lambda m: m["datasets"][0].update(file_size=-1), "file_size"),
+    (lambda m: m["datasets"][0].update(content_hash="z" * 64), "content_hash"),
+], ids=["unknown-key", "wrong-type", "missing-key", "bad-range", "unknown-top-level", "dup-id",
+        "kappa-nan", "kappa-negative", "kappa-inf", "range-nan", "range-bool", "range-one",
+        "range-inf", "version-bool", "version-float", "version-2", "id-empty", "id-blank",
+        "episodes-0", "transitions-0", "transitions-below-episodes", "obs-dim-0",
+        "act-dim-negative", "file-size-negative", "hash-not-hex"])
 def test_malformed_entries_are_refused(manifest_path: Path, change, key: str) -> None:
     edit(manifest_path, change)
     with pytest.raises(ManifestError) as caught:
         load_manifest(manifest_path)
     assert key in str(caught.value) and str(manifest_path) in str(caught.value)
+
+
+def test_two_empty_ids_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "m.yaml"
+    path.write_text("datasets:\n"
+                    "  - {id: '', env_id: SafetyBallRun-v0, robot: ball, task: run}\n"
+                    "  - {id: '', env_id: SafetyBallRun-v0, robot: ball, task: run}\n")
+    with pytest.raises(ManifestError, match=r"datasets\[0\] \(\)\.id: expected a non-empty id"):
+        parse_manifest(path.read_text(), path)
+
+
+def test_pending_entry_values_are_checked(tmp_path: Path) -> None:
+    path = tmp_path / "m.yaml"
+    path.write_text("datasets:\n  - {id: x, env_id: E, robot: ball, task: run, kappa: -1}\n")
+    with pytest.raises(ManifestError, match=r"\(x\)\.kappa"):
+        parse_manifest(path.read_text(), path)
+
+
+def test_equal_reward_bounds_load(manifest_path: Path) -> None:
+    # A one-episode dataset has r_min == r_max; evaluation, not loading, refuses to normalize.
+    edit(manifest_path, lambda m: m["datasets"][0].update(reward_range=[5, 5]))
+    assert load_manifest(manifest_path).entry("ball-run").reward_range == [5, 5]
+
+
+def not_utf8(manifest_path: Path, where: str) -> int:
+    """Plant a byte that is not UTF-8 in the manifest; return its offset."""
+    text = manifest_path.read_bytes()
+    if where == "comment":  # a Latin-1 e-acute in a comment
+        planted = b"# caf\xe9\n" + text
+        offset = planted.index(b"\xe9")
+    else:  # a 0xff inside a value
+        offset = text.index(b"SafetyBallRun") + 3
+        planted = text[:offset] + b"\xff" + text[offset + 1:]
+    manifest_path.write_bytes(planted)
+    return offset
+
+
+@pytest.mark.parametrize("where", ["comment", "value"])
+def test_bytes_that_are_not_utf8_are_refused(manifest_path: Path, ball_file: Path,
+                                              where: str) -> None:
+    offset = not_utf8(manifest_path, where)
+    with pytest.raises(ManifestError) as caught:
+        load_manifest(manifest_path)
+    message = str(caught.value)
+    assert str(manifest_path) in message and f"offset {offset}" in message, message
+    with pytest.raises(ManifestError, match=f"offset {offset}"):
+        upsert_entry(manifest_path, entry_for_file(ball_file, "second"))
+
+
+def cli_error(args: list[str], *fragments: str) -> None:
+    """The command exits 2 with one `error:` line holding every fragment."""
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+@pytest.mark.parametrize("command", ["stats", "split", "register"])
+def test_cli_names_a_manifest_that_is_not_utf8(manifest_path: Path, ball_file: Path,
+                                               command: str) -> None:
+    offset = not_utf8(manifest_path, "value")
+    extra = [ball_file] if command == "register" else []
+    cli_error(["dataset", command, *extra, "--manifest", manifest_path], str(manifest_path),
+              "not valid UTF-8", f"offset {offset}")
+
+
+def test_train_names_a_manifest_that_is_not_utf8(manifest_path: Path) -> None:
+    offset = not_utf8(manifest_path, "value")
+    cli_error(["train", "--manifest", manifest_path], str(manifest_path), f"offset {offset}")
+
+
+def empty_dataset(tmp_path: Path) -> Path:
+    """A DSRL-layout HDF5 file with every column present and zero rows."""
+    columns = {name: np.zeros((0, 3), np.float32) for name in ("observations",
+                                                                "next_observations")}
+    columns |= {"actions": np.zeros((0, 2), np.float32), "rewards": np.zeros(0, np.float32),
+                "costs": np.zeros(0, np.float32), "terminals": np.zeros(0, bool),
+                "timeouts": np.zeros(0, bool)}
+    return write_raw_hdf5(tmp_path / "empty.hdf5", columns)
+
+
+def test_an_empty_dataset_gets_no_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GEODT_DATA", str(tmp_path))
+    path = empty_dataset(tmp_path)
+    with pytest.raises(ShapeError) as caught:
+        entry_for_file(path)
+    assert str(path) in str(caught.value) and "episodes" in str(caught.value)
+    manifest = tmp_path / "m.yaml"
+    cli_error(["dataset", "register", path, "--manifest", manifest], str(path), "episodes")
+    assert not manifest.exists()
+
+
+@pytest.mark.parametrize("options,key", [({"kappa": -1}, "kappa"),
+                                         ({"reward_range": (5, 1)}, "reward_range"),
+                                         ({"reward_range": (0, float("nan"))}, "reward_range")])
+def test_entry_for_file_refuses_values_no_load_accepts(ball_file: Path, options: dict,
+                                                       key: str) -> None:
+    with pytest.raises(ManifestError) as caught:
+        entry_for_file(ball_file, "ball-run", **options)
+    assert str(ball_file) in str(caught.value) and key in str(caught.value)
 
 
 def test_malformed_yaml(tmp_path: Path) -> None:

@@ -11,11 +11,17 @@ train: {steps: 100000, batch_size: 512, ...}
 ```
 
 `--set model.prototypes=0 --set train.steps=2000` overrides any field; values are parsed as
-YAML scalars. The resolved configuration is printed and saved in the run folder.
+YAML scalars. Both layers pass the same checks: a section must be a mapping (or empty), every
+setting must be known and of its default's type, numbers finite and within their bounds, and the
+model's settings must pass its own config class's checks. Errors name `section.key`. The resolved
+configuration is printed and saved in the run folder.
 """
 
 from __future__ import annotations
 
+import math
+import re
+from collections.abc import Iterable
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
@@ -32,6 +38,15 @@ TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 # Fields of a model's config that the trainer fills in from the data and the other sections.
 TRAINER_SET = ("state_dim", "act_dim", "prompt", "cost_transform")
+# Top-level manifest keys that describe the manifest and configure nothing.
+MANIFEST_ONLY = ("name", "description")
+# Inclusive lower bounds of numeric settings (the *_every intervals divide the step count).
+AT_LEAST: dict[str, int] = {
+    "split.seed": 0, "prompt.length": 0, "train.steps": 1, "train.batch_size": 1,
+    "train.warmup_steps": 0, "train.weight_decay": 0, "train.seed": 0, "train.log_every": 1,
+    "train.checkpoint_every": 1, "train.eval_every": 1, "train.diagnostic_every": 1,
+}
+ABOVE_ZERO = ("train.learning_rate", "train.grad_clip", "train.reward_scale")
 
 
 @dataclass
@@ -67,13 +82,22 @@ def model_defaults(name: str) -> dict[str, Any]:
             if f.name not in TRAINER_SET and f.default is not MISSING}
 
 
-def _model_settings(name: str, section: dict[str, Any]) -> dict[str, Any]:
+def _model_settings(name: str, section: dict[str, Any],
+                    asked: Iterable[str] = ()) -> dict[str, Any]:
+    """The model's settings from the merged `model` section. Settings of the manifest that only
+    other models have (GeoDT's `prototypes` when training CDT) are left out, so that one
+    manifest serves every model (`--set model.name=cdt`); a setting no model has, or one that
+    `--set` asks for (`asked`) and this model lacks, is an error."""
+    from train.models import MODELS
+
     settings = model_defaults(name)
+    elsewhere = {key for other in MODELS if other != name for key in model_defaults(other)}
     for key, value in section.items():
-        if key not in settings:
+        if key in settings:
+            settings[key] = _coerce(settings[key], value, f"model.{key}")
+        elif key not in elsewhere or key in asked:
             raise ManifestError(None, f"model.{key}", f"unknown setting for {name}; known: "
                                 f"{', '.join(settings)}")
-        settings[key] = _coerce(settings[key], value, f"model.{key}")
     return settings
 
 
@@ -110,29 +134,40 @@ class RunConfig:
         return data
 
 
-def _apply(target: Any, values: dict[str, Any], where: str) -> None:
+def _apply(target: Any, values: dict[str, Any], where: str = "") -> None:
     known = {f.name: f for f in fields(target)}
     for key, value in values.items():
+        name = f"{where}.{key}" if where else key
         if key not in known:
-            raise ManifestError(None, f"{where}.{key}",
-                                f"unknown setting; known: {', '.join(known)}")
+            raise ManifestError(None, name, f"unknown setting; known: {', '.join(known)}")
         current = getattr(target, key)
         if is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ManifestError(None, f"{where}.{key}", "expected a mapping")
-            _apply(current, value, f"{where}.{key}")
+            _apply(current, _mapping(value, name), name)
         else:
-            setattr(target, key, _coerce(current, value, f"{where}.{key}"))
+            setattr(target, key, _coerce(current, value, name))
+
+
+def _mapping(value: Any, where: str) -> dict[str, Any]:
+    """A section's settings; an empty section (YAML null: only comments under it) has none."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ManifestError(None, where, f"expected a mapping of settings, got "
+                            f"{type(value).__name__} {value!r}")
+    return value
 
 
 def _coerce(current: Any, value: Any, where: str) -> Any:
-    if current is None or value is None:
+    if current is None:  # an optional setting (model.hidden_dim): checked with the model
         return value
-    if isinstance(current, bool):
-        if not isinstance(value, bool):
-            raise ManifestError(None, where, f"expected true or false, got {value!r}")
-        return value
+    if value is None:
+        raise ManifestError(None, where, f"expected {type(current).__name__}, got null")
+    if isinstance(current, bool) != isinstance(value, bool):  # YAML's true is an int in Python
+        want = "true or false" if isinstance(current, bool) else type(current).__name__
+        raise ManifestError(None, where, f"expected {want}, got {value!r}")
     is_number = isinstance(value, int | float) and not isinstance(value, bool)
+    if is_number and isinstance(current, int | float) and not math.isfinite(value):
+        raise ManifestError(None, where, f"expected a finite number, got {value!r}")
     if isinstance(current, float) and is_number:
         return float(value)
     if isinstance(current, int) and is_number and float(value).is_integer():
@@ -153,24 +188,92 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         *parents, leaf = key.strip().split(".")
         for part in parents:
             node = node.setdefault(part, {})
-        node[leaf] = yaml.safe_load(raw) if raw.strip() else ""
+            if not isinstance(node, dict):
+                raise ManifestError(None, "--set", f"{item!r}; an earlier --set gave "
+                                    f"{part!r} a value, not settings")
+        node[leaf] = _scalar(raw, item)
     return nested
 
 
+def _scalar(raw: str, item: str) -> Any:
+    if not raw.strip():
+        return ""
+    try:
+        return yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise ManifestError(None, "--set", f"{item!r}: not a YAML value "
+                            f"({str(exc).splitlines()[0]})") from None
+
+
 def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
-    """Defaults, then the model's Table 5 settings, then the manifest, then `--set`."""
+    """Defaults, then the model's Table 5 settings, then the manifest, then `--set`; the result
+    is checked (`check`). Errors are `ManifestError`s naming `section.key` and no file (the
+    caller adds the manifest's)."""
     config = RunConfig()
-    merged = _merge(dict(sections), parse_overrides(overrides))
-    model_section = dict(merged.pop("model", None) or {})
+    own = {k: v for k, v in sections.items() if k not in MANIFEST_ONLY}
+    asked = parse_overrides(overrides)
+    merged = _merge(own, asked)
+    model_section = dict(_mapping(merged.pop("model", None), "model"))
     name = model_section.pop("name", config.model.name)
-    if name not in TRAINER_DEFAULTS:
+    if not isinstance(name, str) or name not in TRAINER_DEFAULTS:
         raise ManifestError(None, "model.name", f"{name!r}; expected one of "
                             f"{', '.join(TRAINER_DEFAULTS)}")
-    config.model = ModelConfig(name, _model_settings(name, model_section))
+    config.model = ModelConfig(name, _model_settings(name, model_section,
+                                                     asked.get("model", {})))
     table5 = TRAINER_DEFAULTS[name]
     config.prompt.length, config.train.grad_clip = table5["prompt"], table5["grad_clip"]
-    _apply(config, merged, "config")
+    _apply(config, merged)
+    check(config)
     return config
+
+
+def check(config: RunConfig) -> None:
+    """Refuse settings of the right type that cannot be right, naming `section.key`."""
+    from train.models.batch import COST_TRANSFORMS
+
+    values = {f"{section}.{key}": value for section, settings in config.to_dict().items()
+              if section != "model" for key, value in settings.items()}
+    for key, lowest in AT_LEAST.items():
+        if values[key] < lowest:
+            raise ManifestError(None, key, f"expected >= {lowest}, got {values[key]!r}")
+    for key in ABOVE_ZERO:
+        if values[key] <= 0:
+            raise ManifestError(None, key, f"expected > 0, got {values[key]!r}")
+    if not 0 <= config.split.eval_fraction < 1:
+        raise ManifestError(None, "split.eval_fraction",
+                            f"expected a share in [0, 1), got {config.split.eval_fraction!r}")
+    if config.train.cost_transform not in COST_TRANSFORMS:
+        raise ManifestError(None, "train.cost_transform", f"{config.train.cost_transform!r}; "
+                            f"expected one of {', '.join(COST_TRANSFORMS)}")
+    _check_model(config)
+
+
+def _check_model(config: RunConfig) -> None:
+    """Build the model's own config with stand-in data dims: its checks (positive sizes,
+    embed_dim divisible by n_heads, dropout in [0, 1), ...) are written down there alone."""
+    from train.models import config_class
+
+    cls, settings = config_class(config.model.name), config.model.settings
+    hidden = settings.get("hidden_dim")
+    if hidden is not None and (not isinstance(hidden, int) or isinstance(hidden, bool)
+                               or hidden < 1):
+        raise ManifestError(None, "model.hidden_dim", f"expected an integer >= 1 or null, "
+                            f"got {hidden!r}")
+    filled = {"state_dim": 1, "act_dim": 1, "prompt": config.prompt.length,
+              "cost_transform": config.train.cost_transform}
+    wanted = {f.name for f in fields(cls)}
+    try:
+        cls(**settings, **{k: v for k, v in filled.items() if k in wanted})
+    except (TypeError, ValueError) as exc:
+        raise ManifestError(None, _named_setting(str(exc), settings), str(exc)) from None
+
+
+def _named_setting(message: str, settings: dict[str, Any]) -> str:
+    """`section.key` of the setting a model config's message names first ("model" if none)."""
+    names = {key: f"model.{key}" for key in settings} | {"prompt": "prompt.length"}
+    found = [(match.start(), key) for name, key in names.items()
+             if (match := re.search(rf"\b{name}\b", message))]
+    return min(found)[1] if found else "model"
 
 
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:

@@ -26,7 +26,7 @@ import yaml
 
 from dataset.atomic import atomic_path, write_text_atomic
 from dataset.errors import DatasetError
-from dataset.manifest import parse_manifest
+from dataset.manifest import parse_manifest, read_manifest_text
 from train.config import RunConfig, resolve
 from train.data import MultiTaskData
 from train.memory import reuse_freed_memory
@@ -144,7 +144,7 @@ def load_config(manifest: Path, overrides: list[str]) -> RunConfig:
     """The resolved configuration of a manifest with `--set` overrides."""
     if not manifest.is_file():
         raise RunFolderError(manifest, None, "no such manifest file")
-    parsed = parse_manifest(manifest.read_text(), manifest)
+    parsed = parse_manifest(read_manifest_text(manifest), manifest)
     try:
         return resolve(parsed.sections, overrides)
     except DatasetError as exc:

@@ -1,0 +1,127 @@
+"""Training configuration: sections that are not mappings and settings out of bounds are refused,
+naming `section.key`, whether they come from the manifest or from `--set`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from cli import app
+from dataset.errors import ManifestError
+from dataset.manifest import parse_manifest
+from train.config import resolve
+from train.trainer import load_config
+
+MANIFESTS = sorted(Path(__file__).resolve().parent.parent.joinpath("manifests").glob("*.yaml"))
+
+
+def refused(sections: dict, overrides: list[str], key: str) -> str:
+    """Resolve; return the message of the ManifestError it must raise naming `key`."""
+    with pytest.raises(ManifestError) as caught:
+        resolve(sections, overrides)
+    assert caught.value.key == key, caught.value
+    return caught.value.reason
+
+
+@pytest.mark.parametrize("section", ["model", "train", "split", "prompt"])
+@pytest.mark.parametrize("value", [[1, 2], 5, "fast"], ids=["list", "int", "str"])
+def test_a_section_that_is_not_a_mapping_is_refused(section: str, value) -> None:
+    assert "expected a mapping" in refused({section: value}, [], section)
+    assert "expected a mapping" in refused({}, [f"{section}={value!r}"], section)
+
+
+def test_an_empty_section_and_the_manifest_description_are_fine() -> None:
+    config = resolve({"train": None, "model": None, "name": "car", "description": "x"}, [])
+    assert config.train.steps == 100_000 and config.model.name == "geodt"
+
+
+BAD_VALUES = [
+    ("train.batch_size", -1), ("train.batch_size", 0), ("train.steps", 0),
+    ("train.learning_rate", 0), ("train.learning_rate", -1e-4), ("train.learning_rate", ".nan"),
+    ("train.weight_decay", -1), ("train.warmup_steps", -1), ("train.grad_clip", 0),
+    ("train.reward_scale", 0), ("train.seed", -1), ("train.log_every", 0),
+    ("train.checkpoint_every", 0), ("train.eval_every", 0), ("train.diagnostic_every", 0),
+    ("train.cost_transform", "log"), ("train.steps", "true"), ("train.steps", "null"),
+    ("train.learning_rate", ".inf"), ("split.eval_fraction", 1), ("split.eval_fraction", -0.1),
+    ("split.seed", -1), ("prompt.length", -1), ("prompt.length", 0),
+    ("model.embed_dim", 0), ("model.embed_dim", 100), ("model.n_layers", 0),
+    ("model.n_heads", -8), ("model.context", 0), ("model.dropout", 1), ("model.dropout", ".nan"),
+    ("model.max_timestep", 0), ("model.prototypes", 1), ("model.alpha", 0),
+    ("model.hidden_dim", 0), ("model.hidden_dim", "wide"), ("model.lambda_geo", -1),
+]
+
+
+@pytest.mark.parametrize("key,value", BAD_VALUES, ids=[f"{k}={v}" for k, v in BAD_VALUES])
+def test_bad_values_are_refused_from_the_manifest_and_from_set(key: str, value) -> None:
+    section, name = key.split(".")
+    refused({section: {name: yaml.safe_load(str(value))}}, [], key)
+    refused({}, [f"{key}={value}"], key)
+
+
+@pytest.mark.parametrize("key,value", [("prompt.length", -1), ("model.cost_loss_weight", -1),
+                                       ("model.embed_dim", 100)])
+def test_cdt_checks_its_own_settings(key: str, value) -> None:
+    refused({"model": {"name": "cdt"}}, [f"{key}={value}"], key)
+
+
+def test_cdt_takes_no_prompt_and_limits_hold_at_their_bounds() -> None:
+    config = resolve({"model": {"name": "cdt"}}, ["prompt.length=0", "train.warmup_steps=0",
+                                                  "split.eval_fraction=0", "model.dropout=0"])
+    assert (config.prompt.length, config.train.warmup_steps) == (0, 0)
+
+
+@pytest.mark.parametrize("item", ["train.steps=[", "train=5 train.steps=1", "model.name.x=1"])
+def test_malformed_overrides_are_refused(item: str) -> None:
+    with pytest.raises(ManifestError, match=r"--set|model\.name"):
+        resolve({}, item.split())
+
+
+@pytest.mark.parametrize("manifest", MANIFESTS, ids=[m.name for m in MANIFESTS])
+@pytest.mark.parametrize("model", ["geodt", "cdt", "pdt"])
+def test_the_shipped_manifests_resolve_for_every_model(manifest: Path, model: str) -> None:
+    """`--set model.name=cdt` on a GeoDT manifest leaves GeoDT's own settings out."""
+    sections = parse_manifest(manifest.read_text(), manifest).sections
+    config = resolve(sections, [f"model.name={model}"])
+    assert config.model.name == model
+    assert ("prototypes" in config.model.settings) == (model == "geodt")
+
+
+def test_a_model_setting_no_model_has_is_refused() -> None:
+    assert "unknown setting for cdt" in refused({"model": {"name": "cdt", "protoypes": 8}}, [],
+                                                "model.protoypes")
+
+
+def write_manifest(tmp_path: Path, **sections) -> Path:
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump({"version": 1, "datasets": [], **sections}))
+    return path
+
+
+def test_load_config_names_the_manifest(tmp_path: Path) -> None:
+    path = write_manifest(tmp_path, model=[1, 2])
+    with pytest.raises(ManifestError) as caught:
+        load_config(path, [])
+    assert (caught.value.path, caught.value.key) == (str(path), "model")
+    with pytest.raises(ManifestError, match="m.yaml: train.batch_size: expected >= 1"):
+        load_config(write_manifest(tmp_path), ["train.batch_size=-1"])
+
+
+@pytest.mark.parametrize("sections,overrides,key", [
+    ({"model": [1, 2]}, [], "model"),
+    ({"train": {"batch_size": -1}}, [], "train.batch_size"),
+    ({}, ["train.batch_size=-1"], "train.batch_size"),
+    ({}, ["model.embed_dim=100"], "model.embed_dim"),
+])
+def test_train_prints_one_line_naming_manifest_and_key(tmp_path: Path, sections: dict,
+                                                       overrides: list[str], key: str) -> None:
+    path = write_manifest(tmp_path, **sections)
+    args = ["train", "--manifest", str(path), "--out", str(tmp_path / "run")]
+    result = CliRunner().invoke(app, args + [a for o in overrides for a in ("--set", o)])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    assert str(path) in lines[0] and key in lines[0], lines[0]
+    assert not (tmp_path / "run").exists()
