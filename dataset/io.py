@@ -31,15 +31,23 @@ _UNFORESEEN = (TypeError, AttributeError, KeyError, IndexError, ValueError, Unic
 
 
 @contextmanager
-def reading(path: str | Path) -> Iterator[None]:
-    """Make every error of reading `path` a DatasetError that names it: a reader's own errors
-    get the path when they lack one, anything unforeseen becomes a CorruptFileError."""
+def naming(path: str | Path) -> Iterator[None]:
+    """Give the dataset errors raised inside that name no file the path `path`."""
     try:
         yield
     except DatasetError as exc:
         if exc.path is not None:
             raise
         raise type(exc)(path, exc.key, exc.reason) from exc
+
+
+@contextmanager
+def reading(path: str | Path) -> Iterator[None]:
+    """Make every error of reading `path` a DatasetError that names it: a reader's own errors
+    get the path when they lack one, anything unforeseen becomes a CorruptFileError."""
+    try:
+        with naming(path):
+            yield
     except _UNFORESEEN as exc:
         raise CorruptFileError(path, None, "cannot be read as a dataset "
                                f"({short_reason(exc)})") from exc
@@ -77,7 +85,9 @@ def write(path: str | Path, data: Trajectories | Iterable[Trajectories],
           fmt: str | None = None, **options: object) -> None:
     """Write a dataset atomically; `data` is one in-memory set or an iterable of chunks."""
     chunks = [data] if isinstance(data, Trajectories) else data
-    detect(path, fmt).write(Path(path), chunks, **options)
+    target = detect(path, fmt)
+    with naming(path):
+        target.write(Path(path), chunks, **options)
 
 
 def hashed(chunks: Iterable[Trajectories], hasher: ContentHasher) -> Iterator[Trajectories]:
@@ -124,7 +134,8 @@ def convert(src: str | Path, dst: str | Path, to: str | None = None,
             yield chunk
 
     chunks = iter_chunks(src, COLUMN_NAMES, rows_per_chunk, source.name)
-    target.write(Path(dst), counted(hashed(chunks, hasher)), **options)
+    with naming(dst):
+        target.write(Path(dst), counted(hashed(chunks, hasher)), **options)
     return ConversionResult(source.name, target.name, counts["episodes"], counts["rows"],
                             hasher.hexdigest(), counts["bytes"])
 

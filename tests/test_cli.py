@@ -178,3 +178,13 @@ def test_convert_checks_part_rows(tmp_path: Path, ball_file: Path, dst: str, row
     one_error_line(run("dataset", "convert", ball_file, tmp_path / dst, "--part-rows", rows),
                    fragment)
     assert not (tmp_path / dst).exists()
+
+
+@pytest.mark.parametrize("ext", [".hdf5", ".parquet", ".mcap"])
+def test_converting_an_empty_dataset_names_the_destination(tmp_path: Path, ball_run: Trajectories,
+                                                           ext: str) -> None:
+    empty = write_raw_hdf5(tmp_path / "empty.hdf5",
+                           {name: values[:0] for name, values in ball_run.columns.items()})
+    dst = tmp_path / f"out{ext}"
+    one_error_line(run("dataset", "convert", empty, dst), str(dst), "no episodes to write")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.hdf5"]

@@ -67,6 +67,9 @@ class Format(ABC):
             raise NotAFileError(path, None, f"not a file; a {self.name} dataset is one file")
 
 
+NO_EPISODES = "no episodes to write (the data holds none)"
+
+
 def short_reason(exc: BaseException) -> str:
     """A library exception as a short reason for a one-line error."""
     text = str(exc).split("\n")[0][:200]

@@ -21,6 +21,7 @@ from dataset.atomic import atomic_path
 from dataset.errors import CorruptFileError, MissingKeyError, ShapeError
 from dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
+    NO_EPISODES,
     FileSummary,
     Format,
     StoredColumn,
@@ -246,7 +247,7 @@ class _StreamWriter:
 
     def finish(self) -> None:
         if self.meta is None:
-            raise ValueError("no episodes to write")
+            raise ShapeError(None, None, NO_EPISODES)
         self._flush()
         self.handle.attrs[META_ATTR] = self.meta.to_json()
 

@@ -33,6 +33,7 @@ from dataset.errors import (
 )
 from dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
+    NO_EPISODES,
     FileSummary,
     Format,
     StoredColumn,
@@ -441,7 +442,7 @@ def _write_file(path: Path, chunks: Iterable[Trajectories]) -> _Totals:
         if writer is not None:
             writer.close()
     if writer is None:
-        raise ValueError("no episodes to write")
+        raise ShapeError(None, None, NO_EPISODES)
     return totals
 
 
@@ -466,7 +467,7 @@ def _write_parts(folder: Path, chunks: Iterable[Trajectories],
         if writer is not None:
             writer.close()
     if not parts:
-        raise ValueError("no episodes to write")
+        raise ShapeError(None, None, NO_EPISODES)
     return totals, parts
 
 
