@@ -166,7 +166,9 @@ def test_config_defaults_and_checks() -> None:
     geo = GeoDTConfig(3, 1)
     assert (geo.context, geo.prompt, geo.n_heads, geo.n_layers) == (20, 20, 8, 3)
     for bad in ({"prototypes": 1}, {"prototypes": 0, "lambda_bal": 0.1}, {"n_heads": 3},
-                {"weighting": "both"}, {"lambda_geo": -1.0}, {"cost_transform": "50-x"}):
+                {"weighting": "both"}, {"lambda_geo": -1.0}, {"cost_transform": "50-x"},
+                {"alpha": float("nan")}, {"lambda_bal": float("nan")},
+                {"init_temperature": float("nan")}):
         with pytest.raises(ValueError):
             GeoDTConfig(3, 1, **bad)
 

@@ -152,7 +152,7 @@ class SequenceModelConfig:
                              f"({self.n_heads})")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
-        if self.init_temperature <= 0:
+        if not self.init_temperature > 0:  # also refuses NaN
             raise ValueError(f"init_temperature must be > 0, got {self.init_temperature}")
         if not self.log_std_min < self.log_std_max:
             raise ValueError(f"need log_std_min < log_std_max, got {self.log_std_min}, "

@@ -93,7 +93,7 @@ class GeoDTConfig(PromptedModelConfig):
         super().__post_init__()
         if self.prototypes < 0 or self.prototypes == 1:
             raise ValueError(f"prototypes must be 0 (no memory) or >= 2, got {self.prototypes}")
-        if self.lambda_geo < 0 or self.lambda_bal < 0:
+        if not (self.lambda_geo >= 0 and self.lambda_bal >= 0):  # also refuses NaN
             raise ValueError(f"lambda_geo and lambda_bal must be >= 0, got {self.lambda_geo}, "
                              f"{self.lambda_bal}")
         if self.lambda_bal > 0 and self.prototypes == 0:
@@ -103,7 +103,7 @@ class GeoDTConfig(PromptedModelConfig):
         if self.geo_normalization not in NORMALIZATIONS:
             raise ValueError(f"geo_normalization must be one of {NORMALIZATIONS}, got "
                              f"{self.geo_normalization!r}")
-        if self.alpha <= 0:
+        if not self.alpha > 0:
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
 
     @property
