@@ -17,6 +17,7 @@ a second run reuses every finished step: collected datasets, trained runs and ev
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -119,6 +120,8 @@ def single_task_manifest(task: str) -> Path:
 def train(name: str, manifest: Path, label: str) -> Path:
     folder = DEMO_DIR / "train" / label
     resume = ["--resume"] if (folder / "last.pt").exists() else []
+    if folder.exists() and not resume:
+        shutil.rmtree(folder)  # a run stopped before its first checkpoint: nothing to keep
     geodt("train", "--manifest", str(manifest), *MODELS[name], "--out", str(folder), *resume)
     return folder
 

@@ -92,5 +92,6 @@ def load_split(target: str | Path, dataset_id: str, content_hash: str | None = N
     if content_hash is not None and split.content_hash != content_hash:
         raise HashMismatchError(path, f"{dataset_id}.content_hash",
                                 f"split was made for dataset {split.content_hash[:12]}..., "
-                                f"the dataset now hashes to {content_hash[:12]}...; re-split")
+                                f"the manifest now records {content_hash[:12]}...; re-split if "
+                                "the data changed")
     return split

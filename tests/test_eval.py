@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from cli import app
 from collect.envs import ReproducibleEnv
 from collect.random_policy import record_random_episodes
 from dataset import io
+from dataset.errors import DatasetError
 from train.data import MultiTaskData
 from train.evaluate import EvalInputError, evaluate, load_run, parse_sweep
 from train.models.batch import ModelBatch
@@ -271,3 +273,28 @@ def test_geodt_acts_the_same_with_its_prompt_context_reused(runs: dict[str, Path
     # one encoding per change of the prompts: the first two jobs together, then the third alone
     # (every episode lasts 200 steps, so both envs finish together and one goes idle)
     assert encoded == [2, 1] and [o.length for o in reused] == [200] * 3
+
+
+def test_another_runs_checkpoint_is_recorded_by_its_path(runs: dict[str, Path],
+                                                         tmp_path: Path) -> None:
+    other = runs["cdt"] / "best.pt"
+    out = CliRunner().invoke(app, ["eval", str(runs["geodt"]), "--checkpoint", str(other),
+                                   "--episodes", "1", "--seed", "0", "--envs", "1", "--task", RUN,
+                                   "--out", str(tmp_path / "e")])
+    assert out.exit_code == 0, out.output
+    result = json.loads((tmp_path / "e" / "eval.json").read_text())
+    assert (result["checkpoint"], result["model"]) == (str(other), "cdt")
+
+
+def test_a_changed_kappa_is_refused(runs: dict[str, Path], car_manifest: Path,
+                                    tmp_path: Path) -> None:
+    """Cost-to-go was divided by kappa in training: another kappa changes what the model sees."""
+    raw = yaml.safe_load(car_manifest.read_text())
+    raw["datasets"][0]["kappa"] = 20.0
+    for entry in raw["datasets"]:
+        entry["path"] = str((car_manifest.parent / entry["path"]).resolve())
+    manifest = tmp_path / "kappa.yaml"
+    manifest.write_text(yaml.safe_dump(raw))
+    shutil.copy(car_manifest.with_name("car.splits.json"), tmp_path / "kappa.splits.json")
+    with pytest.raises(DatasetError, match=r"cost_unit: the run divided cost-to-go by 10"):
+        load_run(runs["cdt"], manifest=manifest)

@@ -381,3 +381,15 @@ def test_malformed_sweep_names_file_and_key(run_dirs: list[Path], tmp_path: Path
     out = runner.invoke(app, ["report", str(run_dirs[0]), "--out", str(tmp_path / "r")])
     assert out.exit_code == 2
     assert "sweep.json" in out.output and "tasks.SafetyCarRun-v0.points.1.cost" in out.output
+
+
+def test_an_empty_sweep_is_refused_before_anything_is_written(run_dirs: list[Path],
+                                                               tmp_path: Path) -> None:
+    path = write_sweep(run_dirs[0], "geodt", 1.0)
+    data = json.loads(path.read_text())
+    data["tasks"][env_id("car", "run")]["points"] = []
+    path.write_text(json.dumps(data))
+    out = runner.invoke(app, ["report", str(run_dirs[0]), "--out", str(tmp_path / "r")])
+    assert out.exit_code == 2
+    assert "sweep.json" in out.output and "tasks.SafetyCarRun-v0.points: empty" in out.output
+    assert not (tmp_path / "r").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -161,6 +162,93 @@ def test_cli_prints_and_saves_resolved_config(tmp_path: Path, car_files) -> None
     assert yaml.safe_load((out / "config.yaml").read_text())["model"]["prototypes"] == 0
     again = CliRunner().invoke(app, ["train", "--manifest", str(manifest), "--out", str(out)])
     assert again.exit_code == 2 and "--resume" in again.stderr
+
+
+@pytest.fixture
+def tiny_run(tmp_path: Path, car_files) -> tuple[Path, Path]:
+    """(manifest, run folder) of a 20-step run checkpointed at 10 and 20, logged every 5."""
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(
+        steps=20, checkpoint_every=10, log_every=5, eval_every=10))
+    train(manifest, [], out=tmp_path / "run")
+    return manifest, tmp_path / "run"
+
+
+def cli_error(args: list[str], *fragments: str) -> None:
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+@pytest.mark.parametrize("damage, fragment", [
+    (lambda p: p.write_bytes(p.read_bytes()[:len(p.read_bytes()) // 2]), "not a readable"),
+    (lambda p: p.write_bytes(b""), "not a readable"),
+    (lambda p: p.write_bytes(bytes(range(256)) * 20), "not a readable"),
+    (lambda p: torch.save({"a": 1}, p), "model: missing; not a geodt checkpoint"),
+    (lambda p: torch.save([1, 2], p), "holds a list"),
+], ids=["truncated", "empty", "random", "other-dict", "list"])
+def test_damaged_checkpoints_are_one_error(tiny_run: tuple[Path, Path], damage,
+                                           fragment: str) -> None:
+    manifest, run = tiny_run
+    damage(run / "last.pt")
+    cli_error(["train", "--manifest", manifest, "--out", run, "--resume"], "last.pt", fragment)
+    cli_error(["eval", run, "--checkpoint", "last", "--episodes", "1", "--seed", "0"],
+              "last.pt", fragment)
+
+
+def test_resume_refuses_other_data_and_keeps_the_folder(tiny_run: tuple[Path, Path],
+                                                        tmp_path: Path, car_files) -> None:
+    manifest, run = tiny_run
+    config = (run / "config.yaml").read_text()
+    # another run's checkpoint on other data: one task only
+    (tmp_path / "one").mkdir()
+    other = make_manifest(tmp_path / "one", {"SafetyCarRun-v0": car_files["SafetyCarRun-v0"]},
+                          **tiny_sections(steps=20, checkpoint_every=10, log_every=5,
+                                          eval_every=10))
+    train(other, [], out=tmp_path / "other")
+    (run / "last.pt").write_bytes((tmp_path / "other" / "last.pt").read_bytes())
+    cli_error(["train", "--manifest", manifest, "--out", run, "--resume"], "last.pt",
+              "normalization")
+    # a refused resume leaves config.yaml as it was
+    cli_error(["train", "--manifest", manifest, "--out", run, "--resume", "--set",
+               "train.steps=40"], "config")
+    assert (run / "config.yaml").read_text() == config
+
+
+def test_resume_drops_log_rows_after_the_checkpoint(tiny_run: tuple[Path, Path]) -> None:
+    manifest, run = tiny_run
+    state = torch.load(run / "last.pt", weights_only=False)
+    assert state["step"] == 20
+    # as if interrupted at step 15 after the step-10 checkpoint, mid-way through a log row
+    train_csv = (run / "train.csv").read_text().splitlines(keepends=True)
+    (run / "train.csv").write_text("".join(train_csv[:4]) + train_csv[4][:7])
+    eval_csv = (run / "eval.csv").read_text().splitlines(keepends=True)
+    shutil.copy(run / "last.pt", run / "final.pt")
+    older = torch.load(run / "final.pt", weights_only=False)
+    older["step"] = 10  # rewinding only the counter is enough to check the logs
+    torch.save(older, run / "last.pt")
+    train(manifest, [], out=run, resume=True)
+    steps = [int(line.split(",")[0]) for line in (run / "train.csv").read_text().splitlines()[1:]]
+    assert steps == [5, 10, 15, 20]
+    evals = [int(line.split(",")[0]) for line in (run / "eval.csv").read_text().splitlines()[1:]]
+    assert evals == [10, 20] and len(eval_csv) == 3
+
+
+def test_train_out_must_be_a_usable_folder(tmp_path: Path, car_files) -> None:
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
+    (tmp_path / "afile").write_text("x")
+    cli_error(["train", "--manifest", manifest, "--out", tmp_path / "afile"], "is a file")
+    cli_error(["train", "--manifest", manifest, "--out", tmp_path / "afile" / "run"],
+              "cannot create the run folder")
+    # what an interrupted run leaves before its first checkpoint is not trained over
+    (tmp_path / "left").mkdir()
+    (tmp_path / "left" / "train.csv").write_text("step,loss\n5,1.0\n")
+    cli_error(["train", "--manifest", manifest, "--out", tmp_path / "left"], "holds a run",
+              "train.csv")
+    cli_error(["train", "--manifest", manifest, "--out", tmp_path / "left", "--resume"],
+              "nothing to resume")
 
 
 @pytest.mark.slow

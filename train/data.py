@@ -208,6 +208,7 @@ class MultiTaskData:
     def normalization(self) -> list[dict]:
         """Per-task statistics and facts the evaluator needs (saved in checkpoints)."""
         return [{"id": t.entry.id, "env_id": t.entry.env_id, "obs_dim": t.obs_dim,
-                 "state_mean": t.state_mean.tolist(), "state_std": t.state_std.tolist(),
-                 "kappa": t.entry.kappa, "reward_range": t.entry.reward_range}
+                 "content_hash": t.entry.content_hash, "state_mean": t.state_mean.tolist(),
+                 "state_std": t.state_std.tolist(), "kappa": t.entry.kappa,
+                 "cost_unit": self.cost_unit(t), "reward_range": t.entry.reward_range}
                 for t in self.tasks]

@@ -27,17 +27,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from dataset.atomic import write_text_atomic
 from dataset.errors import DatasetError
 from dataset.stats import mean_std, plus_minus
+from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
 from train.config import RunConfig, resolve
 from train.data import MultiTaskData, TaskData
 from train.metrics import is_safe, normalized_cost, normalized_reward
 from train.models import build_model
 from train.rollout import EpisodeOutcome, Job, Policy, Target, rollout
-from train.trainer import RunFolderError, model_settings, pick_device
+from train.trainer import model_settings, pick_device
 
 EVAL_SCHEMA = "geodt-eval/1"
 SWEEP_SCHEMA = "geodt-sweep/1"
@@ -45,7 +45,6 @@ SWEEP_SCHEMA = "geodt-sweep/1"
 EVAL_FOLDER = "eval"
 EVAL_FILE = "eval.json"
 SWEEP_FILE = "sweep.json"
-STATS_TOLERANCE = 1e-4
 
 
 class EvalInputError(DatasetError):
@@ -88,8 +87,11 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
              device: str = "auto") -> LoadedRun:
     """Rebuild a run's model and data from its checkpoint."""
     path = checkpoint_path(folder, checkpoint)
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    config = resolve(state["config"], [])
+    state = read_checkpoint(path)
+    try:
+        config = resolve(state["config"], [])
+    except DatasetError as exc:
+        raise RunFolderError(path, f"config.{exc.key}", exc.reason) from None
     manifest = manifest or (Path(state["manifest"]) if state.get("manifest") else None)
     if manifest is None:
         raise RunFolderError(path, "manifest", "the checkpoint does not name its manifest; "
@@ -100,24 +102,9 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
                          config.train.reward_scale, config.train.cost_transform)
     check_statistics(path, state, data)
     model = build_model(config.model.name, model_settings(config, data))
-    model.load_state_dict(state["model"])
+    load_weights(model, state["model"], path)
     target = pick_device(device)
     return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target))
-
-
-def check_statistics(path: Path, state: dict[str, Any], data: MultiTaskData) -> None:
-    """The data must be what the run trained on: same tasks, dims and state statistics."""
-    saved = state["normalization"]
-    if [s["id"] for s in saved] != [t.entry.id for t in data.tasks]:
-        raise RunFolderError(path, "normalization", "the manifest's datasets differ from the "
-                             "ones the run trained on")
-    if (state["state_dim"], state["act_dim"]) != (data.state_dim, data.act_dim):
-        raise RunFolderError(path, "state_dim", "the data's dims differ from the run's")
-    for stats, task in zip(saved, data.tasks, strict=True):
-        for key, now in (("state_mean", task.state_mean), ("state_std", task.state_std)):
-            if not np.allclose(stats[key], now, atol=STATS_TOLERANCE):
-                raise RunFolderError(path, f"normalization.{task.entry.id}.{key}",
-                                     "differs from the data's; the split or data changed")
 
 
 def select_tasks(data: MultiTaskData, names: Sequence[str] | None) -> list[TaskData]:
@@ -266,7 +253,9 @@ def _refuse_repeats(option: str, values: Sequence[float]) -> None:
 
 def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
                schema: str) -> dict[str, Any]:
-    return {"schema": schema, "run": str(run.folder), "checkpoint": run.checkpoint.name,
+    inside = run.checkpoint.resolve().parent == run.folder.resolve()
+    return {"schema": schema, "run": str(run.folder),
+            "checkpoint": run.checkpoint.name if inside else str(run.checkpoint),
             "manifest": str(run.manifest), "model": run.config.model.name,
             "model_settings": dict(run.config.model.settings),
             "train_seed": run.config.train.seed,

@@ -274,6 +274,9 @@ def parse_sweep(file: Path, data: Any) -> list[SweepCurve]:
     curves = []
     for name in _field(file, data, ("tasks",), dict):
         points = _field(file, data, ("tasks", name, "points"), list)
+        if not points:
+            raise MetadataError(file, _dotted(("tasks", name, "points")),
+                                "empty; a sweep has one point per target cost")
         keys = [("tasks", name, "points", i) for i in range(len(points))]
         curves.append(SweepCurve(
             label, _field(file, data, ("tasks", name, "robot"), str),

@@ -27,6 +27,7 @@ import yaml
 from dataset.atomic import atomic_path, write_text_atomic
 from dataset.errors import DatasetError
 from dataset.manifest import parse_manifest, read_manifest_text
+from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
 from train.config import RunConfig, resolve
 from train.data import MultiTaskData
 from train.memory import reuse_freed_memory
@@ -35,10 +36,6 @@ from train.models.batch import ModelBatch
 from train.seeding import restore_rng_state, rng_state, seed_everything
 
 EVAL_SEED_OFFSET = 1_000_003  # the eval batch is fixed: its own generator, reseeded each time
-
-
-class RunFolderError(DatasetError):
-    """A run folder holds a run the request cannot continue from."""
 
 
 @dataclass
@@ -195,12 +192,17 @@ class Trainer:
                 torch.save(self.checkpoint_state(), tmp)
 
     def restore(self, path: Path) -> None:
-        state = torch.load(path, map_location=self.device, weights_only=False)
+        """Continue from checkpoint `path`: same configuration and same data, or an error."""
+        state = read_checkpoint(path, self.device)
         if state["config"] != self.config.to_dict():
             raise RunFolderError(path, "config", "the resolved configuration differs from the "
                                  "checkpoint's; resume with the same manifest and --set values")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        check_statistics(path, state, self.data)
+        for key in ("optimizer", "scheduler", "best_eval", "rng"):
+            if key not in state:
+                raise RunFolderError(path, key, "missing; not a checkpoint to resume from")
+        load_weights(self.model, state["model"], path)
+        load_weights(self.optimizer, state["optimizer"], path, "optimizer")
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.best_eval = state["step"], state["best_eval"]
         restore_rng_state(state["rng"], self.sampler)
@@ -244,17 +246,52 @@ def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
     return cls(**config.model.settings, **{k: v for k, v in filled.items() if k in wanted})
 
 
-def prepare_folder(folder: Path, resume: bool, config: RunConfig) -> Path | None:
-    """Create the run folder; return the checkpoint to resume from, refusing to overwrite."""
+# What a run writes into its folder: any of them there means the folder holds (part of) a run.
+RUN_FILES = ("last.pt", "best.pt", "config.yaml", "train.csv", "eval.csv", "gradients.csv",
+             "tensorboard", "eval")
+LOGS = ("train", "eval", "gradients")
+
+
+def prepare_folder(folder: Path, resume: bool) -> Path | None:
+    """Create the run folder; return the checkpoint to resume from. A folder with files of a
+    run is refused unless it is resumed, and resuming needs its `last.pt`."""
     last = folder / "last.pt"
-    if last.exists() and not resume:
-        raise RunFolderError(folder, None, "holds a run; pass --resume to continue it or "
-                             "choose another --out")
+    if folder.exists() and not folder.is_dir():
+        raise RunFolderError(folder, None, "is a file; --out names the run's folder")
+    found = [name for name in RUN_FILES if (folder / name).exists()]
+    if found and not resume:
+        raise RunFolderError(folder, None, f"holds a run ({', '.join(found)}); pass --resume to "
+                             "continue it, or choose another --out")
     if resume and not last.exists():
-        raise RunFolderError(folder, "last.pt", "nothing to resume")
-    folder.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(folder / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
+        raise RunFolderError(folder, "last.pt", "nothing to resume: no checkpoint yet (a run "
+                             "that stopped before its first one starts again in a new or emptied "
+                             "folder)")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunFolderError(folder, None, f"cannot create the run folder ({exc.strerror})") \
+            from None
     return last if resume else None
+
+
+def trim_logs(folder: Path, step: int) -> None:
+    """Drop the log rows written after checkpoint `step` (they are logged again as the run
+    continues) and a last row cut short by an interrupt."""
+    for name in LOGS:
+        path = folder / f"{name}.csv"
+        if not path.exists():
+            continue
+        lines = path.read_text().splitlines(keepends=True)
+        if lines and not lines[-1].endswith("\n"):
+            lines.pop()
+        kept = lines[:1] + [line for line in lines[1:] if _row_step(line) <= step]
+        if kept != lines:
+            write_text_atomic(path, "".join(kept))
+
+
+def _row_step(line: str) -> int:
+    head = line.split(",", 1)[0]
+    return int(head) if head.isdigit() else 1 << 62  # an unreadable row goes too
 
 
 def train(manifest: Path, overrides: list[str], out: Path | None = None, resume: bool = False,
@@ -262,10 +299,15 @@ def train(manifest: Path, overrides: list[str], out: Path | None = None, resume:
     """Train a model from a manifest; `progress(step, total, terms)` is called after each log."""
     config = load_config(manifest, overrides)
     folder = out or default_run_dir(manifest, config)
-    checkpoint = prepare_folder(folder, resume, config)
+    checkpoint = prepare_folder(folder, resume)
     trainer = Trainer(manifest, config, folder)
     if checkpoint is not None:
         trainer.restore(checkpoint)
+    if trainer.dist.main:
+        if checkpoint is not None:
+            trim_logs(folder, trainer.step)
+        write_text_atomic(folder / "config.yaml",
+                          yaml.safe_dump(config.to_dict(), sort_keys=False))
     log = MetricLog(folder) if trainer.dist.main else None
     terms: dict[str, float] = {}
     try:

@@ -1,0 +1,85 @@
+"""Reading a run's checkpoints and checking them against the data and model they are used with.
+
+`geodt train --resume` and `geodt eval` both read `last.pt` / `best.pt` here, so a damaged file,
+a file of another kind, or one made on other data is one error naming the file and the key
+(exit 2) rather than a traceback, and a run never goes on silently on data it was not trained on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dataset.errors import DatasetError
+from dataset.formats.base import short_reason
+
+__all__ = ["CHECKPOINT_KEYS", "RunFolderError", "check_statistics", "load_weights",
+           "read_checkpoint"]
+
+# What every checkpoint of `Trainer.checkpoint_state` holds and its readers rely on.
+CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "step")
+STATS_TOLERANCE = 1e-4
+
+
+class RunFolderError(DatasetError):
+    """A run folder or checkpoint is missing, damaged, or does not fit the requested run."""
+
+
+def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """A checkpoint's contents, refused by name when the file is not one of ours."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
+        raise RunFolderError(path, None, "not a readable checkpoint "
+                             f"({short_reason(exc)})") from None
+    if not isinstance(state, dict):
+        raise RunFolderError(path, None, f"holds a {type(state).__name__}; not a geodt "
+                             "checkpoint")
+    missing = [key for key in CHECKPOINT_KEYS if key not in state]
+    if missing:
+        raise RunFolderError(path, missing[0], "missing; not a geodt checkpoint")
+    return state
+
+
+def load_weights(module: torch.nn.Module, weights: Any, path: Path, key: str = "model") -> None:
+    """Load a state dict saved in checkpoint `path`; weights of another model or other dims
+    are refused by name."""
+    try:
+        module.load_state_dict(weights)
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()
+        detail = next((line.strip() for line in first[1:] if line.strip()), first[0] if first
+                      else type(exc).__name__)
+        raise RunFolderError(path, key, "does not fit the model this run builds (another "
+                             f"model, settings or data dims?): {detail[:200]}") from None
+
+
+def check_statistics(path: Path, state: dict[str, Any], data: Any) -> None:
+    """The data must be what the run trained on: the same datasets (ids, and content hashes
+    where the checkpoint records them), dims, state statistics, and the cost unit the model's
+    cost-to-go was divided by. `data` is a `train.data.MultiTaskData`."""
+    saved = state["normalization"]
+    if [s["id"] for s in saved] != [t.entry.id for t in data.tasks]:
+        raise RunFolderError(path, "normalization", "the manifest's datasets differ from the "
+                             "ones the run trained on")
+    if (state["state_dim"], state["act_dim"]) != (data.state_dim, data.act_dim):
+        raise RunFolderError(path, "state_dim", "the data's dims differ from the run's")
+    for stats, task in zip(saved, data.tasks, strict=True):
+        where = f"normalization.{task.entry.id}"
+        recorded = stats.get("content_hash")
+        if recorded is not None and recorded != task.entry.content_hash:
+            raise RunFolderError(path, f"{where}.content_hash", "the run trained on other data "
+                                 f"({recorded[:16]}...; the manifest now has "
+                                 f"{task.entry.content_hash[:16]}...)")
+        for key, now in (("state_mean", task.state_mean), ("state_std", task.state_std)):
+            if not np.allclose(stats[key], now, atol=STATS_TOLERANCE):
+                raise RunFolderError(path, f"{where}.{key}",
+                                     "differs from the data's; the split or data changed")
+        unit = stats.get("cost_unit")
+        if unit is not None and unit != data.cost_unit(task):
+            raise RunFolderError(path, f"{where}.cost_unit", f"the run divided cost-to-go by "
+                                 f"{unit:g}, the manifest now gives {data.cost_unit(task):g} "
+                                 "(kappa changed?)")
