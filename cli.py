@@ -447,6 +447,7 @@ def eval_command(
 
     Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
     """
+    from dataset.atomic import check_folder_path
     from train import evaluate as ev
 
     seeds = seed or [0, 1, 2]
@@ -460,6 +461,7 @@ def eval_command(
     n_tasks = len(ev.select_tasks(run.data, task))
     n_targets = len(budgets) if budgets is not None else len(target_cost or [0])
     folder = out or run_dir / ev.EVAL_FOLDER
+    check_folder_path(folder)
     with counting_progress() as progress:
         bar = progress.add_task("episodes", total=n_tasks * n_targets * len(seeds) * per_seed)
 

@@ -67,3 +67,13 @@ def write_text_atomic(path: str | os.PathLike, text: str, newline: str | None = 
     """Write a small text file atomically; `newline` as in `open` (None: the platform's)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, newline=newline)
+
+
+def check_folder_path(path: str | os.PathLike) -> None:
+    """Refuse early a folder path that cannot be created or written into: it, or the nearest of
+    its parents that exists, is a file (a command checks this before long work, not after)."""
+    for candidate in (Path(path), *Path(path).parents):
+        if candidate.exists():
+            if not candidate.is_dir():
+                raise NotAFileError(candidate, None, "is a file; expected a folder")
+            return

@@ -298,3 +298,11 @@ def test_a_changed_kappa_is_refused(runs: dict[str, Path], car_manifest: Path,
     shutil.copy(car_manifest.with_name("car.splits.json"), tmp_path / "kappa.splits.json")
     with pytest.raises(DatasetError, match=r"cost_unit: the run divided cost-to-go by 10"):
         load_run(runs["cdt"], manifest=manifest)
+
+
+def test_eval_out_at_a_file_is_refused_before_running(runs: dict[str, Path],
+                                                      tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("x")
+    out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), "--out", str(tmp_path / "afile")])
+    assert out.exit_code == 2 and "afile: is a file; expected a folder" in out.output
+    assert "episodes" not in out.stdout  # no progress: nothing ran
