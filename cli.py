@@ -478,8 +478,8 @@ def eval_command(
         for path in ev.write_sweep(result, folder):
             plain(f"wrote {path}")
         return
-    table = Table(title=f"{run_dir}: {result['model']}, {len(seeds)} seed(s) x {per_seed} "
-                  "episodes", box=box.SIMPLE)
+    title = f"{run_dir}: {result['model']}, {len(seeds)} seed(s) x {per_seed} episodes"
+    table = Table(title=escape(title), box=box.SIMPLE)
     for header in ev.RESULT_HEADERS:
         table.add_column(header, no_wrap=True)
     for row in ev.result_rows(result):

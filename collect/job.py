@@ -28,6 +28,7 @@ from collect.envs import ReproducibleEnv
 from collect.lagrange import multiplier_from_state
 from collect.ppo_lag import PPOLagrangian, linear_cost_limit
 from collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
+from collect.workers import stop_requested
 from dataset.errors import DatasetError
 
 
@@ -122,6 +123,8 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     remaining = spec.total_steps - model.num_timesteps
     if remaining > 0:
         model.learn(remaining, callback=[recorder, boundary], reset_num_timesteps=False)
+    if stop_requested():  # learn() returned early: the pool's owner stops the run
+        raise KeyboardInterrupt
     recorder.commit()
     result = JobResult(spec.run_id, [str(p) for p in store.paths()], store.episodes,
                        model.num_timesteps)
@@ -202,7 +205,7 @@ class RolloutBoundary(BaseCallback):
                   self.attempt)
 
     def _on_step(self) -> bool:
-        return True
+        return not stop_requested()
 
     def _on_rollout_end(self) -> None:
         model: PPOLagrangian = self.model  # type: ignore[assignment]

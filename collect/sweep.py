@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-import signal
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, wait
@@ -27,7 +26,13 @@ import numpy as np
 
 from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
 from collect.lagrange import MULTIPLIERS
-from collect.workers import environment, worker_threads
+from collect.workers import (
+    STOP_SIGNAL,
+    environment,
+    init_stoppable_worker,
+    run_stoppable,
+    worker_threads,
+)
 from dataset import io
 from dataset.atomic import write_text_atomic
 from dataset.envs import ROBOTS, TASK_FACTS, TASKS
@@ -41,9 +46,9 @@ DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
 }
 DEFAULT_STEPS = 1_000_000
 BACKENDS = ("local", "ray")
-# Seconds an interrupted sweep waits for its workers to stop by themselves (measured: 0.6-0.8 s
-# after Ctrl-C in a terminal for two Car runs).
-INTERRUPT_GRACE_S = 5.0
+# After an interrupt: how often the running jobs are told to stop, and for how long at most.
+STOP_INTERVAL_S = 0.25
+STOP_PATIENCE_S = 60.0
 ProgressFn = Callable[[list[dict]], None]
 
 
@@ -160,31 +165,40 @@ def run_local(jobs: list[JobSpec], workers: int, resume: bool,
     """Run jobs in a process pool; workers start with forkserver and import the envs themselves."""
     context = multiprocessing.get_context("forkserver")
     with environment(worker_threads(jobs[0].torch_threads)), \
-            ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = [pool.submit(run_job, job, resume) for job in jobs]
+            ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                initializer=init_stoppable_worker) as pool:
+        futures = [pool.submit(run_stoppable, run_job, job, resume) for job in jobs]
         try:
             _wait(futures, jobs, progress, lambda f: f.done())
         except KeyboardInterrupt:
-            _interrupt_workers(pool, futures)
+            _stop_workers(pool, futures)
             raise
         return [f.result() for f in futures]
 
 
-def _interrupt_workers(pool: ProcessPoolExecutor, futures: list[Future],
-                       grace: float = INTERRUPT_GRACE_S) -> None:
-    """Stop the runs as Ctrl-C in a terminal does (it reaches the workers too: each commits
-    nothing partial and returns). An interrupt sent to this process alone (`kill -INT`) would
-    otherwise leave the pool's exit waiting for every run to finish, so after `grace` seconds
-    the workers still running get the interrupt from here."""
-    for future in futures:
-        future.cancel()
-    running = [f for f in futures if not f.done()]
-    if not running or wait(running, timeout=grace).not_done == set():
-        return
+def _stop_workers(pool: ProcessPoolExecutor, futures: list[Future],
+                  patience: float = STOP_PATIENCE_S) -> None:
+    """Stop every run after an interrupt (Ctrl-C, or `kill -INT` to this process alone): jobs
+    not started are cancelled, and each running one is interrupted inside, so it commits
+    nothing partial. The pool hands a worker the jobs it had queued ahead, which cannot be
+    cancelled, so the signal goes out until every future is done; a worker that outlasts
+    `patience` seconds is terminated (its run resumes from its last checkpoint)."""
     # ProcessPoolExecutor has no public handle on its processes before Python 3.14.
-    for process in list(getattr(pool, "_processes", {}).values()):
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for future in futures:  # shutdown(cancel_futures=True) here races the pool's exit hook
+        future.cancel()
+    deadline = time.monotonic() + patience
+    while time.monotonic() < deadline:
+        left = [f for f in futures if not f.done()]
+        if not left:
+            return
+        for process in processes:
+            if process.is_alive():
+                os.kill(process.pid, STOP_SIGNAL)
+        wait(left, timeout=STOP_INTERVAL_S)
+    for process in processes:
         if process.is_alive():
-            os.kill(process.pid, signal.SIGINT)
+            process.terminate()
 
 
 def run_ray(jobs: list[JobSpec], workers: int, resume: bool,

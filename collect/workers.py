@@ -4,10 +4,13 @@ a worker that imports this does not pull in torch)."""
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import signal
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any, TypeVar
 
-__all__ = ["THREAD_VARIABLES", "environment", "worker_threads"]
+__all__ = ["STOP_SIGNAL", "THREAD_VARIABLES", "environment", "init_stoppable_worker",
+           "run_stoppable", "stop_requested", "worker_threads"]
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -32,3 +35,36 @@ def environment(values: dict[str, str]) -> Iterator[None]:
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
+
+
+# How a pool's owner stops the job a worker is running: Ctrl-C goes to the whole process group,
+# so workers ignore SIGINT and leave the stopping to their owner, who sends this signal. The
+# handler only raises a flag that the job checks between env steps: an exception raised from a
+# signal handler can land anywhere (a garbage-collection callback swallows it, for one).
+STOP_SIGNAL = signal.SIGUSR1
+_stop = False
+T = TypeVar("T")
+
+
+def _request_stop(signum: int, frame: Any) -> None:
+    global _stop
+    _stop = True
+
+
+def stop_requested() -> bool:
+    """Whether this worker's owner asked the running job to stop."""
+    return _stop
+
+
+def init_stoppable_worker() -> None:
+    """Pool initializer: ignore Ctrl-C; `STOP_SIGNAL` asks the running job to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(STOP_SIGNAL, _request_stop)
+
+
+def run_stoppable(function: Callable[..., T], *args: Any) -> T:
+    """Run one job in a worker set up by `init_stoppable_worker`; the job polls
+    `stop_requested()` and ends with a KeyboardInterrupt, as after Ctrl-C."""
+    global _stop
+    _stop = False
+    return function(*args)

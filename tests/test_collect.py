@@ -104,11 +104,13 @@ def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job starts ignoring it
 
 
-def test_interrupt_of_main_process_stops_workers(tmp_path: Path) -> None:
-    """`kill -INT` to the collector alone (not its process group, as Ctrl-C would) stops the
-    runs in its worker processes too instead of waiting for them to finish."""
+@pytest.mark.parametrize("target", ["main", "group"])
+def test_an_interrupt_stops_every_run(tmp_path: Path, target: str) -> None:
+    """Ctrl-C (the whole process group) or `kill -INT` to the collector alone stops the runs in
+    its workers, the one the pool had queued ahead included (3 runs on 2 workers), instead of
+    waiting for them to finish."""
     out = tmp_path / "sweep"
-    args = [*_collect_args(out, 1_000_000), "--thresholds", "5,10", "--jobs", "2"]
+    args = [*_collect_args(out, 1_000_000), "--thresholds", "5,10,20", "--jobs", "2"]
     proc = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=_default_sigint)
@@ -117,13 +119,18 @@ def test_interrupt_of_main_process_stops_workers(tmp_path: Path) -> None:
     while time.time() < deadline and not all(p.exists() for p in progress):
         time.sleep(0.1)
     assert all(p.exists() for p in progress), "both runs should have started"
-    proc.send_signal(signal.SIGINT)
+    if target == "main":
+        proc.send_signal(signal.SIGINT)
+    else:
+        os.killpg(proc.pid, signal.SIGINT)
     try:
         _, stderr = proc.communicate(timeout=60)
     finally:
         os.killpg(proc.pid, signal.SIGKILL) if proc.poll() is None else None
     assert proc.returncode == 130 and "interrupted" in stderr
-    assert not any((out / "runs" / f"limit-{t}-seed-0" / "done.json").exists() for t in (5, 10))
+    assert "Traceback" not in stderr
+    assert not any((out / "runs" / f"limit-{t}-seed-0" / "done.json").exists()
+                   for t in (5, 10, 20))
     deadline = time.time() + 10
     while time.time() < deadline and _live_members(proc.pid):
         time.sleep(0.1)

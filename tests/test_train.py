@@ -222,8 +222,8 @@ def test_resume_drops_log_rows_after_the_checkpoint(tiny_run: tuple[Path, Path])
     state = torch.load(run / "last.pt", weights_only=False)
     assert state["step"] == 20
     # as if interrupted at step 15 after the step-10 checkpoint, mid-way through a log row
-    train_csv = (run / "train.csv").read_text().splitlines(keepends=True)
-    (run / "train.csv").write_text("".join(train_csv[:4]) + train_csv[4][:7])
+    train_csv = (run / "train.csv").read_bytes().decode().splitlines(keepends=True)
+    (run / "train.csv").write_bytes(("".join(train_csv[:4]) + train_csv[4][:7]).encode())
     eval_csv = (run / "eval.csv").read_text().splitlines(keepends=True)
     shutil.copy(run / "last.pt", run / "final.pt")
     older = torch.load(run / "final.pt", weights_only=False)
@@ -234,6 +234,9 @@ def test_resume_drops_log_rows_after_the_checkpoint(tiny_run: tuple[Path, Path])
     assert steps == [5, 10, 15, 20]
     evals = [int(line.split(",")[0]) for line in (run / "eval.csv").read_text().splitlines()[1:]]
     assert evals == [10, 20] and len(eval_csv) == 3
+    for name in ("train.csv", "eval.csv"):  # one line ending throughout (the csv module's)
+        raw = (run / name).read_bytes()
+        assert raw.count(b"\r\n") == raw.count(b"\n"), name
 
 
 def test_train_out_must_be_a_usable_folder(tmp_path: Path, car_files) -> None:

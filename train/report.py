@@ -356,18 +356,14 @@ def multi_task_cells(runs: Iterable[EvalRun]) -> tuple[dict[CellKey, TaskResult]
     groups: dict[CellKey, list[TaskResult]] = defaultdict(list)
     used: dict[int, EvalRun] = {}
     for (label, robot), pairs in candidates.items():
-        best = max(_cell_rank(run, robot) for run, _ in pairs)
+        families = {run.family for run, _ in pairs}
+        family = robot if robot in families else min(families, key=_family_order)
+        n = max(run.n for run, _ in pairs if run.family == family)
         for run, result in pairs:
-            if _cell_rank(run, robot) == best:
+            if (run.family, run.n) == (family, n):
                 groups[(label, robot, result.task)].append(result)
                 used[id(run)] = run
     return {key: pool(group) for key, group in groups.items()}, list(used.values())
-
-
-def _cell_rank(run: EvalRun, robot: str) -> tuple:
-    """Which runs a multi-task cell of `robot` prefers: its own family, then more tasks, then
-    the family that comes first."""
-    return (run.family == robot, run.n, tuple(-i for i in _family_order(run.family)))
 
 
 # --- tables -------------------------------------------------------------------------------------

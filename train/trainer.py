@@ -281,12 +281,13 @@ def trim_logs(folder: Path, step: int) -> None:
         path = folder / f"{name}.csv"
         if not path.exists():
             continue
-        lines = path.read_text().splitlines(keepends=True)
+        with path.open(newline="") as handle:  # keep the csv module's \r\n line ends
+            lines = handle.read().splitlines(keepends=True)
         if lines and not lines[-1].endswith("\n"):
             lines.pop()
         kept = lines[:1] + [line for line in lines[1:] if _row_step(line) <= step]
         if kept != lines:
-            write_text_atomic(path, "".join(kept))
+            write_text_atomic(path, "".join(kept), newline="")
 
 
 def _row_step(line: str) -> int:
