@@ -217,6 +217,19 @@ def test_resume_refuses_other_data_and_keeps_the_folder(tiny_run: tuple[Path, Pa
     assert (run / "config.yaml").read_text() == config
 
 
+def test_a_refused_resume_leaves_the_splits_file(tmp_path: Path, car_files) -> None:
+    sections = tiny_sections(steps=10, checkpoint_every=10)
+    manifest = make_manifest(tmp_path, {"SafetyCarRun-v0": car_files["SafetyCarRun-v0"]},
+                             **sections)
+    train(manifest, [], out=tmp_path / "run")
+    splits = manifest.with_name("car.splits.json")
+    before = splits.read_text()
+    upsert_entry(manifest, entry_for_file(car_files["SafetyCarCircle-v0"], "carcircle-v0"))
+    cli_error(["train", "--manifest", manifest, "--out", tmp_path / "run", "--resume"],
+              "normalization")
+    assert splits.read_text() == before
+
+
 def test_resume_drops_log_rows_after_the_checkpoint(tiny_run: tuple[Path, Path]) -> None:
     manifest, run = tiny_run
     state = torch.load(run / "last.pt", weights_only=False)

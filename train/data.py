@@ -125,15 +125,18 @@ class MultiTaskData:
 
     def __init__(self, manifest_path: str | Path, eval_fraction: float = 0.1,
                  split_seed: int = 0, reward_scale: float = 0.1,
-                 cost_transform: str = "kappa") -> None:
+                 cost_transform: str = "kappa", save_new_splits: bool = True) -> None:
+        """`save_new_splits=False` keeps splits made here unsaved until `save_splits()` (a
+        resume saves them only once its checkpoint is known to fit)."""
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
         if not manifest.datasets:
             raise ManifestError(manifest.path, "datasets", "a training manifest needs datasets")
         splits, made = splits_for(manifest, eval_fraction, split_seed)
         self.manifest = manifest
         self.tasks = [load_task(e, splits[e.id], manifest.path) for e in manifest.datasets]
-        if made:
-            save_splits(manifest.path, list(splits.values()))
+        self._unsaved = list(splits.values()) if made else []
+        if save_new_splits:
+            self.save_splits()
         act_dims = {t.entry.act_dim for t in self.tasks}
         if len(act_dims) > 1:
             raise ManifestError(manifest.path, "datasets", f"tasks have different action dims "
@@ -204,6 +207,12 @@ class MultiTaskData:
             batch |= self.conditioning(task, sample_prompts(table, n, prompt, rng), unit,
                                         prefix="prompt_")
         return batch
+
+    def save_splits(self) -> None:
+        """Save the splits made for datasets that had none (once)."""
+        if self._unsaved:
+            save_splits(self.manifest.path, self._unsaved)
+            self._unsaved = []
 
     def normalization(self) -> list[dict]:
         """Per-task statistics and facts the evaluator needs (saved in checkpoints)."""

@@ -151,7 +151,8 @@ def load_config(manifest: Path, overrides: list[str]) -> RunConfig:
 class Trainer:
     """Everything one run holds: data, model, optimizer, schedule, generators and logs."""
 
-    def __init__(self, manifest: Path, config: RunConfig, folder: Path) -> None:
+    def __init__(self, manifest: Path, config: RunConfig, folder: Path,
+                 resuming: bool = False) -> None:
         self.config, self.folder = config, folder
         self.manifest = Path(manifest).resolve()
         self.device = pick_device(config.train.device)
@@ -159,7 +160,8 @@ class Trainer:
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
         self.data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
-                                  config.train.reward_scale, config.train.cost_transform)
+                                  config.train.reward_scale, config.train.cost_transform,
+                                  save_new_splits=not resuming)
         self.model = build_model(config.model.name, model_settings(config, self.data))
         self.model.to(self.device)
         groups = parameter_groups(self.model, config.train.weight_decay)
@@ -301,9 +303,10 @@ def train(manifest: Path, overrides: list[str], out: Path | None = None, resume:
     config = load_config(manifest, overrides)
     folder = out or default_run_dir(manifest, config)
     checkpoint = prepare_folder(folder, resume)
-    trainer = Trainer(manifest, config, folder)
+    trainer = Trainer(manifest, config, folder, resuming=checkpoint is not None)
     if checkpoint is not None:
         trainer.restore(checkpoint)
+        trainer.data.save_splits()
     if trainer.dist.main:
         if checkpoint is not None:
             trim_logs(folder, trainer.step)
