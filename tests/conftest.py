@@ -7,7 +7,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from cli import app
 from collect.random_policy import record_random_episodes
 from dataset import io
 from dataset.model import Trajectories
@@ -46,3 +48,17 @@ def write_raw_hdf5(path: Path, columns: dict[str, np.ndarray], **attrs: str) -> 
 def copy_columns(data: Trajectories) -> dict[str, np.ndarray]:
     """Writable copies of a set's columns, for planting defects."""
     return {k: v.copy() for k, v in data.columns.items()}
+
+
+def one_error_line(result, *fragments: str) -> None:
+    """A CLI result that exited 2 with one `error:` line holding every fragment."""
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+def cli_error(args: list, *fragments: str) -> None:
+    """Run `geodt ARGS` and check it with `one_error_line`."""
+    one_error_line(CliRunner().invoke(app, [str(a) for a in args]), *fragments)

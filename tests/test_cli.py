@@ -14,22 +14,13 @@ from cli import app
 from dataset import io
 from dataset.hashing import content_hash
 from dataset.model import Trajectories
-from tests.conftest import copy_columns, write_raw_hdf5
+from tests.conftest import copy_columns, one_error_line, write_raw_hdf5
 
 runner = CliRunner()
 
 
 def run(*args: str):
     return runner.invoke(app, [str(a) for a in args])
-
-
-def one_error_line(result, *fragments: str) -> None:
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, lines
-    assert lines[0].startswith("error: ")
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
 
 
 def test_version() -> None:

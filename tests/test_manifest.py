@@ -7,13 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from typer.testing import CliRunner
 
-from cli import app
 from dataset.errors import HashMismatchError, ManifestError, ShapeError
 from dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
 from dataset.model import Trajectories
-from tests.conftest import write_raw_hdf5
+from tests.conftest import cli_error, write_raw_hdf5
 
 
 @pytest.fixture
@@ -135,16 +133,6 @@ def test_bytes_that_are_not_utf8_are_refused(manifest_path: Path, ball_file: Pat
     assert str(manifest_path) in message and f"offset {offset}" in message, message
     with pytest.raises(ManifestError, match=f"offset {offset}"):
         upsert_entry(manifest_path, entry_for_file(ball_file, "second"))
-
-
-def cli_error(args: list[str], *fragments: str) -> None:
-    """The command exits 2 with one `error:` line holding every fragment."""
-    result = CliRunner().invoke(app, [str(a) for a in args])
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
 
 
 @pytest.mark.parametrize("command", ["stats", "split", "register"])

@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from dataset.errors import DatasetError
+from tests.conftest import one_error_line
 from train import report
 from train.metrics import itbs, tsrs
 from train.report import build_report, method_label, render_latex, render_markdown, score_runs
@@ -297,14 +298,6 @@ def test_single_task_only_has_no_figures(tmp_path: Path) -> None:
     assert written.files == [tmp_path / "out" / "report.md"]
     assert "Single-task performance on Ball" in written.markdown
     assert "Table 1" not in written.markdown
-
-
-def one_error_line(result, *fragments: str) -> None:
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
 
 
 def test_malformed_files_exit_2_naming_the_file(tmp_path: Path) -> None:

@@ -19,6 +19,7 @@ from collect.random_policy import record_random_episodes
 from dataset import io
 from dataset.errors import HashMismatchError, ManifestError
 from dataset.manifest import entry_for_file, upsert_entry
+from tests.conftest import cli_error
 from train.config import resolve
 from train.data import MultiTaskData
 from train.trainer import train
@@ -171,15 +172,6 @@ def tiny_run(tmp_path: Path, car_files) -> tuple[Path, Path]:
         steps=20, checkpoint_every=10, log_every=5, eval_every=10))
     train(manifest, [], out=tmp_path / "run")
     return manifest, tmp_path / "run"
-
-
-def cli_error(args: list[str], *fragments: str) -> None:
-    result = CliRunner().invoke(app, [str(a) for a in args])
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
 
 
 @pytest.mark.parametrize("damage, fragment", [
