@@ -251,21 +251,28 @@ def check(config: RunConfig) -> None:
 def _check_model(config: RunConfig) -> None:
     """Build the model's own config with stand-in data dims: its checks (positive sizes,
     embed_dim divisible by n_heads, dropout in [0, 1), ...) are written down there alone."""
-    from train.models import config_class
-
-    cls, settings = config_class(config.model.name), config.model.settings
+    settings = config.model.settings
     hidden = settings.get("hidden_dim")
     if hidden is not None and (not isinstance(hidden, int) or isinstance(hidden, bool)
                                or hidden < 1):
         raise ManifestError(None, "model.hidden_dim", f"expected an integer >= 1 or null, "
                             f"got {hidden!r}")
-    filled = {"state_dim": 1, "act_dim": 1, "prompt": config.prompt.length,
-              "cost_transform": config.train.cost_transform}
-    wanted = {f.name for f in fields(cls)}
     try:
-        cls(**settings, **{k: v for k, v in filled.items() if k in wanted})
+        model_config(config, state_dim=1, act_dim=1)
     except (TypeError, ValueError) as exc:
         raise ManifestError(None, _named_setting(str(exc), settings), str(exc)) from None
+
+
+def model_config(config: RunConfig, state_dim: int, act_dim: int) -> Any:
+    """The chosen model's own config: the run's model settings, prompt length, cost transform
+    and the data dims (`TRAINER_SET`)."""
+    from train.models import config_class
+
+    cls = config_class(config.model.name)
+    filled = {"prompt": config.prompt.length, "state_dim": state_dim, "act_dim": act_dim,
+              "cost_transform": config.train.cost_transform}
+    wanted = {f.name for f in fields(cls)}
+    return cls(**config.model.settings, **{k: v for k, v in filled.items() if k in wanted})
 
 
 def _named_setting(message: str, settings: dict[str, Any]) -> str:

@@ -16,7 +16,7 @@ import csv
 import math
 import os
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,10 +28,10 @@ from dataset.atomic import atomic_path, write_text_atomic
 from dataset.errors import DatasetError
 from dataset.manifest import parse_manifest, read_manifest_text
 from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
-from train.config import RunConfig, resolve
+from train.config import RunConfig, model_config, resolve
 from train.data import MultiTaskData
 from train.memory import reuse_freed_memory
-from train.models import build_model, config_class, parameter_groups
+from train.models import build_model, parameter_groups
 from train.models.batch import ModelBatch
 from train.seeding import restore_rng_state, rng_state, seed_everything
 
@@ -240,12 +240,8 @@ class Trainer:
 
 
 def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
-    """The chosen model's own config: the run's model settings, prompt length and data dims."""
-    cls = config_class(config.model.name)
-    filled = {"prompt": config.prompt.length, "state_dim": data.state_dim,
-              "act_dim": data.act_dim, "cost_transform": config.train.cost_transform}
-    wanted = {f.name for f in fields(cls)}
-    return cls(**config.model.settings, **{k: v for k, v in filled.items() if k in wanted})
+    """The chosen model's own config for the run's data (`config.model_config`)."""
+    return model_config(config, data.state_dim, data.act_dim)
 
 
 # What a run writes into its folder: any of them there means the folder holds (part of) a run.
