@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -245,7 +246,7 @@ def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
 
 def _refuse_repeats(option: str, values: Sequence[float]) -> None:
     """A repeated seed or target would run the same episodes twice and count them twice."""
-    repeated = sorted({v for v in values if list(values).count(v) > 1})
+    repeated = sorted(v for v, n in Counter(values).items() if n > 1)
     if repeated:
         raise EvalInputError(None, option, f"{', '.join(f'{v:g}' for v in repeated)} given more "
                              "than once; expected distinct values")

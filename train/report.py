@@ -583,9 +583,7 @@ def _score_order(item: tuple[ScoreKey, Any]) -> tuple:
 def lambda_sweeps(scores: Sequence[RunScore]) -> dict[ScoreKey, tuple[int, list[
         metrics.LambdaPoint]]]:
     """Per method and family, the sweep at the family's largest n, averaged over runs."""
-    top: dict[str, int] = {}
-    for s in scores:
-        top[s.run.family] = max(top.get(s.run.family, 0), s.run.n)
+    top = {family: max(by_label.values()) for family, by_label in _largest_n(scores).items()}
     groups: dict[ScoreKey, list[RunScore]] = defaultdict(list)
     for s in scores:
         if s.run.n == top[s.run.family]:
@@ -594,15 +592,21 @@ def lambda_sweeps(scores: Sequence[RunScore]) -> dict[ScoreKey, tuple[int, list[
             for key, group in sorted(groups.items(), key=_score_order)}
 
 
-def _sweep_gaps(scores: Sequence[RunScore]) -> list[str]:
-    """Notes on the methods that the lambda sweep leaves out: it compares the methods of a
-    family at the family's largest n, and they have no run with that many tasks."""
+def _largest_n(scores: Sequence[RunScore]) -> dict[str, dict[str, int]]:
+    """Per robot family and method label, the most tasks of a scored run."""
     by_family: dict[str, dict[str, int]] = defaultdict(dict)
     for s in scores:
         labels = by_family[s.run.family]
         labels[s.run.label] = max(labels.get(s.run.label, 0), s.run.n)
+    return by_family
+
+
+def _sweep_gaps(scores: Sequence[RunScore]) -> list[str]:
+    """Notes on the methods that the lambda sweep leaves out: it compares the methods of a
+    family at the family's largest n, and they have no run with that many tasks."""
     notes = []
-    for family, labels in sorted(by_family.items(), key=lambda item: _family_order(item[0])):
+    for family, labels in sorted(_largest_n(scores).items(),
+                                 key=lambda item: _family_order(item[0])):
         top = max(labels.values())
         for label in sorted((k for k, n in labels.items() if n < top), key=_label_order):
             notes.append(f"Lambda sweep of {family} (n={top}): {label} has no run with {top} "

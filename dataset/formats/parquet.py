@@ -353,8 +353,7 @@ def _join(blocks: list[Trajectories]) -> Trajectories:
 
 def _table(chunk: Trajectories, first_episode: int) -> pa.Table:
     arrays: dict[str, pa.Array] = {
-        "episode_id": pa.array(np.repeat(np.arange(chunk.n_episodes, dtype=np.int64)
-                                         + first_episode, chunk.lengths)),
+        "episode_id": pa.array(chunk.episode_ids() + (first_episode - chunk.first_episode)),
         "t": pa.array(chunk.step_in_episode().astype(np.int32)),
     }
     for name in COLUMN_NAMES:
