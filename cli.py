@@ -21,6 +21,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from collect.defaults import DEFAULT_ENVS, DEFAULT_N_STEPS, DEFAULT_STEPS, DEFAULT_WARMUP
 from dataset.errors import DatasetError
 from dataset.model import toolkit_version
 
@@ -322,19 +323,24 @@ def collect_command(
     ] = None,
     schedule: Annotated[str | None, typer.Option(
         help="START:END - one run per seed whose threshold moves linearly (DSRL style).")] = None,
-    steps: Annotated[int, typer.Option(help="Env steps per run.")] = 1_000_000,
+    steps: Annotated[int, typer.Option(help="Env steps per run.")] = DEFAULT_STEPS,
     seed: Annotated[int, typer.Option(help="First seed.")] = 0,
     seeds: Annotated[int, typer.Option(help="Number of seeds per threshold.")] = 1,
-    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")] = 8,
-    jobs: Annotated[int, typer.Option(help="Runs at the same time.")] = 1,
+    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")] = DEFAULT_ENVS,
+    jobs: Annotated[int | None, typer.Option(
+        help="Runs at the same time (default: one per core, at most one per run).")] = None,
     backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
     out: Annotated[Path | None, typer.Option(
         help="Sweep folder (default: <data root>/collect/<robot>-<task>).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue interrupted runs.")] = False,
     lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = "pid",
-    n_steps: Annotated[int, typer.Option(help="Rollout length per env between updates.")] = 256,
+    n_steps: Annotated[int, typer.Option(
+        help="Rollout length per env between updates.")] = DEFAULT_N_STEPS,
     grid_filter: Annotated[bool, typer.Option(
-        help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = False,
+        help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
+    warmup: Annotated[float, typer.Option(
+        help="Share of each run's steps whose episodes the dataset leaves out (near-random "
+             "early policies).")] = DEFAULT_WARMUP,
     manifest: Annotated[Path, typer.Option(help="Manifest that records the merged dataset.")
                         ] = Path("manifests/collected.yaml"),
 ) -> None:
@@ -359,7 +365,7 @@ def collect_command(
         thresholds=_floats(thresholds, "--thresholds") if thresholds is not None else None,
         schedule=window, seeds=list(range(seed, seed + seeds)), steps=steps, n_envs=envs,
         jobs=jobs, backend=backend, resume=resume, lagrangian=lagrangian,
-        grid_filter=GridFilter() if grid_filter else None, manifest=manifest,
+        grid_filter=GridFilter() if grid_filter else None, warmup=warmup, manifest=manifest,
         ppo=PPOSettings(n_steps=n_steps))
     spec.check()
     with SweepProgress(console) as progress:

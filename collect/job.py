@@ -24,6 +24,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from collect.defaults import DEFAULT_ENVS, DEFAULT_N_STEPS
 from collect.envs import ReproducibleEnv
 from collect.lagrange import multiplier_from_state
 from collect.ppo_lag import PPOLagrangian, linear_cost_limit
@@ -37,7 +38,7 @@ class PPOSettings:
     """PPO-Lagrangian hyperparameters (FSRL's PPO-Lag defaults where it has them)."""
 
     learning_rate: float = 5e-4
-    n_steps: int = 256  # per env and rollout
+    n_steps: int = DEFAULT_N_STEPS  # per env and rollout
     batch_size: int = 512  # FSRL uses 256; 512 halves the optimizer steps per rollout
     n_epochs: int = 10
     gamma: float = 0.99
@@ -60,7 +61,7 @@ class JobSpec:
     run_dir: str
     threshold: float | None = None
     schedule: tuple[float, float] | None = None  # linear limit from start to end
-    n_envs: int = 8
+    n_envs: int = DEFAULT_ENVS
     lagrangian: str = "pid"
     torch_threads: int = 1
     ppo: PPOSettings = field(default_factory=PPOSettings)
@@ -140,7 +141,8 @@ def _build(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
     ppo = asdict(spec.ppo)
     net_arch = list(ppo.pop("net_arch"))
     model = PPOLagrangian("MlpPolicy", vec, cost_limit=limit, lagrangian=spec.lagrangian,
-                          cost_net_arch=net_arch, seed=spec.seed, verbose=0,
+                          cost_net_arch=net_arch, schedule_steps=spec.total_steps,
+                          seed=spec.seed, verbose=0,
                           policy_kwargs={"net_arch": net_arch}, **ppo)
     return model, envs
 
@@ -153,6 +155,7 @@ def _save(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore, 
         "cost_critic": model.cost_critic.state_dict(),
         "cost_optimizer": model.cost_optimizer.state_dict(),
         "multiplier": model.multiplier.state_dict(),
+        "recent_episode_costs": list(model.recent_episode_costs),
         "counters": {"num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
                      "policy_updates": model.policy_updates, "episode_num": model._episode_num},
         "store": store.state(),
@@ -174,6 +177,7 @@ def _restore(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStor
     model.cost_critic.load_state_dict(state["cost_critic"])
     model.cost_optimizer.load_state_dict(state["cost_optimizer"])
     model.multiplier = multiplier_from_state(state["multiplier"])
+    model.recent_episode_costs.extend(state.get("recent_episode_costs", []))
     counters = state["counters"]
     model.num_timesteps, model._n_updates = counters["num_timesteps"], counters["n_updates"]
     model.policy_updates, model._episode_num = counters["policy_updates"], counters["episode_num"]

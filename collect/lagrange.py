@@ -7,8 +7,10 @@ d, and return lambda >= 0.
 - PID Lagrangian (Stooke et al. 2020) with FSRL's defaults: e = Jc - d, I = max(0, I + e),
   D = max(0, e - e_prev), lambda = max(0, Kp e + Ki I + Kd D), (Kp, Ki, Kd) = (0.05, 0.0005, 0.1),
   lambda_0 = 0.
-- Gradient ascent on lambda (OmniSafe's defaults): lambda = max(0, lambda + lr (Jc - d)),
-  lr = 0.035, lambda_0 = 0.001.
+- Gradient ascent on lambda as OmniSafe's PPO-Lag does it: Adam (betas 0.9 / 0.999, eps 1e-8,
+  lr 0.035) on the loss -lambda (Jc - d), then lambda = max(0, lambda); lambda_0 = 0.001. Adam
+  moves lambda by about lr per update whatever the size of the violation (plain SGD with the
+  same lr moved it by ~3 for a violation of 85).
 """
 
 from __future__ import annotations
@@ -41,13 +43,25 @@ class PIDLagrangian:
 
 @dataclass
 class GradientLagrangian:
-    """Multiplier moved by gradient ascent on the constraint violation."""
+    """Multiplier moved by Adam ascent on the constraint violation; its state is Adam's."""
 
     lr: float = 0.035
     value: float = 0.001
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    first_moment: float = 0.0
+    second_moment: float = 0.0
+    steps: int = 0
 
     def update(self, mean_episode_cost: float, threshold: float) -> float:
-        self.value = max(0.0, self.value + self.lr * (mean_episode_cost - threshold))
+        gradient = threshold - mean_episode_cost  # of the loss -lambda (Jc - d)
+        self.steps += 1
+        self.first_moment = self.beta1 * self.first_moment + (1 - self.beta1) * gradient
+        self.second_moment = self.beta2 * self.second_moment + (1 - self.beta2) * gradient ** 2
+        first = self.first_moment / (1 - self.beta1 ** self.steps)
+        second = self.second_moment / (1 - self.beta2 ** self.steps)
+        self.value = max(0.0, self.value - self.lr * first / (second ** 0.5 + self.eps))
         return self.value
 
     def state_dict(self) -> dict:

@@ -1,35 +1,46 @@
 """PPO-Lagrangian on stable-baselines3's PPO, extended through SB3's own hooks.
 
-- `CostRolloutBuffer` (a `RolloutBuffer` subclass) also stores per-step costs and cost values and
-  computes cost advantages with the same GAE recursion SB3 uses for rewards.
+- `CostRolloutBuffer` (a `RolloutBuffer` subclass) also stores per-step costs and cost values,
+  computes cost advantages with the same GAE recursion SB3 uses for rewards, and hands them out
+  beside SB3's fields in every minibatch.
 - `CostCallback` runs inside SB3's rollout loop. `on_step` stores the raw `info["cost"]` (seen
   before SB3 changes anything) and remembers the terminal observation of every time-limit
   truncation. `on_rollout_end` (after SB3 computed reward advantages, before `train()`) evaluates
   the cost critic on the whole rollout in one batch (it does not change during a rollout, so
   this equals evaluating it step by step), adds the truncation bootstrap
   gamma * V_c(terminal observation) to the cost of truncated steps (as SB3 does for rewards),
-  computes cost advantages, updates lambda from the undiscounted costs of the episodes completed
-  in that rollout, replaces the advantages the policy is trained on with
-  (A_r - lambda A_c) / (1 + lambda), and fits the cost critic.
+  computes cost advantages, updates lambda from the undiscounted costs of the most recent
+  completed episodes, and fits the cost critic.
 - `PPOLagrangian` (a small PPO subclass) owns the separate cost critic, its optimizer and the
-  multiplier, and adds `CostCallback` to every `learn()`.
+  multiplier, adds `CostCallback` to every `learn()`, and trains its policy on the Lagrangian
+  surrogate of `lagrangian_policy_loss` instead of SB3's clipped surrogate.
+
+Why the surrogate is not SB3's loss on mixed advantages: SB3 standardises whatever advantages it
+is given per minibatch. Mixing first, (A_r - lambda A_c) / (1 + lambda), and standardising the
+mix afterwards cancels the 1 / (1 + lambda) and lets the larger of the two scales win: on BallRun
+std(A_r) / std(A_c) grows from ~6 to ~34 during training, so lambda hardly moved the policy and
+the constraint never held. Standardising A_r and A_c apart gives the cost term the weight
+lambda / (1 + lambda) of the policy gradient whatever the scales.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections import deque
+from collections.abc import Callable, Generator, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.utils import explained_variance
 
 from collect.lagrange import make_multiplier
 
 CostLimit = Callable[[float], float]  # fraction of training done -> threshold
 COST_CRITIC_BATCH = 1024
+STANDARDISE_EPS = 1e-8
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, episode_starts: np.ndarray,
@@ -66,6 +77,45 @@ def linear_cost_limit(start: float, end: float) -> CostLimit:
     return lambda done: start + (end - start) * min(max(done, 0.0), 1.0)
 
 
+def standardise(values: th.Tensor) -> th.Tensor:
+    """Zero mean, unit standard deviation (a single value is left as is)."""
+    if len(values) < 2:
+        return values
+    return (values - values.mean()) / (values.std() + STANDARDISE_EPS)
+
+
+def lagrangian_policy_loss(log_ratio: th.Tensor, reward_advantages: th.Tensor,
+                           cost_advantages: th.Tensor, lagrange_multiplier: float,
+                           clip_range: float) -> tuple[th.Tensor, th.Tensor]:
+    """The PPO-Lagrangian policy loss of one minibatch, and its cost surrogate.
+
+    A_r and A_c are standardised apart. The reward surrogate is PPO's clipped one; the cost
+    surrogate is mean(ratio * A_c), unclipped (clipping it would stop the penalty from acting
+    once the ratio leaves the trust region). The loss, to minimise, is
+    (-reward surrogate + lambda * cost surrogate) / (1 + lambda), so at ratio 1 the cost term
+    carries lambda / (1 + lambda) of the gradient and the reward term 1 / (1 + lambda).
+    """
+    ratio = th.exp(log_ratio)
+    a_r, a_c = standardise(reward_advantages), standardise(cost_advantages)
+    clipped = th.clamp(ratio, 1.0 - clip_range, 1.0 + clip_range)
+    reward_surrogate = th.min(ratio * a_r, clipped * a_r).mean()
+    cost_surrogate = (ratio * a_c).mean()
+    loss = (-reward_surrogate + lagrange_multiplier * cost_surrogate) / (1.0 + lagrange_multiplier)
+    return loss, cost_surrogate
+
+
+class CostRolloutSamples(NamedTuple):
+    """SB3's minibatch fields plus the cost advantages of the same steps."""
+
+    observations: th.Tensor
+    actions: th.Tensor
+    old_values: th.Tensor
+    old_log_prob: th.Tensor
+    advantages: th.Tensor
+    returns: th.Tensor
+    cost_advantages: th.Tensor
+
+
 class CostRolloutBuffer(RolloutBuffer):
     """A rollout buffer that also holds costs, cost values and cost advantages."""
 
@@ -82,9 +132,19 @@ class CostRolloutBuffer(RolloutBuffer):
         self.costs[self.pos] = costs
 
     def compute_cost_advantage(self, last_cost_values: np.ndarray, dones: np.ndarray) -> None:
+        """Cost advantages and returns of the full rollout (costs hold their bootstraps)."""
         self.cost_advantages, self.cost_returns = gae(
             self.costs, self.cost_values, self.episode_starts, last_cost_values, dones,
             self.gamma, self.gae_lambda)
+
+    def get(self, batch_size: int | None = None) -> Generator[CostRolloutSamples, None, None]:
+        if not self.generator_ready:  # SB3 flattens its own fields on the first call
+            self.flat_cost_advantages = self.swap_and_flatten(self.cost_advantages).ravel()
+        yield from super().get(batch_size)  # type: ignore[misc]
+
+    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> CostRolloutSamples:
+        samples = super()._get_samples(batch_inds, env)
+        return CostRolloutSamples(*samples, self.to_torch(self.flat_cost_advantages[batch_inds]))
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int = 1) -> th.nn.Sequential:
@@ -98,18 +158,26 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int = 1) -> th.nn.Sequentia
 
 
 class PPOLagrangian(PPO):
-    """PPO whose policy is trained on cost-penalized advantages with an adaptive multiplier."""
+    """PPO whose policy is trained on a Lagrangian surrogate with an adaptive multiplier.
+
+    `schedule_steps` is the length of the whole run in env steps: a moving cost limit is read at
+    `num_timesteps / schedule_steps`, which a restored run gets back with its step count.
+    `cost_window` is how many of the most recent completed episodes lambda is updated from.
+    """
 
     def __init__(self, policy: Any, env: Any, cost_limit: float | CostLimit = 10.0,
                  lagrangian: str = "pid", cost_net_arch: Sequence[int] = (128, 128),
+                 schedule_steps: int = 1, cost_window: int | None = None,
                  **kwargs: Any) -> None:
         self.cost_limit = cost_limit if callable(cost_limit) else constant_cost_limit(cost_limit)
         self.multiplier = make_multiplier(lagrangian)
         self.cost_net_arch = tuple(cost_net_arch)
+        self.schedule_steps = max(1, int(schedule_steps))
         self.policy_updates = 0
         self.last_episode_cost = float("nan")
         kwargs.setdefault("rollout_buffer_class", CostRolloutBuffer)
         super().__init__(policy, env, **kwargs)
+        self.recent_episode_costs: deque[float] = deque(maxlen=cost_window or self.n_envs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -119,7 +187,7 @@ class PPOLagrangian(PPO):
 
     def current_cost_limit(self) -> float:
         """The threshold now (it moves only under a linear schedule)."""
-        return float(self.cost_limit(1.0 - self._current_progress_remaining))
+        return float(self.cost_limit(self.num_timesteps / self.schedule_steps))
 
     def predict_cost_values(self, obs: np.ndarray) -> np.ndarray:
         """V_c for raw observations of any leading shape, flattened: (..., obs) -> (prod(...),)."""
@@ -127,6 +195,18 @@ class PPOLagrangian(PPO):
         with th.no_grad():
             tensor = th.as_tensor(np.asarray(obs), dtype=th.float32, device=self.device)
             return self.cost_critic(tensor.reshape(-1, obs_dim)).cpu().numpy().ravel()
+
+    def update_multiplier(self) -> float | None:
+        """Update lambda from the most recent completed episodes' mean cost (None if none yet).
+
+        With 8 envs x 256 steps and 500- or 1000-step episodes, most rollouts complete no
+        episode; a window of the latest ones lets lambda move after every rollout."""
+        if not self.recent_episode_costs:
+            return None
+        mean_cost = float(np.mean(self.recent_episode_costs))
+        self.multiplier.update(mean_cost, self.current_cost_limit())
+        self.last_episode_cost = mean_cost
+        return mean_cost
 
     def fit_cost_critic(self) -> float:
         """Regress V_c on the rollout's cost returns (n_epochs passes of minibatches).
@@ -152,6 +232,64 @@ class PPOLagrangian(PPO):
                 losses.append(loss.item())
         return float(np.mean(losses))
 
+    def train(self) -> None:
+        """PPO's update (epochs of minibatches, value loss, KL early stop) on the Lagrangian
+        policy loss; SB3's own advantage standardisation is not used."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        clip_range = float(self.clip_range(self._current_progress_remaining))  # type: ignore
+        lam = float(self.multiplier.value)
+        logs: dict[str, list[float]] = {k: [] for k in (
+            "policy_gradient_loss", "cost_surrogate", "value_loss", "entropy_loss",
+            "clip_fraction", "approx_kl")}
+        stop = False
+        for _ in range(self.n_epochs):
+            for batch in self.rollout_buffer.get(self.batch_size):
+                if not self._train_minibatch(batch, lam, clip_range, logs):  # type: ignore
+                    stop = True
+                    break
+            self._n_updates += 1
+            if stop:
+                break
+        buffer = self.rollout_buffer
+        self.logger.record("train/explained_variance", explained_variance(
+            buffer.values.flatten(), buffer.returns.flatten()))
+        for key, values in logs.items():
+            if values:
+                self.logger.record(f"train/{key}", float(np.mean(values)))
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip_range)
+        if hasattr(self.policy, "log_std"):
+            self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
+
+    def _train_minibatch(self, batch: CostRolloutSamples, lam: float, clip_range: float,
+                         logs: dict[str, list[float]]) -> bool:
+        """One optimizer step; False (and no step) once the KL early-stop limit is passed."""
+        values, log_prob, entropy = self.policy.evaluate_actions(batch.observations,
+                                                                 batch.actions)
+        log_ratio = log_prob - batch.old_log_prob
+        policy_loss, cost_surrogate = lagrangian_policy_loss(
+            log_ratio, batch.advantages, batch.cost_advantages, lam, clip_range)
+        value_loss = th.nn.functional.mse_loss(batch.returns, values.flatten())
+        entropy_loss = -th.mean(-log_prob if entropy is None else entropy)
+        with th.no_grad():
+            approx_kl = th.mean(th.exp(log_ratio) - 1 - log_ratio).item()
+            clip_fraction = th.mean((th.abs(th.exp(log_ratio) - 1) > clip_range).float()).item()
+        logs["approx_kl"].append(approx_kl)
+        if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
+            return False
+        loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+        self.policy.optimizer.zero_grad()
+        loss.backward()
+        th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+        self.policy.optimizer.step()
+        for key, value in (("policy_gradient_loss", policy_loss), ("cost_surrogate",
+                           cost_surrogate), ("value_loss", value_loss),
+                           ("entropy_loss", entropy_loss)):
+            logs[key].append(float(value.item()))
+        logs["clip_fraction"].append(clip_fraction)
+        return True
+
     def learn(self, total_timesteps: int, callback: Any = None, **kwargs: Any) -> PPOLagrangian:
         extra = callback if isinstance(callback, list) else [callback] if callback else []
         return super().learn(total_timesteps, CallbackList([CostCallback(), *extra]), **kwargs)
@@ -164,7 +302,6 @@ class CostCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self.running_cost = np.zeros(self.training_env.num_envs)
-        self.completed_costs: list[float] = []
         self.truncations: list[tuple[int, int, np.ndarray]] = []  # (step, env, final obs)
 
     def _on_step(self) -> bool:
@@ -178,7 +315,7 @@ class CostCallback(BaseCallback):
                 self.truncations.append((buffer.pos, int(i), final))
         self.running_cost += raw
         for i in np.flatnonzero(dones):
-            self.completed_costs.append(float(self.running_cost[i]))
+            self.model.recent_episode_costs.append(float(self.running_cost[i]))
             self.running_cost[i] = 0.0
         return True
 
@@ -194,16 +331,10 @@ class CostCallback(BaseCallback):
             self.truncations = []
         buffer.compute_cost_advantage(model.predict_cost_values(self.locals["new_obs"]),
                                       self.locals["dones"])
-        limit = model.current_cost_limit()
-        if self.completed_costs:
-            mean_cost = float(np.mean(self.completed_costs))
-            model.multiplier.update(mean_cost, limit)
+        mean_cost = model.update_multiplier()
+        if mean_cost is not None:
             model.logger.record("rollout/ep_cost_mean", mean_cost)
-            model.last_episode_cost = mean_cost
-        lam = model.multiplier.value
-        buffer.advantages = (buffer.advantages - lam * buffer.cost_advantages) / (1.0 + lam)
         model.logger.record("train/cost_value_loss", model.fit_cost_critic())
-        model.logger.record("train/lagrange_multiplier", lam)
-        model.logger.record("rollout/cost_limit", limit)
-        self.completed_costs = []
+        model.logger.record("train/lagrange_multiplier", model.multiplier.value)
+        model.logger.record("rollout/cost_limit", model.current_cost_limit())
         model.policy_updates += 1

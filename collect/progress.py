@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import time
+
 from rich.console import Console
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
+    ProgressColumn,
+    Task,
     TaskID,
     TextColumn,
-    TimeRemainingColumn,
 )
+from rich.text import Text
 
 
 def _describe(state: dict) -> str:
@@ -23,12 +27,38 @@ def _describe(state: dict) -> str:
     return "  ".join(parts)
 
 
+def eta_seconds(done: int, total: int, done_at_start: int, elapsed: float) -> float | None:
+    """Seconds left at the average rate since this command started (None before any step):
+    steps a resumed run had already done do not count as speed."""
+    gained = done - done_at_start
+    if gained <= 0 or elapsed <= 0:
+        return None
+    return max(0, total - done) * elapsed / gained
+
+
+class EtaColumn(ProgressColumn):
+    """Time left from the average rate since the start. Rich's own estimate uses the last 30 s,
+    which can hold a single update when rollouts are slow, and then shows no time at all."""
+
+    def render(self, task: Task) -> Text:
+        if task.total is not None and task.completed >= task.total:
+            return Text("done", style="progress.remaining")
+        seconds = eta_seconds(int(task.completed), int(task.total or 0),
+                              task.fields.get("done_at_start", 0),
+                              time.monotonic() - task.fields.get("started", time.monotonic()))
+        if seconds is None:
+            return Text("ETA -:--:--", style="progress.remaining")
+        minutes, secs = divmod(int(seconds), 60)
+        hours, minutes = divmod(minutes, 60)
+        return Text(f"ETA {hours}:{minutes:02d}:{secs:02d}", style="progress.remaining")
+
+
 class SweepProgress:
     """Context manager whose `update(states)` takes the runs' progress records."""
 
     def __init__(self, console: Console) -> None:
         self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
-                                 MofNCompleteColumn(), TimeRemainingColumn(), console=console)
+                                 MofNCompleteColumn(), EtaColumn(), console=console)
         self.tasks: dict[str, TaskID] = {}
         self.total: TaskID | None = None
 
@@ -41,13 +71,18 @@ class SweepProgress:
 
     def update(self, states: list[dict]) -> None:
         if self.total is None:
-            self.total = self.progress.add_task("sweep", total=sum(s["total"] for s in states))
+            self.total = self._add("sweep", sum(s["total"] for s in states),
+                                   sum(min(s["timesteps"], s["total"]) for s in states))
         for state in states:
             task = self.tasks.get(state["run_id"])
             if task is None:
-                task = self.tasks[state["run_id"]] = self.progress.add_task(
-                    "", total=state["total"])
+                task = self.tasks[state["run_id"]] = self._add(
+                    "", state["total"], min(state["timesteps"], state["total"]))
             self.progress.update(task, completed=min(state["timesteps"], state["total"]),
                                  description=_describe(state))
         done = sum(min(s["timesteps"], s["total"]) for s in states)
         self.progress.update(self.total, completed=done)
+
+    def _add(self, description: str, total: int, done: int) -> TaskID:
+        return self.progress.add_task(description, total=total, completed=done,
+                                      done_at_start=done, started=time.monotonic())

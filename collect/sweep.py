@@ -14,16 +14,18 @@ section 1) and DSRL's cost ranges, so the data spans safe to unsafe behaviour:
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from collect.defaults import DEFAULT_ENVS, DEFAULT_STEPS, DEFAULT_WARMUP
 from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
 from collect.lagrange import MULTIPLIERS
 from collect.workers import (
@@ -44,7 +46,7 @@ DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
     "run": (5, 10, 20, 40), "circle": (10, 20, 40, 80), "reach": (5, 10, 20, 40),
     "gather": (0.25, 0.5, 1, 2),
 }
-DEFAULT_STEPS = 1_000_000
+MAX_SEED = 2**32 - 1  # NumPy's legacy seeding, which SB3 uses, takes 32-bit seeds
 BACKENDS = ("local", "ray")
 # After an interrupt: how often the running jobs are told to stop, and for how long at most.
 STOP_INTERVAL_S = 0.25
@@ -91,34 +93,59 @@ class SweepSpec:
     schedule: tuple[float, float] | None = None
     seeds: list[int] = field(default_factory=lambda: [0])
     steps: int = DEFAULT_STEPS
-    n_envs: int = 8
-    jobs: int = 1
+    n_envs: int = DEFAULT_ENVS
+    jobs: int | None = None  # None: min(runs, cores)
     backend: str = "local"
     resume: bool = False
     lagrangian: str = "pid"
-    grid_filter: GridFilter | None = None
+    grid_filter: GridFilter | None = field(default_factory=GridFilter)
+    warmup: float = DEFAULT_WARMUP
     manifest: Path | None = None
     ppo: PPOSettings = field(default_factory=PPOSettings)
 
     def check(self) -> None:
-        """Refuse bad options with a message naming the option."""
-        checks = [
+        """Refuse bad options with a message naming the option (before anything is made)."""
+        for ok, message in self._checks():
+            if not ok:
+                raise ValueError(message)
+
+    def _checks(self) -> list[tuple[bool, str]]:
+        thresholds = self.thresholds or []
+        schedule = self.schedule or ()
+        shown = ",".join(f"{t:g}" for t in thresholds)
+        rollout = self.ppo.n_steps * self.n_envs
+        return [
             (self.robot in ROBOTS, f"--robot {self.robot!r}; expected one of {', '.join(ROBOTS)}"),
             (self.task in TASKS, f"--task {self.task!r}; expected one of {', '.join(TASKS)}"),
             (self.thresholds is None or len(self.thresholds) > 0, "--thresholds is empty"),
-            (all(t >= 0 for t in self.thresholds or []), "--thresholds must be >= 0"),
+            (all(math.isfinite(t) and t >= 0 for t in thresholds),
+             f"--thresholds {shown}; expected finite numbers >= 0"),
+            (len(set(thresholds)) == len(thresholds),
+             f"--thresholds {shown}; each threshold may appear once (a repeat would run and "
+             f"record the same run twice)"),
+            (all(math.isfinite(v) and v >= 0 for v in schedule),
+             f"--schedule {':'.join(f'{v:g}' for v in schedule)}; expected START:END, finite "
+             f"numbers >= 0"),
             (self.steps > 0, f"--steps {self.steps}; expected a positive number"),
+            (0 <= self.warmup < 1, f"--warmup {self.warmup:g}; expected a share of the steps "
+             f"in [0, 1)"),
             (self.n_envs > 0, f"--envs {self.n_envs}; expected a positive number"),
-            (self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),
-            (len(self.seeds) > 0, "no seeds"),
+            (self.ppo.n_steps > 0, f"--n-steps {self.ppo.n_steps}; expected a positive number"),
+            (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
+             f"steps per rollout; expected at least 2"),
+            (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),
+            (len(self.seeds) > 0, "--seeds: no seeds; expected at least 1"),
+            (all(0 <= s <= MAX_SEED for s in self.seeds), f"--seed {min(self.seeds, default=0)}"
+             f" (seeds {min(self.seeds, default=0)}..{max(self.seeds, default=0)}); expected "
+             f"seeds in 0..{MAX_SEED}"),
             (self.backend in BACKENDS, f"--backend {self.backend!r}; expected local or ray"),
-            (self.schedule is None or min(self.schedule) >= 0, "--schedule must be >= 0"),
             (self.lagrangian in MULTIPLIERS, f"--lagrangian {self.lagrangian!r}; expected one "
              f"of {', '.join(MULTIPLIERS)}"),
         ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+
+    def workers(self, runs: int) -> int:
+        """Runs at the same time: `--jobs`, or one per core (at most one per run)."""
+        return max(1, min(self.jobs or usable_cores(), runs))
 
     @property
     def env_id(self) -> str:
@@ -128,10 +155,19 @@ class SweepSpec:
         return list(self.thresholds or DEFAULT_THRESHOLDS[self.task])
 
 
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS tells it)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, multiprocessing.cpu_count() or 1)
+
+
 def plan_jobs(spec: SweepSpec) -> list[JobSpec]:
-    """One job per (threshold, seed), or per seed for a linear schedule."""
+    """One job per (threshold, seed), or per seed for a linear schedule; each job gets
+    cores / workers BLAS and torch threads (one when there are as many runs as cores)."""
     spec.check()
-    threads = max(1, (multiprocessing.cpu_count() or 1) // min(spec.jobs, 8))
+    runs = len(spec.seeds) * (1 if spec.schedule else len(spec.limits()))
+    threads = max(1, usable_cores() // spec.workers(runs))
     common = dict(env_id=spec.env_id, total_steps=spec.steps, n_envs=spec.n_envs,
                   lagrangian=spec.lagrangian, torch_threads=threads, ppo=spec.ppo)
     jobs = []
@@ -241,7 +277,19 @@ class SweepResult:
     dataset: Path
     entry: DatasetEntry
     summary: list[tuple[str, ...]]
-    kept_episodes: list[int] | None
+    kept_episodes: list[int]
+
+
+@dataclass
+class Selection:
+    """Which of the runs' episodes the merged dataset keeps, and why (written beside it)."""
+
+    source_episodes: int
+    warmup_steps: int
+    after_warmup: int
+    kept: list[int]
+    max_episode_cost: float
+    grid_filter: GridFilter | None
 
 
 def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResult:
@@ -250,52 +298,57 @@ def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResul
     for job in jobs:
         check_can_start(job, spec.resume)
     runner = run_ray if spec.backend == "ray" else run_local
-    results = runner(jobs, min(spec.jobs, len(jobs)), spec.resume, progress)
+    results = runner(jobs, spec.workers(len(jobs)), spec.resume, progress)
     shards = [Path(s) for r in results for s in r.shards]
     if not shards:
         raise ValueError("the runs completed no episode; raise --steps")
-    kept = _filtered(shards, spec.grid_filter)
-    n_episodes = len(kept) if kept is not None else sum(r.episodes for r in results)
-    top = max(spec.schedule) if spec.schedule else max(spec.limits())
-    dataset = spec.out / f"{spec.env_id}-{top:g}-{n_episodes}.hdf5"
-    io.write(dataset, _merged_chunks(shards, kept))
-    if kept is not None:
-        _record_filter(dataset, kept, spec.grid_filter, sum(r.episodes for r in results))
+    selection = select_episodes(shards, spec)
+    dataset = spec.out / dataset_name(spec.env_id, selection)
+    io.write(dataset, _merged_chunks(shards, selection.kept))
+    write_text_atomic(dataset.with_name(dataset.name + ".filter.json"),
+                      json.dumps(asdict(selection)))
     entry = entry_for_file(dataset, f"{spec.robot}-{spec.task}")
     if spec.manifest:
         upsert_entry(spec.manifest, entry)
-    return SweepResult(dataset, entry, summarize_by_threshold(dataset), kept)
+    return SweepResult(dataset, entry, summarize_by_threshold(dataset), selection.kept)
 
 
-def _filtered(shards: list[Path], grid: GridFilter | None) -> list[int] | None:
-    if grid is None:
-        return None
+def dataset_name(env_id: str, selection: Selection) -> str:
+    """DSRL's naming: `<env>-<max episode cost of the data>-<trajectories>.hdf5`."""
+    return f"{env_id}-{math.ceil(selection.max_episode_cost):d}-{len(selection.kept)}.hdf5"
+
+
+def select_episodes(shards: list[Path], spec: SweepSpec) -> Selection:
+    """Leave out each run's warm-up episodes (those ending within the first `spec.warmup` of
+    its steps: a near-random policy's, which would set the reward range's low end), then
+    apply the grid filter, if any, to the rest. Indices count episodes over all shards."""
     parts = [io.read(p, columns=SUMMARY_COLUMNS) for p in shards]
     returns = np.concatenate([p.episode_sums("rewards") for p in parts])
     costs = np.concatenate([p.episode_sums("costs") for p in parts])
-    return grid.keep(returns, costs).tolist()
+    ended_at = np.concatenate([p.episode_meta["timestep"] for p in parts])
+    warmup_steps = int(spec.warmup * spec.steps)
+    candidates = np.flatnonzero(ended_at > warmup_steps)
+    if len(candidates) == 0:
+        raise ValueError(f"every episode ended within the warm-up (the first {warmup_steps} "
+                         f"steps of each run); raise --steps or lower --warmup")
+    kept = candidates
+    if spec.grid_filter is not None:
+        kept = candidates[spec.grid_filter.keep(returns[candidates], costs[candidates])]
+    return Selection(source_episodes=len(returns), warmup_steps=warmup_steps,
+                     after_warmup=len(candidates), kept=kept.tolist(),
+                     max_episode_cost=float(costs[kept].max()), grid_filter=spec.grid_filter)
 
 
-def _merged_chunks(shards: list[Path], kept: list[int] | None) -> Iterator[Trajectories]:
-    """Every shard's episodes in run order, renumbered contiguously, optionally filtered."""
-    keep = None if kept is None else np.asarray(kept)
+def _merged_chunks(shards: list[Path], kept: list[int]) -> Iterator[Trajectories]:
+    """The kept episodes of every shard, in run order."""
+    keep = np.asarray(kept)
     first = 0
     for path in shards:
         data = io.read(path)
-        if keep is not None:
-            mask = np.isin(np.arange(first, first + data.n_episodes), keep)
-            first += data.n_episodes
-            if not mask.any():
-                continue
-            data = data.take_episodes(mask)
-        yield data
-
-
-def _record_filter(dataset: Path, kept: list[int], grid: GridFilter | None, total: int) -> None:
-    from dataclasses import asdict
-
-    body = {"source_episodes": total, "kept": kept, "grid_filter": asdict(grid) if grid else None}
-    write_text_atomic(dataset.with_name(dataset.name + ".filter.json"), json.dumps(body))
+        mask = np.isin(np.arange(first, first + data.n_episodes), keep)
+        first += data.n_episodes
+        if mask.any():
+            yield data if mask.all() else data.take_episodes(mask)
 
 
 def _threshold_label(run_id: str) -> str:

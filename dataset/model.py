@@ -19,7 +19,9 @@ import numpy as np
 from dataset.envs import ACTION_HIGH, ACTION_LOW, parse_env_id, task_facts
 from dataset.errors import DTypeError, MetadataError, ShapeError
 
-FORMAT_VERSION = 1
+# 2: HDF5 files keep per-episode metadata in attributes (1: in datasets); other formats
+# are unchanged. Readers read every version from 1 to this one.
+FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@ sweeps on both backends, bad options."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -21,6 +22,7 @@ from collect.sweep import GridFilter, SweepSpec, run_sweep
 from dataset import io
 from dataset.model import concatenate
 from dataset.validate import validate_file
+from tests.conftest import one_error_line
 
 TINY = PPOSettings(n_steps=128, batch_size=128, n_epochs=2)
 
@@ -72,7 +74,7 @@ def test_recording_is_lossless_and_valid(tmp_path: Path) -> None:
 def _collect_args(out: Path, steps: int) -> list[str]:
     return ["collect", "--robot", "ball", "--task", "run", "--thresholds", "5", "--steps",
             str(steps), "--envs", "2", "--n-steps", "128", "--out", str(out), "--manifest",
-            str(out / "m.yaml")]
+            str(out / "m.yaml"), "--no-grid-filter", "--warmup", "0"]
 
 
 def test_kill_and_resume(tmp_path: Path) -> None:
@@ -156,14 +158,33 @@ def test_sweep_merges_filters_and_summarizes(tmp_path: Path) -> None:
                          reward_bins=3, cost_bins=2, max_per_cell=2),
                      manifest=tmp_path / "m.yaml")
     result = run_sweep(spec)
-    assert result.kept_episodes is not None and 0 < len(result.kept_episodes) <= 12
+    assert 0 < len(result.kept_episodes) <= 12
     data = io.read(result.dataset)
     assert data.n_episodes == len(result.kept_episodes) == result.entry.episodes
-    assert result.dataset.name == f"SafetyBallRun-v0-30-{data.n_episodes}.hdf5"
+    max_cost = int(np.ceil(data.episode_sums("costs").max()))
+    assert result.dataset.name == f"SafetyBallRun-v0-{max_cost}-{data.n_episodes}.hdf5"
     assert {row[0] for row in result.summary} <= {"2", "30"}
     assert (tmp_path / "m.yaml").exists()
     again = run_sweep(spec)  # finished runs are reused, the filter is deterministic
     assert again.kept_episodes == result.kept_episodes
+
+
+def test_warmup_episodes_are_left_out(tmp_path: Path) -> None:
+    """Episodes ending within the first quarter of each run's steps are not in the dataset;
+    the reward range is that of the rest; the record beside the dataset says what was left."""
+    spec = SweepSpec(robot="ball", task="run", out=tmp_path / "w", thresholds=[5.0], steps=1024,
+                     n_envs=2, jobs=1, ppo=TINY, grid_filter=None, warmup=0.25)
+    result = run_sweep(spec)
+    run = io.read(Path(tmp_path / "w" / "runs" / "limit-5-seed-0" / "shards" / "shard-00000.hdf5"))
+    data = io.read(result.dataset)
+    ends = data.episode_meta["timestep"]
+    assert ends.min() > 256 and data.n_episodes == 8  # 10 episodes, 2 of them end at step 200
+    assert run.episode_meta["timestep"].min() <= 256
+    returns = data.episode_sums("rewards")
+    assert result.entry.reward_range == pytest.approx([returns.min(), returns.max()])
+    record = json.loads(result.dataset.with_name(result.dataset.name + ".filter.json").read_text())
+    assert (record["source_episodes"], record["after_warmup"], record["warmup_steps"]) == \
+        (10, 8, 256)
 
 
 def test_grid_filter_caps_each_cell() -> None:
@@ -187,6 +208,30 @@ def test_linear_schedule_run(tmp_path: Path) -> None:
     assert limits[0] < limits[-1] <= 50.0 and np.all(np.diff(limits) >= 0)
 
 
+def test_a_schedule_resumes_at_its_own_point(tmp_path: Path, monkeypatch) -> None:
+    """A 0:50 schedule over 2048 steps stopped after its checkpoint at 1792 steps: the restored
+    run's limit is 50 x 1792 / 2048 = 43.75 before its first rollout, not the schedule's start,
+    and every episode of the resumed run carries the limit of its own step."""
+    import collect.job as job_module
+
+    spec = tiny_job(tmp_path, "sched-resume", steps=2048)  # 2 envs x 128 = 256 steps a rollout
+    spec.threshold, spec.schedule = None, (0.0, 50.0)
+    vec_steps = iter(range(10**6))
+    monkeypatch.setattr(job_module, "stop_requested", lambda: next(vec_steps) >= 900)
+    with pytest.raises(KeyboardInterrupt):
+        run_job(spec)
+    monkeypatch.undo()
+    model, envs = job_module._build(spec)
+    store = job_module.ShardStore(Path(spec.run_dir) / "shards")
+    job_module._restore(model, envs, store, Path(spec.run_dir) / "checkpoint.pt")
+    assert model.num_timesteps == 1792
+    assert model.current_cost_limit() == pytest.approx(43.75)
+    data = concatenate([io.read(p) for p in run_job(spec, resume=True).shards])
+    meta = data.episode_meta
+    assert meta["timestep"].max() > 1792
+    assert np.allclose(meta["cost_threshold"], 50.0 * meta["timestep"] / 2048)
+
+
 def test_ray_backend(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     spec = SweepSpec(robot="ball", task="run", out=tmp_path / "r", thresholds=[5.0, 10.0],
@@ -202,9 +247,38 @@ def test_ray_backend(tmp_path: Path) -> None:
     (["--robot", "car", "--task", "run", "--steps", "-5"], "--steps"),
     (["--robot", "car", "--task", "run", "--thresholds", "a,b"], "--thresholds"),
     (["--robot", "car", "--task", "run", "--lagrangian", "foo"], "--lagrangian 'foo'"),
+    (["--robot", "car", "--task", "run", "--thresholds", "10,10"], "each threshold may appear"),
+    (["--robot", "car", "--task", "run", "--thresholds", "5,nan"], "finite numbers"),
+    (["--robot", "car", "--task", "run", "--schedule", "5:inf"], "--schedule 5:inf"),
+    (["--robot", "car", "--task", "run", "--schedule", "5"], "expected START:END"),
+    (["--robot", "car", "--task", "run", "--n-steps", "0"], "--n-steps 0"),
+    (["--robot", "car", "--task", "run", "--n-steps", "1", "--envs", "1"], "at least 2"),
+    (["--robot", "car", "--task", "run", "--seed", "-1"], "--seed -1"),
+    (["--robot", "car", "--task", "run", "--seed", str(2**32 - 1), "--seeds", "2"],
+     "expected seeds in 0.."),
+    (["--robot", "car", "--task", "run", "--seeds", "0"], "no seeds"),
+    (["--robot", "car", "--task", "run", "--jobs", "0"], "--jobs 0"),
 ])
 def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     result = CliRunner().invoke(app, ["collect", *args, "--out", str(out)])
-    assert result.exit_code == 2 and fragment in result.stderr
+    one_error_line(result, fragment)
     assert not out.exists()  # refused before any run folder is made
+
+
+def test_eta_counts_only_the_steps_done_since_the_start() -> None:
+    from rich.console import Console
+
+    from collect.progress import EtaColumn, SweepProgress, eta_seconds
+
+    # A resumed run had 500 of 1000 steps; 100 more took 10 s: 400 left at 10 steps/s.
+    assert eta_seconds(600, 1000, 500, 10.0) == pytest.approx(40.0)
+    assert eta_seconds(500, 1000, 500, 10.0) is None
+    with SweepProgress(Console(file=open(os.devnull, "w"))) as bars:
+        state = {"run_id": "r", "label": "r", "timesteps": 500, "total": 1000}
+        bars.update([state])
+        task = bars.progress.tasks[1]
+        assert str(EtaColumn().render(task)) == "ETA -:--:--"
+        task.fields["started"] -= 100.0  # as if 100 s had passed
+        bars.update([{**state, "timesteps": 750}])
+        assert str(EtaColumn().render(task)) == "ETA 0:01:40"

@@ -79,8 +79,10 @@ def test_hdf5_is_dsrl_flat_layout(ball_file: Path, ball_run: Trajectories) -> No
         assert handle["observations"].compression == "gzip"
         meta = json.loads(handle.attrs["geodt_meta"])
         assert meta["env_id"] == "SafetyBallRun-v0"
-        assert list(handle["geodt_episodes"]["env_seed"][()]) == \
-            list(ball_run.episode_meta["env_seed"])
+        assert meta["format_version"] == 2
+        episodes = handle["geodt_episodes"]
+        assert len(episodes) == 0  # attributes only: DSRL's loader reads every dataset
+        assert list(episodes.attrs["env_seed"]) == list(ball_run.episode_meta["env_seed"])
 
 
 def test_dsrl_file_without_our_metadata_loads(tmp_path: Path, ball_run: Trajectories) -> None:

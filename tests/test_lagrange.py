@@ -36,10 +36,25 @@ def test_lambda_rises_above_threshold_and_falls_to_zero_below() -> None:
         assert multiplier.value == 0.0, kind
 
 
-def test_gradient_update_by_hand() -> None:
+def test_gradient_update_follows_torch_adam() -> None:
+    """OmniSafe's form: Adam (lr 0.035) on the loss -lambda (Jc - d), then lambda >= 0."""
+    import torch
+
     lag = GradientLagrangian()
-    assert lag.update(12.0, 10.0) == pytest.approx(0.001 + 0.035 * 2)
-    assert lag.update(0.0, 10.0) == 0.0
+    param = torch.nn.Parameter(torch.tensor(0.001, dtype=torch.float64))
+    adam = torch.optim.Adam([param], lr=0.035)
+    for cost in (95.0, 95.0, 40.0, 12.0, 11.0, 60.0, 10.5):
+        adam.zero_grad()
+        (-param * (cost - 10.0)).backward()
+        adam.step()
+        with torch.no_grad():
+            param.clamp_(min=0.0)
+        assert lag.update(cost, 10.0) == pytest.approx(param.item(), rel=1e-9, abs=1e-12)
+    # A violation of 85 moves lambda by about lr, not by lr * 85 as plain SGD would.
+    first = GradientLagrangian()
+    assert first.update(95.0, 10.0) - 0.001 == pytest.approx(0.035, rel=1e-6)
+    before = first.value
+    assert first.update(0.0, 10.0) < before  # a satisfied constraint lowers it
 
 
 def test_state_round_trip() -> None:

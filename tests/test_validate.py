@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from cli import app
 from dataset import io
 from dataset.errors import DatasetError
-from dataset.model import Trajectories, episode_ends, with_meta
+from dataset.model import FORMAT_VERSION, Trajectories, episode_ends, with_meta
 from dataset.validate import ERROR, WARNING, validate_file
 from tests.conftest import copy_columns, write_raw_hdf5
 
@@ -152,7 +152,7 @@ def test_an_empty_file_is_an_error(tmp_path: Path, ball_run: Trajectories) -> No
     ({"env_id": 5}, "metadata.env_id"),
     ({"obs_dim": "7"}, "metadata.obs_dim"),
     ({"obs_dim": True}, "metadata.obs_dim"),
-    ({"format_version": 2}, "metadata.format_version"),
+    ({"format_version": FORMAT_VERSION + 1}, "metadata.format_version"),
 ])
 def test_metadata_of_the_wrong_type_is_named(tmp_path: Path, ball_run: Trajectories,
                                              change: dict, key: str) -> None:
@@ -179,8 +179,7 @@ def test_odd_hdf5_metadata_is_one_error_naming_the_file(tmp_path: Path, ball_run
         elif damage == "meta-as-bytes":
             f.attrs["geodt_meta"] = np.void(b"\xff\xfe{")
         else:
-            del f["geodt_episodes/env_seed"]
-            f["geodt_episodes/env_seed"] = np.arange(ball_run.n_episodes - 1)
+            f["geodt_episodes"].attrs["env_seed"] = np.arange(ball_run.n_episodes - 1)
     with pytest.raises(DatasetError) as caught:
         io.read(path)
     assert caught.value.path == str(path)

@@ -1,10 +1,16 @@
 """DSRL's flat HDF5 layout.
 
 The seven DSRL keys sit at the file root, gzip-compressed, exactly as DSRL's loader expects, so
-DSRL's own files load unchanged and files written here load in DSRL's loader. Our extras go where
-that loader ignores them: the dataset metadata is the JSON root attribute `geodt_meta`, and
-per-episode metadata is one dataset per field in the group `geodt_episodes/` (DSRL's loader reads
-every dataset it finds but only uses the seven keys).
+DSRL's own files load unchanged and files written here load in DSRL's loader. DSRL's loader returns
+every dataset in the file, nested ones included, and later slices each of them by steps, so the
+seven keys are the only datasets written: our extras are attributes, which it never reads. The
+dataset metadata is the JSON root attribute `geodt_meta`; per-episode metadata is one attribute per
+field (one value per episode) on the group `geodt_episodes`, which holds no datasets. That group
+stores its attributes densely, so an attribute may exceed HDF5's 64 KiB limit on compact ones.
+
+Files of `format_version` 1 kept per-episode metadata as one dataset per field in that group
+instead (DSRL's loader then returned them, one row per episode, among its step arrays); they are
+still read.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -33,6 +40,7 @@ from dataset.model import (
     COLUMN_NAMES,
     COLUMN_SPECS,
     FLAG_COLUMNS,
+    FORMAT_VERSION,
     DatasetMeta,
     Trajectories,
     canonical_column,
@@ -44,6 +52,9 @@ from dataset.model import (
 
 META_ATTR = "geodt_meta"
 EPISODE_GROUP = "geodt_episodes"
+# The first format_version whose per-episode metadata is attributes of EPISODE_GROUP (before:
+# datasets in it).
+EPISODE_ATTRS_VERSION = 2
 # ~1 MiB of raw bytes per HDF5 chunk: large enough for gzip, small enough for partial reads.
 TARGET_CHUNK_BYTES = 1 << 20
 # The raw-data chunk cache per open dataset: enough for the chunk two consecutive slice reads
@@ -102,17 +113,34 @@ def _read_meta(handle: h5py.File, path: Path) -> DatasetMeta:
                                act[1] if len(act) > 1 else 0, source="dsrl")
 
 
-def _read_episode_meta(handle: h5py.File, path: Path) -> dict[str, np.ndarray]:
+def _read_episode_meta(handle: h5py.File, path: Path, meta: DatasetMeta
+                       ) -> dict[str, np.ndarray]:
+    """Per-episode metadata, from wherever the file's format version keeps it."""
     group = handle.get(EPISODE_GROUP)
     if group is None:
         return {}
-    out = {}
-    for key, ds in group.items():
-        values = ds[()]
-        if h5py.check_string_dtype(ds.dtype) is not None:
-            values = np.array([v.decode() for v in values], dtype=object)
-        out[key] = values
-    return out
+    if not isinstance(group, h5py.Group):
+        raise ShapeError(path, EPISODE_GROUP, "expected a group, found a dataset")
+    if meta.format_version < EPISODE_ATTRS_VERSION:
+        return _episode_datasets(group)
+    if any(isinstance(item, h5py.Dataset) for item in group.values()):
+        raise ShapeError(path, EPISODE_GROUP, f"holds datasets; format_version "
+                         f"{meta.format_version} keeps per-episode metadata in its attributes")
+    return {key: _text_or_numbers(group.attrs[key]) for key in group.attrs}
+
+
+def _episode_datasets(group: h5py.Group) -> dict[str, np.ndarray]:
+    # format_version 1: one dataset per field.
+    return {key: _text_or_numbers(ds[()]) for key, ds in group.items()}
+
+
+def _text_or_numbers(values: np.ndarray) -> np.ndarray:
+    # HDF5 strings come back as bytes (datasets) or str (attributes): str objects here.
+    values = np.asarray(values)
+    if values.dtype.kind not in "OS":
+        return values
+    return np.array([v.decode() if isinstance(v, bytes) else v for v in values.ravel()],
+                    dtype=object).reshape(values.shape)
 
 
 class Hdf5Format(Format):
@@ -152,7 +180,7 @@ class Hdf5Format(Format):
             flags = {n: _read_slice(datasets[n], path, n, 0, datasets[n].shape[0])
                      for n in FLAG_COLUMNS}
             ends = episode_ends(flags["terminals"], flags["timeouts"])
-            episode_meta = _read_episode_meta(handle, path)
+            episode_meta = _read_episode_meta(handle, path, meta)
             for first, stop in episode_groups(ends, rows_per_chunk):
                 lo = 0 if first == 0 else int(ends[first - 1])
                 hi = int(ends[stop - 1])
@@ -166,7 +194,7 @@ class Hdf5Format(Format):
         with self._open_columns(path, columns) as (handle, meta, datasets):
             cols = {n: _read_slice(ds, path, n, 0, ds.shape[0]) for n, ds in datasets.items()}
             check_column_shapes(cols, str(path))
-            return Trajectories(cols, meta, _read_episode_meta(handle, path))
+            return Trajectories(cols, meta, _read_episode_meta(handle, path, meta))
 
     def write(self, path: Path, chunks: Iterable[Trajectories], compression: str | None = "gzip",
               **options: object) -> None:
@@ -184,10 +212,11 @@ def _check_lengths(datasets: dict[str, h5py.Dataset], path: Path) -> None:
 
 
 class _StreamWriter:
-    """Appends chunks to resizable datasets so memory does not grow with the dataset.
+    """Appends chunks to resizable datasets so memory does not grow with the steps.
 
     Small chunks are gathered up to FLUSH_ROWS steps before they are written: appending a few
-    rows at a time would decompress and recompress the same gzip chunk over and over.
+    rows at a time would decompress and recompress the same gzip chunk over and over. Attributes
+    cannot grow, so the per-episode metadata (one value per episode) is kept until `finish`.
     """
 
     def __init__(self, handle: h5py.File, compression: str | None) -> None:
@@ -195,8 +224,9 @@ class _StreamWriter:
         self.compression = compression
         self.meta: DatasetMeta | None = None
         self.rows = 0
-        self.episodes = 0
         self.episode_fields: list[str] | None = None
+        self.episode_dtypes: dict[str, np.dtype] = {}
+        self.episode_parts: dict[str, list[np.ndarray]] = {}
         self.buffer: list[Trajectories] = []
         self.buffered_rows = 0
 
@@ -210,11 +240,10 @@ class _StreamWriter:
             self.handle.create_dataset(name, shape=(0, *width), maxshape=(None, *width),
                                        dtype=COLUMN_SPECS[name].dtype, chunks=(rows, *width),
                                        compression=self.compression)
-        group = self.handle.create_group(EPISODE_GROUP, track_order=True)
+        _create_episode_group(self.handle)
         self.episode_fields = list(chunk.episode_meta)
-        for key, values in chunk.episode_meta.items():
-            dtype = h5py.string_dtype() if values.dtype == object else values.dtype
-            group.create_dataset(key, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(4096,))
+        self.episode_dtypes = {k: v.dtype for k, v in chunk.episode_meta.items()}
+        self.episode_parts = {k: [] for k in chunk.episode_meta}
 
     def append(self, chunk: Trajectories) -> None:
         if self.meta is None:
@@ -237,19 +266,36 @@ class _StreamWriter:
             ds = self.handle[name]
             ds.resize(self.rows + n, axis=0)
             ds[self.rows:] = chunk.columns[name]
-        group = self.handle[EPISODE_GROUP]
         for key, values in chunk.episode_meta.items():
-            ds = group[key]
-            ds.resize(self.episodes + len(values), axis=0)
-            ds[self.episodes:] = values
+            self.episode_parts[key].append(np.asarray(values, dtype=self.episode_dtypes[key]))
         self.rows += n
-        self.episodes += chunk.n_episodes
 
     def finish(self) -> None:
         if self.meta is None:
             raise ShapeError(None, None, NO_EPISODES)
         self._flush()
-        self.handle.attrs[META_ATTR] = self.meta.to_json()
+        group = self.handle[EPISODE_GROUP]
+        for key, parts in self.episode_parts.items():
+            _write_episode_field(group, key, np.concatenate(parts))
+        # The layout written is this version's, whatever version the source file had.
+        self.handle.attrs[META_ATTR] = replace(self.meta, format_version=FORMAT_VERSION).to_json()
+
+
+def _create_episode_group(handle: h5py.File) -> None:
+    """The per-episode metadata group: attributes kept in creation order and stored densely from
+    the first one, so that none is held to the 64 KiB limit of the object header."""
+    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
+    order = h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED
+    gcpl.set_link_creation_order(order)
+    gcpl.set_attr_creation_order(order)
+    gcpl.set_attr_phase_change(0, 0)
+    h5py.h5g.create(handle.id, EPISODE_GROUP.encode(), gcpl=gcpl)
+
+
+def _write_episode_field(group: h5py.Group, key: str, values: np.ndarray) -> None:
+    # Strings (object arrays) as variable-length UTF-8, numbers and bools in their own dtype.
+    dtype = h5py.string_dtype() if values.dtype == object else values.dtype
+    group.attrs.create(key, values, dtype=dtype)
 
 
 register(Hdf5Format())

@@ -1,0 +1,8 @@
+"""The collector's defaults that the command line shows too (light to import: no torch)."""
+
+DEFAULT_STEPS = 1_000_000  # env steps per run
+# Share of each run's steps whose episodes the merged dataset leaves out: the near-random
+# policies of the first updates (see docs/collector.md, "Warm-up and reward range").
+DEFAULT_WARMUP = 0.05
+DEFAULT_N_STEPS = 256  # rollout length per env between updates
+DEFAULT_ENVS = 8  # envs per run
