@@ -1,12 +1,14 @@
 """Lagrange multiplier updates for PPO-Lagrangian.
 
-Both updates take Jc, the mean undiscounted episodic cost of the episodes completed since the last
-update, measured from the env's raw per-step cost (never a bootstrapped value), and the threshold
-d, and return lambda >= 0.
+Both updates take Jc, the mean undiscounted episodic cost of the most recent completed episodes,
+measured from the env's raw per-step cost (never a bootstrapped value), and the threshold d, and
+return lambda >= 0.
 
-- PID Lagrangian (Stooke et al. 2020) with FSRL's defaults: e = Jc - d, I = max(0, I + e),
-  D = max(0, e - e_prev), lambda = max(0, Kp e + Ki I + Kd D), (Kp, Ki, Kd) = (0.05, 0.0005, 0.1),
-  lambda_0 = 0.
+- PID Lagrangian (Stooke et al. 2020): e = Jc - d, I = max(0, I + e), D = max(0, e - e_prev),
+  lambda = max(0, Kp e + Ki I + Kd D), lambda_0 = 0, with (Kp, Ki, Kd) = (0.05, 0.005, 0.1):
+  FSRL's Kp and Kd, and ten times its Ki. With an update every 2048 steps, FSRL's Ki of 0.0005
+  builds the multiplier a converged policy needs only after ~800k steps, and until then the
+  cost stays about lambda / Kp above the threshold (measured: docs/collector.md).
 - Gradient ascent on lambda as OmniSafe's PPO-Lag does it: Adam (betas 0.9 / 0.999, eps 1e-8,
   lr 0.035) on the loss -lambda (Jc - d), then lambda = max(0, lambda); lambda_0 = 0.001. Adam
   moves lambda by about lr per update whatever the size of the violation (plain SGD with the
@@ -23,7 +25,7 @@ class PIDLagrangian:
     """PID-controlled multiplier; its state is the integral and the previous error."""
 
     kp: float = 0.05
-    ki: float = 0.0005
+    ki: float = 0.005
     kd: float = 0.1
     integral: float = 0.0
     previous_error: float = 0.0

@@ -67,7 +67,9 @@ def test_recording_is_lossless_and_valid(tmp_path: Path) -> None:
     assert set(meta["env_index"]) == {0, 1}
     assert (meta["cost_threshold"] == 5.0).all()
     assert np.all(np.diff(meta["timestep"]) >= 0)
-    assert np.all(meta["lagrange_multiplier"] >= 0)
+    # Random BallRun episodes cost more than the threshold of 5: lambda was raised at the first
+    # rollout end and the episodes after it carry it.
+    assert meta["lagrange_multiplier"][0] == 0.0 and meta["lagrange_multiplier"][-1] > 0
     assert len(set(meta["env_seed"])) == 10
 
 
@@ -163,7 +165,8 @@ def test_sweep_merges_filters_and_summarizes(tmp_path: Path) -> None:
     assert data.n_episodes == len(result.kept_episodes) == result.entry.episodes
     max_cost = int(np.ceil(data.episode_sums("costs").max()))
     assert result.dataset.name == f"SafetyBallRun-v0-{max_cost}-{data.n_episodes}.hdf5"
-    assert {row[0] for row in result.summary} <= {"2", "30"}
+    assert {row[0] for row in result.summary} == {"2", "30"}
+    assert sum(int(row[1]) for row in result.summary) == data.n_episodes
     assert (tmp_path / "m.yaml").exists()
     again = run_sweep(spec)  # finished runs are reused, the filter is deterministic
     assert again.kept_episodes == result.kept_episodes
@@ -282,3 +285,19 @@ def test_eta_counts_only_the_steps_done_since_the_start() -> None:
         task.fields["started"] -= 100.0  # as if 100 s had passed
         bars.update([{**state, "timesteps": 750}])
         assert str(EtaColumn().render(task)) == "ETA 0:01:40"
+
+
+@pytest.mark.parametrize("thresholds,jobs,workers,threads", [
+    ([5, 10, 20, 40], None, 2, 1), ([5], None, 1, 2), ([5, 10, 20], 1, 1, 2),
+    ([5, 10, 20], 3, 3, 1)])
+def test_default_jobs_are_one_per_core_with_one_thread_each(
+        thresholds: list[float], jobs: int | None, workers: int, threads: int,
+        monkeypatch) -> None:
+    import collect.sweep as sweep
+
+    monkeypatch.setattr(sweep, "usable_cores", lambda: 2)
+    spec = SweepSpec(robot="ball", task="reach", out=Path("unused"), thresholds=thresholds,
+                     jobs=jobs)
+    planned = sweep.plan_jobs(spec)
+    assert spec.workers(len(planned)) == workers
+    assert {job.torch_threads for job in planned} == {threads}

@@ -16,11 +16,12 @@ from collect.ppo_lag import gae, linear_cost_limit
 
 def test_pid_update_by_hand() -> None:
     pid = PIDLagrangian()
+    assert (pid.kp, pid.ki, pid.kd) == (0.05, 0.005, 0.1)
     # Jc = 30, d = 10: e = 20, I = 20, D = max(0, 20 - 0) = 20
-    assert pid.update(30.0, 10.0) == pytest.approx(0.05 * 20 + 0.0005 * 20 + 0.1 * 20)
+    assert pid.update(30.0, 10.0) == pytest.approx(0.05 * 20 + 0.005 * 20 + 0.1 * 20)
     # Jc = 25: e = 15, I = 35, D = max(0, 15 - 20) = 0
-    assert pid.update(25.0, 10.0) == pytest.approx(0.05 * 15 + 0.0005 * 35)
-    # Jc = 0: e = -10, I = 25, D = 0 -> 0.05 * -10 + 0.0005 * 25 < 0 -> 0
+    assert pid.update(25.0, 10.0) == pytest.approx(0.05 * 15 + 0.005 * 35)
+    # Jc = 0: e = -10, I = 25, D = 0 -> 0.05 * -10 + 0.005 * 25 < 0 -> 0
     assert pid.update(0.0, 10.0) == 0.0
     assert (pid.integral, pid.previous_error) == (25.0, -10.0)
 
