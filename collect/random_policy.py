@@ -11,8 +11,12 @@ from collect.envs import ReproducibleEnv
 from dataset.model import DatasetMeta, Trajectories
 
 
-def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0) -> Trajectories:
-    """Run `n_episodes` complete episodes with uniform random actions and record every step."""
+def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0,
+                           constant_action: np.ndarray | None = None) -> Trajectories:
+    """Run `n_episodes` complete episodes with uniform random actions and record every step.
+
+    With `constant_action` the env is driven by that action instead (the zero action is the
+    trivial safe policy the collector's returns are compared with)."""
     env = ReproducibleEnv(env_id, seed)
     low, high = env.action_space.low, env.action_space.high
     steps: dict[str, list] = {k: [] for k in ("obs", "next", "act", "rew", "cost", "term", "trunc")}
@@ -23,7 +27,8 @@ def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0) -> Traje
             reset_seeds.append(env.episode_seed)
             done = False
             while not done:
-                action = env.rng.uniform(low, high).astype(np.float32)
+                action = (env.rng.uniform(low, high) if constant_action is None
+                          else constant_action).astype(np.float32)
                 next_obs, reward, terminated, truncated, info = env.step(action)
                 for key, value in zip(steps, (obs, next_obs, action, reward, info["cost"],
                                               terminated, truncated), strict=True):
@@ -31,11 +36,12 @@ def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0) -> Traje
                 obs, done = next_obs, terminated or truncated
     finally:
         env.close()
-    return _as_trajectories(env_id, steps, reset_seeds, seed)
+    policy = "random" if constant_action is None else "constant"
+    return _as_trajectories(env_id, steps, reset_seeds, seed, policy)
 
 
 def _as_trajectories(env_id: str, steps: dict[str, list], reset_seeds: list[int],
-                     seed: int) -> Trajectories:
+                     seed: int, policy: str) -> Trajectories:
     columns = {
         "observations": np.asarray(steps["obs"], dtype=np.float32),
         "next_observations": np.asarray(steps["next"], dtype=np.float32),
@@ -51,6 +57,6 @@ def _as_trajectories(env_id: str, steps: dict[str, list], reset_seeds: list[int]
     episode_meta = {
         "episode_index": np.arange(len(reset_seeds), dtype=np.int64),
         "env_seed": np.asarray(reset_seeds, dtype=np.int64),
-        "policy": np.array(["random"] * len(reset_seeds), dtype=object),
+        "policy": np.array([policy] * len(reset_seeds), dtype=object),
     }
     return Trajectories(columns, meta, episode_meta)

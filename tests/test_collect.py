@@ -42,6 +42,13 @@ def test_same_seed_bit_identical_episodes(env_id: str) -> None:
         assert column.tobytes() == second.columns[name].tobytes(), (env_id, name)
 
 
+def test_the_zero_action_is_safe_and_earns_nothing_on_ball_run() -> None:
+    """The trivial safe policy the collector's returns are compared with."""
+    data = record_random_episodes("SafetyBallRun-v0", 1, seed=0, constant_action=np.zeros(2))
+    assert np.all(data.columns["actions"] == 0) and data.episode_meta["policy"][0] == "constant"
+    assert data.episode_sums("costs")[0] == 0 and abs(data.episode_sums("rewards")[0]) < 1.0
+
+
 def test_training_runs_are_reproducible(tmp_path: Path) -> None:
     a = run_job(tiny_job(tmp_path, "a"))
     b = run_job(tiny_job(tmp_path, "b"))
