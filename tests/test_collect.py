@@ -102,7 +102,7 @@ def test_kill_and_resume(tmp_path: Path) -> None:
     assert refused.exit_code == 2 and "--resume" in refused.stderr
     resumed = CliRunner().invoke(app, [*args, "--resume"])
     assert resumed.exit_code == 0, resumed.output
-    [dataset] = out.glob("SafetyBallRun-v0-5-*.hdf5")
+    [dataset] = out.glob("SafetyBallRun-v0-*.hdf5")
     assert validate_file(dataset).ok
     data = io.read(dataset)
     ids = data.episode_meta["run_episode"]
