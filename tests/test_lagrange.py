@@ -55,7 +55,9 @@ def test_gradient_update_follows_torch_adam() -> None:
     first = GradientLagrangian()
     assert first.update(95.0, 10.0) - 0.001 == pytest.approx(0.035, rel=1e-6)
     before = first.value
-    assert first.update(0.0, 10.0) < before  # a satisfied constraint lowers it
+    # Adam's momentum carries it up once more; a constraint that stays satisfied lowers it.
+    values = [first.update(0.0, 10.0) for _ in range(20)]
+    assert values[0] > before and values[-1] < values[0] and np.all(np.diff(values[1:]) <= 0)
 
 
 def test_state_round_trip() -> None:
