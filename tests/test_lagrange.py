@@ -55,9 +55,10 @@ def test_gradient_update_follows_torch_adam() -> None:
     first = GradientLagrangian()
     assert first.update(95.0, 10.0) - 0.001 == pytest.approx(0.035, rel=1e-6)
     before = first.value
-    # Adam's momentum carries it up once more; a constraint that stays satisfied lowers it.
+    # Adam's momentum carries it up for a few updates; a constraint that stays satisfied then
+    # brings it down to 0.
     values = [first.update(0.0, 10.0) for _ in range(20)]
-    assert values[0] > before and values[-1] < values[0] and np.all(np.diff(values[1:]) <= 0)
+    assert values[0] > before and values[-1] == 0.0
 
 
 def test_state_round_trip() -> None:
