@@ -273,8 +273,9 @@ class PPOLagrangian(PPO):
         value_loss = th.nn.functional.mse_loss(batch.returns, values.flatten())
         entropy_loss = -th.mean(-log_prob if entropy is None else entropy)
         with th.no_grad():
-            approx_kl = th.mean(th.exp(log_ratio) - 1 - log_ratio).item()
-            clip_fraction = th.mean((th.abs(th.exp(log_ratio) - 1) > clip_range).float()).item()
+            ratio = th.exp(log_ratio)
+            approx_kl = th.mean(ratio - 1 - log_ratio).item()
+            clip_fraction = th.mean((th.abs(ratio - 1) > clip_range).float()).item()
         logs["approx_kl"].append(approx_kl)
         if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
             return False

@@ -53,6 +53,10 @@ class EtaColumn(ProgressColumn):
         return Text(f"ETA {hours}:{minutes:02d}:{secs:02d}", style="progress.remaining")
 
 
+def _steps_done(state: dict) -> int:
+    return min(state["timesteps"], state["total"])
+
+
 class SweepProgress:
     """Context manager whose `update(states)` takes the runs' progress records."""
 
@@ -70,17 +74,16 @@ class SweepProgress:
         self.progress.__exit__(*exc)
 
     def update(self, states: list[dict]) -> None:
+        done = sum(_steps_done(s) for s in states)
         if self.total is None:
-            self.total = self._add("sweep", sum(s["total"] for s in states),
-                                   sum(min(s["timesteps"], s["total"]) for s in states))
+            self.total = self._add("sweep", sum(s["total"] for s in states), done)
         for state in states:
             task = self.tasks.get(state["run_id"])
             if task is None:
-                task = self.tasks[state["run_id"]] = self._add(
-                    "", state["total"], min(state["timesteps"], state["total"]))
-            self.progress.update(task, completed=min(state["timesteps"], state["total"]),
+                task = self.tasks[state["run_id"]] = self._add("", state["total"],
+                                                               _steps_done(state))
+            self.progress.update(task, completed=_steps_done(state),
                                  description=_describe(state))
-        done = sum(min(s["timesteps"], s["total"]) for s in states)
         self.progress.update(self.total, completed=done)
 
     def _add(self, description: str, total: int, done: int) -> TaskID:
