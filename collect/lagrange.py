@@ -9,6 +9,10 @@ return lambda >= 0.
   FSRL's Kp and Kd, and ten times its Ki. With an update every 2048 steps, FSRL's Ki of 0.0005
   builds the multiplier a converged policy needs only after ~800k steps, and until then the
   cost stays about lambda / Kp above the threshold (measured: docs/collector.md).
+  Anti-windup: the integral term Ki I is held at most `integral_limit` (3: a cost weight
+  lambda / (1 + lambda) of 0.75 from the integral alone; P and D add to it while the violation
+  lasts). Without it one CarRun burst at cost ~180 wound lambda up to 29, and the 200k steps
+  after the policy was safe again still ran at cost 0 with lambda above 23 (docs/collector.md).
 - Gradient ascent on lambda as OmniSafe's PPO-Lag does it: Adam (betas 0.9 / 0.999, eps 1e-8,
   lr 0.035) on the loss -lambda (Jc - d), then lambda = max(0, lambda); lambda_0 = 0.001. Adam
   moves lambda by about lr per update whatever the size of the violation (plain SGD with the
@@ -27,17 +31,21 @@ class PIDLagrangian:
     kp: float = 0.05
     ki: float = 0.005
     kd: float = 0.1
+    integral_limit: float = 3.0
     integral: float = 0.0
     previous_error: float = 0.0
     value: float = 0.0
 
     def update(self, mean_episode_cost: float, threshold: float) -> float:
         error = mean_episode_cost - threshold
-        self.integral = max(0.0, self.integral + error)
+        self.integral = min(max(0.0, self.integral + error), self._integral_bound())
         derivative = max(0.0, error - self.previous_error)
         self.previous_error = error
         self.value = max(0.0, self.kp * error + self.ki * self.integral + self.kd * derivative)
         return self.value
+
+    def _integral_bound(self) -> float:
+        return self.integral_limit / self.ki if self.ki > 0 else float("inf")
 
     def state_dict(self) -> dict:
         return {"kind": "pid", **asdict(self)}

@@ -37,6 +37,26 @@ def test_lambda_rises_above_threshold_and_falls_to_zero_below() -> None:
         assert multiplier.value == 0.0, kind
 
 
+def test_pid_integral_is_bounded_so_lambda_unwinds_after_a_burst() -> None:
+    """CarRun's case: 25 updates at cost 180 (d = 10), then the policy is safe (cost 0)."""
+    pid = PIDLagrangian()
+    burst = [pid.update(180.0, 10.0) for _ in range(25)]
+    # Ki I stops at 3; the proportional term still answers the violation in full.
+    assert pid.integral == pytest.approx(3.0 / 0.005)
+    assert burst[-1] == pytest.approx(0.05 * 170 + 3.0)
+    after = np.array([pid.update(0.0, 10.0) for _ in range(60)])
+    # lambda = -0.5 + 0.005 I with I falling by 10 per update: 0 after exactly 50 updates
+    # (an unbounded integral of 4250 would hold lambda above 0 for 415).
+    assert after[48] > 0.0 and after[49] == pytest.approx(0.0, abs=1e-12)
+    assert np.all(after[50:] == 0.0)
+
+
+def test_pid_without_integral_gain_has_no_bound() -> None:
+    pid = PIDLagrangian(kp=0.0, ki=0.0, kd=0.0)
+    pid.update(1e6, 0.0)
+    assert pid.integral == 1e6 and pid.value == 0.0
+
+
 def test_gradient_update_follows_torch_adam() -> None:
     """OmniSafe's form: Adam (lr 0.035) on the loss -lambda (Jc - d), then lambda >= 0."""
     import torch
