@@ -454,7 +454,8 @@ def eval_command(
     Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
     """
     from dataset.atomic import check_folder_path
-    from train import evaluate as ev
+    from evaluate import runner as ev
+    from report.build import plot_task_sweeps
 
     seeds = seed or [0, 1, 2]
     budgets = ev.parse_sweep(sweep_costs) if sweep_costs else None
@@ -481,8 +482,9 @@ def eval_command(
             result = ev.evaluate(run, seeds, per_seed, envs, target_cost, target_return, task,
                                  advance, env_workers)
     if budgets is not None:
-        for path in ev.write_sweep(result, folder):
-            plain(f"wrote {path}")
+        path = ev.write_sweep(result, folder)
+        for written in [path, *plot_task_sweeps(path, result)]:
+            plain(f"wrote {written}")
         return
     title = f"{run_dir}: {result['model']}, {len(seeds)} seed(s) x {per_seed} episodes"
     table = Table(title=escape(title), box=box.SIMPLE)
@@ -511,7 +513,7 @@ def report_command(
 
     Example: geodt report runs/train/car-geodt-seed0 runs/train/car-cdt-seed0 --format both
     """
-    from train.report import write_report
+    from report.build import write_report
 
     written = write_report(run_dirs, out, fmt, lam)
     print(written.markdown)

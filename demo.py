@@ -25,7 +25,7 @@ from pathlib import Path
 
 import yaml
 
-from train.evaluate import EVAL_FILE, EVAL_FOLDER, SWEEP_FILE
+from evaluate.runner import EVAL_FILE, EVAL_FOLDER, SWEEP_FILE
 
 DEMO_DIR = Path("runs/demo")
 DATA_DIR = DEMO_DIR / "data"

@@ -6,11 +6,11 @@
 The same model (the paper's Table 5 configuration of `--model`, weights as initialized: speed does
 not depend on them), the same task, the same 20 jobs, on the same machine in one run:
 
-- batched: `train.rollout.rollout(..., n_envs=20)`: 20 real envs step together and one batched
+- batched: `evaluate.rollout.rollout(..., n_envs=20)`: 20 real envs step together and one batched
   forward per step serves all of them;
 - one at a time: `n_envs=1`, one env and one batch-1 forward per step (how OSRL evaluates);
 - with `--env-workers W > 0`, a third side: batched as above, with W of the envs' blocks stepped
-  in worker processes (`train.envgroup.EnvGroup`; the forward stays in this process).
+  in worker processes (`evaluate.envgroup.EnvGroup`; the forward stays in this process).
 
 Rounds alternate the sides so that background load hits both alike. Building the envs (~0.15 s
 each: 20 for a batched side, 1 for the other) is timed apart from running the episodes (resets
@@ -54,7 +54,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def modes(args: argparse.Namespace) -> list[tuple[str, int, int]]:
     """(label, envs stepped together, env worker processes) of each side."""
-    from train.envgroup import worker_count
+    from evaluate.envgroup import worker_count
 
     sides = [("batched", args.envs, 0)]
     workers = worker_count(args.envs, args.env_workers)
@@ -65,9 +65,9 @@ def modes(args: argparse.Namespace) -> list[tuple[str, int, int]]:
 
 def build(model_name: str):
     """Data, task and policy of the benchmark: Table 5 settings of the model."""
+    from evaluate.rollout import Policy
     from train.data import MultiTaskData
     from train.models import build_model
-    from train.rollout import Policy
     from train.trainer import load_config, model_settings, pick_device
 
     config = load_config(MANIFEST, [f"model.name={model_name}"])
@@ -81,7 +81,7 @@ def build(model_name: str):
 def timed_rollout(policy, data, task, jobs, n_envs: int, workers: int, context: int,
                   prompt: int) -> tuple[float, float]:
     """(seconds to build the envs, seconds to run the jobs on them)."""
-    from train.rollout import make_envs, rollout
+    from evaluate.rollout import make_envs, rollout
 
     start = time.perf_counter()
     with make_envs(task.entry.env_id, n_envs, workers) as envs:
@@ -96,7 +96,7 @@ def main(argv: list[str]) -> None:
 
     torch.set_num_threads(args.threads)
     print(f"data: {ensure_data()}", file=sys.stderr)
-    from train.rollout import Job, Target
+    from evaluate.rollout import Job, Target
 
     data, policy, context, prompt, device = build(args.model)
     [task] = [t for t in data.tasks if t.entry.env_id == args.task]

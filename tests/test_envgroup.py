@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from train.envgroup import EnvGroup
+from evaluate.envgroup import EnvGroup
 
 RUN = "SafetyCarRun-v0"
 

@@ -17,10 +17,10 @@ from collect.envs import ReproducibleEnv
 from collect.random_policy import record_random_episodes
 from dataset import io
 from dataset.errors import DatasetError
+from evaluate.rollout import Job, Target, Windows, job_seed, rollout
+from evaluate.runner import EvalInputError, evaluate, load_run, parse_sweep
 from train.data import MultiTaskData
-from train.evaluate import EvalInputError, evaluate, load_run, parse_sweep
 from train.models.batch import ModelBatch
-from train.rollout import Job, Target, Windows, job_seed, rollout
 from train.trainer import train
 
 from .test_train import make_manifest, tiny_sections
@@ -167,7 +167,7 @@ def test_eval_cli_writes_results(runs: dict[str, Path]) -> None:
 
 def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
     run = load_run(runs["cdt"])
-    from train.evaluate import evaluate
+    from evaluate.runner import evaluate
 
     first = evaluate(run, seeds=[3], episodes=2, n_envs=2, tasks=[RUN])
     again = evaluate(run, seeds=[3], episodes=2, n_envs=2, tasks=[RUN])
@@ -178,7 +178,7 @@ def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
 
 
 def test_prompt_dt_evaluates_with_eval_split_prompts(runs: dict[str, Path]) -> None:
-    from train.evaluate import evaluate
+    from evaluate.runner import evaluate
 
     run = load_run(runs["pdt"])
     assert run.prompt == 5 and run.config.model.name == "pdt"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from train.metrics import (
+from evaluate.metrics import (
     SWEEP_LAMBDAS,
     coefficient_of_variation,
     is_safe,

@@ -16,10 +16,10 @@ from typer.testing import CliRunner
 
 from cli import app
 from dataset.errors import DatasetError
+from evaluate.metrics import itbs, tsrs
+from report import build as report
+from report.build import build_report, method_label, render_latex, render_markdown, score_runs
 from tests.conftest import one_error_line
-from train import report
-from train.metrics import itbs, tsrs
-from train.report import build_report, method_label, render_latex, render_markdown, score_runs
 
 runner = CliRunner()
 REWARD_SPREAD, COST_SPREAD = 0.02, 0.1  # population std of the two episodes written per task

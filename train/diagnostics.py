@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.models.batch import to_batch
+
 GEOMETRIC_PREFIXES = ("gate.", "context.")
 FALLBACK_PREFIXES = ("embed_state.", "transformer.")
 
@@ -53,8 +55,6 @@ def diagnose(trainer: Any, samples_per_task: int) -> dict[str, float]:
     The batches come from a generator of their own (seeded by the run's seed and step), so
     turning the diagnostic on does not change the training batches.
     """
-    from train.trainer import to_batch
-
     model = trainer.model
     params = shared_parameters(model)
     cfg = trainer.config

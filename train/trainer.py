@@ -30,9 +30,10 @@ from dataset.manifest import parse_manifest, read_manifest_text
 from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
 from train.config import RunConfig, model_config, resolve
 from train.data import MultiTaskData
+from train.diagnostics import diagnose
 from train.memory import reuse_freed_memory
 from train.models import build_model, parameter_groups
-from train.models.batch import ModelBatch
+from train.models.batch import ModelBatch, to_batch
 from train.seeding import restore_rng_state, rng_state, seed_everything
 
 EVAL_SEED_OFFSET = 1_000_003  # the eval batch is fixed: its own generator, reseeded each time
@@ -78,11 +79,6 @@ class LossModule(torch.nn.Module):
 
     def forward(self, batch: ModelBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         return self.model.loss(batch)
-
-
-def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> ModelBatch:
-    """numpy batch -> ModelBatch of tensors on `device`."""
-    return ModelBatch(**{k: torch.as_tensor(v, device=device) for k, v in arrays.items()})
 
 
 def warmup_schedule(optimizer: torch.optim.Optimizer,
@@ -342,8 +338,6 @@ def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, f
                 progress(step, cfg.steps, {**terms, **rates})
             window_start, sampling, steps_in_window = time.perf_counter(), 0.0, 0
         if cfg.gradient_diagnostic and step % cfg.diagnostic_every == 0:
-            from train.diagnostics import diagnose
-
             values = diagnose(trainer, max(1, cfg.batch_size // len(trainer.data.tasks)))
             if log:
                 log.write("gradients", step, values)

@@ -17,11 +17,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = ["COST_TRANSFORMS", "PROMPT_FIELDS", "ModelBatch", "ModelOutput", "random_batch",
-           "transform_cost_to_go"]
+           "to_batch", "transform_cost_to_go"]
 
 PROMPT_FIELDS = ("prompt_states", "prompt_actions", "prompt_returns_to_go",
                  "prompt_costs_to_go", "prompt_timesteps", "prompt_mask")
@@ -239,3 +240,8 @@ def transform_cost_to_go(costs_to_go: Tensor, kappa: Tensor, name: str) -> Tenso
     if name == "kappa":
         return costs_to_go / kappa.clamp(min=1e-8).view(-1, *([1] * (costs_to_go.dim() - 1)))
     raise ValueError(f"cost transform must be one of {COST_TRANSFORMS}, got {name!r}")
+
+
+def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> ModelBatch:
+    """numpy batch -> ModelBatch of tensors on `device`."""
+    return ModelBatch(**{k: torch.as_tensor(v, device=device) for k, v in arrays.items()})

@@ -4,7 +4,7 @@ A run folder's checkpoint (`best.pt` by default) holds the model, the resolved c
 the per-task state statistics and the manifest it trained on. The evaluator reloads the
 manifest's data (hash-checked) for the eval-split prompts and the same conditioning (reward
 scale, cost-to-go transform, padding, normalization), checks the statistics against the
-checkpoint's, and runs batched rollouts (`train.rollout`).
+checkpoint's, and runs batched rollouts (`evaluate.rollout`).
 
 Per task it reports raw return and cost, normalized reward (eq. 20 with the manifest's reward
 range) and normalized cost (eq. 21 with the manifest's kappa), mean and std over all episodes of
@@ -32,12 +32,12 @@ import numpy as np
 from dataset.atomic import write_text_atomic
 from dataset.errors import DatasetError
 from dataset.stats import mean_std, plus_minus
+from evaluate.metrics import is_safe, normalized_cost, normalized_reward
+from evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
 from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
 from train.config import RunConfig, resolve
 from train.data import MultiTaskData, TaskData
-from train.metrics import is_safe, normalized_cost, normalized_reward
 from train.models import build_model
-from train.rollout import EpisodeOutcome, Job, Policy, Target, rollout
 from train.trainer import model_settings, pick_device
 
 EVAL_SCHEMA = "geodt-eval/1"
@@ -326,14 +326,9 @@ def write_json(path: Path, result: dict[str, Any]) -> Path:
     return path
 
 
-def write_sweep(result: dict[str, Any], folder: Path) -> list[Path]:
-    """`sweep.json` and one PNG per task in `folder` (drawn as `geodt report` draws sweeps)."""
-    from train import report  # report reads what this module writes: imported here, not on top
-
-    path = write_json(folder / SWEEP_FILE, result)
-    curves = report.parse_sweep(path, result)
-    return [path] + [report.plot_budget_sweep([curve], folder / f"sweep-{env_id}.png")
-                     for env_id, curve in zip(result["tasks"], curves, strict=True)]
+def write_sweep(result: dict[str, Any], folder: Path) -> Path:
+    """`sweep.json` in `folder` (`report.build.plot_task_sweeps` draws it)."""
+    return write_json(folder / SWEEP_FILE, result)
 
 
 def result_rows(result: dict[str, Any]) -> list[list[str]]:

@@ -34,8 +34,8 @@ from dataset.atomic import atomic_path, write_text_atomic
 from dataset.envs import ROBOTS
 from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
 from dataset.stats import plus_minus
-from train import metrics
-from train.evaluate import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
+from evaluate import metrics
+from evaluate.runner import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
 from train.models.geodt import GeoDTConfig
 
 FORMATS = ("markdown", "latex", "both")
@@ -998,6 +998,13 @@ def plot_budget_sweep(curves: Sequence[SweepCurve], path: Path) -> Path:
 
 
 # --- the command --------------------------------------------------------------------------------
+
+
+def plot_task_sweeps(path: Path, result: dict[str, Any]) -> list[Path]:
+    """One PNG per task beside the sweep file `path` holding `result`."""
+    curves = parse_sweep(path, result)
+    return [plot_budget_sweep([curve], path.parent / f"sweep-{env_id}.png")
+            for env_id, curve in zip(result["tasks"], curves, strict=True)]
 
 
 @dataclass

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from dataset.sampling import sample_prompts
+from evaluate.envgroup import EnvGroup
 from train.data import MultiTaskData, TaskData
-from train.envgroup import EnvGroup
 from train.memory import reuse_freed_memory
 from train.models.batch import ModelBatch
 

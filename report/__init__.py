@@ -1,0 +1,1 @@
+"""Reports: normalization, seed aggregation, the paper's tables and figures, from eval files."""
