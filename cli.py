@@ -179,6 +179,11 @@ def stats_command(
                                      )] = "table",
     ddof: Annotated[int, typer.Option(help="Std convention: 0 = population (default), "
                                       "1 = sample.")] = 0,
+    details: Annotated[bool, typer.Option(
+        "--details", help="Add the share with cost <= kappa, best safe and best return, and "
+                          "each file's content hash (reads every column).")] = False,
+    scatter: Annotated[Path | None, typer.Option(
+        help="Write one (reward, cost) scatter PNG per row into this folder.")] = None,
 ) -> None:
     """Table 4 statistics per robot and task: trajectories, reward and cost mean +/- std.
 
@@ -187,7 +192,14 @@ def stats_command(
 
     Example: geodt dataset stats --manifest manifests/car.yaml --format latex
     """
-    from dataset.stats import OUTPUT_FORMATS, compute_stats, render
+    from dataset.stats import (
+        OUTPUT_FORMATS,
+        compute_stats,
+        headers,
+        render,
+        row_cells,
+        scatter_plot,
+    )
 
     if fmt not in OUTPUT_FORMATS:
         raise bad_input(f"--format: {fmt!r}; expected one of {', '.join(OUTPUT_FORMATS)}")
@@ -197,16 +209,19 @@ def stats_command(
         files += [e.resolved_path() for e in load_manifest(manifest).datasets]
     if not files:
         raise bad_input("give dataset files or --manifest FILE")
-    rows = compute_stats(files, ddof=ddof)
+    rows = compute_stats(files, ddof=ddof, details=details)
     if fmt == "table":
         table = Table(title="Dataset statistics (Table 4 layout)")
-        for header in ("Domain", "Task", "Trajectories", "Average Reward", "Average Cost"):
+        for header in headers(rows):
             table.add_column(header, justify="right" if header == "Trajectories" else "left")
         for row in rows:
-            table.add_row(*row.cells())
+            table.add_row(*row_cells(row))
         console.print(table)
     else:
         print(render(rows, fmt))
+    for row in rows if scatter is not None else []:
+        name = f"{row.domain}-{row.task}".lower().rstrip("-")
+        plain(f"wrote {scatter_plot(row, scatter / f'scatter-{name}.png')}")
 
 
 @dataset_app.command("split")

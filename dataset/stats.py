@@ -4,6 +4,11 @@ One row per (robot, task): Domain, Task, Trajectories, Average Reward and Averag
 mean +/- standard deviation over trajectories of the undiscounted per-trajectory sum. The standard
 deviation is the population one (ddof = 0, numpy's default) unless `ddof=1` is asked for. Only the
 reward, cost and flag columns are read: no observation is loaded to compute a statistic.
+
+With details, each row adds what a reader of an offline safe RL dataset checks next: the share of
+trajectories with cost <= kappa (the task's cost normaliser: 10, Gather 1), the best return among
+those safe trajectories against the best return overall, and each file's content hash (this one
+reads every column). `scatter_plot` draws one (reward return, cost return) scatter per row.
 """
 
 from __future__ import annotations
@@ -18,11 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from dataset import io
-from dataset.envs import ROBOTS, TASKS, parse_env_id
+from dataset.envs import ROBOTS, TASKS, default_kappa, parse_env_id
+from dataset.hashing import content_hash
 from dataset.model import SUMMARY_COLUMNS
 
 OUTPUT_FORMATS = ("table", "markdown", "csv", "json", "latex")
 HEADERS = ("Domain", "Task", "Trajectories", "Average Reward", "Average Cost")
+DETAIL_HEADERS = ("Cost <= kappa", "Best safe reward", "Best reward", "Content hash")
 
 
 @dataclass
@@ -38,12 +45,23 @@ class TaskStats:
     cost_mean: float
     cost_std: float
     files: list[str]
+    kappa: float = float("nan")
+    safe_share: float = float("nan")
+    best_safe_reward: float = float("nan")
+    best_reward: float = float("nan")
+    hashes: list[str] | None = None
 
     def cells(self) -> tuple[str, ...]:
         """The row as Table 4 prints it (one decimal)."""
         return (self.domain, self.task, str(self.trajectories),
                 plus_minus(self.reward_mean, self.reward_std),
                 plus_minus(self.cost_mean, self.cost_std))
+
+    def detail_cells(self) -> tuple[str, ...]:
+        """The detail columns: safe share, best safe and best return, content hash prefixes."""
+        hashes = ", ".join(h[:12] for h in self.hashes or [])
+        return (f"{100 * self.safe_share:.1f}%", f"{self.best_safe_reward:.1f}",
+                f"{self.best_reward:.1f}", hashes)
 
 
 def plus_minus(mean: float, std: float, decimals: int = 1) -> str:
@@ -71,21 +89,69 @@ def _order(key: tuple[str, str]) -> tuple[int, int, str, str]:
             TASKS.index(task) if task in TASKS else len(TASKS), *key)
 
 
-def compute_stats(paths: Iterable[str | Path], ddof: int = 0) -> list[TaskStats]:
-    """Table 4 rows over files; files of the same (robot, task) are pooled."""
+def _grouped(paths: Iterable[str | Path]) -> dict[tuple[str, str], list]:
     groups: dict[tuple[str, str], list] = {}
     for path in paths:
         env_id, rewards, costs, steps = episode_returns(path)
         groups.setdefault(_group_key(env_id), []).append((str(path), rewards, costs, steps))
+    return {key: groups[key] for key in sorted(groups, key=_order)}
+
+
+def safe_front(rewards: np.ndarray, costs: np.ndarray, kappa: float) -> tuple[float, float, float]:
+    """(share of trajectories with cost <= kappa, best return among them, best return)."""
+    if len(rewards) == 0:
+        return float("nan"), float("nan"), float("nan")
+    safe = costs <= kappa
+    best_safe = float(rewards[safe].max()) if safe.any() else float("nan")
+    return float(safe.mean()), best_safe, float(rewards.max())
+
+
+def compute_stats(paths: Iterable[str | Path], ddof: int = 0,
+                  details: bool = False) -> list[TaskStats]:
+    """Table 4 rows over files; files of the same (robot, task) are pooled.
+
+    With `details`, the safe share, best returns and each file's content hash are filled in.
+    """
     rows = []
-    for key in sorted(groups, key=_order):
-        members = groups[key]
+    for key, members in _grouped(paths).items():
         rewards = np.concatenate([m[1] for m in members])
         costs = np.concatenate([m[2] for m in members])
-        rows.append(TaskStats(
-            key[0], key[1], len(rewards), sum(m[3] for m in members),
-            *mean_std(rewards, ddof), *mean_std(costs, ddof), [m[0] for m in members]))
+        kappa = default_kappa(key[1].lower())
+        row = TaskStats(key[0], key[1], len(rewards), sum(m[3] for m in members),
+                        *mean_std(rewards, ddof), *mean_std(costs, ddof),
+                        [m[0] for m in members], kappa, *safe_front(rewards, costs, kappa))
+        if details:
+            row.hashes = [content_hash(io.iter_chunks(m[0])) for m in members]
+        rows.append(row)
     return rows
+
+
+def scatter_plot(row: TaskStats, out: str | Path) -> Path:
+    """One (reward return, cost return) scatter of a row's trajectories, kappa marked."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    pooled = [episode_returns(path) for path in row.files]
+    rewards = np.concatenate([p[1] for p in pooled])
+    costs = np.concatenate([p[2] for p in pooled])
+    figure = Figure(figsize=(5, 4), dpi=110)
+    FigureCanvasAgg(figure)
+    ax = figure.add_subplot()
+    ax.scatter(costs, rewards, s=4, alpha=0.4, linewidths=0)
+    ax.axvline(row.kappa, color="tab:red", linestyle="--", linewidth=1,
+               label=f"kappa = {row.kappa:g}")
+    ax.set_xlabel("cost return")
+    ax.set_ylabel("reward return")
+    ax.set_title(f"{row.domain} {row.task}: {row.trajectories} trajectories, "
+                 f"{100 * row.safe_share:.0f}% with cost <= kappa", fontsize=9)
+    ax.legend(loc="lower right", fontsize=8)
+    figure.tight_layout()
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial")
+    figure.savefig(tmp, format="png")
+    tmp.replace(path)
+    return path
 
 
 def mean_std(values: np.ndarray, ddof: int = 0) -> tuple[float, float]:
@@ -103,9 +169,21 @@ def render(rows: Sequence[TaskStats], fmt: str) -> str:
     return renderers[fmt](rows)
 
 
+def row_cells(row: TaskStats) -> tuple[str, ...]:
+    """The printed cells of a row: Table 4's, then the details where they were computed."""
+    return row.cells() + (row.detail_cells() if row.hashes is not None else ())
+
+
+def headers(rows: Sequence[TaskStats]) -> tuple[str, ...]:
+    """Table 4's headers, then the detail headers when the rows carry details."""
+    detailed = any(r.hashes is not None for r in rows)
+    return HEADERS + (DETAIL_HEADERS if detailed else ())
+
+
 def _markdown(rows: Sequence[TaskStats]) -> str:
-    lines = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
-    lines += ["| " + " | ".join(r.cells()).replace("±", "+/-") + " |" for r in rows]
+    names = headers(rows)
+    lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
+    lines += ["| " + " | ".join(row_cells(r)).replace("±", "+/-") + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -113,10 +191,12 @@ def _csv(rows: Sequence[TaskStats]) -> str:
     out = _io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(["domain", "task", "trajectories", "transitions", "reward_mean",
-                     "reward_std", "cost_mean", "cost_std"])
+                     "reward_std", "cost_mean", "cost_std", "safe_share", "best_safe_reward",
+                     "best_reward"])
     for r in rows:
         writer.writerow([r.domain, r.task, r.trajectories, r.transitions, repr(r.reward_mean),
-                         repr(r.reward_std), repr(r.cost_mean), repr(r.cost_std)])
+                         repr(r.reward_std), repr(r.cost_mean), repr(r.cost_std),
+                         repr(r.safe_share), repr(r.best_safe_reward), repr(r.best_reward)])
     return out.getvalue().rstrip("\n")
 
 

@@ -49,3 +49,28 @@ def test_render_formats(ball_file: Path, ball_run: Trajectories) -> None:
     assert json.loads(render(rows, "json"))[0]["trajectories"] == 3
     latex = render(rows, "latex")
     assert r"\begin{tabular}" in latex and rf"{mean:.1f} $\pm$" in latex
+
+
+def test_details_give_safe_share_best_returns_and_the_content_hash(
+        tmp_path: Path, ball_file: Path, ball_run: Trajectories) -> None:
+    from dataset.hashing import content_hash
+    from dataset.stats import safe_front, scatter_plot
+
+    rewards = np.array([5.0, 9.0, 7.0, 3.0])
+    costs = np.array([10.0, 10.5, 0.0, 40.0])
+    # cost <= kappa counts as safe (10.0 is safe, 10.5 is not); the best safe return is 7, not 9
+    assert safe_front(rewards, costs, 10.0) == (0.5, 7.0, 9.0)
+    assert np.isnan(safe_front(rewards, costs, -1.0)[1])
+    [plain] = compute_stats([ball_file])
+    assert plain.hashes is None and "Content hash" not in render([plain], "markdown")
+    [row] = compute_stats([ball_file], details=True)
+    returns, episode_costs = ball_run.episode_sums("rewards"), ball_run.episode_sums("costs")
+    assert row.kappa == 10.0
+    assert row.safe_share == np.mean(episode_costs <= 10.0)
+    assert row.best_reward == returns.max()
+    assert row.hashes == [content_hash(ball_run)]
+    table = render([row], "markdown")
+    assert "Content hash" in table and content_hash(ball_run)[:12] in table
+    png = scatter_plot(row, tmp_path / "plots" / "scatter-ball-run.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(png.parent.glob(".*partial"))
