@@ -178,7 +178,8 @@ def stats_command(
     fmt: Annotated[str, typer.Option("--format", help="table, markdown, csv, json or latex."
                                      )] = "table",
     ddof: Annotated[int, typer.Option(help="Std convention: 0 = population (default), "
-                                      "1 = sample.")] = 0,
+                                      "1 = sample; each row needs more trajectories than "
+                                      "this.")] = 0,
     details: Annotated[bool, typer.Option(
         "--details", help="Add the share with cost <= kappa, best safe and best return, and "
                           "each file's content hash (reads every column).")] = False,
@@ -203,6 +204,8 @@ def stats_command(
 
     if fmt not in OUTPUT_FORMATS:
         raise bad_input(f"--format: {fmt!r}; expected one of {', '.join(OUTPUT_FORMATS)}")
+    if ddof < 0:
+        raise bad_input(f"--ddof: {ddof}; expected 0 (population std) or more (1: sample std)")
     files = list(paths or [])
     if manifest is not None:
         from dataset.manifest import load_manifest

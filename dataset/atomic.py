@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from dataset.errors import NotAFileError
+from dataset.errors import NotAFileError, WriteError
 
 
 def temporary_sibling(path: Path) -> Path:
@@ -22,10 +22,34 @@ def temporary_sibling(path: Path) -> Path:
 
 
 def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path, ignore_errors=True)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
+    # Best effort: a failure to clean up must not hide the error that made it necessary.
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+    except OSError:
+        pass
+
+
+def write_error(path: Path, exc: OSError) -> WriteError:
+    """The one-line error for an OSError met while writing `path` (the errno's text when the
+    library gave one: 'Permission denied', 'No space left on device')."""
+    why = os.strerror(exc.errno) if exc.errno else (str(exc).split("\n")[0][:200] or
+                                                    type(exc).__name__)
+    return WriteError(path, None, f"cannot write ({why}); nothing was written")
+
+
+def make_parent(path: Path) -> None:
+    """Create the folder `path` is to be written in; NotAFileError when a file stands where a
+    folder is needed, WriteError when it cannot be created."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise NotAFileError(path.parent, None, "not a folder; cannot write "
+                            f"{path.name} in it") from None
+    except OSError as exc:
+        raise write_error(path, exc) from None
 
 
 @contextmanager
@@ -33,18 +57,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path to write (a file or a folder); move it to `path` on success.
 
     On any exception, KeyboardInterrupt included, the temporary is removed and `path` is left as
-    it was.
+    it was; an OSError (a read-only folder, a full disk) becomes a WriteError naming `path`.
     """
     final = Path(path)
-    try:
-        final.parent.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise NotAFileError(final.parent, None, "not a folder; cannot write "
-                            f"{final.name} in it") from None
+    make_parent(final)
     tmp = temporary_sibling(final)
     try:
         yield tmp
         _replace(tmp, final)
+    except OSError as exc:
+        _remove(tmp)
+        raise write_error(final, exc) from exc
     except BaseException:
         _remove(tmp)
         raise

@@ -66,3 +66,25 @@ class HashMismatchError(DatasetError):
 
 class FetchError(DatasetError):
     """A download failed or delivered something other than what was expected."""
+
+
+class ForeignStorageError(DatasetError):
+    """A dataset keeps its data outside its own file (external raw storage, an external or soft
+    link, a virtual dataset): reading it would read another file."""
+
+
+class LimitError(DatasetError):
+    """A file declares more than can be read safely (rows it does not store, an episode longer
+    than any task's, a chunk that decompresses past its bound, nesting too deep)."""
+
+
+class WriteError(DatasetError):
+    """An output cannot be written (a read-only folder, a full disk); nothing partial is left."""
+
+
+class OptionError(DatasetError):
+    """An option's value does not fit the data (e.g. a `--ddof` at or above the trajectories)."""
+
+
+class LockError(DatasetError):
+    """A file stayed locked by another process for longer than a command waits."""

@@ -6,6 +6,7 @@ Nothing outside `dataset/` opens an HDF5, Parquet or MCAP file: everything goes 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -14,7 +15,7 @@ from pathlib import Path
 import dataset.formats.hdf5  # noqa: F401  (registers the format)
 import dataset.formats.mcap  # noqa: F401
 import dataset.formats.parquet  # noqa: F401
-from dataset.errors import CorruptFileError, DatasetError
+from dataset.errors import CorruptFileError, DatasetError, WriteError
 from dataset.formats import DEFAULT_CHUNK_ROWS, FileSummary, Format, format_for_path
 from dataset.formats.base import short_reason
 from dataset.hashing import ContentHasher
@@ -105,6 +106,22 @@ def content_hash_of(path: str | Path, fmt: str | None = None) -> str:
     return hasher.hexdigest()
 
 
+def check_apart(src: str | Path, dst: str | Path) -> None:
+    """Refuse a destination that is the source, lies inside it (a folder of parts) or holds it:
+    writing there would change or delete the source while it is read. Paths are compared
+    resolved (links followed), and an existing destination by its file identity too."""
+    source, target = Path(src).resolve(), Path(dst).resolve()
+    if source == target or (target.exists() and source.exists()
+                            and os.path.samefile(source, target)):
+        raise WriteError(dst, None, "destination is the source file")
+    if target.is_relative_to(source):
+        raise WriteError(dst, None, f"destination is inside the source {src}; writing there "
+                         "would change the source")
+    if source.is_relative_to(target):
+        raise WriteError(dst, None, f"destination holds the source {src}; replacing it would "
+                         "delete the source")
+
+
 @dataclass
 class ConversionResult:
     """What `convert` did: formats, counts and the content hash that both files share."""
@@ -121,8 +138,7 @@ def convert(src: str | Path, dst: str | Path, to: str | None = None,
             rows_per_chunk: int = DEFAULT_CHUNK_ROWS, **options: object) -> ConversionResult:
     """Stream `src` into `dst` chunk by chunk (memory bounded by one chunk for Parquet/MCAP)."""
     source, target = detect(src), detect(dst, to)
-    if Path(src).resolve() == Path(dst).resolve():
-        raise DatasetError(dst, None, "destination is the source file")
+    check_apart(src, dst)
     hasher = ContentHasher()
     counts = {"episodes": 0, "rows": 0, "bytes": 0}
 

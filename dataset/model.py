@@ -9,6 +9,7 @@ where `terminals | timeouts` is set (DSRL's rule). A final step with neither fla
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from importlib import metadata as importlib_metadata
@@ -17,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from dataset.envs import ACTION_HIGH, ACTION_LOW, parse_env_id, task_facts
-from dataset.errors import DTypeError, MetadataError, ShapeError
+from dataset.errors import DTypeError, LimitError, MetadataError, ShapeError
+from dataset.parsing import load_json
 
 # 2: HDF5 files keep per-episode metadata in attributes (1: in datasets); other formats
 # are unchanged. Readers read every version from 1 to this one.
@@ -118,17 +120,71 @@ class DatasetMeta:
         if not 1 <= version <= FORMAT_VERSION:
             raise MetadataError(path, "metadata.format_version",
                                 f"{version}; this version reads 1 to {FORMAT_VERSION}")
+        _check_meta_values(data, path)
         return cls(**dict(data))
 
     @classmethod
     def from_json(cls, text: str | bytes, path: str | None = None) -> DatasetMeta:
-        try:
-            data = json.loads(text)
-        except (ValueError, TypeError) as exc:  # TypeError: stored as neither text nor bytes
-            raise MetadataError(path, "metadata", f"not valid JSON ({exc})") from exc
+        """Parse the metadata's JSON text (nesting bounded, see `dataset.parsing`)."""
+        data = load_json(text, path, "metadata", MetadataError)
         if not isinstance(data, dict):
             raise MetadataError(path, "metadata", "expected a JSON object")
         return cls.from_dict(data, path)
+
+
+def _check_meta_values(data: Mapping[str, Any], path: str | None) -> None:
+    """Values of the right type that cannot be right: negative dims, a time limit below one
+    step, action bounds that are not finite or not ordered."""
+    for key in ("obs_dim", "act_dim"):
+        if data.get(key, 0) < 0:
+            raise MetadataError(path, f"metadata.{key}", f"{data[key]}; expected >= 0 "
+                                "(0: not recorded)")
+    steps = data.get("max_episode_steps")
+    if steps is not None and steps < 1:
+        raise MetadataError(path, "metadata.max_episode_steps",
+                            f"{steps}; expected a time limit >= 1 step, or null")
+    low, high = data.get("action_low", ACTION_LOW), data.get("action_high", ACTION_HIGH)
+    for key, value in (("action_low", low), ("action_high", high)):
+        if not math.isfinite(value):
+            raise MetadataError(path, f"metadata.{key}", f"{value}; expected a finite number")
+    if low > high:
+        raise MetadataError(path, "metadata.action_low",
+                            f"{low} is above action_high {high}; expected low <= high")
+
+
+# The longest episode a reader accepts: a thousand times the longest time limit of any task
+# (1000 steps). A reader holds a whole episode in memory, so a file whose flags never end one
+# would otherwise be read in a single allocation of its declared size.
+MAX_EPISODE_STEPS = 1_000_000
+
+
+def check_episode_lengths(ends: np.ndarray, path: str | None = None,
+                          first_step: int = 0) -> None:
+    """LimitError naming the first episode longer than MAX_EPISODE_STEPS (`ends` exclusive, as
+    `episode_ends` gives them; `first_step` is the global index of step 0)."""
+    lengths = np.diff(ends, prepend=0)
+    too_long = np.flatnonzero(lengths > MAX_EPISODE_STEPS)
+    if len(too_long):
+        i = int(too_long[0])
+        raise episode_too_long(path, first_step + int(ends[i] - lengths[i]), int(lengths[i]))
+
+
+def check_episode_length(path: str | None, start: int, steps: int,
+                         unfinished: bool = False) -> None:
+    """LimitError when the episode of `steps` steps starting at step `start` is longer than
+    MAX_EPISODE_STEPS (`unfinished`: a reader holds its first `steps` steps, more may follow)."""
+    if steps > MAX_EPISODE_STEPS:
+        raise episode_too_long(path, start, steps, unfinished)
+
+
+def episode_too_long(path: str | None, start: int, steps: int,
+                     unfinished: bool = False) -> LimitError:
+    """The error for an episode of `steps` steps (at least, when `unfinished`) from `start`."""
+    runs = f"at least {steps}" if unfinished else str(steps)
+    return LimitError(path, "terminals|timeouts",
+                      f"the episode starting at step {start} runs {runs} steps; episodes "
+                      f"longer than {MAX_EPISODE_STEPS} steps are not read (a damaged file, or "
+                      "end flags that do not mark episodes)")
 
 
 def episode_ends(terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ import numpy as np
 
 from dataset.atomic import write_text_atomic
 from dataset.errors import HashMismatchError, ManifestError
+from dataset.parsing import load_json
 
 DEFAULT_EVAL_FRACTION = 0.1  # App. C.3: 90/10 train/eval by trajectory
 
@@ -82,9 +83,13 @@ def load_split(target: str | Path, dataset_id: str, content_hash: str | None = N
     if not path.is_file():
         raise ManifestError(path, dataset_id, "no split file; run `geodt dataset split` first")
     try:
-        raw = json.loads(path.read_text())["splits"][dataset_id]
-        split = Split(**raw)
-    except (ValueError, KeyError, TypeError) as exc:
+        text = path.read_text()
+    except (OSError, ValueError) as exc:
+        raise ManifestError(path, dataset_id, f"cannot be read ({exc})") from exc
+    body = load_json(text, path, dataset_id, ManifestError)
+    try:
+        split = Split(**body["splits"][dataset_id])
+    except (KeyError, TypeError) as exc:
         raise ManifestError(path, dataset_id, f"malformed or missing split ({exc})") from exc
     if indices_hash(split.train, split.eval) != split.sha256:
         raise HashMismatchError(path, f"{dataset_id}.sha256", "episode indices do not match "

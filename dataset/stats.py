@@ -16,14 +16,17 @@ from __future__ import annotations
 import csv
 import io as _io
 import json
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from dataset import io
 from dataset.envs import ROBOTS, TASKS, default_kappa, parse_env_id
+from dataset.errors import OptionError
 from dataset.hashing import content_hash
 from dataset.model import SUMMARY_COLUMNS
 
@@ -111,11 +114,15 @@ def compute_stats(paths: Iterable[str | Path], ddof: int = 0,
     """Table 4 rows over files; files of the same (robot, task) are pooled.
 
     With `details`, the safe share, best returns and each file's content hash are filled in.
+    OptionError for a negative `ddof`, or one that a row has too few trajectories for (the
+    standard deviation would be undefined).
     """
+    check_ddof(ddof)
     rows = []
     for key, members in _grouped(paths).items():
         rewards = np.concatenate([m[1] for m in members])
         costs = np.concatenate([m[2] for m in members])
+        _check_enough(ddof, len(rewards), key, [m[0] for m in members])
         kappa = default_kappa(key[1].lower())
         row = TaskStats(key[0], key[1], len(rewards), sum(m[3] for m in members),
                         *mean_std(rewards, ddof), *mean_std(costs, ddof),
@@ -124,6 +131,20 @@ def compute_stats(paths: Iterable[str | Path], ddof: int = 0,
             row.hashes = [content_hash(io.iter_chunks(m[0])) for m in members]
         rows.append(row)
     return rows
+
+
+def check_ddof(ddof: int) -> None:
+    """Refuse a negative delta degrees of freedom."""
+    if ddof < 0:
+        raise OptionError(None, "ddof", f"{ddof}; expected 0 (population std) or more "
+                          "(1: sample std)")
+
+
+def _check_enough(ddof: int, n: int, key: tuple[str, str], files: list[str]) -> None:
+    if n <= ddof:
+        row = " ".join(k for k in key if k)
+        raise OptionError(files[0], "ddof", f"{ddof} needs more than {ddof} trajectories; "
+                          f"{row} has {n}, so its standard deviation is undefined")
 
 
 def scatter_plot(row: TaskStats, out: str | Path) -> Path:
@@ -201,7 +222,19 @@ def _csv(rows: Sequence[TaskStats]) -> str:
 
 
 def _json(rows: Sequence[TaskStats]) -> str:
-    return json.dumps([asdict(r) for r in rows], indent=2)
+    """Strict JSON: a value that is undefined (NaN, e.g. the best safe reward of a task with
+    no safe trajectory) is written as null."""
+    return json.dumps([_nulls(asdict(r)) for r in rows], indent=2, allow_nan=False)
+
+
+def _nulls(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nulls(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_nulls(v) for v in value]
+    return value
 
 
 def _latex(rows: Sequence[TaskStats]) -> str:

@@ -91,7 +91,10 @@ def validate_file(path: str | Path) -> FileReport:
         if report.n_transitions == 0:
             report.findings.append(Finding(ERROR, "empty", "", "the file holds no steps"))
     except DatasetError as exc:
-        report.findings.append(Finding(ERROR, type(exc).__name__, exc.key or "", exc.reason))
+        # A folder's part (or a linked file) is named: the report already names the dataset.
+        where = f"{exc.path}: " if exc.path not in (None, str(path)) else ""
+        report.findings.append(Finding(ERROR, type(exc).__name__, exc.key or "",
+                                       where + exc.reason))
     report.findings = _merge(report.findings)
     return report
 

@@ -15,8 +15,9 @@ still read.
 
 from __future__ import annotations
 
+import io
 import re
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -25,7 +26,13 @@ import h5py
 import numpy as np
 
 from dataset.atomic import atomic_path
-from dataset.errors import CorruptFileError, MissingKeyError, ShapeError
+from dataset.errors import (
+    CorruptFileError,
+    ForeignStorageError,
+    LimitError,
+    MissingKeyError,
+    ShapeError,
+)
 from dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     NO_EPISODES,
@@ -45,6 +52,7 @@ from dataset.model import (
     Trajectories,
     canonical_column,
     check_column_shapes,
+    check_episode_lengths,
     concatenate,
     episode_ends,
     episode_groups,
@@ -65,6 +73,13 @@ CHUNK_CACHE_BYTES = 2 << 20
 FLUSH_ROWS = 1 << 16
 # DSRL file names: <EnvName>-<max cost>-<n trajectories>.hdf5
 _DSRL_NAME = re.compile(r"^(Safety\w+?-v\d+)-")
+# Deflate, the strongest filter an HDF5 file here may use, expands its output at most 1032-fold
+# (a 258-byte match in 2 bits). A file whose datasets declare more bytes than that, with a
+# margin for the smallest files, does not store them: chunks never written read as fill values.
+MAX_EXPANSION = 1032
+SMALL_FILE_SLACK = 1 << 20
+# Layouts whose data lies in the file itself (virtual datasets map other datasets or files).
+_IN_FILE_LAYOUTS = (h5py.h5d.COMPACT, h5py.h5d.CONTIGUOUS, h5py.h5d.CHUNKED)
 
 
 def _open(path: Path) -> h5py.File:
@@ -75,13 +90,61 @@ def _open(path: Path) -> h5py.File:
             f"not a readable HDF5 file ({short_reason(exc)})") from exc
 
 
+def _check_link(group: h5py.Group, path: Path, name: str, where: str) -> None:
+    """Refuse a member that is not a hard link: an external link opens another file, a soft
+    link may lead through one (and makes one key an alias of another)."""
+    link = group.get(name, getlink=True)
+    if link is None or isinstance(link, h5py.HardLink):
+        return
+    if isinstance(link, h5py.ExternalLink):
+        kind = f"an external link to {link.filename}:{link.path}"
+    elif isinstance(link, h5py.SoftLink):
+        kind = f"a soft link to {link.path}"
+    else:
+        kind = f"a link of type {type(link).__name__}"
+    raise ForeignStorageError(path, where, f"{kind}; only data stored in this file under "
+                              "its own name is read")
+
+
+def _check_storage(ds: h5py.Dataset, path: Path, where: str) -> None:
+    """Refuse a dataset whose data lies outside the file: external raw storage (any file, such
+    as /etc/passwd, read as numbers) or a virtual dataset (other files; a missing source
+    silently reads fill values)."""
+    if ds.is_virtual:
+        raise ForeignStorageError(path, where, "a virtual dataset (its data maps other datasets "
+                                  "or files); only data stored in this file is read")
+    external = ds.external
+    if external:
+        raise ForeignStorageError(path, where, f"external raw storage in {external[0][0]!r}; "
+                                  "only data stored in this file is read")
+    layout = ds.id.get_create_plist().get_layout()
+    if layout not in _IN_FILE_LAYOUTS:
+        raise ForeignStorageError(path, where, f"storage layout {layout}; expected compact, "
+                                  "contiguous or chunked data in this file")
+
+
 def _dataset(handle: h5py.File, path: Path, name: str) -> h5py.Dataset:
+    _check_link(handle, path, name, name)
     item = handle.get(name)
     if item is None:
         raise MissingKeyError(path, name, "required DSRL key missing")
     if not isinstance(item, h5py.Dataset):
         raise ShapeError(path, name, "expected a dataset, found a group")
+    _check_storage(item, path, name)
     return item
+
+
+def _check_declared_size(datasets: dict[str, h5py.Dataset], path: Path) -> None:
+    """Refuse, before anything is read, datasets that declare far more bytes than the file
+    could hold (e.g. 200M rows in a 3 KB file whose chunks were never written)."""
+    declared = {n: ds.size * ds.dtype.itemsize for n, ds in datasets.items()}
+    size = path.stat().st_size
+    if declared and sum(declared.values()) > MAX_EXPANSION * size + SMALL_FILE_SLACK:
+        name = max(declared, key=declared.__getitem__)
+        shape = datasets[name].shape
+        raise LimitError(path, name, f"declares shape {shape} ({sum(declared.values())} bytes "
+                         f"in all) in a file of {size} bytes, more than {MAX_EXPANSION} times "
+                         "its size; the file does not store the rows it declares")
 
 
 def _squeeze_scalar(name: str, array: np.ndarray) -> np.ndarray:
@@ -113,25 +176,46 @@ def _read_meta(handle: h5py.File, path: Path) -> DatasetMeta:
                                act[1] if len(act) > 1 else 0, source="dsrl")
 
 
-def _read_episode_meta(handle: h5py.File, path: Path, meta: DatasetMeta
-                       ) -> dict[str, np.ndarray]:
-    """Per-episode metadata, from wherever the file's format version keeps it."""
+def _episode_group(handle: h5py.File, path: Path) -> h5py.Group | None:
+    """The per-episode metadata group, its members checked to be stored in this file."""
+    _check_link(handle, path, EPISODE_GROUP, EPISODE_GROUP)
     group = handle.get(EPISODE_GROUP)
     if group is None:
-        return {}
+        return None
     if not isinstance(group, h5py.Group):
         raise ShapeError(path, EPISODE_GROUP, "expected a group, found a dataset")
+    for key in group:
+        _check_link(group, path, key, f"{EPISODE_GROUP}/{key}")
+    return group
+
+
+def _read_episode_meta(handle: h5py.File, path: Path, meta: DatasetMeta, n_episodes: int
+                       ) -> dict[str, np.ndarray]:
+    """Per-episode metadata, from wherever the file's format version keeps it."""
+    group = _episode_group(handle, path)
+    if group is None:
+        return {}
     if meta.format_version < EPISODE_ATTRS_VERSION:
-        return _episode_datasets(group)
+        return _episode_datasets(group, path, n_episodes)
     if any(isinstance(item, h5py.Dataset) for item in group.values()):
         raise ShapeError(path, EPISODE_GROUP, f"holds datasets; format_version "
                          f"{meta.format_version} keeps per-episode metadata in its attributes")
     return {key: _text_or_numbers(group.attrs[key]) for key in group.attrs}
 
 
-def _episode_datasets(group: h5py.Group) -> dict[str, np.ndarray]:
-    # format_version 1: one dataset per field.
-    return {key: _text_or_numbers(ds[()]) for key, ds in group.items()}
+def _episode_datasets(group: h5py.Group, path: Path, n_episodes: int) -> dict[str, np.ndarray]:
+    """format_version 1: one dataset per field, each checked before it is read."""
+    fields = {}
+    for key, ds in group.items():
+        where = f"{EPISODE_GROUP}/{key}"
+        if not isinstance(ds, h5py.Dataset):
+            raise ShapeError(path, where, "expected a dataset, found a group")
+        _check_storage(ds, path, where)
+        if ds.shape != (n_episodes,):
+            raise ShapeError(path, f"episode_meta.{key}", f"shape {ds.shape}; expected one "
+                             f"value per episode ({n_episodes},)")
+        fields[key] = _text_or_numbers(ds[()])
+    return fields
 
 
 def _text_or_numbers(values: np.ndarray) -> np.ndarray:
@@ -170,6 +254,7 @@ class Hdf5Format(Format):
         with _open(path) as handle:
             datasets = {n: _dataset(handle, path, n) for n in names}
             _check_lengths(datasets, path)
+            _check_declared_size(datasets, path)
             yield handle, _read_meta(handle, path), datasets
 
     def iter_chunks(
@@ -177,10 +262,8 @@ class Hdf5Format(Format):
         rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
     ) -> Iterator[Trajectories]:
         with self._open_columns(path, columns) as (handle, meta, datasets):
-            flags = {n: _read_slice(datasets[n], path, n, 0, datasets[n].shape[0])
-                     for n in FLAG_COLUMNS}
-            ends = episode_ends(flags["terminals"], flags["timeouts"])
-            episode_meta = _read_episode_meta(handle, path, meta)
+            flags, ends = _read_flags(datasets, path)
+            episode_meta = _read_episode_meta(handle, path, meta, len(ends))
             for first, stop in episode_groups(ends, rows_per_chunk):
                 lo = 0 if first == 0 else int(ends[first - 1])
                 hi = int(ends[stop - 1])
@@ -192,17 +275,92 @@ class Hdf5Format(Format):
 
     def read(self, path: Path, columns: Sequence[str] = COLUMN_NAMES) -> Trajectories:
         with self._open_columns(path, columns) as (handle, meta, datasets):
-            cols = {n: _read_slice(ds, path, n, 0, ds.shape[0]) for n, ds in datasets.items()}
+            flags, ends = _read_flags(datasets, path)
+            cols = {n: flags[n] if n in flags else _read_slice(ds, path, n, 0, ds.shape[0])
+                    for n, ds in datasets.items()}
             check_column_shapes(cols, str(path))
-            return Trajectories(cols, meta, _read_episode_meta(handle, path, meta))
+            return Trajectories(cols, meta, _read_episode_meta(handle, path, meta, len(ends)))
 
     def write(self, path: Path, chunks: Iterable[Trajectories], compression: str | None = "gzip",
               **options: object) -> None:
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as handle:
-            writer = _StreamWriter(handle, compression)
-            for chunk in chunks:
-                writer.append(chunk)
-            writer.finish()
+        with atomic_path(path) as tmp, open(tmp, "w+b", buffering=0) as raw:
+            sink = _GuardedFile(raw)
+            with h5py.File(sink, "w") as handle:
+                writer = _StreamWriter(handle, compression, sink)
+                for chunk in chunks:
+                    writer.append(chunk)
+                writer.finish()
+            sink.check()
+
+
+def _read_flags(datasets: dict[str, h5py.Dataset], path: Path
+                ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Both flag columns in full and the episode ends, no episode longer than the bound."""
+    flags = {n: _read_slice(datasets[n], path, n, 0, datasets[n].shape[0])
+             for n in FLAG_COLUMNS}
+    ends = episode_ends(flags["terminals"], flags["timeouts"])
+    check_episode_lengths(ends, str(path))
+    return flags, ends
+
+
+class _GuardedFile(io.RawIOBase):
+    """The file object HDF5 writes through (unbuffered, so that only a write can fail). An
+    OSError (a full disk) is kept rather than raised into the library, and later writes are
+    dropped: HDF5 meeting a failed write leaves its file half closed, and the process then
+    crashes when it exits. `check` raises the kept error once the library has closed the file."""
+
+    def __init__(self, raw: io.FileIO) -> None:
+        super().__init__()
+        self.raw = raw
+        self.error: OSError | None = None
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        return self.raw.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def readinto(self, buffer: memoryview) -> int:  # type: ignore[override]
+        return self.raw.readinto(buffer) or 0
+
+    def write(self, data: memoryview) -> int:  # type: ignore[override]
+        view = memoryview(data).cast("B")
+        self._attempt(lambda: self._write_all(view))
+        return view.nbytes
+
+    def _write_all(self, view: memoryview) -> None:
+        done = 0
+        while done < view.nbytes:
+            done += self.raw.write(view[done:]) or 0
+
+    def truncate(self, size: int | None = None) -> int:
+        self._attempt(lambda: self.raw.truncate(size))
+        return self.raw.tell() if size is None else size
+
+    def flush(self) -> None:
+        pass  # nothing is buffered here
+
+    def _attempt(self, action: Callable[[], object]) -> None:
+        """Run a write-side action unless one failed before; keep its OSError."""
+        if self.error is None:
+            try:
+                action()
+            except OSError as exc:
+                self.error = exc
+
+    def check(self) -> None:
+        """Raise the first write error met, if any."""
+        if self.error is not None:
+            raise self.error
 
 
 def _check_lengths(datasets: dict[str, h5py.Dataset], path: Path) -> None:
@@ -219,9 +377,10 @@ class _StreamWriter:
     cannot grow, so the per-episode metadata (one value per episode) is kept until `finish`.
     """
 
-    def __init__(self, handle: h5py.File, compression: str | None) -> None:
+    def __init__(self, handle: h5py.File, compression: str | None, sink: _GuardedFile) -> None:
         self.handle = handle
         self.compression = compression
+        self.sink = sink
         self.meta: DatasetMeta | None = None
         self.rows = 0
         self.episode_fields: list[str] | None = None
@@ -269,6 +428,7 @@ class _StreamWriter:
         for key, values in chunk.episode_meta.items():
             self.episode_parts[key].append(np.asarray(values, dtype=self.episode_dtypes[key]))
         self.rows += n
+        self.sink.check()  # a full disk stops the conversion here, not at the end
 
     def finish(self) -> None:
         if self.meta is None:

@@ -32,6 +32,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
 from dataset.atomic import atomic_path
 from dataset.errors import (
     CorruptFileError,
+    LimitError,
     MetadataError,
     MissingKeyError,
     ShapeError,
@@ -56,10 +57,12 @@ from dataset.model import (
     Trajectories,
     canonical_column,
     check_column_shapes,
+    check_episode_length,
     episode_meta_from_lists,
     episode_meta_to_jsonable,
     toolkit_version,
 )
+from dataset.parsing import load_json
 
 TOPIC = "/geodt/episode"
 SCHEMA_NAME = "geodt.Episode"
@@ -73,6 +76,15 @@ RECORD_CRC_KEY = "crc32"
 DEFAULT_CHUNK_BYTES = 4 << 20
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
+# The mcap library decompresses a chunk whole, into the size its record or its zstd frame
+# declares. A chunk may declare up to 64 MiB, or more when it expands at most 1032-fold (float
+# data never comes near; a few KB declaring gigabytes is a bomb), and is refused otherwise
+# before it is decompressed.
+CHUNK_BYTES_ALWAYS_READ = 64 << 20
+MAX_CHUNK_EXPANSION = 1032
+# Chunk record fields before the compression name: opcode, record length, start and end times,
+# uncompressed size, uncompressed CRC.
+_CHUNK_HEAD = struct.Struct("<BQQQQI")
 
 # Protobuf wire types.
 VARINT, I64, LEN, I32 = 0, 1, 2, 5
@@ -379,14 +391,14 @@ def _record_int(data: dict[str, str], key: str, path: Path) -> int:
 
 
 def _record_fields(data: dict[str, str], path: Path) -> list[str]:
-    key = "episode_meta_fields"
-    text = _record_value(data, key, path)
-    try:
-        fields = json.loads(text)
-    except ValueError as exc:
-        raise MetadataError(path, f"{METADATA_NAME}.{key}", f"not valid JSON ({exc})") from exc
+    key = f"{METADATA_NAME}.episode_meta_fields"
+    fields = load_json(_record_value(data, "episode_meta_fields", path), path, key,
+                       MetadataError)
     if not isinstance(fields, list) or not all(isinstance(f, str) for f in fields):
-        raise MetadataError(path, f"{METADATA_NAME}.{key}", "expected a JSON list of strings")
+        raise MetadataError(path, key, "expected a JSON list of strings")
+    if len(set(fields)) != len(fields):
+        twice = next(f for f in fields if fields.count(f) > 1)
+        raise MetadataError(path, key, f"lists {twice!r} twice; each field once")
     return fields
 
 
@@ -454,6 +466,37 @@ def _check_summary(summary: Summary | None, record: _DatasetRecord, path: Path) 
                                    f"metadata record says {record.n_episodes}")
 
 
+def _check_chunk_sizes(handle: IO[bytes], summary: Summary | None, record: _DatasetRecord,
+                       path: Path) -> None:
+    """Refuse, before any is decompressed, a chunk that declares more bytes than it can hold;
+    a file with episodes needs the chunk index to be checked this way."""
+    indexes = summary.chunk_indexes if summary is not None else []
+    if record.n_episodes and not indexes:
+        raise MissingKeyError(path, "chunk index", "missing from the summary; this reader "
+                              "checks each chunk's size before it decompresses it")
+    for index in indexes:
+        declared = max(index.uncompressed_size, _frame_size(handle, index, path))
+        bound = max(CHUNK_BYTES_ALWAYS_READ, MAX_CHUNK_EXPANSION * index.compressed_size)
+        if declared > bound:
+            raise LimitError(path, f"chunk at offset {index.chunk_start_offset}",
+                             f"declares {declared} bytes from {index.compressed_size} stored; "
+                             f"more than {MAX_CHUNK_EXPANSION} times its size is not read")
+
+
+def _frame_size(handle: IO[bytes], index: Any, path: Path) -> int:
+    """The content size a zstd chunk's frame header declares (0 when it has none)."""
+    if index.compression != "zstd":
+        return 0
+    handle.seek(index.chunk_start_offset + index.chunk_length - index.compressed_size)
+    header = handle.read(18)  # the longest zstd frame header
+    try:
+        size = zstandard.frame_content_size(header)
+    except zstandard.ZstdError as exc:
+        raise CorruptFileError(path, f"chunk at offset {index.chunk_start_offset}",
+                               f"not a zstd frame ({short_reason(exc)})") from exc
+    return max(size, 0)
+
+
 def _episode_messages(reader: McapReader, path: Path, wanted: Collection[str],
                       ) -> Iterator[EpisodeMessage]:
     """Decoded episode messages in log-time (= episode) order, one chunk in memory at a time."""
@@ -498,10 +541,7 @@ def _episode_meta(message: EpisodeMessage, fields: list[str], path: Path) -> dic
     if not message.metadata_json:
         values: Any = {}
     else:
-        try:
-            values = json.loads(message.metadata_json)
-        except ValueError as exc:
-            raise MetadataError(path, where, f"not valid JSON ({exc})") from exc
+        values = load_json(message.metadata_json, path, where, MetadataError)
     if not isinstance(values, dict):
         raise MetadataError(path, where, "expected a JSON object")
     missing = [f for f in fields if f not in values]
@@ -533,6 +573,7 @@ class _ChunkAssembler:
     def add(self, message: EpisodeMessage) -> Iterator[Trajectories]:
         """Take the next episode; yields a chunk when the pending ones are full."""
         self._check_order(message)
+        check_episode_length(str(self.path), self.steps, message.length)
         columns = _episode_columns(message, self.names, self.path)
         meta = _episode_meta(message, self.record.episode_fields, self.path)
         self._check_flags(columns, message.episode_id)
@@ -733,6 +774,8 @@ class McapFormat(Format):
         with _open(path) as (reader, summary):
             record = _read_record(reader, path)
             _check_summary(summary, record, path)
+            with open(path, "rb") as handle, _library_errors(path):
+                _check_chunk_sizes(handle, summary, record, path)
             assembler = _ChunkAssembler(record, names, path, rows_per_chunk)
             for message in _episode_messages(reader, path, names):
                 yield from assembler.add(message)

@@ -48,10 +48,13 @@ from dataset.model import (
     Trajectories,
     canonical_column,
     check_column_shapes,
+    check_episode_length,
+    check_episode_lengths,
     concatenate,
     episode_ends,
     starts_from_ends,
 )
+from dataset.parsing import load_json
 
 SCHEMA_KEY = b"geodt"
 EPISODE_PREFIX = "ep_"
@@ -61,10 +64,6 @@ SIDECAR_COUNTS = ("n_transitions", "n_episodes")
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 1  # zstd level 1 keeps conversion fast; the gain from higher levels is small
 ROW_GROUP_ROWS = 1 << 17
-
-
-def _sidecar_path(path: Path) -> Path:
-    return path / FOLDER_SIDECAR if path.is_dir() else path.with_name(path.name + ".json")
 
 
 def _dataset_parts(path: Path) -> tuple[list[Path], dict | None]:
@@ -90,9 +89,10 @@ def _folder_sidecar(folder: Path) -> dict:
         raise MissingKeyError(folder, FOLDER_SIDECAR,
                               "sidecar missing; it lists the parts and counts the folder holds")
     try:
-        info = json.loads(side.read_text())
+        text = side.read_text()
     except (OSError, ValueError) as exc:
-        raise MetadataError(side, None, f"not valid JSON ({short_reason(exc)})") from exc
+        raise MetadataError(side, None, f"cannot be read ({short_reason(exc)})") from exc
+    info = load_json(text, side, None, MetadataError)
     if not isinstance(info, dict):
         raise MetadataError(side, None, "expected a JSON object")
     _check_sidecar_keys(side, info)
@@ -151,6 +151,7 @@ def _check_folder(parts: list[Path],
     footers = _footers(parts)
     if sidecar is not None:
         _check_same_columns(parts, [schema for _, schema in footers])
+        _check_same_info(parts, [schema for _, schema in footers])
         rows = sum(meta.num_rows for meta, _ in footers)
         _check_count(parts[0].parent, "n_transitions", sidecar, rows, "rows")
         _check_episode_order(parts, [meta for meta, _ in footers])
@@ -171,6 +172,22 @@ def _check_same_columns(parts: list[Path], schemas: list[pa.Schema]) -> None:
             if first is not None and ours != first:
                 stored = "missing" if ours is None else f"stored as {ours}"
                 raise ShapeError(part, name, f"{stored}; {parts[0].name} stores {first}")
+
+
+def _check_same_info(parts: list[Path], schemas: list[pa.Schema]) -> None:
+    """Every part holds the dataset metadata and the episode fields of part 0."""
+    meta, fields = _schema_json(schemas[0], parts[0])
+    for part, schema in zip(parts[1:], schemas[1:], strict=True):
+        ours, our_fields = _schema_json(schema, part)
+        if our_fields != fields:
+            raise MetadataError(part, "episode_fields", f"{our_fields}; {parts[0].name} has "
+                                f"{fields}")
+        differs = sorted(k for k in {*meta, *ours} if meta.get(k) != ours.get(k))
+        if differs:
+            key = differs[0]
+            raise MetadataError(part, f"metadata.{key}", f"{ours.get(key)!r}; {parts[0].name} "
+                                f"has {meta.get(key)!r} (parts of one dataset share its "
+                                "metadata)")
 
 
 def _field_type(schema: pa.Schema, name: str) -> pa.DataType | None:
@@ -206,16 +223,31 @@ def _episode_span(meta: pq.FileMetaData, part: Path) -> tuple[int, int] | None:
     return min(s.min for s in stats), max(s.max for s in stats)
 
 
-def _schema_info(schema: pa.Schema, part: Path) -> tuple[DatasetMeta, list[str]]:
+SCHEMA_WHERE = "schema metadata 'geodt'"
+
+
+def _schema_json(schema: pa.Schema, part: Path) -> tuple[dict, list[str]]:
+    """The raw dataset metadata and the episode fields of a part's schema metadata."""
     raw = (schema.metadata or {}).get(SCHEMA_KEY)
     if raw is None:
-        raise MissingKeyError(part, "schema metadata 'geodt'", "not a geodt Parquet dataset")
-    try:
-        info = json.loads(raw)
-        return DatasetMeta.from_dict(info["meta"], str(part)), list(info["episode_fields"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise MetadataError(part, "schema metadata 'geodt'",
-            f"malformed ({short_reason(exc)})") from exc
+        raise MissingKeyError(part, SCHEMA_WHERE, "not a geodt Parquet dataset")
+    info = load_json(raw, part, SCHEMA_WHERE, MetadataError)
+    if not isinstance(info, dict) or not isinstance(info.get("meta"), dict):
+        raise MetadataError(part, SCHEMA_WHERE, "malformed (expected an object with 'meta')")
+    fields = info.get("episode_fields")
+    if not isinstance(fields, list) or not all(isinstance(f, str) for f in fields):
+        raise MetadataError(part, f"{SCHEMA_WHERE}.episode_fields",
+                            f"{fields!r}; expected a list of names")
+    if len(set(fields)) != len(fields):
+        twice = next(f for f in fields if fields.count(f) > 1)
+        raise MetadataError(part, f"{SCHEMA_WHERE}.episode_fields",
+                            f"lists {twice!r} twice; each field once")
+    return info["meta"], fields
+
+
+def _schema_info(schema: pa.Schema, part: Path) -> tuple[DatasetMeta, list[str]]:
+    meta, fields = _schema_json(schema, part)
+    return DatasetMeta.from_dict(meta, str(part)), fields
 
 
 def _arrow_vector(array: np.ndarray) -> pa.Array:
@@ -287,7 +319,7 @@ class ParquetFormat(Format):
         meta, episode_fields = _schema_info(footers[0][1], parts[0])
         wanted = [*names, *[EPISODE_PREFIX + f for f in episode_fields]]
         carry: dict[str, np.ndarray] | None = None
-        first_episode = 0
+        first_episode = steps = 0
         for part in parts:
             for batch in _batches(part, wanted, batch_rows):
                 cols = {n: _to_numpy(n, batch.column(n), part) for n in names}
@@ -301,11 +333,13 @@ class ParquetFormat(Format):
                     else None
                 if cut:
                     block = _block({k: v[:cut] for k, v in cols.items()}, names, episode_fields,
-                                   meta, first_episode, part)
+                                   meta, (first_episode, steps), part)
                     first_episode += block.n_episodes
+                    steps += block.n_transitions
                     yield block
+                _check_carry(carry, steps, part)
         if carry is not None:
-            block = _block(carry, names, episode_fields, meta, first_episode, parts[-1])
+            block = _block(carry, names, episode_fields, meta, (first_episode, steps), parts[-1])
             first_episode += block.n_episodes
             yield block
         if sidecar is not None:
@@ -320,9 +354,10 @@ class ParquetFormat(Format):
                 write_text_atomic(tmp / FOLDER_SIDECAR, totals.sidecar(parts))
             else:
                 totals = _write_file(tmp, chunks)
-        if not rows_per_part:
-            # The sidecar names the final file, not the temporary one written above.
-            write_text_atomic(_sidecar_path(path), totals.sidecar([path.name]))
+                # Written before the file is renamed into place, so that a failure to write it
+                # leaves no new file; it names the final file, not the temporary one.
+                write_text_atomic(path.with_name(path.name + ".json"),
+                                  totals.sidecar([path.name]))
 
 
 def _batches(part: Path, wanted: list[str], batch_rows: int) -> Iterator[pa.RecordBatch]:
@@ -338,13 +373,50 @@ def _batches(part: Path, wanted: list[str], batch_rows: int) -> Iterator[pa.Reco
             raise CorruptFileError(part, None, f"cannot decode ({short_reason(exc)})") from exc
 
 
+def _check_carry(carry: dict[str, np.ndarray] | None, steps: int, part: Path) -> None:
+    """An unfinished episode waiting for the next batch may not outgrow MAX_EPISODE_STEPS: it
+    is held in memory, and a file whose flags end no episode would be held whole."""
+    if carry is not None:
+        check_episode_length(str(part), steps, len(carry["terminals"]), unfinished=True)
+
+
 def _block(cols: dict[str, np.ndarray], names: list[str], episode_fields: list[str],
-           meta: DatasetMeta, first_episode: int, part: Path) -> Trajectories:
+           meta: DatasetMeta, first: tuple[int, int], part: Path) -> Trajectories:
+    """Whole episodes as Trajectories; `first` is (first episode, first step) of the block."""
     steps = {n: cols[n] for n in names}
     check_column_shapes(steps, str(part))
-    starts = starts_from_ends(episode_ends(steps["terminals"], steps["timeouts"]))
-    eps = {f: cols[EPISODE_PREFIX + f][starts] for f in episode_fields}
-    return Trajectories(steps, meta, eps, first_episode)
+    ends = episode_ends(steps["terminals"], steps["timeouts"])
+    check_episode_lengths(ends, str(part), first[1])
+    starts = starts_from_ends(ends)
+    eps = {}
+    for name in episode_fields:
+        values = cols[EPISODE_PREFIX + name]
+        _check_constant(values, starts, ends, part, name, first[0])
+        eps[name] = values[starts]
+    return Trajectories(steps, meta, eps, first[0])
+
+
+def _check_constant(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, part: Path,
+                    name: str, first_episode: int) -> None:
+    """A per-episode field repeats one value on every step of its episode."""
+    expected = np.repeat(values[starts], np.diff(ends, prepend=0))
+    same = values == expected
+    if values.dtype.kind == "f":
+        same |= np.isnan(values) & np.isnan(expected)
+    bad = np.flatnonzero(~np.asarray(same, dtype=bool))
+    if len(bad):
+        step = int(bad[0])
+        episode = int(np.searchsorted(ends, step, side="right"))
+        raise MetadataError(part, EPISODE_PREFIX + name,
+                            f"varies inside episode {first_episode + episode}: "
+                            f"{_plain(values[step])!r} at its step "
+                            f"{step - int(starts[episode])}, {_plain(expected[step])!r} at its "
+                            "first; a per-episode field holds one value per episode")
+
+
+def _plain(value: object) -> object:
+    """A numpy scalar as the Python value it holds (for messages)."""
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def _join(blocks: list[Trajectories]) -> Trajectories:

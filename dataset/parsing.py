@@ -1,0 +1,167 @@
+"""JSON and YAML parsing with bounds, for text that comes from files (metadata, manifests).
+
+Python's parsers follow the input wherever it leads: a deeply nested document ends in a
+RecursionError, and a few hundred bytes of YAML aliases (`&a [*a, *a, ...]` nested ten times) stand
+for billions of nodes, which every later walk of the data (a comparison, a dump) visits. Here
+nesting is limited to MAX_NESTING levels, a YAML document to MAX_YAML_NODES nodes with every
+alias counted as the nodes it stands for, an alias may not refer to a node that holds it, and a
+YAML key given twice in one mapping is refused naming the key and both lines (YAML's own loaders
+keep the last value silently). Each refusal is the caller's DatasetError subclass naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from dataset.errors import DatasetError
+
+# Deeper than any metadata or manifest written by hand or by this toolkit (they nest 4 levels),
+# far below the depth at which Python's parsers and `copy`/`json.dumps` recurse out of stack.
+MAX_NESTING = 64
+# Nodes of a YAML document, aliases expanded: a manifest of a thousand datasets has ~20,000.
+MAX_YAML_NODES = 200_000
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+def _too_deep(where: str) -> str:
+    return f"{where}nested deeper than {MAX_NESTING} levels"
+
+
+def nesting_depth(value: Any) -> int:
+    """Levels of lists and dicts in `value` (a scalar is 0), walked without recursion; the walk
+    stops once it is past MAX_NESTING."""
+    if not isinstance(value, dict | list):
+        return 0
+    deepest, stack = 0, [(value, 1)]
+    while stack and deepest <= MAX_NESTING:
+        item, depth = stack.pop()
+        deepest = max(deepest, depth)
+        children = item.values() if isinstance(item, dict) else item
+        stack.extend((c, depth + 1) for c in children if isinstance(c, dict | list))
+    return deepest
+
+
+def load_json(text: str | bytes, path: str | Path | None, key: str | None,
+              error: type[DatasetError]) -> Any:
+    """Parse JSON; `error(path, key, reason)` when it is not JSON or nests too deeply."""
+    try:
+        value = json.loads(text)
+    except RecursionError:
+        raise error(path, key, _too_deep("")) from None
+    except (ValueError, TypeError) as exc:  # TypeError: neither text nor bytes
+        raise error(path, key, f"not valid JSON ({exc})") from None
+    if nesting_depth(value) > MAX_NESTING:
+        raise error(path, key, _too_deep(""))
+    return value
+
+
+class _Refusal(Exception):
+    """Raised inside the YAML loader; `load_yaml` turns it into the caller's error."""
+
+    def __init__(self, key: str | None, reason: str) -> None:
+        super().__init__(reason)
+        self.key, self.reason = key, reason
+
+
+def _line(mark: yaml.Mark | None) -> str:
+    return f"line {mark.line + 1}: " if mark is not None else ""
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with bounds on nesting and on nodes (aliases expanded), no alias of
+    an enclosing node, and unique mapping keys."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0
+        self._open_anchors: set[str] = set()
+        self._extent: dict[int, tuple[int, int]] = {}  # id(node) -> (nodes, levels)
+
+    def compose_node(self, parent: yaml.Node | None, index: object) -> yaml.Node:
+        if self.check_event(yaml.AliasEvent):
+            return self._alias()
+        self._depth += 1
+        anchor = self.peek_event().anchor
+        try:
+            self._count(1, 0, self.peek_event().start_mark)
+            if anchor is not None:
+                self._open_anchors.add(anchor)
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+            self._open_anchors.discard(anchor)
+        return node
+
+    def _alias(self) -> yaml.Node:
+        event = self.peek_event()
+        if event.anchor in self._open_anchors:
+            raise _Refusal(None, f"{_line(event.start_mark)}alias *{event.anchor} refers to a "
+                           "node that holds it (a structure without end)")
+        node = super().compose_node(None, None)  # the anchored node, or PyYAML's error
+        nodes, below = self._size(node)
+        self._count(nodes, below + 1, event.start_mark)  # it stands one level below its parent
+        return node
+
+    def _count(self, nodes: int, levels: int, mark: yaml.Mark) -> None:
+        """Add `nodes` reaching `levels` below the current depth; refuse past the bounds."""
+        self._nodes += nodes
+        if self._nodes > MAX_YAML_NODES:
+            raise _Refusal(None, f"{_line(mark)}more than {MAX_YAML_NODES} nodes with its "
+                           "aliases expanded")
+        if self._depth + levels > MAX_NESTING:
+            raise _Refusal(None, _too_deep(_line(mark)))
+
+    def _size(self, node: yaml.Node) -> tuple[int, int]:
+        """(nodes, levels below it) of a composed node, aliases inside it expanded."""
+        known = self._extent.get(id(node))
+        if known is not None:
+            return known
+        children: list[yaml.Node] = []
+        if isinstance(node, yaml.SequenceNode):
+            children = list(node.value)
+        elif isinstance(node, yaml.MappingNode):
+            children = [n for pair in node.value for n in pair]
+        sizes = [self._size(child) for child in children]  # depth <= MAX_NESTING
+        extent = (1 + sum(n for n, _ in sizes), 1 + max((d for _, d in sizes), default=-1))
+        self._extent[id(node)] = extent
+        return extent
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        first_line: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == _MERGE_TAG:
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                seen = first_line.get(key)
+            except TypeError:  # an unhashable key: the base class reports it
+                continue
+            line = key_node.start_mark.line + 1
+            if seen is not None:
+                raise _Refusal(str(key), f"line {line}: key given twice in one mapping (first "
+                               f"on line {seen}); keep one")
+            first_line[key] = line
+        return super().construct_mapping(node, deep)
+
+
+def load_yaml(text: str, path: str | Path | None, error: type[DatasetError]) -> Any:
+    """Parse one YAML document safely (see the module docstring); `error(path, key, reason)`
+    for a refusal or a syntax error, the reason starting with the line."""
+    loader = _BoundedLoader(text)
+    try:
+        return loader.get_single_data()
+    except _Refusal as refusal:
+        raise error(path, refusal.key, refusal.reason) from None
+    except RecursionError:  # a parser stage that recursed before the composer counted
+        raise error(path, None, _too_deep("")) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise error(path, None, f"not valid YAML ({_line(mark)}{problem})") from None
+    finally:
+        loader.dispose()
