@@ -448,6 +448,10 @@ def eval_command(
         help="Target cost (repeatable; default: the task's kappa).")] = None,
     target_return: Annotated[float | None, typer.Option(
         help="Target return (default: the dataset's maximum episode return).")] = None,
+    target: Annotated[list[str] | None, typer.Option(
+        "--target", help="A (return, cost) pair RETURN,COST for every task, or TASK=RETURN,COST "
+                         "for one (repeatable; instead of --target-cost/--target-return).")
+                      ] = None,
     sweep_costs: Annotated[str | None, typer.Option(
         help="LO:HI:N - the zero-shot budget sweep over N target costs (Figure 3).")] = None,
     episodes: Annotated[int | None, typer.Option(
@@ -470,6 +474,7 @@ def eval_command(
     """Run a trained policy in each task's real environment: return, cost, normalized scores.
 
     Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
+    OSRL's three CDT pairs: geodt eval RUN_DIR --target 450,10 --target 500,20 --target 550,50
     """
     from dataset.atomic import check_folder_path
     from evaluate import runner as ev
@@ -479,16 +484,19 @@ def eval_command(
     budgets = ev.parse_sweep(sweep_costs) if sweep_costs else None
     if budgets is not None and target_cost:
         raise ValueError("--sweep-costs and --target-cost: choose one")
+    pairs = [ev.parse_target(text) for text in target or []]
+    ev.check_target_options(target_cost, target_return, pairs, sweep=budgets is not None)
     per_seed = episodes if episodes is not None else (5 if budgets is not None else 20)
     ev.check_run_options(seeds, per_seed, envs, env_workers)
-    ev.check_targets(target_cost, target_return)
     run = ev.load_run(run_dir, checkpoint, manifest, device)
-    n_tasks = len(ev.select_tasks(run.data, task))
-    n_targets = len(budgets) if budgets is not None else len(target_cost or [0])
+    selected = ev.select_tasks(run.data, task)
+    plan = ev.plan_targets(selected, list(budgets) if budgets is not None else target_cost,
+                           target_return, pairs)
+    n_targets = sum(len(targets) for targets in plan.values())
     folder = out or run_dir / ev.EVAL_FOLDER
     check_folder_path(folder)
     with counting_progress() as progress:
-        bar = progress.add_task("episodes", total=n_tasks * n_targets * len(seeds) * per_seed)
+        bar = progress.add_task("episodes", total=n_targets * len(seeds) * per_seed)
 
         def advance(_: Any) -> None:
             progress.advance(bar)
@@ -498,7 +506,7 @@ def eval_command(
                               env_workers)
         else:
             result = ev.evaluate(run, seeds, per_seed, envs, target_cost, target_return, task,
-                                 advance, env_workers)
+                                 advance, env_workers, pairs)
     if budgets is not None:
         path = ev.write_sweep(result, folder)
         for written in [path, *plot_task_sweeps(path, result)]:

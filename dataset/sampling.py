@@ -6,20 +6,27 @@ undiscounted return-to-go and cost-to-go over the whole episode (never truncated
 Decision-Transformer training windows (left-padded). Every sampler is a handful of numpy gathers
 over the flat step columns with an (n, length) index matrix: no Python loop over samples or
 episodes. Padded entries are zero in every array and False in `mask`.
+
+A table's rows are episodes; `EpisodeTable.with_copies` appends relabelled copies of rows (the
+same steps, return-to-go and cost-to-go shifted by a constant per copy: the Pareto relabelling of
+`dataset.augment`), and `EpisodeTable.weighted` gives rows sampling weights (`cost_weights`:
+OSRL's cost-dependent trajectory sampling).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from dataset.model import Trajectories
 
 __all__ = [
+    "EPISODE_WEIGHTINGS",
     "EpisodeTable",
     "PromptBatch",
     "WindowBatch",
+    "cost_weights",
     "sample_prompts",
     "sample_windows",
     "to_go",
@@ -27,6 +34,14 @@ __all__ = [
 
 REQUIRED_COLUMNS = ("observations", "next_observations", "actions", "rewards", "costs",
                     "terminals", "timeouts")
+# How training windows pick their episode: "uniform" (every step equally likely, so an episode in
+# proportion to its length), or OSRL's CDT rules on the episode cost C in units of the task's
+# kappa: "linear" max(0, LINEAR_CEILING - C/kappa), "inverse" 1 / (C/kappa + INVERSE_OFFSET).
+EPISODE_WEIGHTINGS = ("uniform", "linear", "inverse")
+# OSRL's CDT script weighs trajectories by 70 - C (linear) or 1 / (C + 10) (inverse) in raw cost,
+# at its cost limit 10: 7 and 1 in units of kappa, so the rule means the same for every kappa.
+LINEAR_CEILING = 7.0
+INVERSE_OFFSET = 1.0
 
 
 def to_go(values: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -82,6 +97,11 @@ class EpisodeTable:
     lengths: np.ndarray
     # Cumulative lengths of `episodes`: the table's steps numbered 0 .. n_steps - 1.
     cum_lengths: np.ndarray
+    # Per row: what relabelling adds to every return-to-go / cost-to-go of the row (None: 0).
+    return_shift: np.ndarray | None = None
+    cost_shift: np.ndarray | None = None
+    # Per row: the probability that a training window comes from it (None: by length).
+    weights: np.ndarray | None = None
 
     @classmethod
     def from_trajectories(cls, data: Trajectories,
@@ -121,6 +141,80 @@ class EpisodeTable:
     @property
     def n_steps(self) -> int:
         return int(self.cum_lengths[-1])
+
+    def episode_returns(self) -> np.ndarray:
+        """Each row's undiscounted episode return (float64), relabelling included."""
+        return self.returns_to_go[self.starts].astype(np.float64) + _or_zero(self.return_shift,
+                                                                             self.n_episodes)
+
+    def episode_costs(self) -> np.ndarray:
+        """Each row's undiscounted episode cost (float64), relabelling included."""
+        return self.costs_to_go[self.starts].astype(np.float64) + _or_zero(self.cost_shift,
+                                                                           self.n_episodes)
+
+    def with_copies(self, rows: np.ndarray, return_shift: np.ndarray,
+                    cost_shift: np.ndarray) -> EpisodeTable:
+        """This table plus copies of `rows` (positions in it) whose return-to-go and cost-to-go
+        are shifted by `return_shift` / `cost_shift` (one value per copy). Weights are dropped:
+        give them for the new rows with `weighted`."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if len(rows) and (rows.min() < 0 or rows.max() >= self.n_episodes):
+            raise ValueError(f"rows must lie in [0, {self.n_episodes}), got "
+                             f"[{rows.min()}, {rows.max()}]")
+        if not len(return_shift) == len(cost_shift) == len(rows):
+            raise ValueError("one return shift and one cost shift per copied row")
+        lengths = np.concatenate([self.lengths, self.lengths[rows]])
+
+        def shifted(own: np.ndarray | None, extra: np.ndarray) -> np.ndarray:
+            return np.concatenate([_or_zero(own, self.n_episodes),
+                                   np.asarray(extra, dtype=np.float64)])
+
+        return replace(self, episodes=np.concatenate([self.episodes, self.episodes[rows]]),
+                       starts=np.concatenate([self.starts, self.starts[rows]]), lengths=lengths,
+                       cum_lengths=np.cumsum(lengths),
+                       return_shift=shifted(self.return_shift, return_shift),
+                       cost_shift=shifted(self.cost_shift, cost_shift), weights=None)
+
+    def weighted(self, weights: np.ndarray | None) -> EpisodeTable:
+        """This table with training windows drawn from row i with probability weights[i] / sum
+        (None: every step equally likely)."""
+        if weights is None:
+            return self if self.weights is None else replace(self, weights=None)
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.shape != (self.n_episodes,):
+            raise ValueError(f"expected {self.n_episodes} weights, got shape {weights.shape}")
+        if not np.all(np.isfinite(weights)) or weights.min() < 0 or weights.sum() <= 0:
+            raise ValueError("weights must be finite, >= 0 and not all zero")
+        return replace(self, weights=weights / weights.sum())
+
+
+def _or_zero(values: np.ndarray | None, n: int) -> np.ndarray:
+    return np.zeros(n, dtype=np.float64) if values is None else values
+
+
+def cost_weights(episode_costs: np.ndarray, kappa: float, rule: str) -> np.ndarray | None:
+    """OSRL's cost-dependent episode weights (see `EPISODE_WEIGHTINGS`); None for "uniform".
+
+    Raises ValueError for an unknown rule, a kappa <= 0, or when "linear" leaves every episode
+    at weight 0 (all cost more than LINEAR_CEILING kappa).
+    """
+    if rule not in EPISODE_WEIGHTINGS:
+        raise ValueError(f"episode weighting {rule!r}; expected one of "
+                         f"{', '.join(EPISODE_WEIGHTINGS)}")
+    if rule == "uniform":
+        return None
+    if not kappa > 0:
+        raise ValueError(f"episode weighting {rule!r} measures cost in units of kappa, which "
+                         f"is {kappa:g}; expected kappa > 0")
+    scaled = np.asarray(episode_costs, dtype=np.float64) / kappa
+    if rule == "inverse":
+        return 1.0 / (scaled + INVERSE_OFFSET)
+    weights = np.maximum(LINEAR_CEILING - scaled, 0.0)
+    if weights.sum() <= 0:
+        raise ValueError(f"every episode costs more than {LINEAR_CEILING:g} x kappa "
+                         f"({LINEAR_CEILING * kappa:g}), so the linear weighting gives them all "
+                         "weight 0; use inverse or uniform")
+    return weights
 
 
 def _check_episodes(episodes: np.ndarray | None, n_episodes: int) -> np.ndarray:
@@ -200,9 +294,11 @@ def sample_prompts(table: EpisodeTable, n: int, K: int = 20,
                    rng: np.random.Generator | None = None) -> PromptBatch:
     """Draw n prompts of K consecutive steps.
 
-    Each sample picks an episode uniformly among the table's episodes, then a start uniformly in
-    [0, len - K]; an episode shorter than K is taken whole and right-padded with zeros (mask
-    False). `rng` defaults to an unseeded generator; pass one for reproducible batches.
+    Each sample picks an episode uniformly among the table's rows (row weights are for training
+    windows and are not used here), then a start uniformly in [0, len - K]; an episode shorter
+    than K is taken whole and right-padded with zeros (mask False). A relabelled row's to-go
+    values carry its shifts. `rng` defaults to an unseeded generator; pass one for reproducible
+    batches.
     """
     _check_sizes(n, K, "K")
     rng = np.random.default_rng() if rng is None else rng
@@ -216,8 +312,8 @@ def sample_prompts(table: EpisodeTable, n: int, K: int = 20,
     return PromptBatch(
         states=_gather(table.observations, index, mask),
         actions=_gather(table.actions, index, mask),
-        returns_to_go=_gather(table.returns_to_go, index, mask),
-        costs_to_go=_gather(table.costs_to_go, index, mask),
+        returns_to_go=_to_go(table.returns_to_go, table.return_shift, pick, index, mask),
+        costs_to_go=_to_go(table.costs_to_go, table.cost_shift, pick, index, mask),
         timesteps=_gather(table.timesteps, index, mask),
         mask=mask,
         episodes=table.episodes[pick],
@@ -228,17 +324,18 @@ def sample_windows(table: EpisodeTable, n: int, H: int,
                    rng: np.random.Generator | None = None) -> WindowBatch:
     """Draw n training windows of H steps ending at a uniformly chosen step.
 
-    The window's last step is uniform over all steps of the table's episodes (so an episode is
-    picked in proportion to its length). The window covers [last - H + 1, last], clipped at the
-    episode start and left-padded with zeros (mask False). See `WindowBatch` for `next_states`
-    and `next_valid`.
+    Without row weights the window's last step is uniform over all steps of the table's rows (so
+    an episode is picked in proportion to its length); with weights (`EpisodeTable.weighted`) a
+    row is picked by its weight and the last step uniformly within it. The window covers
+    [last - H + 1, last], clipped at the episode start and left-padded with zeros (mask False).
+    A relabelled row's to-go values carry its shifts. See `WindowBatch` for `next_states` and
+    `next_valid`.
     """
     _check_sizes(n, H, "H")
     rng = np.random.default_rng() if rng is None else rng
-    step = rng.integers(table.n_steps, size=n)
-    pick = np.searchsorted(table.cum_lengths, step, side="right")
+    pick, offset = _window_ends(table, n, rng)
     ep_start = table.starts[pick]
-    last = ep_start + step - (table.cum_lengths[pick] - table.lengths[pick])
+    last = ep_start + offset
     index = last[:, None] + np.arange(-(H - 1), 1, dtype=np.int64)[None, :]
     mask = index >= ep_start[:, None]
     index = np.where(mask, index, last[:, None])
@@ -248,8 +345,8 @@ def sample_windows(table: EpisodeTable, n: int, H: int,
         actions=_gather(table.actions, index, mask),
         rewards=_gather(table.rewards, index, mask),
         costs=_gather(table.costs, index, mask),
-        returns_to_go=_gather(table.returns_to_go, index, mask),
-        costs_to_go=_gather(table.costs_to_go, index, mask),
+        returns_to_go=_to_go(table.returns_to_go, table.return_shift, pick, index, mask),
+        costs_to_go=_to_go(table.costs_to_go, table.cost_shift, pick, index, mask),
         timesteps=_gather(table.timesteps, index, mask),
         mask=mask,
         terminals=terminals,
@@ -257,6 +354,26 @@ def sample_windows(table: EpisodeTable, n: int, H: int,
         next_valid=mask & ~terminals,
         episodes=table.episodes[pick],
     )
+
+
+def _window_ends(table: EpisodeTable, n: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Each window's row and its last step's offset in the row's episode."""
+    if table.weights is None:
+        step = rng.integers(table.n_steps, size=n)
+        pick = np.searchsorted(table.cum_lengths, step, side="right")
+        return pick, step - (table.cum_lengths[pick] - table.lengths[pick])
+    pick = rng.choice(table.n_episodes, size=n, p=table.weights)
+    return pick, rng.integers(0, table.lengths[pick])
+
+
+def _to_go(column: np.ndarray, shift: np.ndarray | None, pick: np.ndarray, index: np.ndarray,
+           mask: np.ndarray) -> np.ndarray:
+    """A to-go column gathered like `_gather`, plus each row's relabelling shift on real steps."""
+    out = _gather(column, index, mask)
+    if shift is not None:
+        out += (shift[pick][:, None] * mask).astype(out.dtype)
+    return out
 
 
 def _next_states(table: EpisodeTable, index: np.ndarray, mask: np.ndarray) -> np.ndarray:

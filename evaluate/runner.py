@@ -9,7 +9,12 @@ checkpoint's, and runs batched rollouts (`evaluate.rollout`).
 Per task it reports raw return and cost, normalized reward (eq. 20 with the manifest's reward
 range) and normalized cost (eq. 21 with the manifest's kappa), mean and std over all episodes of
 all seeds (population std), and "safe" when the mean normalized cost is <= 1. Defaults: target
-return = the dataset's maximum episode return (r_max), target cost = kappa.
+return = the dataset's maximum episode return (r_max), target cost = kappa. `--target-cost`
+(repeatable) with an optional `--target-return` sets the targets of every task; `--target R,C`
+(repeatable) gives (return, cost) pairs instead, as OSRL evaluates CDT at three pairs per task:
+a pair applies to every task, or to one task as `--target ENV_OR_DATASET_ID=R,C` (then every
+evaluated task needs a pair). With more than one target a task's `target_return` and
+`target_cost` are lists and `by_target` holds the summary at each.
 
 Files (in `RUN_DIR/eval/` unless `--out`): `eval.json` (schema `geodt-eval/1`, the input of
 `geodt report`), and for `--sweep-costs` `sweep.json` (schema `geodt-sweep/1`) with one PNG per
@@ -99,8 +104,7 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
                              "pass --manifest")
     if not manifest.is_file():
         raise RunFolderError(manifest, None, "the run's manifest is missing; pass --manifest")
-    data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
-                         config.train.reward_scale, config.train.cost_transform)
+    data = MultiTaskData.for_run(manifest, config)
     check_statistics(path, state, data)
     model = build_model(config.model.name, model_settings(config, data))
     load_weights(model, state["model"], path)
@@ -139,11 +143,81 @@ def check_targets(target_costs: Sequence[float] | None, target_return: float | N
         raise EvalInputError(None, "--target-return", f"{target_return}; expected a finite value")
 
 
+@dataclass(frozen=True)
+class TargetPair:
+    """One `--target`: a (return, cost) target for every task (`task` None) or for one task
+    (an env id or dataset id)."""
+
+    target: Target
+    task: str | None = None
+
+
+def parse_target(text: str) -> TargetPair:
+    """`R,C` or `TASK=R,C` -> a `TargetPair`; the cost must be >= 0, both finite."""
+    task, sep, pair = text.rpartition("=")
+    try:
+        returns, cost = (float(part) for part in pair.split(","))  # two numbers, or ValueError
+        if sep and not task.strip():
+            raise ValueError
+    except ValueError:
+        raise EvalInputError(None, "--target", f"{text!r}; expected RETURN,COST or "
+                             "TASK=RETURN,COST, e.g. 450,10") from None
+    if not (math.isfinite(returns) and math.isfinite(cost)) or cost < 0:
+        raise EvalInputError(None, "--target", f"{text!r}; expected a finite return and a "
+                             "finite cost >= 0")
+    return TargetPair(Target(returns, cost), task.strip() or None)
+
+
+def check_target_options(target_costs: Sequence[float] | None, target_return: float | None,
+                         pairs: Sequence[TargetPair] | None, sweep: bool = False) -> None:
+    """`--target` pairs exclude `--target-cost`, `--target-return` and a sweep; a pair may not
+    repeat."""
+    if pairs:
+        for option, given in (("--target-cost", bool(target_costs)),
+                              ("--target-return", target_return is not None),
+                              ("--sweep-costs", sweep)):
+            if given:
+                raise EvalInputError(None, "--target", f"a (return, cost) pair and {option}: "
+                                     "choose one")
+        repeated = [p for p, n in Counter(pairs).items() if n > 1]
+        if repeated:
+            pair = repeated[0]
+            where = f"{pair.task}=" if pair.task else ""
+            raise EvalInputError(None, "--target", f"{where}{pair.target.returns:g},"
+                                 f"{pair.target.cost:g} given more than once; expected distinct "
+                                 "pairs")
+    check_targets(target_costs, target_return)
+
+
 def task_targets(task: TaskData, target_costs: Sequence[float] | None,
-                 target_return: float | None) -> list[Target]:
-    """The targets to run: the given ones, else (r_max, kappa)."""
+                 target_return: float | None,
+                 pairs: Sequence[TargetPair] | None = None) -> list[Target]:
+    """The targets to run: the task's `--target` pairs, else the given costs (at the given
+    return), else (r_max, kappa)."""
+    if pairs:
+        names = (task.entry.env_id, task.entry.id)
+        mine = [p.target for p in pairs if p.task is None or p.task in names]
+        if not mine:
+            raise EvalInputError(None, "--target", f"no pair for {task.entry.env_id}; give "
+                                 "RETURN,COST for every task or TASK=RETURN,COST for each")
+        return list(dict.fromkeys(mine))  # a pair for all and the same one for this task
     returns = task.entry.reward_range[1] if target_return is None else target_return
     return [Target(float(returns), float(c)) for c in (target_costs or [task.entry.kappa])]
+
+
+def plan_targets(tasks: Sequence[TaskData], target_costs: Sequence[float] | None,
+                 target_return: float | None,
+                 pairs: Sequence[TargetPair] | None = None) -> dict[str, list[Target]]:
+    """Every task's targets by env id, checked before any episode runs: a pair naming a task
+    that is not evaluated is refused."""
+    named = {p.task for p in pairs or () if p.task is not None}
+    known = {key for task in tasks for key in (task.entry.env_id, task.entry.id)}
+    unknown = sorted(named - known)
+    if unknown:
+        raise EvalInputError(None, "--target", f"{unknown[0]} is not among the evaluated "
+                             f"tasks ({', '.join(t.entry.env_id for t in tasks)})")
+    return {task.entry.env_id: task_targets(task, target_costs, target_return, pairs)
+            for task in tasks}
 
 
 def make_jobs(targets: Sequence[Target], seeds: Sequence[int], episodes: int) -> list[Job]:
@@ -176,10 +250,11 @@ def task_result(task: TaskData, targets: Sequence[Target],
                 episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     r_min, r_max = task.entry.reward_range
     robot, name = task.entry.robot, task.entry.task
+    several = len(targets) > 1
     result: dict[str, Any] = {
         "robot": robot, "task": name, "dataset": task.entry.id,
-        "target_return": targets[0].returns,
-        "target_cost": targets[0].cost if len(targets) == 1 else [t.cost for t in targets],
+        "target_return": [t.returns for t in targets] if several else targets[0].returns,
+        "target_cost": [t.cost for t in targets] if several else targets[0].cost,
         "kappa": task.entry.kappa, "r_min": r_min, "r_max": r_max,
         "episodes": episodes, **summarize(episodes)}
     if len(targets) > 1:
@@ -207,22 +282,26 @@ def task_episodes(run: LoadedRun, task: TaskData, targets: Sequence[Target],
 
 
 def at_target(records: Sequence[dict[str, Any]], target: Target) -> list[dict[str, Any]]:
-    """The records of the episodes run at `target`'s cost."""
-    return [e for e in records if e["target_cost"] == target.cost]
+    """The records of the episodes run at `target` (its return and its cost)."""
+    return [e for e in records
+            if (e["target_return"], e["target_cost"]) == (target.returns, target.cost)]
 
 
 def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 20,
              n_envs: int = 20, target_costs: Sequence[float] | None = None,
              target_return: float | None = None, tasks: Sequence[str] | None = None,
              on_episode: Callable[[EpisodeOutcome], None] | None = None,
-             env_workers: int = 0) -> dict[str, Any]:
+             env_workers: int = 0,
+             target_pairs: Sequence[TargetPair] | None = None) -> dict[str, Any]:
     """Evaluate every selected task; returns the `geodt-eval/1` result (see module docstring).
     `n_envs` envs step together, `env_workers` of them in worker processes (`EnvGroup`)."""
     check_run_options(seeds, episodes, n_envs, env_workers)
-    check_targets(target_costs, target_return)
+    check_target_options(target_costs, target_return, target_pairs)
+    selected = select_tasks(run.data, tasks)
+    plan = plan_targets(selected, target_costs, target_return, target_pairs)
     results = {}
-    for task in select_tasks(run.data, tasks):
-        targets = task_targets(task, target_costs, target_return)
+    for task in selected:
+        targets = plan[task.entry.env_id]
         records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode,
                                 env_workers)
         results[task.entry.env_id] = task_result(task, targets, records)
@@ -336,9 +415,7 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
     reward and cost (as Table 1 prints them), safe."""
     rows = []
     for task in result["tasks"].values():
-        cost = task["target_cost"]
-        costs = ",".join(f"{c:g}" for c in cost) if isinstance(cost, list) else f"{cost:g}"
-        rows.append([f"{task['robot']} {task['task']}", f"{task['target_return']:.0f}/{costs}",
+        rows.append([f"{task['robot']} {task['task']}", target_label(task),
                      *(_mean_std(task[k], 1) for k in ("return", "cost")),
                      *(f"{task[k]['mean']:.2f}" for k in ("normalized_reward", "normalized_cost")),
                      "yes" if task["safe"] else "no"])
@@ -347,6 +424,17 @@ def result_rows(result: dict[str, Any]) -> list[list[str]]:
                  *(f"{avg[k]['mean']:.3f}" for k in ("normalized_reward", "normalized_cost")),
                  ""])
     return rows
+
+
+def target_label(task: dict[str, Any]) -> str:
+    """`R/C`, `R/C1,C2` (one return, several costs) or `R1/C1,R2/C2` (pairs)."""
+    returns, costs = task["target_return"], task["target_cost"]
+    if not isinstance(costs, list):
+        return f"{returns:.0f}/{costs:g}"
+    if not isinstance(returns, list) or len(set(returns)) == 1:
+        first = returns[0] if isinstance(returns, list) else returns
+        return f"{first:.0f}/" + ",".join(f"{c:g}" for c in costs)
+    return ",".join(f"{r:.0f}/{c:g}" for r, c in zip(returns, costs, strict=True))
 
 
 def _mean_std(values: dict[str, float], decimals: int) -> str:

@@ -8,6 +8,7 @@ split: {eval_fraction: 0.1, seed: 0}
 prompt: {length: 20}
 model: {name: geodt, prototypes: 8, ...}
 train: {steps: 100000, batch_size: 512, ...}
+data: {state_norm: task, episode_weighting: uniform, augment: 0.0, ...}
 ```
 
 `--set model.prototypes=0 --set train.steps=2000` overrides any field; values are parsed as
@@ -121,11 +122,32 @@ class TrainConfig:
 
 
 @dataclass
+class DataConfig:
+    """How training data is drawn and what the model's states are scaled with (train/data.py;
+    docs/model.md says what each model uses)."""
+
+    state_norm: str = "task"  # task | pooled | none: whose train-split statistics scale states
+    episode_weighting: str = "uniform"  # uniform | linear | inverse (OSRL's CDT cost sampling)
+    augment: float = 0.0  # Pareto-relabelled copies per filtered train episode (0: none)
+    augment_degree: int = 4  # degree of the fitted Pareto frontier
+    augment_headroom: float = 0.06  # target returns up to max return + this x return range
+    augment_max_decrease: float = 0.17  # x return range (a repeated target's new source)
+
+
+# The data side of OSRL's CDT (its CDTTrainConfig: cost_sample with the linear 70 - C rule,
+# augment_percent 0.2); the other models train on the data as it is.
+DATA_DEFAULTS: dict[str, dict[str, Any]] = {
+    "cdt": {"episode_weighting": "linear", "augment": 0.2},
+}
+
+
+@dataclass
 class RunConfig:
     split: SplitConfig = field(default_factory=SplitConfig)
     prompt: PromptConfig = field(default_factory=PromptConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    data: DataConfig = field(default_factory=DataConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data; the model section reads as in a manifest: `{name, **settings}`."""
@@ -222,6 +244,7 @@ def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
                                                      asked.get("model", {})))
     table5 = TRAINER_DEFAULTS[name]
     config.prompt.length, config.train.grad_clip = table5["prompt"], table5["grad_clip"]
+    _apply(config.data, DATA_DEFAULTS.get(name, {}), "data")
     _apply(config, merged)
     check(config)
     return config
@@ -245,7 +268,23 @@ def check(config: RunConfig) -> None:
     if config.train.cost_transform not in COST_TRANSFORMS:
         raise ManifestError(None, "train.cost_transform", f"{config.train.cost_transform!r}; "
                             f"expected one of {', '.join(COST_TRANSFORMS)}")
+    _check_data(config.data)
     _check_model(config)
+
+
+def _check_data(data: DataConfig) -> None:
+    """The `data` section: known choices, sizes >= 0."""
+    from dataset.sampling import EPISODE_WEIGHTINGS
+    from train.data import STATE_NORMS
+
+    for key, allowed in (("state_norm", STATE_NORMS), ("episode_weighting", EPISODE_WEIGHTINGS)):
+        value = getattr(data, key)
+        if value not in allowed:
+            raise ManifestError(None, f"data.{key}", f"{value!r}; expected one of "
+                                f"{', '.join(allowed)}")
+    for key in ("augment", "augment_degree", "augment_headroom", "augment_max_decrease"):
+        if getattr(data, key) < 0:
+            raise ManifestError(None, f"data.{key}", f"expected >= 0, got {getattr(data, key)!r}")
 
 
 def _check_model(config: RunConfig) -> None:

@@ -3,24 +3,33 @@
 - Each task's dataset is read once and checked against the content hash its manifest pins.
 - Episodes are split by trajectory with the split persisted beside the manifest (the same file
   `geodt dataset split --manifest` writes); an existing split is reused and verified.
-- States are normalized per task with the mean and standard deviation of that task's TRAIN split
-  (every step, every dim): tasks of one family have very different scales per dim, and statistics
-  from the train split only keep the held-out episodes unseen. Dims with std below 1e-6 are left
-  unscaled. The evaluator applies the same statistics, saved in every checkpoint.
+- States are normalized (`data.state_norm`) with the mean and standard deviation of the TRAIN
+  split (every step): "task" (the default) per task and dim, since tasks of one family have very
+  different scales per dim; "pooled" per dim over the train steps of every task that has the dim,
+  so the statistics a state gets depend on its size alone, not on which task it comes from;
+  "none" leaves states raw. Statistics from the train split only keep the held-out episodes
+  unseen; dims with std below 1e-6 are left unscaled. The evaluator applies the same
+  statistics, saved in every checkpoint.
 - States of one family have different dims per task (Car 7/8/33/39): they are zero-padded to the
   family maximum, and `state_dim_mask` marks the real dims; the model never gets a task id.
 - Every batch draws equally from every task (Prompt-DT practice) and every sample gets a prompt
-  drawn from the same task's split.
+  drawn from the same task's split (real episodes only, uniformly).
+- Training windows (train split only; eval-split windows stay as the data is) can come from a
+  table with Pareto-relabelled copies of episodes (`data.augment`, `dataset.augment`) and pick
+  episodes by cost-dependent weights (`data.episode_weighting`, `dataset.sampling.cost_weights`),
+  the data side of OSRL's CDT. Both are drawn once, seeded by `train.seed`, when the data loads.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dataset import io
+from dataset.augment import RelabelSettings, relabel
 from dataset.errors import HashMismatchError, ManifestError
 from dataset.hashing import content_hash
 from dataset.manifest import DatasetEntry, Manifest, how_to_get, load_manifest
@@ -29,24 +38,51 @@ from dataset.sampling import (
     EpisodeTable,
     PromptBatch,
     WindowBatch,
+    cost_weights,
     sample_prompts,
     sample_windows,
 )
 from dataset.split import Split, load_split, make_split, save_splits
 
+if TYPE_CHECKING:
+    from train.config import DataConfig, RunConfig
+
 STD_FLOOR = 1e-6
 COST_TRANSFORMS = ("kappa", "none")
+STATE_NORMS = ("task", "pooled", "none")
+# The generator stream of the augmentation, apart from any other use of train.seed.
+AUGMENT_STREAM = 17
+
+
+@dataclass(frozen=True)
+class StateMoments:
+    """Count, mean and variance per dim (float64) of a task's train-split states."""
+
+    count: int
+    mean: np.ndarray
+    var: np.ndarray
+
+    @classmethod
+    def of(cls, states: np.ndarray) -> StateMoments:
+        states = states.astype(np.float64)
+        return cls(len(states), states.mean(axis=0), states.var(axis=0))
 
 
 @dataclass
 class TaskData:
-    """One task: its manifest entry, split tables and train-split state statistics."""
+    """One task: its manifest entry, split tables and the state statistics it is scaled with.
+
+    `windows` is the train table training windows come from (relabelled copies and row weights
+    included); None means `train` itself.
+    """
 
     entry: DatasetEntry
     train: EpisodeTable
     eval: EpisodeTable
     state_mean: np.ndarray
     state_std: np.ndarray
+    moments: StateMoments | None = None
+    windows: EpisodeTable | None = None
 
     @property
     def obs_dim(self) -> int:
@@ -54,6 +90,38 @@ class TaskData:
 
     def normalize(self, states: np.ndarray) -> np.ndarray:
         return (states - self.state_mean) / self.state_std
+
+    def window_table(self, split: str) -> EpisodeTable:
+        """Where training windows of `split` come from."""
+        if split != "train":
+            return self.eval
+        return self.train if self.windows is None else self.windows
+
+    def prompt_table(self, split: str) -> EpisodeTable:
+        """Where prompts of `split` come from: the split's real episodes."""
+        return self.train if split == "train" else self.eval
+
+
+def floored_std(var: np.ndarray) -> np.ndarray:
+    """Standard deviations with those below `STD_FLOOR` set to 1 (those dims stay unscaled)."""
+    std = np.sqrt(var)
+    std[std < STD_FLOOR] = 1.0
+    return std
+
+
+def pooled_statistics(moments: list[StateMoments], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and floored std per dim over every step of the tasks that have the dim (a task of
+    fewer dims does not count towards the others)."""
+    count = np.zeros(dim)
+    total = np.zeros(dim)
+    squares = np.zeros(dim)
+    for m in moments:
+        d = len(m.mean)
+        count[:d] += m.count
+        total[:d] += m.count * m.mean
+        squares[:d] += m.count * (m.var + m.mean ** 2)
+    mean = total / count
+    return mean, floored_std(np.maximum(squares / count - mean ** 2, 0.0))
 
 
 def load_task(entry: DatasetEntry, split: Split, manifest_path: Path | None = None) -> TaskData:
@@ -71,12 +139,9 @@ def load_task(entry: DatasetEntry, split: Split, manifest_path: Path | None = No
     train = EpisodeTable.from_trajectories(data, np.asarray(split.train, dtype=np.int64))
     held_out = split.eval or split.train  # a one-episode dataset evaluates on its train episode
     evaluation = EpisodeTable.from_trajectories(data, np.asarray(held_out, dtype=np.int64))
-    steps = _steps_of(train)
-    states = data.columns["observations"][steps].astype(np.float64)
-    std = states.std(axis=0)
-    std[std < STD_FLOOR] = 1.0
-    return TaskData(entry, train, evaluation, states.mean(axis=0).astype(np.float32),
-                    std.astype(np.float32))
+    moments = StateMoments.of(data.columns["observations"][_steps_of(train)])
+    return TaskData(entry, train, evaluation, moments.mean.astype(np.float32),
+                    floored_std(moments.var).astype(np.float32), moments)
 
 
 def check_entry_matches(entry: DatasetEntry, data: Trajectories,
@@ -125,9 +190,14 @@ class MultiTaskData:
 
     def __init__(self, manifest_path: str | Path, eval_fraction: float = 0.1,
                  split_seed: int = 0, reward_scale: float = 0.1,
-                 cost_transform: str = "kappa", save_new_splits: bool = True) -> None:
+                 cost_transform: str = "kappa", save_new_splits: bool = True,
+                 options: DataConfig | None = None, seed: int = 0) -> None:
         """`save_new_splits=False` keeps splits made here unsaved until `save_splits()` (a
-        resume saves them only once its checkpoint is known to fit)."""
+        resume saves them only once its checkpoint is known to fit). `options` is the run's
+        `data` section (None: its defaults); `seed` seeds the augmentation."""
+        from train.config import DataConfig
+
+        self.options = options or DataConfig()
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
         if not manifest.datasets:
             raise ManifestError(manifest.path, "datasets", "a training manifest needs datasets")
@@ -148,6 +218,53 @@ class MultiTaskData:
             raise ManifestError(manifest.path, "train.cost_transform",
                                 f"{cost_transform!r}; expected one of {', '.join(COST_TRANSFORMS)}")
         self.cost_transform = cost_transform
+        self._scale_states()
+        for index, task in enumerate(self.tasks):
+            task.windows = self.training_windows(task, np.random.default_rng(
+                [seed, AUGMENT_STREAM, index]))
+
+    @classmethod
+    def for_run(cls, manifest_path: str | Path, config: RunConfig,
+                save_new_splits: bool = True) -> MultiTaskData:
+        """The data of a resolved run configuration (split, reward scale, cost transform, the
+        `data` section and the train seed)."""
+        return cls(manifest_path, config.split.eval_fraction, config.split.seed,
+                   config.train.reward_scale, config.train.cost_transform, save_new_splits,
+                   options=config.data, seed=config.train.seed)
+
+    def _scale_states(self) -> None:
+        """Give every task the state statistics `data.state_norm` asks for."""
+        mode = self.options.state_norm
+        if mode not in STATE_NORMS:
+            raise ManifestError(self.manifest.path, "data.state_norm",
+                                f"{mode!r}; expected one of {', '.join(STATE_NORMS)}")
+        if mode == "task":
+            return
+        if mode == "pooled":
+            mean, std = pooled_statistics([t.moments for t in self.tasks], self.state_dim)
+        else:
+            mean, std = np.zeros(self.state_dim), np.ones(self.state_dim)
+        for task in self.tasks:
+            task.state_mean = mean[: task.obs_dim].astype(np.float32)
+            task.state_std = std[: task.obs_dim].astype(np.float32)
+
+    def training_windows(self, task: TaskData, rng: np.random.Generator) -> EpisodeTable:
+        """The train table with `data.augment`'s relabelled copies and
+        `data.episode_weighting`'s row weights (the plain train table when both are off)."""
+        opts = self.options
+        table = task.train
+        if opts.augment > 0:
+            settings = RelabelSettings(opts.augment, opts.augment_degree, opts.augment_headroom,
+                                       opts.augment_max_decrease)
+            copies = relabel(table.episode_costs(), table.episode_returns(), settings, rng)
+            table = table.with_copies(copies.rows, copies.return_shift, copies.cost_shift)
+        try:
+            weights = cost_weights(table.episode_costs(), task.entry.kappa,
+                                   opts.episode_weighting)
+        except ValueError as exc:
+            raise ManifestError(self.manifest.path, "data.episode_weighting",
+                                f"{task.entry.id}: {exc}") from None
+        return table.weighted(weights)
 
     def cost_unit(self, task: TaskData) -> float:
         """What cost-to-go is divided by before the model sees it."""
@@ -189,9 +306,8 @@ class MultiTaskData:
     def task_batch(self, task: TaskData, n: int, context: int, prompt: int,
                     rng: np.random.Generator, split: str) -> dict[str, np.ndarray]:
         """`n` windows (and prompts) of one task."""
-        table = task.train if split == "train" else task.eval
         unit = self.cost_unit(task)
-        w = sample_windows(table, n, context, rng)
+        w = sample_windows(task.window_table(split), n, context, rng)
         dim_mask = np.zeros((n, self.state_dim), dtype=bool)
         dim_mask[:, : task.obs_dim] = True
         batch = {
@@ -204,8 +320,8 @@ class MultiTaskData:
             "step_costs": w.costs,
         }
         if prompt > 0:
-            batch |= self.conditioning(task, sample_prompts(table, n, prompt, rng), unit,
-                                        prefix="prompt_")
+            batch |= self.conditioning(task, sample_prompts(task.prompt_table(split), n, prompt,
+                                                            rng), unit, prefix="prompt_")
         return batch
 
     def save_splits(self) -> None:
@@ -219,5 +335,6 @@ class MultiTaskData:
         return [{"id": t.entry.id, "env_id": t.entry.env_id, "obs_dim": t.obs_dim,
                  "content_hash": t.entry.content_hash, "state_mean": t.state_mean.tolist(),
                  "state_std": t.state_std.tolist(), "kappa": t.entry.kappa,
-                 "cost_unit": self.cost_unit(t), "reward_range": t.entry.reward_range}
+                 "cost_unit": self.cost_unit(t), "reward_range": t.entry.reward_range,
+                 "state_norm": self.options.state_norm}
                 for t in self.tasks]

@@ -155,9 +155,7 @@ class Trainer:
         reuse_freed_memory()
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
-        self.data = MultiTaskData(manifest, config.split.eval_fraction, config.split.seed,
-                                  config.train.reward_scale, config.train.cost_transform,
-                                  save_new_splits=not resuming)
+        self.data = MultiTaskData.for_run(manifest, config, save_new_splits=not resuming)
         self.model = build_model(config.model.name, model_settings(config, self.data))
         self.model.to(self.device)
         groups = parameter_groups(self.model, config.train.weight_decay)

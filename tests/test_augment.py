@@ -1,0 +1,212 @@
+"""OSRL's CDT data side: cost-weighted episode sampling and Pareto-frontier relabelling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataset import augment, io
+from dataset.augment import RelabelSettings, grid_filter, pareto_front, relabel
+from dataset.errors import ManifestError
+from dataset.manifest import entry_for_file, upsert_entry
+from dataset.model import Trajectories
+from dataset.sampling import EpisodeTable, cost_weights, sample_prompts, sample_windows
+from tests.conftest import cli_error
+from train.config import DataConfig, resolve
+from train.data import MultiTaskData
+
+from .test_sampling import LENGTHS, flat_index, make_data, reference_to_go
+
+
+def test_pareto_front_by_hand() -> None:
+    costs = np.array([0.0, 1.0, 1.0, 2.0, 3.0, 3.0, 0.5])
+    returns = np.array([1.0, 3.0, 2.0, 2.0, 5.0, 5.0, 0.5])
+    # (1, 2) and (2, 2) lose to (1, 3); (0.5, 0.5) to (0, 1); of the two (3, 5) one is kept.
+    assert pareto_front(costs, returns).tolist() == [0, 1, 4]
+
+
+def test_grid_filter_caps_full_cells_and_drops_sparse_ones() -> None:
+    # the range is [0, 100] x [0, 500]: cells are 10 wide in cost and 10 high in return
+    costs = np.array([0.0, 100.0] + [51.0] * 12 + [21.0] * 3 + [81.0] * 2)
+    returns = np.array([0.0, 500.0] + [255.0] * 12 + [105.0] * 3 + [405.0] * 2)
+    kept = grid_filter(costs, returns, np.random.default_rng(0))
+    assert len(kept) == 10 + 3  # 10 of the 12, all 3; the pair and the two corners dropped
+    assert set(kept[costs[kept] == 21.0].tolist()) == {14, 15, 16}
+    assert set(kept[costs[kept] == 51.0].tolist()) <= set(range(2, 14))
+    other = grid_filter(costs, returns, np.random.default_rng(1))
+    assert len(other) == 13 and set(other) != set(kept)  # which 10 is drawn
+
+
+def three_cells() -> tuple[np.ndarray, np.ndarray]:
+    """Three points, each three times (so the filter keeps all 9): the frontier is exact."""
+    points = np.array([[0.0, 100.0], [10.0, 300.0], [20.0, 400.0]])
+    both = np.repeat(points, 3, axis=0)
+    return both[:, 0], both[:, 1]
+
+
+def test_relabel_by_hand() -> None:
+    costs, returns = three_cells()
+    settings = RelabelSettings(share=1 / 3, degree=4, headroom=0.0, max_decrease=0.0)
+    out = relabel(costs, returns, settings, np.random.default_rng(0))
+    span = 300.0
+    # int(9 / 3) = 3 targets at costs 0, 10, 20; the quadratic through the three points is the
+    # frontier R_pf, and a target return is uniform in [R_pf + 0.0014 x span, max(400, that)]:
+    # at cost 20 the frontier is 400, so that target is exactly 400.42.
+    gain = augment.FRONTIER_GAIN * span
+    assert gain == pytest.approx(0.42)
+    np.testing.assert_allclose(out.target_costs, [0.0, 10.0, 20.0])
+    low = np.array([100.0, 300.0, 400.0]) + gain
+    assert np.all(out.target_returns >= low - 1e-9)
+    assert np.all(out.target_returns <= 400 + gain + 1e-9)
+    assert out.target_returns[2] == pytest.approx(400.42)
+    # each target's nearest episode at or below its cost is one of its own cost's copies
+    np.testing.assert_allclose(costs[out.rows], [0.0, 10.0, 20.0])
+    np.testing.assert_allclose(out.cost_shift, 0.0, atol=1e-12)
+    np.testing.assert_allclose(out.return_shift, out.target_returns - [100.0, 300.0, 400.0])
+
+
+def test_relabel_properties_on_a_cloud() -> None:
+    rng = np.random.default_rng(5)
+    costs = rng.uniform(0, 80, 800)
+    returns = 200 + 5 * costs - 0.03 * costs ** 2 + rng.normal(0, 30, 800)
+    settings = RelabelSettings()
+    out = relabel(costs, returns, settings, np.random.default_rng(1))
+    kept = grid_filter(costs, returns, np.random.default_rng(1))
+    assert len(out.rows) == int(0.2 * len(kept)) > 50
+    assert np.all(out.cost_shift >= 0)  # a copy never claims less cost than it incurred
+    np.testing.assert_allclose(costs[out.rows] + out.cost_shift, out.target_costs)
+    np.testing.assert_allclose(returns[out.rows] + out.return_shift, out.target_returns)
+    span = returns.max() - returns.min()
+    assert out.target_returns.max() <= returns.max() + settings.headroom * span + 1e-9
+    assert np.isin(out.rows, kept).all()
+    again = relabel(costs, returns, settings, np.random.default_rng(1))
+    assert np.array_equal(out.rows, again.rows)
+    assert np.array_equal(out.target_returns, again.target_returns)
+
+
+def test_relabel_of_too_few_episodes_adds_none() -> None:
+    out = relabel(np.array([1.0, 5.0, 9.0]), np.array([10.0, 50.0, 20.0]), RelabelSettings(),
+                  np.random.default_rng(0))
+    assert len(out.rows) == 0  # three lone cells: the filter keeps nothing
+
+
+def test_cost_weights_by_hand() -> None:
+    costs = np.array([0.0, 35.0, 70.0, 100.0])
+    np.testing.assert_allclose(cost_weights(costs, 10.0, "linear"), [7.0, 3.5, 0.0, 0.0])
+    np.testing.assert_allclose(cost_weights(costs, 10.0, "inverse"),
+                               [1.0, 1 / 4.5, 1 / 8.0, 1 / 11.0])
+    np.testing.assert_allclose(cost_weights(np.array([0.5, 3.0]), 1.0, "linear"), [6.5, 4.0])
+    assert cost_weights(costs, 10.0, "uniform") is None
+    with pytest.raises(ValueError, match="weight 0"):
+        cost_weights(np.array([80.0, 90.0]), 10.0, "linear")
+    with pytest.raises(ValueError, match="expected one of"):
+        cost_weights(costs, 10.0, "histogram")
+
+
+def test_weighted_rows_pick_windows_by_weight() -> None:
+    table = EpisodeTable.from_trajectories(make_data()).weighted(np.array([3.0, 1.0, 0.0]))
+    batch = sample_windows(table, 20000, 4, rng=np.random.default_rng(2))
+    share = np.bincount(batch.episodes, minlength=3) / 20000
+    np.testing.assert_allclose(share, [0.75, 0.25, 0.0], atol=0.015)
+    # within an episode the last step is uniform: episode 1 has 25 steps
+    last = flat_index(batch.states[:, -1])[batch.episodes == 1] - LENGTHS[0]
+    np.testing.assert_allclose(np.bincount(last, minlength=25) / len(last), 1 / 25, rtol=0.3)
+
+
+def test_copies_carry_their_shifts_into_windows_and_prompts() -> None:
+    data = make_data()
+    table = EpisodeTable.from_trajectories(data).with_copies(np.array([1]), np.array([100.0]),
+                                                              np.array([5.0]))
+    assert table.n_episodes == 4 and table.episodes.tolist() == [0, 1, 2, 1]
+    np.testing.assert_allclose(table.episode_costs()[3], table.episode_costs()[1] + 5)
+    only_copy = table.weighted(np.array([0.0, 0.0, 0.0, 1.0]))
+    rtg = reference_to_go(data.columns["rewards"], LENGTHS)
+    ctg = reference_to_go(data.columns["costs"], LENGTHS)
+    w = sample_windows(only_copy, 50, 6, rng=np.random.default_rng(0))
+    index = flat_index(w.states)
+    np.testing.assert_allclose(w.returns_to_go[w.mask], rtg[index[w.mask]] + 100)
+    np.testing.assert_allclose(w.costs_to_go[w.mask], ctg[index[w.mask]] + 5)
+    assert np.all(w.returns_to_go[~w.mask] == 0) and np.all(w.costs_to_go[~w.mask] == 0)
+    p = sample_prompts(only_copy, 400, K=4, rng=np.random.default_rng(0))
+    copy = p.episodes == 1
+    shifted = p.returns_to_go[copy][p.mask[copy]] - rtg[flat_index(p.states[copy])[p.mask[copy]]]
+    assert set(np.round(shifted, 4).tolist()) == {0.0, 100.0}  # original row 1 and its copy
+
+
+def write_tiny(tmp_path: Path, n: int = 8) -> Path:
+    """A manifest over n short BallRun episodes (costs planted on every 5th step)."""
+    from collect.random_policy import record_random_episodes
+
+    data = record_random_episodes("SafetyBallRun-v0", n, seed=4)
+    columns = {k: v.copy() for k, v in data.columns.items()}
+    columns["costs"] = (np.arange(data.n_transitions) % 5 == 0).astype(np.float32)
+    path = tmp_path / "ball.hdf5"
+    io.write(path, Trajectories(columns, data.meta))
+    manifest = tmp_path / "ball.yaml"
+    upsert_entry(manifest, entry_for_file(path, "ball-run", kappa=10.0))
+    return manifest
+
+
+def test_multitask_data_adds_copies_and_weights_to_train_windows_only(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(augment, "MIN_PER_CELL", 1)  # keep every episode of the tiny data
+    manifest = write_tiny(tmp_path)
+    options = DataConfig(episode_weighting="linear", augment=0.5)
+    data = MultiTaskData(manifest, options=options, seed=3)
+    [task] = data.tasks
+    n_train = task.train.n_episodes
+    windows = task.window_table("train")
+    assert windows.n_episodes == n_train + int(0.5 * n_train)
+    costs = windows.episode_costs()
+    np.testing.assert_allclose(windows.weights, np.maximum(7 - costs / 10, 0) /
+                               np.maximum(7 - costs / 10, 0).sum())
+    assert task.window_table("eval") is task.eval and task.prompt_table("train") is task.train
+    same = MultiTaskData(manifest, options=options, seed=3).tasks[0].window_table("train")
+    other = MultiTaskData(manifest, options=options, seed=4).tasks[0].window_table("train")
+    assert np.array_equal(same.return_shift, windows.return_shift)
+    assert not np.array_equal(other.return_shift, windows.return_shift)
+    plain = MultiTaskData(manifest).tasks[0]
+    assert plain.window_table("train") is plain.train and plain.train.weights is None
+
+
+def test_cdt_defaults_follow_osrl_and_the_others_train_on_the_data_as_is() -> None:
+    cdt = resolve({"model": {"name": "cdt"}}, []).data
+    assert (cdt.episode_weighting, cdt.augment, cdt.augment_degree) == ("linear", 0.2, 4)
+    assert cdt.state_norm == "task"
+    for name in ("geodt", "pdt"):
+        data = resolve({"model": {"name": name}}, []).data
+        assert (data.episode_weighting, data.augment) == ("uniform", 0.0)
+    off = resolve({"model": {"name": "cdt"}, "data": {"augment": 0}},
+                  ["data.episode_weighting=uniform"]).data
+    assert (off.episode_weighting, off.augment) == ("uniform", 0.0)
+    on = resolve({}, ["data.augment=0.3", "data.state_norm=pooled"]).data
+    assert (on.augment, on.state_norm) == (0.3, "pooled")
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("data.state_norm=family", "data.state_norm: 'family'; expected one of task, pooled, none"),
+    ("data.episode_weighting=histogram", "data.episode_weighting: 'histogram'; expected one of"),
+    ("data.augment=-0.1", "data.augment: expected >= 0"),
+    ("data.augment_degree=-1", "data.augment_degree: expected >= 0"),
+    ("data.augment_headroom=-1", "data.augment_headroom: expected >= 0"),
+    ("data.augment=lots", "data.augment: expected float"),
+    ("data.pareto=1", "data.pareto: unknown setting"),
+])
+def test_bad_data_settings_are_one_line(tmp_path: Path, setting: str, message: str) -> None:
+    manifest = write_tiny(tmp_path, n=2)
+    cli_error(["train", "--manifest", manifest, "--set", setting, "--out", tmp_path / "run"],
+              message)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_manifest_data_section_is_read(tmp_path: Path) -> None:
+    manifest = write_tiny(tmp_path, n=2)
+    manifest.write_text(manifest.read_text() + "data:\n  state_norm: none\n")
+    from train.trainer import load_config
+
+    assert load_config(manifest, []).data.state_norm == "none"
+    manifest.write_text(manifest.read_text().replace("state_norm: none", "state_norm: 3"))
+    with pytest.raises(ManifestError, match="data.state_norm"):
+        load_config(manifest, [])

@@ -1,0 +1,199 @@
+"""What the models see, against hand computations on tiny real datasets.
+
+Training windows and prompts (states, actions, return-to-go x reward scale, cost-to-go / kappa,
+timesteps) as `ModelBatch` fields, evaluation prompts from the eval split only, and the three
+state normalisations (`data.state_norm`), in training and in the evaluator's inputs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataset import io
+from dataset.manifest import entry_for_file, upsert_entry
+from dataset.model import Trajectories
+from evaluate.rollout import Job, Slots, Target
+from train.config import DataConfig
+from train.data import MultiTaskData, TaskData
+from train.models.batch import to_batch
+
+from .conftest import copy_columns
+
+KAPPAS = {"SafetyCarCircle-v0": 4.0, "SafetyBallRun-v0": 2.5}  # neither 1 nor 10
+REWARD_SCALE = 0.1
+
+
+def with_costs(data: Trajectories, every: int) -> Trajectories:
+    """The episodes with a cost of 1 on every `every`-th step (random-policy episodes of these
+    tasks cost nothing, and a zero cost-to-go would pin nothing)."""
+    columns = copy_columns(data)
+    columns["costs"] = (np.arange(data.n_transitions) % every == 0).astype(np.float32)
+    return Trajectories(columns, data.meta)
+
+
+@pytest.fixture
+def two_tasks(tmp_path: Path, car_circle: Trajectories,
+              ball_run: Trajectories) -> tuple[Path, dict[str, Trajectories]]:
+    """CarCircle (2 episodes, 8 dims) and BallRun (3 episodes, 7 dims): one eval episode each."""
+    manifest = tmp_path / "two.yaml"
+    raw = {"SafetyCarCircle-v0": with_costs(car_circle, 3),
+           "SafetyBallRun-v0": with_costs(ball_run, 4)}
+    for env_id, data in raw.items():
+        path = tmp_path / f"{env_id}.hdf5"
+        io.write(path, data)
+        upsert_entry(manifest, entry_for_file(path, env_id.lower(), kappa=KAPPAS[env_id]))
+    return manifest, raw
+
+
+def steps_of(data: Trajectories, episodes: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.arange(data.starts[e], data.starts[e] + data.lengths[e])
+                           for e in episodes])
+
+
+def hand_to_go(values: np.ndarray, data: Trajectories) -> np.ndarray:
+    """sum(values[t:end of t's episode]) for every flat step, by a plain loop."""
+    out = np.zeros(len(values))
+    for start, length in zip(data.starts, data.lengths, strict=True):
+        total = 0.0
+        for t in reversed(range(start, start + length)):
+            total += float(values[t])
+            out[t] = total
+    return out
+
+
+def hand_stats(observations: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    states = np.concatenate(observations).astype(np.float64)
+    std = states.std(axis=0)
+    return states.mean(axis=0), np.where(std < 1e-6, 1.0, std)
+
+
+def match_steps(states: np.ndarray, candidates: np.ndarray, normalized: np.ndarray) -> np.ndarray:
+    """The flat step (among `candidates`) whose normalized state each row of `states` is."""
+    distance = np.abs(states[:, None, :] - normalized[candidates][None, :, :]).max(axis=2)
+    assert distance.min(axis=1).max() < 1e-4, "a state that is none of the expected steps"
+    return candidates[distance.argmin(axis=1)]
+
+
+def check_segment(fields: dict[str, np.ndarray], prefix: str, task: TaskData, data: Trajectories,
+                  candidates: np.ndarray, mean: np.ndarray, std: np.ndarray, width: int) -> None:
+    """Every real step of a window or prompt against the hand computation."""
+    obs = data.columns["observations"].astype(np.float64)
+    normalized = np.zeros((len(obs), width))
+    normalized[:, : task.obs_dim] = (obs - mean) / std
+    mask = fields[prefix + "mask"]
+    flat = match_steps(fields[prefix + "states"][mask], candidates, normalized)
+    kappa = task.entry.kappa
+    expected = {
+        "returns_to_go": REWARD_SCALE * hand_to_go(data.columns["rewards"], data)[flat],
+        "costs_to_go": hand_to_go(data.columns["costs"], data)[flat] / kappa,
+        "timesteps": flat - np.repeat(data.starts, data.lengths)[flat],
+        "actions": data.columns["actions"][flat],
+    }
+    for key, value in expected.items():
+        np.testing.assert_allclose(fields[prefix + key][mask], value, rtol=1e-5, atol=1e-4,
+                                   err_msg=prefix + key)
+    assert np.all(fields[prefix + "states"][~mask] == 0)
+    assert np.all(fields[prefix + "costs_to_go"][~mask] == 0)
+    assert fields[prefix + "costs_to_go"][mask].max() > 0  # the data has costs
+
+
+def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
+    manifest, raw = two_tasks
+    data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    arrays = data.sample(40, context=6, prompt=4, rng=np.random.default_rng(3))
+    batch = to_batch(arrays, "cpu")  # the trainer's path from the sampler to the model
+    fields = {name: getattr(batch, name).numpy() for name in arrays}
+    begin = 0
+    for task, n in zip(data.tasks, data.per_task_counts(40), strict=True):
+        source = raw[task.entry.env_id]
+        part = {k: v[begin: begin + n] for k, v in fields.items()}
+        begin += n
+        train = steps_of(source, task.train.episodes)
+        mean, std = hand_stats([source.columns["observations"][train]])
+        for prefix in ("", "prompt_"):  # windows and prompts, both from the train split only
+            check_segment(part, prefix, task, source, train, mean, std, data.state_dim)
+        assert np.all(part["cost_scale"] == 1.0)  # kappa in units of kappa
+        assert part["state_dim_mask"].sum(axis=1).tolist() == [task.obs_dim] * n
+
+
+def test_eval_split_windows_and_prompts_come_from_held_out_episodes(two_tasks) -> None:
+    manifest, raw = two_tasks
+    data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    for task in data.tasks:
+        source = raw[task.entry.env_id]
+        part = data.task_batch(task, 12, 5, 3, np.random.default_rng(1), "eval")
+        train = steps_of(source, task.train.episodes)
+        held_out = steps_of(source, task.eval.episodes)
+        mean, std = hand_stats([source.columns["observations"][train]])  # train statistics
+        for prefix in ("", "prompt_"):
+            check_segment(part, prefix, task, source, held_out, mean, std, data.state_dim)
+
+
+def test_eval_rollout_prompts_come_from_the_eval_split_only(two_tasks) -> None:
+    manifest, raw = two_tasks
+    data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    for task in data.tasks:
+        source = raw[task.entry.env_id]
+        slots = Slots(data, task, n=1, context=5, prompt=3)
+        prompts: dict[str, list[np.ndarray]] = {}
+        for episode in range(30):  # 30 prompt draws, one per job
+            slots.start(0, Job(Target(100.0, 5.0), 0, episode))
+            for key, value in slots.prompts.items():
+                prompts.setdefault(key, []).append(value.copy())
+        stacked = {k: np.concatenate(v) for k, v in prompts.items()}
+        train = steps_of(source, task.train.episodes)
+        held_out = steps_of(source, task.eval.episodes)
+        mean, std = hand_stats([source.columns["observations"][train]])
+        check_segment(stacked, "prompt_", task, source, held_out, mean, std, data.state_dim)
+        assert len(np.unique(stacked["prompt_timesteps"][:, 0])) > 5  # many different starts
+
+
+def test_eval_conditioning_starts_at_the_target_in_model_units(two_tasks) -> None:
+    manifest, _ = two_tasks
+    data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    task = data.tasks[0]
+    slots = Slots(data, task, n=2, context=4, prompt=3)
+    slots.start(1, Job(Target(250.0, 6.0), 0, 0))
+    observation = np.arange(task.obs_dim, dtype=np.float32)[None] + 1
+    slots.observe(np.array([1]), observation)
+    inputs = slots.inputs(np.array([1]))
+    assert inputs["returns_to_go"][0, -1] == pytest.approx(25.0)
+    assert inputs["costs_to_go"][0, -1] == pytest.approx(6.0 / task.entry.kappa)
+    np.testing.assert_allclose(inputs["states"][0, -1, : task.obs_dim],
+                               (observation[0] - task.state_mean) / task.state_std, rtol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["task", "pooled", "none"])
+def test_state_norm_modes_by_hand(two_tasks, mode: str) -> None:
+    manifest, raw = two_tasks
+    data = MultiTaskData(manifest, options=DataConfig(state_norm=mode))
+    train = {t.entry.env_id: raw[t.entry.env_id].columns["observations"][
+        steps_of(raw[t.entry.env_id], t.train.episodes)] for t in data.tasks}
+    circle, ball = train["SafetyCarCircle-v0"], train["SafetyBallRun-v0"]
+    if mode == "pooled":  # dims 0-6 over both tasks' train steps, dim 7 over CarCircle's alone
+        first_mean, first_std = hand_stats([circle[:, :7], ball])
+        last_mean, last_std = hand_stats([circle[:, 7:]])
+        mean, std = np.append(first_mean, last_mean), np.append(first_std, last_std)
+        expected = {"SafetyCarCircle-v0": (mean, std), "SafetyBallRun-v0": (mean[:7], std[:7])}
+    elif mode == "task":
+        expected = {k: hand_stats([v]) for k, v in train.items()}
+    else:
+        expected = {k: (np.zeros(v.shape[1]), np.ones(v.shape[1])) for k, v in train.items()}
+    for task in data.tasks:
+        mean, std = expected[task.entry.env_id]
+        np.testing.assert_allclose(task.state_mean, mean, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(task.state_std, std, rtol=1e-5)
+        record = next(r for r in data.normalization() if r["id"] == task.entry.id)
+        assert record["state_norm"] == mode and record["state_mean"] == task.state_mean.tolist()
+        batch = data.task_batch(task, 8, 4, 2, np.random.default_rng(0), "train")
+        real = batch["states"][batch["mask"]][:, : task.obs_dim]
+        raw_states = real * std + mean  # back to observations of the task's train steps
+        distance = np.abs(raw_states[:, None] - train[task.entry.env_id][None]).max(axis=2)
+        assert distance.min(axis=1).max() < 1e-3
+    if mode == "pooled":  # a state's statistics depend on its size, not on its task
+        circle_task, ball_task = (next(t for t in data.tasks if t.entry.env_id == e)
+                                  for e in ("SafetyCarCircle-v0", "SafetyBallRun-v0"))
+        assert np.array_equal(circle_task.state_mean[:7], ball_task.state_mean)
