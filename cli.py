@@ -415,7 +415,8 @@ def train_command(
     )] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default: runs/train/<manifest>-"
                                              "<model>-seed<seed>).")] = None,
-    resume: Annotated[bool, typer.Option(help="Continue the run in the folder.")] = False,
+    resume: Annotated[bool, typer.Option(help="Continue the run in the folder (a larger --set "
+                                         "train.steps extends it).")] = False,
 ) -> None:
     """Train GeoDT, CDT or Prompt-DT on a manifest's datasets (one family, any number of tasks).
 
@@ -436,8 +437,8 @@ def train_command(
         result = train(manifest, set_ or [], out, resume, update)
     last = "nothing left to train" if math.isnan(result.last_loss) else \
         f"last loss {result.last_loss:.4f}"
-    plain(f"run {result.folder}: {result.steps} steps, {last}, best eval loss "
-                  f"{result.best_eval_loss:.4f}")
+    best = f"best.pt at {result.best.describe()}" if result.best else "no best.pt yet"
+    plain(f"run {result.folder}: {result.steps} steps, {last}, {best}")
 
 
 @app.command("eval")
@@ -533,7 +534,10 @@ def report_command(
     lam: Annotated[float, typer.Option(help="Safety coefficient lambda of TSRS and ITBS "
                                        "(eq. 22, 24), in [0, 1].")] = 0.5,
 ) -> None:
-    """Paper-style tables (Tables 1, 2, 12-15), TSRS/ITBS and their figures from eval results.
+    """Paper-style tables (Tables 1-3, 12-15), TSRS/ITBS and their figures from eval results.
+
+    Table 3 (gradient conflict) comes from the runs' gradients.csv, written when they trained
+    with --set train.gradient_diagnostic=true.
 
     Prints the markdown report, then the paths of the files written.
 

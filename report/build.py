@@ -7,6 +7,10 @@ Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
   reward and cost, and their averages over the task columns shown. Per method and robot the runs
   with the most tasks are used.
 - Table 2: the GeoDT variants (ablations, Table 2 of the paper): per-robot and overall averages.
+- Table 3: the gradient-conflict diagnostic (App. B.2) of the multi-task runs that logged it
+  (`RUN_DIR/gradients.csv`, `--set train.gradient_diagnostic=true`): mean pairwise cosine,
+  negative-pair ratio and gradient norm, each run the mean of its last 10 logging points, then the
+  mean over the runs (training seeds) of a method and robot.
 - Tables 12-15: single-task runs (n = 1), one table per robot, mean ± std.
 - TSRS(n) and ITBS(n) (eq. 22-24) per method and robot, a lambda sweep (App. E.4) at the largest
   n, and the Figure 2 and Figure 5 style plots.
@@ -36,6 +40,7 @@ from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, Not
 from dataset.stats import plus_minus
 from evaluate import metrics
 from evaluate.runner import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
+from train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
 from train.models.geodt import GeoDTConfig
 
 FORMATS = ("markdown", "latex", "both")
@@ -500,6 +505,84 @@ def table2(runs: Sequence[EvalRun]) -> Table | None:
     return Table("Table 2: ablations of GeoDT", headers, rows, groups, note)
 
 
+# --- Table 3: gradient conflict (App. B.2) -----------------------------------------------------
+
+# (gradients.csv column, header, digits as the paper prints them)
+TABLE3_COLUMNS = (("cosine_mean", "Cosine ↑", 4), ("negative_pair_ratio", "Neg. Ratio ↓", 4),
+                  ("grad_norm_mean", "Grad Norm ↑", 3))
+
+
+@dataclass(frozen=True)
+class GradientRun:
+    """One run's diagnostic: the mean of its last `points` logging points."""
+
+    label: str
+    family: str
+    n: int
+    values: dict[str, float]
+    points: int
+
+
+def gradient_log(run: EvalRun) -> Path | None:
+    """The run's gradients.csv: in the folder above its eval/, else in the folder it names."""
+    for folder in (run.file.parent.parent, Path(run.run)):
+        if (folder / GRADIENT_LOG).is_file():
+            return folder / GRADIENT_LOG
+    return None
+
+
+def load_gradients(runs: Iterable[EvalRun]) -> list[GradientRun]:
+    """The diagnostic of every run that logged it (App. B.2 averaging, `average_last`)."""
+    found = []
+    for run in runs:
+        path = gradient_log(run)
+        rows = read_gradient_log(path) if path else []
+        if rows:
+            found.append(GradientRun(run.label, run.family, run.n, average_last(rows),
+                                     min(len(rows), LAST_POINTS)))
+    return found
+
+
+def _gradient_groups(runs: Sequence[GradientRun]) -> dict[tuple[str, str], list[GradientRun]]:
+    """Multi-task runs per (method label, family), those with the most tasks trained."""
+    groups: dict[tuple[str, str], list[GradientRun]] = defaultdict(list)
+    for run in runs:
+        if run.n >= 2:
+            groups[(run.label, run.family)].append(run)
+    return {key: [r for r in group if r.n == max(g.n for g in group)]
+            for key, group in groups.items()}
+
+
+def table3(runs: Sequence[GradientRun]) -> Table | None:
+    """Table 3: per method and robot family, the mean over runs of each run's diagnostic."""
+    groups = _gradient_groups(runs)
+    if not groups:
+        return None
+    families = sorted({family for _, family in groups}, key=_family_order)
+    rows = []
+    for label in sorted({label for label, _ in groups}, key=_label_order):
+        row = [Cell(label)]
+        for family in families:
+            group = groups.get((label, family), [])
+            row += [Cell(_fmt(float(np.mean([r.values[key] for r in group])) if group else None,
+                              digits)) for key, _, digits in TABLE3_COLUMNS]
+        rows.append(row)
+    counts = "; ".join(f"{label} {family}: {len(group)} run(s), n = {group[0].n}"
+                       for (label, family), group in sorted(
+                           groups.items(), key=lambda kv: (_label_order(kv[0][0]),
+                                                           _family_order(kv[0][1]))))
+    short = [r for group in groups.values() for r in group if r.points < LAST_POINTS]
+    note = ("Task-wise gradients of the training loss (eq. 19) on the shared geometric parameters "
+            "(gate and context; a model without them: its state embedding and transformer), "
+            "dropout off, one batch per task. Each run: the mean of its last "
+            f"{LAST_POINTS} logging points; then the mean over runs ({counts})."
+            + (f" {len(short)} run(s) logged fewer than {LAST_POINTS} points." if short else ""))
+    groups_row = [("", 1), *((family.capitalize(), 3) for family in families)]
+    headers = ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
+    return Table("Table 3: gradient conflict on the shared geometric branch", headers, rows,
+                 [groups_row], note)
+
+
 def single_task_tables(runs: Sequence[EvalRun]) -> list[Table]:
     """Tables 12-15: one table per robot of the runs trained on one task, mean ± std."""
     table_cells = cells(r for r in runs if r.n == 1)
@@ -729,13 +812,18 @@ class Report:
 
 
 def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
-                 curves: Sequence[SweepCurve] = ()) -> Report:
-    """The tables, notes and figure data of a set of runs (and of their budget sweeps)."""
+                 curves: Sequence[SweepCurve] = (),
+                 gradients: Sequence[GradientRun] = ()) -> Report:
+    """The tables, notes and figure data of a set of runs (and of their budget sweeps and
+    gradient diagnostics)."""
     metrics.check_lambda(lam)
     scores = score_runs(runs, lam)
     scale, sweeps = scaling(scores), lambda_sweeps(scores)
     performance = [t for t in (table1(runs), table2(runs)) if t is not None]
     sections = [Section("Multi-task performance", performance)] if performance else []
+    conflict = table3(gradients)
+    if conflict:
+        sections.append(Section("Gradient conflict (App. B.2)", [conflict]))
     singles = single_task_tables(runs)
     if singles:
         sections.append(Section("Single-task performance", singles))
@@ -1021,7 +1109,8 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
     if fmt not in FORMATS:
         raise ValueError(f"--format: {fmt!r}; expected one of {', '.join(FORMATS)}")
     metrics.check_lambda(lam)
-    report = build_report(load_runs(run_dirs), lam, load_sweeps(run_dirs))
+    runs = load_runs(run_dirs)
+    report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs))
     out = Path(out)
     markdown = render_markdown(report)
     files = []

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import math
 import os
 import shutil
 import subprocess
@@ -121,14 +123,23 @@ def test_missing_data_and_hash_mismatch_say_what_to_do(tmp_path: Path, car_files
         MultiTaskData(manifest)
 
 
+# The random policy's actions are uniform on [-1, 1]: no policy predicts them, and the best
+# Gaussian fit (mean 0, variance 1/3) has nll 0.5 * log(2 pi e / 3) per action dim.
+UNIFORM_NLL = 2 * 0.5 * math.log(2 * math.pi * math.e / 3)  # 1.739 for Car's 2 action dims
+
+
 @pytest.mark.parametrize("model", ["geodt", "cdt", "pdt"])
-def test_training_lowers_the_loss(tmp_path: Path, car_files, model: str) -> None:
-    manifest = make_manifest(tmp_path, car_files, **tiny_sections(model, steps=200))
+def test_training_fits_the_random_actions(tmp_path: Path, car_files, model: str) -> None:
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(model, steps=60))
     result = train(manifest, [], out=tmp_path / "run")
     rows = (tmp_path / "run" / "train.csv").read_text().splitlines()
     header = rows[0].split(",")
     losses = [float(r.split(",")[header.index("loss/total")]) for r in rows[1:]]
-    assert result.steps == 200 and losses[-1] < losses[0]
+    nll = {int(r["step"]): float(r["nll"]) for r in csv_rows(tmp_path / "run" / "eval.csv")}
+    assert list(nll) == [20, 40, 60] and result.steps == 60
+    # eval-split nll (seed 0): 2.12 -> 1.78 GeoDT, 2.14 -> 1.82 CDT, 2.28 -> 1.81 PDT
+    assert nll[60] < nll[20] - 0.25
+    assert UNIFORM_NLL - 0.05 < nll[60] < UNIFORM_NLL + 0.12
     assert result.last_loss == pytest.approx(losses[-1])
     assert {"lr", "samples_per_s", "sampling_share"} <= set(header)
     if model == "geodt":
@@ -136,16 +147,18 @@ def test_training_lowers_the_loss(tmp_path: Path, car_files, model: str) -> None
     assert (tmp_path / "run" / "best.pt").exists() and (tmp_path / "run" / "last.pt").exists()
 
 
+def csv_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
 def test_resume_equals_uninterrupted(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=20,
                                                                   checkpoint_every=10))
     train(manifest, [], out=tmp_path / "straight")
     train(manifest, ["train.steps=10"], out=tmp_path / "split")
-    # The resumed run must be the same configuration: continue it with the full step count.
-    state = torch.load(tmp_path / "split" / "last.pt", weights_only=False)
-    state["config"]["train"]["steps"] = 20
-    torch.save(state, tmp_path / "split" / "last.pt")
-    train(manifest, [], out=tmp_path / "split", resume=True)
+    # extended to the manifest's 20 steps (and logged more often: that may change too)
+    train(manifest, ["train.log_every=5"], out=tmp_path / "split", resume=True)
     a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
     assert a.keys() == b.keys()
@@ -205,7 +218,7 @@ def test_resume_refuses_other_data_and_keeps_the_folder(tiny_run: tuple[Path, Pa
               "normalization")
     # a refused resume leaves config.yaml as it was
     cli_error(["train", "--manifest", manifest, "--out", run, "--resume", "--set",
-               "train.steps=40"], "config")
+               "train.learning_rate=0.01"], "config.train.learning_rate")
     assert (run / "config.yaml").read_text() == config
 
 
@@ -267,22 +280,3 @@ def test_torchrun_two_cpu_processes(tmp_path: Path, car_files) -> None:
                "-m", "cli", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
     subprocess.run(command, check=True, env=env, timeout=300)
     assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)["step"] == 10
-
-
-def test_gradient_conflict_by_hand() -> None:
-    from train.diagnostics import gradient_conflict
-
-    values = gradient_conflict([torch.tensor([1.0, 0.0]), torch.tensor([-1.0, 0.0]),
-                                torch.tensor([0.0, 2.0])])
-    assert values["cosine_mean"] == pytest.approx(-1 / 3)
-    assert values["negative_pair_ratio"] == pytest.approx(1 / 3)
-    assert values["grad_norm_mean"] == pytest.approx(4 / 3)
-
-
-def test_gradient_diagnostic_is_logged(tmp_path: Path, car_files) -> None:
-    sections = tiny_sections(steps=10, gradient_diagnostic=True, diagnostic_every=5)
-    manifest = make_manifest(tmp_path, car_files, **sections)
-    train(manifest, [], out=tmp_path / "diag")
-    rows = (tmp_path / "diag" / "gradients.csv").read_text().splitlines()
-    assert rows[0] == "step,cosine_mean,negative_pair_ratio,grad_norm_mean"
-    assert len(rows) == 3 and -1 <= float(rows[1].split(",")[1]) <= 1

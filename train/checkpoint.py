@@ -16,12 +16,16 @@ import torch
 from dataset.errors import DatasetError
 from dataset.formats.base import short_reason
 
-__all__ = ["CHECKPOINT_KEYS", "RunFolderError", "check_statistics", "load_weights",
-           "read_checkpoint"]
+__all__ = ["CHECKPOINT_KEYS", "RESUMABLE", "RunFolderError", "changed_settings",
+           "check_resumable", "check_statistics", "load_weights", "read_checkpoint"]
 
 # What every checkpoint of `Trainer.checkpoint_state` holds and its readers rely on.
 CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "step")
 STATS_TOLERANCE = 1e-4
+# Settings a resumed run may change: how long it runs, what it logs and where. The rest changes
+# the model, the data it sees, the optimization it continues or what best.pt means.
+RESUMABLE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.eval_every",
+             "train.gradient_diagnostic", "train.diagnostic_every", "train.device")
 
 
 class RunFolderError(DatasetError):
@@ -83,3 +87,39 @@ def check_statistics(path: Path, state: dict[str, Any], data: Any) -> None:
             raise RunFolderError(path, f"{where}.cost_unit", f"the run divided cost-to-go by "
                                  f"{unit:g}, the manifest now gives {data.cost_unit(task):g} "
                                  "(kappa changed?)")
+
+
+def _flatten(config: dict[str, Any]) -> dict[str, Any]:
+    return {f"{section}.{key}": value for section, settings in config.items()
+            for key, value in settings.items()}
+
+
+def changed_settings(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """`section.key` -> (saved value, new value) of every setting that differs between two
+    resolved configurations (`RunConfig.to_dict()`); a missing setting reads as None."""
+    old, new = _flatten(saved), _flatten(now)
+    return {key: (old.get(key), new.get(key)) for key in dict.fromkeys([*old, *new])
+            if old.get(key) != new.get(key)}
+
+
+def check_resumable(path: Path, state: dict[str, Any], now: dict[str, Any]) -> None:
+    """A resume may change only `RESUMABLE` settings, and `train.steps` not below the
+    checkpoint's step. The checkpoint's configuration is resolved first, so a setting added
+    since it was written reads as its default."""
+    from train.config import resolve
+
+    try:
+        saved = resolve(state["config"], []).to_dict()
+    except DatasetError as exc:
+        raise RunFolderError(path, f"config.{exc.key}", exc.reason) from None
+    refused = {k: v for k, v in changed_settings(saved, now).items() if k not in RESUMABLE}
+    if refused:
+        key, (old, new) = next(iter(refused.items()))
+        others = f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
+        raise RunFolderError(path, f"config.{key}", f"{old!r} in the checkpoint, {new!r} now"
+                             f"{others}; a resume may change only {', '.join(RESUMABLE)}: start "
+                             "a new run for the rest")
+    steps, step = now["train"]["steps"], int(state["step"])
+    if steps < step:
+        raise RunFolderError(path, "config.train.steps", f"{steps} is below the checkpoint's "
+                             f"step {step}; a resume extends a run, it cannot shorten it")

@@ -46,6 +46,7 @@ AT_LEAST: dict[str, int] = {
     "split.seed": 0, "prompt.length": 0, "train.steps": 1, "train.batch_size": 1,
     "train.warmup_steps": 0, "train.weight_decay": 0, "train.seed": 0, "train.log_every": 1,
     "train.checkpoint_every": 1, "train.eval_every": 1, "train.diagnostic_every": 1,
+    "train.select_episodes": 1,
 }
 ABOVE_ZERO = ("train.learning_rate", "train.grad_clip", "train.reward_scale")
 
@@ -116,7 +117,9 @@ class TrainConfig:
     device: str = "auto"
     log_every: int = 100
     checkpoint_every: int = 1000
-    eval_every: int = 1000  # held-out loss on the eval split
+    eval_every: int = 1000  # scores the model; the best so far is best.pt (train.select)
+    select: str = "loss"  # best.pt by eval-split nll ("loss") or by episodes ("rollout")
+    select_episodes: int = 2  # episodes per task of each evaluation with select=rollout
     gradient_diagnostic: bool = False
     diagnostic_every: int = 500
 
@@ -253,6 +256,7 @@ def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
 def check(config: RunConfig) -> None:
     """Refuse settings of the right type that cannot be right, naming `section.key`."""
     from train.models.batch import COST_TRANSFORMS
+    from train.selection import SELECTIONS
 
     values = {f"{section}.{key}": value for section, settings in config.to_dict().items()
               if section != "model" for key, value in settings.items()}
@@ -265,6 +269,9 @@ def check(config: RunConfig) -> None:
     if not 0 <= config.split.eval_fraction < 1:
         raise ManifestError(None, "split.eval_fraction",
                             f"expected a share in [0, 1), got {config.split.eval_fraction!r}")
+    if config.train.select not in SELECTIONS:
+        raise ManifestError(None, "train.select", f"{config.train.select!r}; expected one of "
+                            f"{', '.join(SELECTIONS)}")
     if config.train.cost_transform not in COST_TRANSFORMS:
         raise ManifestError(None, "train.cost_transform", f"{config.train.cost_transform!r}; "
                             f"expected one of {', '.join(COST_TRANSFORMS)}")

@@ -29,7 +29,7 @@ def rng_state(sampler: np.random.Generator) -> dict[str, Any]:
 def restore_rng_state(state: dict[str, Any], sampler: np.random.Generator) -> None:
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
+    torch.set_rng_state(state["torch"].cpu())  # a checkpoint read onto a GPU moved it there
     sampler.bit_generator.state = state["sampler"]
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])

@@ -3,11 +3,13 @@
 Per step: sample a multi-task batch (numpy gathers), move it to the device, compute the model's
 loss terms, AdamW step with linear warmup and gradient clipping. Every `log_every` steps the loss
 terms, mean gate, prototype usage entropy, learning rate, samples/s and the share of step time
-spent sampling go to `metrics.csv` and TensorBoard; every `eval_every` steps the loss on a fixed
-batch of the eval split decides `best.pt`; every `checkpoint_every` steps `last.pt` is written
-(model, optimizer, scheduler, step, RNG states, resolved config, normalization statistics), so
-`--resume` continues exactly. Under `torchrun` the same command trains with
-DistributedDataParallel (gloo on CPU, nccl on GPU); rank 0 logs and checkpoints.
+spent sampling go to `metrics.csv` and TensorBoard; every `eval_every` steps the model is scored
+(`train.selection`: the eval-split nll, or episodes with `train.select=rollout`) and the best so
+far is `best.pt`; every `checkpoint_every` steps `last.pt` is written (model, optimizer,
+scheduler, step, RNG states, the best score, resolved config, normalization statistics), so
+`--resume` continues exactly, with a larger `train.steps` if asked (`check_resumable`). Under
+`torchrun` the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU);
+rank 0 logs and checkpoints.
 """
 
 from __future__ import annotations
@@ -27,7 +29,13 @@ import yaml
 from dataset.atomic import atomic_path, write_text_atomic
 from dataset.errors import DatasetError
 from dataset.manifest import parse_manifest, read_manifest_text
-from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
+from train.checkpoint import (
+    RunFolderError,
+    check_resumable,
+    check_statistics,
+    load_weights,
+    read_checkpoint,
+)
 from train.config import RunConfig, model_config, resolve
 from train.data import MultiTaskData
 from train.diagnostics import diagnose
@@ -35,6 +43,7 @@ from train.memory import reuse_freed_memory
 from train.models import build_model, parameter_groups
 from train.models.batch import ModelBatch, to_batch
 from train.seeding import restore_rng_state, rng_state, seed_everything
+from train.selection import Score, check_selection, score
 
 EVAL_SEED_OFFSET = 1_000_003  # the eval batch is fixed: its own generator, reseeded each time
 
@@ -95,7 +104,7 @@ class TrainResult:
     folder: Path
     steps: int
     last_loss: float
-    best_eval_loss: float
+    best: Score | None  # the evaluation that chose best.pt
 
 
 class MetricLog:
@@ -156,6 +165,7 @@ class Trainer:
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
         self.data = MultiTaskData.for_run(manifest, config, save_new_splits=not resuming)
+        check_selection(config.train.select, self.data)
         self.model = build_model(config.model.name, model_settings(config, self.data))
         self.model.to(self.device)
         groups = parameter_groups(self.model, config.train.weight_decay)
@@ -165,7 +175,7 @@ class Trainer:
         self.clipped = [p for g in groups if g["name"] != "temperature" for p in g["params"]]
         self.scheduler = warmup_schedule(self.optimizer, config.train.warmup_steps)
         self.step = 0
-        self.best_eval = math.inf
+        self.best: Score | None = None
         self.loss_module: torch.nn.Module = LossModule(self.model)
         if self.dist.world > 1:
             self.loss_module = torch.nn.parallel.DistributedDataParallel(self.loss_module)
@@ -177,7 +187,8 @@ class Trainer:
     def checkpoint_state(self) -> dict[str, Any]:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "step": self.step,
-                "best_eval": self.best_eval, "rng": rng_state(self.sampler),
+                "best": self.best.to_dict() if self.best else None,
+                "rng": rng_state(self.sampler),
                 "config": self.config.to_dict(), "normalization": self.data.normalization(),
                 "state_dim": self.data.state_dim, "act_dim": self.data.act_dim,
                 "manifest": str(self.manifest)}
@@ -188,19 +199,18 @@ class Trainer:
                 torch.save(self.checkpoint_state(), tmp)
 
     def restore(self, path: Path) -> None:
-        """Continue from checkpoint `path`: same configuration and same data, or an error."""
+        """Continue from checkpoint `path`: the same data and configuration (but for the
+        `RESUMABLE` settings), or an error."""
         state = read_checkpoint(path, self.device)
-        if state["config"] != self.config.to_dict():
-            raise RunFolderError(path, "config", "the resolved configuration differs from the "
-                                 "checkpoint's; resume with the same manifest and --set values")
+        check_resumable(path, state, self.config.to_dict())
         check_statistics(path, state, self.data)
-        for key in ("optimizer", "scheduler", "best_eval", "rng"):
+        for key in ("optimizer", "scheduler", "rng"):
             if key not in state:
                 raise RunFolderError(path, key, "missing; not a checkpoint to resume from")
         load_weights(self.model, state["model"], path)
         load_weights(self.optimizer, state["optimizer"], path, "optimizer")
         self.scheduler.load_state_dict(state["scheduler"])
-        self.step, self.best_eval = state["step"], state["best_eval"]
+        self.step, self.best = state["step"], Score.from_dict(state.get("best"))
         restore_rng_state(state["rng"], self.sampler)
 
     def sample(self, rng: np.random.Generator, split: str = "train") -> ModelBatch:
@@ -225,12 +235,12 @@ class Trainer:
         return {k: float(v) for k, v in terms.items()}, sampling
 
     @torch.no_grad()
-    def eval_loss(self) -> float:
-        """Loss on a fixed batch of the eval split (dropout off)."""
+    def eval_terms(self) -> dict[str, float]:
+        """Action nll and total loss on a fixed batch of the eval split (dropout off)."""
         self.model.eval()
         rng = np.random.default_rng(self.config.train.seed + EVAL_SEED_OFFSET)
-        loss, _ = self.model.loss(self.sample(rng, "eval"))
-        return float(loss)
+        loss, terms = self.model.loss(self.sample(rng, "eval"))
+        return {"nll": float(terms["loss/nll"]), "loss": float(loss)}
 
 
 def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
@@ -312,7 +322,7 @@ def train(manifest: Path, overrides: list[str], out: Path | None = None, resume:
         if trainer.dist.world > 1:
             torch.distributed.destroy_process_group()
     last_loss = terms.get("loss/total", math.nan)
-    return TrainResult(folder, trainer.step, last_loss, trainer.best_eval)
+    return TrainResult(folder, trainer.step, last_loss, trainer.best)
 
 
 def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, float]:
@@ -340,11 +350,11 @@ def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, f
             if log:
                 log.write("gradients", step, values)
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            loss = trainer.eval_loss()
+            result = score(trainer, trainer.eval_terms())
             if log:
-                log.write("eval", step, {"loss": loss})
-            if loss < trainer.best_eval:
-                trainer.best_eval = loss
+                log.write("eval", step, result.values)
+            if result.better_than(trainer.best):
+                trainer.best = result
                 trainer.save("best.pt")
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             trainer.save("last.pt")

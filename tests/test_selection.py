@@ -1,0 +1,86 @@
+"""How best.pt is chosen (`train.select`): by the eval-split nll, or by rollouts."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from dataset.errors import ManifestError
+from evaluate.runner import evaluate, load_run
+from tests.conftest import cli_error
+from train.config import resolve
+from train.selection import SELECT_SEED_OFFSET, Score, rollout_key
+from train.trainer import train
+
+from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
+
+
+def eval_rows(run: Path) -> list[dict[str, float]]:
+    with (run / "eval.csv").open(newline="") as handle:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+
+def best_of(run: Path) -> Score:
+    score = Score.from_dict(torch.load(run / "best.pt", weights_only=False)["best"])
+    assert score is not None
+    return score
+
+
+def test_loss_selection_ranks_by_nll_alone() -> None:
+    low_nll = Score(10, {"nll": 1.0, "loss": 5.0}, (1.0,))
+    assert low_nll.better_than(None)
+    assert low_nll.better_than(Score(20, {"nll": 2.0, "loss": 3.0}, (2.0,)))
+    assert not Score(30, {"nll": 1.0}, (1.0,)).better_than(low_nll)  # a tie keeps the earlier
+
+
+def test_rollout_key_prefers_safe_then_reward() -> None:
+    safe_low, safe_high = rollout_key(0.2, 0.3), rollout_key(0.95, 0.6)
+    unsafe_rich, unsafe_less = rollout_key(1.5, 0.9), rollout_key(1.2, 0.1)
+    assert safe_high < safe_low  # both safe: the higher reward
+    assert safe_low < unsafe_less < unsafe_rich  # safe first; unsafe: the lower cost
+    assert rollout_key(1.2, 0.5) < unsafe_less  # same cost: the higher reward
+
+
+def test_best_pt_is_the_lowest_eval_nll(tmp_path: Path, car_files) -> None:  # noqa: F811
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=120))
+    result = train(manifest, [], out=tmp_path / "run")
+    rows = eval_rows(tmp_path / "run")
+    by_nll = min(rows, key=lambda r: r["nll"])
+    by_loss = min(rows, key=lambda r: r["loss"])
+    # The eval nll overfits after ~60 steps while the total (nll + alpha * act_dim + L_geo)
+    # still falls (seed 0: lowest at 60 and 120), so the two rules pick different steps.
+    assert by_nll["step"] < by_loss["step"]
+    best = best_of(tmp_path / "run")
+    assert best.step == by_nll["step"] and best.values["nll"] == pytest.approx(by_nll["nll"])
+    assert result.best == best
+    assert torch.load(tmp_path / "run" / "best.pt", weights_only=False)["step"] == best.step
+
+
+def test_rollout_selection_scores_as_geodt_eval(tmp_path: Path, car_files) -> None:  # noqa: F811
+    sections = tiny_sections("cdt", steps=20, eval_every=10, select="rollout",
+                             select_episodes=1)
+    manifest = make_manifest(tmp_path, car_files, **sections)
+    train(manifest, [], out=tmp_path / "run")
+    rows = eval_rows(tmp_path / "run")
+    assert [r["step"] for r in rows] == [10, 20] and {"reward", "cost", "nll"} <= set(rows[0])
+    chosen = min(rows, key=lambda r: rollout_key(r["cost"], r["reward"]))
+    best = best_of(tmp_path / "run")
+    assert best.step == chosen["step"]
+    # the same episodes as geodt eval of best.pt with the selection's seed and one episode
+    result = evaluate(load_run(tmp_path / "run", "best"), seeds=[SELECT_SEED_OFFSET],
+                      episodes=1, n_envs=1)
+    assert result["average"]["normalized_reward"]["mean"] == pytest.approx(chosen["reward"])
+    assert result["average"]["normalized_cost"]["mean"] == pytest.approx(chosen["cost"])
+
+
+def test_bad_selection_settings_are_one_error(tmp_path: Path, car_files) -> None:  # noqa: F811
+    with pytest.raises(ManifestError, match="train.select.*expected one of loss, rollout"):
+        resolve({}, ["train.select=reward"])
+    with pytest.raises(ManifestError, match="train.select_episodes.*expected >= 1"):
+        resolve({}, ["train.select_episodes=0"])
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
+    cli_error(["train", "--manifest", manifest, "--out", tmp_path / "run", "--set",
+               "train.select=best"], "car.yaml", "train.select")

@@ -1,0 +1,105 @@
+"""Which checkpoint becomes `best.pt` (`train.select`).
+
+Every `train.eval_every` steps the trainer scores the model and keeps the best score so far:
+
+- `loss` (default): the negative log-likelihood of the eval split's actions (eq. 18's first
+  term) on a fixed batch, dropout off; lower is better. The temperature terms are left out: the
+  trained loss equals nll + alpha * act_dim plus the auxiliary terms, so a choice by it would
+  follow the learned temperature alpha rather than how well the policy explains held-out actions.
+- `rollout`: `train.select_episodes` episodes per task in the real environment, at the target
+  return r_max and the target cost kappa of the task (the defaults of `geodt eval`), scored by
+  the mean over tasks of normalized cost (eq. 21) and normalized reward (eq. 20). OSRL keeps the
+  checkpoint with the lowest cost and breaks ties by the highest reward; here every safe score
+  (normalized cost <= 1) ties on cost, so among safe checkpoints the highest reward wins, and
+  while none is safe the lowest cost does (then the highest reward). The episodes are the same at
+  every evaluation (seeds of their own, apart from `geodt eval`'s 0, 1, 2) in fresh envs.
+
+`eval.csv` logs `nll` and `loss` (the total, for reference) at every evaluation, and `reward` and
+`cost` with `rollout`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from dataset.errors import ManifestError
+
+SELECTIONS = ("loss", "rollout")
+SAFE_COST = 1.0  # normalized cost at which a policy is safe (eq. 21)
+SELECT_SEED_OFFSET = 10_000  # selection episodes use seeds apart from geodt eval's 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Score:
+    """One evaluation: the step, what is logged, and the sort key (lower is better)."""
+
+    step: int
+    values: dict[str, float]
+    key: tuple[float, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for a checkpoint."""
+        return {**asdict(self), "key": list(self.key)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> Score | None:
+        return None if data is None else cls(int(data["step"]), dict(data["values"]),
+                                             tuple(data["key"]))
+
+    def better_than(self, other: Score | None) -> bool:
+        """Strictly better (an equal score keeps the earlier checkpoint)."""
+        return other is None or self.key < other.key
+
+    def describe(self) -> str:
+        """E.g. "step 2000, nll 1.2345, loss 0.9876"."""
+        return ", ".join([f"step {self.step}", *(f"{k} {v:.4f}" for k, v in self.values.items())])
+
+
+def rollout_key(cost: float, reward: float) -> tuple[float, float]:
+    """Sort key of a rollout score: cost first, every safe cost counting as SAFE_COST, then
+    the higher reward."""
+    return (max(cost, SAFE_COST), -reward)
+
+
+def check_selection(select: str, data: Any) -> None:
+    """`rollout` needs every task's reward range to normalize rewards (eq. 20)."""
+    if select != "rollout":
+        return
+    for task in data.tasks:
+        r_min, r_max = task.entry.reward_range
+        if not r_max > r_min:
+            raise ManifestError(data.manifest.path, f"{task.entry.id}.reward_range",
+                                f"[{r_min:g}, {r_max:g}]; train.select=rollout normalizes reward "
+                                "(eq. 20) and needs r_max > r_min")
+
+
+def score(trainer: Any, eval_terms: dict[str, float]) -> Score:
+    """The trainer's model scored by `train.select` (rollouts on the main process only)."""
+    values = dict(eval_terms)
+    if trainer.config.train.select == "rollout" and trainer.dist.main:
+        values |= rollout_values(trainer)
+        return Score(trainer.step, values, rollout_key(values["cost"], values["reward"]))
+    return Score(trainer.step, values, (values["nll"],))
+
+
+def rollout_values(trainer: Any) -> dict[str, float]:
+    """Mean over tasks of the mean normalized reward and cost of the selection episodes."""
+    from evaluate.metrics import normalized_cost, normalized_reward
+    from evaluate.rollout import Job, Policy, Target, rollout
+
+    cfg = trainer.config
+    episodes = cfg.train.select_episodes
+    policy = Policy(trainer.model, trainer.device)
+    rewards, costs = [], []
+    for task in trainer.data.tasks:
+        r_min, r_max = task.entry.reward_range
+        target = Target(float(r_max), float(task.entry.kappa))
+        jobs = [Job(target, SELECT_SEED_OFFSET + cfg.train.seed, e) for e in range(episodes)]
+        outcomes = rollout(policy, trainer.data, task, jobs, episodes, cfg.model.context,
+                           cfg.prompt.length)
+        rewards.append(np.mean([normalized_reward(o.returns, r_min, r_max) for o in outcomes]))
+        costs.append(np.mean([normalized_cost(o.cost, task.entry.kappa) for o in outcomes]))
+    return {"reward": float(np.mean(rewards)), "cost": float(np.mean(costs))}
