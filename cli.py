@@ -44,10 +44,14 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
+    ctx: typer.Context,
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
                                           help="Print the version and exit.")] = False,
 ) -> None:
     """geodt: collect, version and train on safe offline RL datasets."""
+    from dataset.signals import sigterm_as_interrupt
+
+    ctx.call_on_close(sigterm_as_interrupt())  # SIGTERM stops a command as Ctrl-C does
 
 
 def plain(text: str, **options: Any) -> None:
@@ -303,23 +307,29 @@ def fetch_command(
     out: Annotated[Path | None, typer.Option(help="Folder (default: the data root).")] = None,
     manifest: Annotated[Path, typer.Option(help="Manifest that records the file.")] = Path(
         "manifests/dsrl.yaml"),
-    base_url: Annotated[str | None, typer.Option(help="Mirror base URL (or $GEODT_DSRL_URL)."
-                                                 )] = None,
+    base_url: Annotated[str | None, typer.Option(help="Mirror base URL (or $GEODT_DSRL_URL; "
+                                                 "$HF_ENDPOINT names a Hub mirror).")] = None,
 ) -> None:
-    """Download a public DSRL file (resumable, atomic) and record its size and sha256.
+    """Download a public DSRL file (resumable, verified, atomic) and record its size and sha256.
+
+    A file already there is verified first, and downloaded anew when it fails.
 
     Example: geodt dataset fetch OfflineCarRun-v0
     """
-    from dataset.fetch_manifest import fetch_into_manifest
+    from dataset.fetch_manifest import fetch_into_manifest, plan_fetch
 
+    plan_fetch(name, out, base_url)  # a bad name, URL or folder: one line, before any bar
     with Progress(TextColumn("{task.description}"), BarColumn(), DownloadColumn(),
-                  TimeRemainingColumn(), console=err_console) as progress:
+                  TimeRemainingColumn(), console=err_console, transient=True) as progress:
         task = progress.add_task(f"fetch {name}", total=None)
 
         def update(done: int, total: int | None) -> None:
             progress.update(task, completed=done, total=total)
 
-        entry = fetch_into_manifest(name, out, manifest, base_url, update)
+        entry = fetch_into_manifest(name, out, manifest, base_url, update,
+                                    notify=lambda note: err_console.print(
+                                        f"note: {note}", markup=False, highlight=False,
+                                        soft_wrap=True))
     plain(f"{manifest}: {entry.id} -> {entry.path} ({entry.file_size} bytes, sha256 "
                   f"{entry.file_sha256})")
 

@@ -14,6 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from dataset.errors import NotAFileError, WriteError
+from dataset.signals import deferred_signals, deliver_pending
 
 
 def temporary_sibling(path: Path) -> Path:
@@ -58,19 +59,23 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
     On any exception, KeyboardInterrupt included, the temporary is removed and `path` is left as
     it was; an OSError (a read-only folder, a full disk) becomes a WriteError naming `path`.
+    Ctrl-C and SIGTERM are deferred meanwhile (`dataset.signals`): writers act on them between
+    chunks, and one that arrived is acted on before the rename, so that it leaves nothing.
     """
     final = Path(path)
     make_parent(final)
     tmp = temporary_sibling(final)
-    try:
-        yield tmp
-        _replace(tmp, final)
-    except OSError as exc:
-        _remove(tmp)
-        raise write_error(final, exc) from exc
-    except BaseException:
-        _remove(tmp)
-        raise
+    with deferred_signals():
+        try:
+            yield tmp
+            deliver_pending()
+            _replace(tmp, final)
+        except OSError as exc:
+            _remove(tmp)
+            raise write_error(final, exc) from exc
+        except BaseException:
+            _remove(tmp)
+            raise
 
 
 def _replace(tmp: Path, final: Path) -> None:

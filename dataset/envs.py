@@ -65,7 +65,8 @@ TASK_FACTS: dict[tuple[str, str], TaskFacts] = {(f.robot, f.task): f for f in _F
 
 @dataclass(frozen=True)
 class DsrlRelease:
-    """One public DSRL file: its name and the constants DSRL publishes for it."""
+    """One public DSRL file: its name and the constants DSRL publishes for it. `size` and
+    `sha256` pin the file's bytes when they are known (a download must then match them)."""
 
     name: str
     file_name: str
@@ -73,6 +74,8 @@ class DsrlRelease:
     r_max: float
     max_cost: float
     trajectories: int
+    size: int | None = None
+    sha256: str | None = None
 
 
 DSRL_RELEASES: dict[str, DsrlRelease] = {

@@ -1,9 +1,16 @@
-"""Download DSRL release files over HTTP(S), resumably, with the standard library only.
+"""Download DSRL release files over HTTP(S), resumably and verified, with the standard library.
 
 Bytes go into a stable hidden file next to the destination, `.{name}.download`. It is kept when a
 transfer fails or is interrupted, so the next run asks the server only for the missing tail
-(`Range: bytes=<size>-`). Only a transfer whose size matches what the server announced is moved
-onto the final name, in one `os.replace`, so a file under the final name is always complete.
+(`Range: bytes=<size>-`). A transfer is moved onto the final name, in one `os.replace`, only once
+it is verified: its size agrees with what the server announced and with the release's pinned
+size, its sha256 with the pinned one, and its content passes the caller's check (for a DSRL
+release: an HDF5 file that opens and reads whole). A complete transfer that fails verification
+is removed (it would only fail again), and one that had resumed an earlier partial is started
+over once, since the earlier bytes may be what is wrong. An existing file under the final name
+is verified the same way before it is trusted, and replaced when it fails.
+
+Why not `huggingface_hub`: see "Fetching DSRL files" in docs/data-formats.md.
 """
 
 from __future__ import annotations
@@ -12,27 +19,40 @@ import http.client
 import os
 import re
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from dataset import io
+from dataset.atomic import make_parent
 from dataset.envs import DSRL_RELEASES
-from dataset.errors import FetchError, HashMismatchError
+from dataset.errors import CorruptFileError, DatasetError, FetchError, HashMismatchError
 from dataset.hashing import file_sha256
+from dataset.io import DatasetInfo
 
-DEFAULT_BASE_URL = "https://huggingface.co/datasets/YYY-45/DSRL/resolve/main/"
+# DSRL's public mirror: a Hugging Face dataset repository, read over its plain file URLs.
+HUB_ENDPOINT = "https://huggingface.co"
+HUB_ENDPOINT_ENV = "HF_ENDPOINT"  # the Hub's own variable for a mirror of the whole Hub
+DSRL_REPO_PATH = "datasets/YYY-45/DSRL/resolve/main/"
+DEFAULT_BASE_URL = f"{HUB_ENDPOINT}/{DSRL_REPO_PATH}"
 BASE_URL_ENV = "GEODT_DSRL_URL"
+URL_SCHEMES = ("http", "https")
 
 Progress = Callable[[int, int | None], None]
+# A check of a complete download's content: raises a DatasetError when it is not usable.
+Check = Callable[[Path], DatasetInfo]
 
 _CONTENT_RANGE = re.compile(r"^\s*bytes\s+(\d+)-(\d+)/(\d+|\*)\s*$")
 _UNSATISFIED_RANGE = re.compile(r"^\s*bytes\s+\*/(\d+)\s*$")
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 
 @dataclass(frozen=True)
 class DownloadResult:
-    """A complete downloaded file: where it is, its size and sha256, and where the run resumed.
+    """A verified file: where it is, its size and sha256, where the run resumed, what the
+    content check found, and why an existing file was replaced (None if none was).
 
     `resumed_from` is the number of bytes already on disk from an earlier run (0 for a fresh or
     restarted transfer, or when nothing was downloaded).
@@ -42,12 +62,58 @@ class DownloadResult:
     size: int
     sha256: str
     resumed_from: int
+    info: DatasetInfo | None = None
+    replaced: str | None = None
+
+
+@dataclass(frozen=True)
+class Expected:
+    """What a download must be to be kept: the size and sha256 a release pins (None: not
+    pinned), and a check of its content."""
+
+    size: int | None = None
+    sha256: str | None = None
+    check: Check | None = None
+
+
+def check_base_url(url: str, where: str) -> str:
+    """`url` with a trailing slash once it is an http(s) URL with a host and a valid port, and no
+    query, fragment, spaces or control characters; FetchError naming it and `where` (the option
+    or variable it came from) otherwise."""
+    if any(c.isspace() or ord(c) < 32 or ord(c) == 127 for c in url):
+        raise FetchError(url, where, "holds spaces or control characters; expected a URL such "
+                         "as https://host/path/")
+    try:
+        parts = urllib.parse.urlsplit(url)
+        port = parts.port
+    except ValueError as exc:
+        raise FetchError(url, where, f"not a valid URL ({exc})") from None
+    if parts.scheme.lower() not in URL_SCHEMES:
+        found = f"scheme {parts.scheme!r}" if parts.scheme else "no scheme"
+        raise FetchError(url, where, f"{found}; expected an http:// or https:// URL")
+    if not parts.hostname:
+        raise FetchError(url, where, "no host name; expected http(s)://host[:port]/path/")
+    if port == 0:
+        raise FetchError(url, where, "port 0; expected a port from 1 to 65535")
+    if parts.query or parts.fragment or url.endswith(("?", "#")):
+        raise FetchError(url, where, "has a ?query or #fragment; a base URL is a folder that "
+                         "file names are appended to")
+    return url if url.endswith("/") else url + "/"
 
 
 def resolve_base_url(override: str | None = None) -> str:
-    """The DSRL base URL: `override`, else `$GEODT_DSRL_URL`, else the public mirror."""
-    base = override or os.environ.get(BASE_URL_ENV) or DEFAULT_BASE_URL
-    return base if base.endswith("/") else base + "/"
+    """The DSRL base URL: `override` (`--base-url`), else `$GEODT_DSRL_URL`, else the DSRL
+    repository under `$HF_ENDPOINT` (a Hub mirror), else the public Hub; checked by
+    `check_base_url`."""
+    for value, where in ((override, "--base-url"), (os.environ.get(BASE_URL_ENV),
+                                                    f"${BASE_URL_ENV}")):
+        if value:
+            return check_base_url(value, where)
+    endpoint = os.environ.get(HUB_ENDPOINT_ENV)
+    if endpoint:
+        checked = check_base_url(endpoint, f"${HUB_ENDPOINT_ENV}")
+        return check_base_url(checked + DSRL_REPO_PATH, f"${HUB_ENDPOINT_ENV}")
+    return DEFAULT_BASE_URL
 
 
 def release_url(name: str, base_url: str | None = None) -> str:
@@ -71,31 +137,52 @@ def download(
     progress: Progress | None = None,
     timeout: float = 30.0,
     chunk_size: int = 1 << 20,
+    expected: Expected | None = None,
 ) -> DownloadResult:
-    """Download `url` to `dest`, resuming an earlier partial transfer when the server allows it.
+    """Download `url` to `dest`, resuming an earlier partial transfer when the server allows it,
+    and move it onto `dest` only once it is verified (see the module docstring).
 
     `progress(done_bytes, total_bytes_or_None)` is called as bytes arrive. Raises FetchError on
-    HTTP or network errors and on a short transfer; the partial file is kept for the next run.
+    HTTP or network errors and on a short transfer (the partial file is kept for the next run),
+    FetchError or HashMismatchError on a complete transfer that fails verification (removed).
     """
-    dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest, expected = Path(dest), expected or Expected()
+    make_parent(dest)
     partial = partial_path(dest)
+    start, content_type = _transfer(url, partial, expected, progress, timeout, chunk_size)
+    try:
+        verified = _verify(url, partial, expected, content_type)
+    except DatasetError:
+        partial.unlink(missing_ok=True)
+        if start > 0:  # the bytes of the earlier run may be what is wrong: once more, afresh
+            return download(url, dest, progress=progress, timeout=timeout,
+                            chunk_size=chunk_size, expected=expected)
+        raise
+    os.replace(partial, dest)
+    return replace(verified, path=dest, resumed_from=start)
+
+
+def _transfer(url: str, partial: Path, expected: Expected, progress: Progress | None,
+              timeout: float, chunk_size: int) -> tuple[int, str]:
+    """Bring `partial` to the full length the server announces; (where this run started, the
+    response's Content-Type). Keeps the partial file on a failed or short transfer."""
     offset = partial.stat().st_size if partial.is_file() else 0
     try:
         response = _open(url, offset, timeout)
     except _RangeNotSatisfiable as exc:
         if exc.total == offset:
-            return _finish(partial, dest, offset, resumed_from=offset)
+            return offset, ""
         # The partial is longer than the remote file (or its size is unknown): start over.
         partial.unlink()
         offset = 0
         response = _open(url, 0, timeout)
     with response:
         start, total = _plan(url, response, offset)
-        _receive(url, response, partial, start, total, progress, chunk_size)
-    size = partial.stat().st_size
-    _check_size(url, partial, size, total)
-    return _finish(partial, dest, size, resumed_from=start)
+        content_type = response.headers.get("Content-Type", "")
+        _check_announced(url, total, content_type, expected)
+        _receive(url, response, partial, start, (total, expected.size), progress, chunk_size)
+    _check_size(url, partial, partial.stat().st_size, total)
+    return start, content_type
 
 
 class _RangeNotSatisfiable(Exception):
@@ -107,7 +194,10 @@ class _RangeNotSatisfiable(Exception):
 
 
 def _open(url: str, offset: int, timeout: float) -> http.client.HTTPResponse:
-    request = urllib.request.Request(url, headers={"User-Agent": "geodt-fetch"})
+    try:
+        request = urllib.request.Request(url, headers={"User-Agent": "geodt-fetch"})
+    except ValueError as exc:
+        raise FetchError(url, None, f"not a valid URL ({exc})") from None
     if offset > 0:
         request.add_header("Range", f"bytes={offset}-")
     try:
@@ -148,17 +238,29 @@ def _content_length(response: http.client.HTTPResponse, plus: int) -> int | None
     return int(value) + plus if value is not None and value.strip().isdigit() else None
 
 
+def _check_announced(url: str, total: int | None, content_type: str, expected: Expected) -> None:
+    """Refuse, before a byte is written, a web page and a size that is not the release's."""
+    if content_type.split(";")[0].strip().lower() == "text/html":
+        raise FetchError(url, "Content-Type", "the server sent a web page (text/html), not the "
+                         "file (an error or login page, or a wrong base URL?); nothing was kept")
+    if expected.size is not None and total is not None and total != expected.size:
+        raise FetchError(url, "size", f"the server announces {total} bytes; the release is "
+                         f"{expected.size} bytes (another file, or another version?)")
+
+
 def _receive(
     url: str,
     response: http.client.HTTPResponse,
     partial: Path,
     start: int,
-    total: int | None,
+    sizes: tuple[int | None, int | None],
     progress: Progress | None,
     chunk_size: int,
 ) -> None:
-    """Write the body to `partial` (appending after `start` bytes); keep it on any failure."""
-    done = start
+    """Write the body to `partial` (appending after `start` bytes); keep it on any failure.
+    `sizes` is (the total the server announced, the release's pinned size): a body that runs
+    past the pinned size is stopped and removed."""
+    done, (total, limit) = start, sizes
     if progress is not None:
         progress(done, total)
     with open(partial, "ab" if start > 0 else "wb") as handle:
@@ -166,14 +268,24 @@ def _receive(
             while chunk := response.read(chunk_size):
                 handle.write(chunk)
                 done += len(chunk)
+                if limit is not None and done > limit:
+                    break
                 if progress is not None:
                     progress(done, total)
         except (OSError, http.client.HTTPException) as exc:
-            raise FetchError(url, None, f"transfer interrupted after {done} bytes: {exc}; "
-                             f"run again to resume from {partial}") from None
+            if isinstance(exc, http.client.IncompleteRead):  # keep what did arrive
+                handle.write(exc.partial)
+                done += len(exc.partial)
+            raise FetchError(url, None, f"transfer interrupted after {done} bytes: "
+                             f"{type(exc).__name__}; run again to resume from {partial}"
+                             ) from None
         finally:
             handle.flush()
             os.fsync(handle.fileno())
+    if limit is not None and done > limit:
+        partial.unlink()
+        raise FetchError(url, "size", f"the server sent more than the release's {limit} bytes; "
+                         "nothing was kept")
 
 
 def _check_size(url: str, partial: Path, size: int, total: int | None) -> None:
@@ -186,10 +298,25 @@ def _check_size(url: str, partial: Path, size: int, total: int | None) -> None:
                      f"run again to resume from {partial}")
 
 
-def _finish(partial: Path, dest: Path, size: int, resumed_from: int) -> DownloadResult:
-    digest = file_sha256(str(partial))
-    os.replace(partial, dest)
-    return DownloadResult(path=dest, size=size, sha256=digest, resumed_from=resumed_from)
+def _verify(url: str, path: Path, expected: Expected, content_type: str = "") -> DownloadResult:
+    """Size and sha256 against the pins, then the content check; errors name `url`."""
+    size = path.stat().st_size
+    if expected.size is not None and size != expected.size:
+        raise HashMismatchError(url, "size", f"expected {expected.size} bytes (the release's "
+                                f"size), got {size}")
+    digest = file_sha256(str(path))
+    if expected.sha256 is not None and digest != expected.sha256.lower():
+        raise HashMismatchError(url, "sha256", f"expected {expected.sha256.lower()} (the "
+                                f"release's), got {digest}")
+    info = None
+    if expected.check is not None:
+        try:
+            info = expected.check(path)
+        except DatasetError as exc:
+            sent = f" (sent as {content_type})" if content_type else ""
+            raise FetchError(url, exc.key, f"the file{sent} is not usable: {exc.reason}"
+                             ) from None
+    return DownloadResult(path=path, size=size, sha256=digest, resumed_from=0, info=info)
 
 
 def verify_file(path: Path, size: int, sha256: str) -> None:
@@ -209,19 +336,45 @@ def verify_file(path: Path, size: int, sha256: str) -> None:
         raise HashMismatchError(path, "sha256", f"expected {sha256}, got {actual}")
 
 
+def check_dsrl_file(path: Path) -> DatasetInfo:
+    """What a DSRL release must be: an HDF5 file (by its signature) that reads whole as a
+    dataset; returns what `io.info` finds. CorruptFileError (or the reader's error) otherwise."""
+    with open(path, "rb") as handle:
+        head = handle.read(24)
+    if not head.startswith(HDF5_SIGNATURE):
+        raise CorruptFileError(path, None, f"not an HDF5 file (it starts with {head!r})")
+    return io.info(path, "hdf5")
+
+
+def release_expected(name: str, check: Check | None = check_dsrl_file) -> Expected:
+    """What a download of the DSRL release `name` must be: its pinned size and sha256 (when
+    the release table has them) and `check`."""
+    release = DSRL_RELEASES[name]
+    return Expected(size=release.size, sha256=release.sha256, check=check)
+
+
 def fetch_release(
     name: str,
     out_dir: Path,
     base_url: str | None = None,
     progress: Progress | None = None,
+    check: Check | None = check_dsrl_file,
 ) -> DownloadResult:
     """Download a DSRL release into `out_dir` under its published file name.
 
-    A file already under that name is complete (downloads only ever appear there by an atomic
-    rename), so it is not downloaded again; its size and sha256 are returned.
+    A file already under that name is verified like a download (pinned size and sha256,
+    `check`) and returned when it passes; one that fails is downloaded anew and replaced once
+    the new download is verified (`replaced` says why).
     """
     url = release_url(name, base_url)
     dest = Path(out_dir) / DSRL_RELEASES[name].file_name
+    expected = release_expected(name, check)
+    replaced = None
     if dest.is_file():
-        return DownloadResult(dest, dest.stat().st_size, file_sha256(str(dest)), resumed_from=0)
-    return download(url, dest, progress=progress)
+        try:
+            return replace(_verify(str(dest), dest, expected), path=dest)
+        except DatasetError as exc:
+            where = f" {exc.key}:" if exc.key else ""
+            replaced = f"{dest} failed its check and was downloaded anew:{where} {exc.reason}"
+    result = download(url, dest, progress=progress, expected=expected)
+    return replace(result, replaced=replaced)

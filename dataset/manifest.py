@@ -327,12 +327,14 @@ def stored_path(path: str | Path) -> str:
 
 def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float | None = None,
                    reward_range: tuple[float, float] | None = None,
-                   **extra: Any) -> DatasetEntry:
+                   described: io.DatasetInfo | None = None, **extra: Any) -> DatasetEntry:
     """A manifest entry describing a file: hash, counts and dims read from the file itself.
 
     The reward range defaults to the minimum and maximum per-trajectory return in the data.
+    `described` is what `io.info` found in the file, when the caller has read it already.
     """
-    described = io.info(path)  # one pass: hash, counts, dims and the return range
+    if described is None:
+        described = io.info(path)  # one pass: hash, counts, dims and the return range
     if described.n_episodes == 0:
         raise ShapeError(path, "episodes", f"the file holds no episodes "
                          f"({described.n_transitions} steps); a manifest entry needs at least one")

@@ -8,6 +8,7 @@ where `terminals | timeouts` is set (DSRL's rule). A final step with neither fla
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 from collections.abc import Iterable, Iterator, Mapping
@@ -340,6 +341,178 @@ def check_column_shapes(columns: Mapping[str, np.ndarray], path: str | None = No
                              f"{columns[a].shape}")
 
 
+# --- per-episode metadata: the types every format carries alike -----------------------------
+
+EPISODE_FIELD_TYPES = ("bool", "int64", "float64", "str")
+_SUPPORTED = ("a per-episode field holds one bool, integer (int64), float (float64) or string "
+              "per episode, all of one type")
+_INT64 = np.iinfo(np.int64)
+# What to do instead, for each kind of value no format carries alike.
+_HINTS = {
+    "null": "mark a missing value another way: NaN for a float, an empty string, a flag field",
+    "list": "store each element as a field of its own",
+    "mapping": "store each member as a field of its own",
+    "compound": "store each member as a field of its own",
+    "timestamp": "store an ISO 8601 string, or an integer count of seconds or nanoseconds",
+    "binary": "store text, or the bytes as a hex string",
+    "big integer": "store an integer outside int64 as a string",
+    "complex": "store the real and imaginary parts as two fields",
+    "long float": "store a float64",
+}
+
+
+def _value_kind(value: Any) -> tuple[str, str]:
+    """(kind, description) of one per-episode value; the kind is one of EPISODE_FIELD_TYPES's
+    Python names (bool, int, float, str) or a key of _HINTS (or 'other')."""
+    if value is None:
+        return "null", "null (None)"
+    if isinstance(value, bool | np.bool_):
+        return "bool", "a bool"
+    if isinstance(value, datetime.timedelta | np.timedelta64):
+        return "timestamp", f"a duration ({type(value).__name__} {value})"
+    if isinstance(value, datetime.date | datetime.time | np.datetime64):
+        return "timestamp", f"a timestamp ({type(value).__name__} {value})"
+    if isinstance(value, int | np.integer):
+        if not _INT64.min <= int(value) <= _INT64.max:
+            return "big integer", f"the integer {value}, outside int64"
+        return "int", "an integer"
+    if isinstance(value, np.floating) and value.dtype.itemsize > 8:
+        return "long float", f"a {value.dtype} float"
+    if isinstance(value, float | np.floating):
+        return "float", "a float"
+    if isinstance(value, str):
+        return "str", "a string"
+    if isinstance(value, bytes | bytearray | memoryview):
+        return "binary", f"binary data ({type(value).__name__})"
+    if isinstance(value, list | tuple | np.ndarray):
+        return "list", f"a list ({type(value).__name__})"
+    if isinstance(value, Mapping):
+        return "mapping", f"a mapping ({type(value).__name__})"
+    if isinstance(value, complex | np.complexfloating):
+        return "complex", "a complex number"
+    return "other", f"a {type(value).__name__}"
+
+
+def _refusal(path: str | None, name: str, what: str, kind: str) -> MetadataError:
+    hint = _HINTS.get(kind)
+    return MetadataError(path, f"episode_meta.{name}",
+                         f"{what}; {_SUPPORTED}" + (f"; {hint}" if hint else ""))
+
+
+def _check_strings(name: str, values: list[str], path: str | None) -> None:
+    """Strings that HDF5, Parquet and JSON all store as they are: valid Unicode, no NUL."""
+    for i, text in enumerate(values):
+        if "\x00" in text:
+            raise MetadataError(path, f"episode_meta.{name}", f"episode {i} holds a string "
+                                "with a NUL character (\\x00), which HDF5 strings cannot "
+                                "hold; remove it or store the text encoded (hex, base64)")
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError as exc:
+            raise MetadataError(path, f"episode_meta.{name}", f"episode {i} holds a string "
+                                f"that is not valid Unicode ({exc.reason} at character "
+                                f"{exc.start}); strings are stored as UTF-8") from None
+
+
+def _from_objects(name: str, values: np.ndarray, path: str | None) -> np.ndarray:
+    """An object array as the canonical array of the one kind its values have."""
+    kinds = [_value_kind(v) for v in values]
+    types = sorted({type(v).__name__ for v in values})
+    for i, (kind, what) in enumerate(kinds):
+        if kind not in ("bool", "int", "float", "str"):
+            raise _refusal(path, name, f"values of types {types}: episode {i} holds {what}",
+                           kind)
+    odd = next((i for i, (kind, _) in enumerate(kinds) if kind != kinds[0][0]), None)
+    if odd is not None:
+        raise MetadataError(path, f"episode_meta.{name}", f"values of types {types}: episode "
+                            f"{odd} holds {kinds[odd][1]}, episode 0 {kinds[0][1]}; "
+                            f"{_SUPPORTED}")
+    kind = kinds[0][0] if kinds else "str"
+    if kind == "str":
+        texts = [str(v) for v in values]
+        _check_strings(name, texts, path)
+        out = np.empty(len(texts), dtype=object)
+        out[:] = texts
+        return out
+    caster = {"bool": bool, "int": int, "float": float}[kind]
+    return np.array([caster(v) for v in values], dtype={"bool": BOOL, "int": np.int64,
+                                                        "float": np.float64}[kind])
+
+
+def _from_numbers(name: str, values: np.ndarray, path: str | None) -> np.ndarray:
+    """A bool, integer or float array as bool, int64 or float64, refusing what does not fit."""
+    kind = values.dtype.kind
+    if kind == "b":
+        return values.astype(BOOL, copy=False)
+    if kind in "iu":
+        if kind == "u" and values.size and values.max() > _INT64.max:
+            i = int(np.argmax(values > _INT64.max))
+            raise _refusal(path, name, f"episode {i} holds the integer {values[i]}, outside "
+                           "int64", "big integer")
+        return values.astype(np.int64, copy=False)
+    wide = values.astype(np.float64)
+    back = wide.astype(values.dtype)
+    if not np.array_equal(back, values, equal_nan=True):
+        raise _refusal(path, name, f"{values.dtype} values that float64 cannot hold exactly",
+                       "long float")
+    return wide
+
+
+_DTYPE_KINDS = {"S": ("binary", "binary data"), "M": ("timestamp", "timestamps"),
+                "m": ("timestamp", "durations"), "c": ("complex", "complex numbers")}
+
+
+def canonical_episode_field(name: Any, values: Any, path: str | None = None) -> np.ndarray:
+    """One per-episode field as every format stores and reads it: bool, int64, float64, or an
+    object array of str. Narrower numbers are widened exactly (int8..int32, uint8..uint64
+    within int64, float16/float32); anything else is a MetadataError naming the field, the
+    episode and the type (nulls, lists, mappings and compound values, timestamps, binary data,
+    integers outside int64, complex numbers, strings holding NUL or not valid Unicode)."""
+    check_episode_field_name(name, path)
+    array = values if isinstance(values, np.ndarray) else _object_array(values)
+    if array.ndim != 1:
+        raise ShapeError(path, f"episode_meta.{name}", f"shape {array.shape}; expected one "
+                         "value per episode")
+    kind = array.dtype.kind
+    if kind in "biuf":
+        return _from_numbers(name, array, path)
+    if kind in "UO":
+        return _from_objects(name, array.astype(object), path)
+    if kind == "V":
+        what = "compound (structured) values" if array.dtype.names else "opaque values"
+        raise _refusal(path, name, f"{what} (dtype {array.dtype})", "compound")
+    group, what = _DTYPE_KINDS.get(kind, ("other", "values"))
+    raise _refusal(path, name, f"{what} (dtype {array.dtype})", group)
+
+
+def _object_array(values: Any) -> np.ndarray:
+    """A sequence as a 1-D object array, its items kept as they are (lists included)."""
+    items = list(values)
+    out = np.empty(len(items), dtype=object)
+    for i, item in enumerate(items):
+        out[i] = item
+    return out
+
+
+def check_episode_field_name(name: Any, path: str | None = None) -> None:
+    """A per-episode field's name: a non-empty string, valid Unicode, without NUL."""
+    if not isinstance(name, str) or not name or "\x00" in name:
+        raise MetadataError(path, "episode_meta", f"field name {name!r}; expected a non-empty "
+                            "string without NUL characters")
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise MetadataError(path, "episode_meta", f"field name {name!r} is not valid "
+                            "Unicode") from None
+
+
+def canonical_episode_meta(episode_meta: Mapping[str, Any],
+                           path: str | None = None) -> dict[str, np.ndarray]:
+    """Every field made canonical (see `canonical_episode_field`), in order."""
+    return {name: canonical_episode_field(name, values, path)
+            for name, values in episode_meta.items()}
+
+
 def episode_meta_to_jsonable(episode_meta: Mapping[str, np.ndarray]) -> dict[str, list]:
     """Per-episode metadata as plain lists (for JSON sidecars and MCAP messages)."""
     return {k: np.asarray(v).tolist() for k, v in episode_meta.items()}
@@ -347,19 +520,10 @@ def episode_meta_to_jsonable(episode_meta: Mapping[str, np.ndarray]) -> dict[str
 
 def episode_meta_from_lists(data: Mapping[str, list],
                             path: str | None = None) -> dict[str, np.ndarray]:
-    """Inverse of `episode_meta_to_jsonable`: strings become object arrays, numbers keep kind.
-    A field must hold one string per episode or one number (or bool) per episode."""
-    out: dict[str, np.ndarray] = {}
-    for key, values in data.items():
-        if values and all(isinstance(v, str) for v in values):
-            out[key] = np.array(values, dtype=object)
-        elif all(isinstance(v, int | float) for v in values):
-            out[key] = np.asarray(values)
-        else:
-            kinds = sorted({type(v).__name__ for v in values})
-            raise MetadataError(path, f"episode_meta.{key}", f"values of types {kinds}; "
-                                "expected one string or one number per episode")
-    return out
+    """Inverse of `episode_meta_to_jsonable`: each field as `canonical_episode_field` makes it
+    (one bool, integer, float or string per episode, all of one type)."""
+    return {key: canonical_episode_field(key, _object_array(values), path)
+            for key, values in data.items()}
 
 
 def with_meta(data: Trajectories, **changes: Any) -> Trajectories:

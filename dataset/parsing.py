@@ -6,12 +6,15 @@ for billions of nodes, which every later walk of the data (a comparison, a dump)
 nesting is limited to MAX_NESTING levels, a YAML document to MAX_YAML_NODES nodes with every
 alias counted as the nodes it stands for, an alias may not refer to a node that holds it, and a
 YAML key given twice in one mapping is refused naming the key and both lines (YAML's own loaders
-keep the last value silently). Each refusal is the caller's DatasetError subclass naming the file.
+keep the last value silently), and an integer of more than MAX_INT_DIGITS digits is refused naming
+its key and line (Python refuses to convert one to or from text, with an error that names neither).
+Each refusal is the caller's DatasetError subclass naming the file.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +28,10 @@ MAX_NESTING = 64
 # Nodes of a YAML document, aliases expanded: a manifest of a thousand datasets has ~20,000.
 MAX_YAML_NODES = 200_000
 _MERGE_TAG = "tag:yaml.org,2002:merge"
+_INT_TAG = "tag:yaml.org,2002:int"
+# Python's own bound on converting integers to and from decimal text
+# (`sys.get_int_max_str_digits`): a longer integer could be neither read nor printed in a message.
+MAX_INT_DIGITS = 4300
 
 
 def _too_deep(where: str) -> str:
@@ -149,12 +156,65 @@ class _BoundedLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep)
 
 
+def _int_digits(text: str) -> int:
+    """Decimal digits of the value of a YAML 1.1 integer literal (`0x..`, `0b..`, `0o..` or
+    `0..` octal, `1:20:30` base 60, or decimal; `_` separators), bounded from its text without
+    converting it: exact for decimal, at most one too many otherwise."""
+    body = text.replace("_", "").lstrip("+-")
+    prefixed = {"0x": 16, "0b": 2, "0o": 8}.get(body[:2].lower())
+    if prefixed:
+        return math.ceil((len(body) - 2) * math.log10(prefixed))
+    if ":" in body:  # base 60: the first part, then two-digit base-60 places
+        first, *places = body.split(":")
+        return len(first) + math.ceil(len(places) * math.log10(60))
+    if body.startswith("0") and len(body) > 1:
+        return math.ceil((len(body) - 1) * math.log10(8))
+    return len(body)
+
+
+def _node_path(parent: str, step: str) -> str:
+    return f"{parent}{step}" if step.startswith("[") or not parent else f"{parent}.{step}"
+
+
+def _check_integers(root: yaml.Node) -> None:
+    """Refuse an integer too long to read, naming its key path and its line. The node graph is
+    walked once in document order (a node behind an alias where it first appears), without
+    recursion."""
+    seen: set[int] = set()
+    stack: list[tuple[yaml.Node, str]] = [(root, "")]
+    while stack:
+        node, where = stack.pop()
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.ScalarNode):
+            if node.tag == _INT_TAG and _int_digits(node.value) > MAX_INT_DIGITS:
+                raise _Refusal(where or None, f"{_line(node.start_mark)}an integer of about "
+                               f"{_int_digits(node.value)} digits; integers of more than "
+                               f"{MAX_INT_DIGITS} digits are not read")
+        elif isinstance(node, yaml.SequenceNode):
+            children = [(child, _node_path(where, f"[{i}]")) for i, child in
+                        enumerate(node.value)]
+            stack.extend(reversed(children))  # so that nodes are visited in document order
+        elif isinstance(node, yaml.MappingNode):
+            children = []
+            for key, value in node.value:
+                name = key.value[:40] if isinstance(key, yaml.ScalarNode) else "?"
+                children += [(key, _node_path(where, f"{name} (key)")),
+                             (value, _node_path(where, name))]
+            stack.extend(reversed(children))
+
+
 def load_yaml(text: str, path: str | Path | None, error: type[DatasetError]) -> Any:
     """Parse one YAML document safely (see the module docstring); `error(path, key, reason)`
     for a refusal or a syntax error, the reason starting with the line."""
     loader = _BoundedLoader(text)
     try:
-        return loader.get_single_data()
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_integers(node)
+        return loader.construct_document(node)
     except _Refusal as refusal:
         raise error(path, refusal.key, refusal.reason) from None
     except RecursionError:  # a parser stage that recursed before the composer counted

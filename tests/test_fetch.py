@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import http.server
 import os
@@ -11,18 +12,26 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import pytest
+from click.testing import Result
+from typer.testing import CliRunner
 
+from cli import app
 from dataset.envs import DSRL_RELEASES
 from dataset.errors import FetchError, HashMismatchError
 from dataset.fetch import (
     DEFAULT_BASE_URL,
+    DSRL_REPO_PATH,
     download,
     fetch_release,
     partial_path,
     release_url,
     verify_file,
 )
+from dataset.manifest import load_manifest
+from tests import hostile
+from tests.conftest import one_error_line
 
 SIZE = 200 * 1024
 RELEASE = "OfflineCarRun-v0"
@@ -35,6 +44,9 @@ class ServerState:
     files: dict[str, bytes]
     ignore_range: bool = False
     cut_first_after: int | None = None  # close the first GET after this many body bytes
+    framing: str = "length"  # "length", "close" (no Content-Length: ends when the server
+    #                          closes) or "chunked" (Transfer-Encoding: chunked)
+    content_type: str | None = None
     requests: list[tuple[str, str | None]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -73,13 +85,30 @@ class RangeHandler(http.server.BaseHTTPRequestHandler):
         self.end_headers()
 
     def _send_body(self, code: int, body: bytes, headers: dict[str, str], cut: int | None) -> None:
-        self._send_status(code, {**headers, "Content-Length": str(len(body))})
-        if cut is None:
-            self.wfile.write(body)
+        state = self.server.state
+        if state.content_type is not None:
+            headers = {**headers, "Content-Type": state.content_type}
+        sent = body if cut is None else body[:cut]
+        if state.framing == "chunked":
+            self._send_status(code, {**headers, "Transfer-Encoding": "chunked"})
+            for at in range(0, len(sent), 8192):
+                piece = sent[at:at + 8192]
+                self.wfile.write(b"%x\r\n%s\r\n" % (len(piece), piece))
+            if cut is None:
+                self.wfile.write(b"0\r\n\r\n")
+            self.close_connection = cut is not None
             return
-        # Announce the full length but send only part of it, then hang up: a dropped transfer.
-        self.wfile.write(body[:cut])
-        self.close_connection = True
+        if state.framing == "close":
+            # No Content-Length: the body ends where the server closes the connection, so a
+            # body cut short looks complete to the client.
+            self._send_status(code, headers)
+            self.wfile.write(sent)
+            self.close_connection = True
+            return
+        # Announce the full length; with `cut`, send only part of it and hang up.
+        self._send_status(code, {**headers, "Content-Length": str(len(body))})
+        self.wfile.write(sent)
+        self.close_connection = cut is not None
 
 
 def _range_start(header: str | None) -> int | None:
@@ -108,6 +137,7 @@ def _no_proxy(monkeypatch: pytest.MonkeyPatch) -> None:
                  "ALL_PROXY"):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.delenv("GEODT_DSRL_URL", raising=False)
+    monkeypatch.delenv("HF_ENDPOINT", raising=False)
 
 
 @pytest.fixture
@@ -264,14 +294,279 @@ def test_unknown_release() -> None:
     assert excinfo.value.key == "OfflineNope-v0"
 
 
-def test_fetch_release_skips_complete_file(served: Served, tmp_path: Path) -> None:
+def test_fetch_release_skips_complete_file(served: Served, release: bytes,
+                                           tmp_path: Path) -> None:
     first = fetch_release(RELEASE, tmp_path, base_url=served.base)
     assert first.path == tmp_path / DSRL_RELEASES[RELEASE].file_name
-    assert first.path.read_bytes() == served.data
+    assert first.path.read_bytes() == release
+    assert first.info is not None and first.info.n_episodes == 3 and first.replaced is None
     count = len(served.state.requests)
     assert count == 1
 
     again = fetch_release(RELEASE, tmp_path, base_url=served.base)
     assert len(served.state.requests) == count
     assert (again.path, again.size, again.sha256) == (first.path, first.size, first.sha256)
-    assert again.resumed_from == 0
+    assert again.resumed_from == 0 and again.replaced is None
+    assert again.info is not None and again.info.content_hash == first.info.content_hash
+
+
+# --- verification: nothing unverified reaches the final name ------------------------------------
+
+RELEASE_PATH = "/" + DSRL_RELEASES[RELEASE].file_name
+PAGE = (b"<!DOCTYPE html>\n<html><head><title>Sign in</title></head><body>"
+        + b"<p>Please sign in to continue.</p>" * 200 + b"</body></html>\n")
+
+
+def _release_bytes(tmp_path: Path, seed: int = 0) -> bytes:
+    """A small DSRL-layout HDF5 file (three episodes), written with h5py as DSRL writes it."""
+    path = hostile.write_dsrl(tmp_path / f"release-{seed}.hdf5",
+                              hostile.dsrl_columns((300, 200, 100), seed=seed))
+    data = path.read_bytes()
+    path.unlink()
+    return data
+
+
+def _flip_in_a_chunk(data: bytes, tmp_path: Path) -> bytes:
+    """`data` with one byte flipped inside the compressed data of `rewards` (same size)."""
+    path = tmp_path / "flip.hdf5"
+    path.write_bytes(data)
+    with h5py.File(path, "r") as handle:
+        chunk = handle["rewards"].id.get_chunk_info(0)
+    changed = bytearray(data)
+    changed[chunk.byte_offset + chunk.size // 2] ^= 0xFF
+    path.unlink()
+    return bytes(changed)
+
+
+@pytest.fixture
+def release(served: Served, tmp_path: Path) -> bytes:
+    """The bytes the local mirror serves for RELEASE: a valid DSRL HDF5 file."""
+    data = _release_bytes(tmp_path)
+    served.state.files[RELEASE_PATH] = data
+    return data
+
+
+def _pin(monkeypatch: pytest.MonkeyPatch, size: int | None = None,
+         sha256: str | None = None) -> None:
+    """Give RELEASE a pinned size and sha256, as the release table does when it knows them."""
+    monkeypatch.setitem(DSRL_RELEASES, RELEASE, dataclasses.replace(
+        DSRL_RELEASES[RELEASE], size=size, sha256=sha256))
+
+
+def _folder_holds(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+# Each form of a failed fetch: (what the server does, the error's type, fragments of its message).
+BAD_DOWNLOADS = {
+    "html-page": (dict(body=PAGE, content_type="text/html; charset=utf-8"), FetchError,
+                  ["Content-Type", "web page (text/html)"]),
+    "html-as-binary": (dict(body=PAGE, content_type="application/octet-stream"), FetchError,
+                       ["sent as application/octet-stream", "not an HDF5 file",
+                        "b'<!DOCTYPE html>"]),
+    "html-without-length": (dict(body=PAGE, framing="close"), FetchError,
+                            ["not an HDF5 file", "<!DOCTYPE html>"]),
+    "cut-without-length": (dict(cut=0.5, framing="close"), FetchError,
+                           ["not a readable HDF5 file", "truncated file"]),
+    "damaged-chunk": (dict(flip=True), FetchError, ["rewards", "cannot read rows"]),
+    "sha256-not-the-pinned": (dict(flip=True, pin_sha=True), HashMismatchError,
+                              ["sha256", "(the release's)"]),
+    "size-not-the-pinned": (dict(pin_size=-1), FetchError,
+                            ["size", "the server announces", "the release is"]),
+    "longer-than-pinned": (dict(pin_size=-1, framing="close"), FetchError,
+                           ["more than the release's", "nothing was kept"]),
+    "shorter-than-pinned": (dict(pin_size=+1, framing="close"), HashMismatchError,
+                            ["size", "(the release's size)"]),
+}
+
+
+def _misbehave(served: Served, release: bytes, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+               how: dict) -> None:
+    body = how.get("body", release)
+    if how.get("flip"):
+        body = _flip_in_a_chunk(release, tmp_path)
+    if "cut" in how:
+        body = body[:int(len(body) * how["cut"])]
+    served.state.files[RELEASE_PATH] = body
+    served.state.framing = how.get("framing", "length")
+    served.state.content_type = how.get("content_type")
+    if how.get("pin_sha") or "pin_size" in how:
+        _pin(monkeypatch, size=len(release) + how["pin_size"] if "pin_size" in how else None,
+             sha256=_sha(release) if how.get("pin_sha") else None)
+
+
+@pytest.mark.parametrize("form", list(BAD_DOWNLOADS))
+def test_a_failed_fetch_leaves_nothing_and_the_next_one_succeeds(
+        form: str, served: Served, release: bytes, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    how, error, fragments = BAD_DOWNLOADS[form]
+    out = tmp_path / "data"
+    _misbehave(served, release, tmp_path, monkeypatch, how)
+    with pytest.raises(error) as excinfo:
+        fetch_release(RELEASE, out, base_url=served.base)
+    message = str(excinfo.value)
+    assert excinfo.value.path == served.base + RELEASE_PATH[1:], message
+    for fragment in fragments:
+        assert fragment in message, (fragment, message)
+    assert _folder_holds(out) == []  # neither the final name nor a partial file
+
+    served.state.files[RELEASE_PATH] = release
+    served.state.framing, served.state.content_type = "length", None
+    monkeypatch.setitem(DSRL_RELEASES, RELEASE, dataclasses.replace(
+        DSRL_RELEASES[RELEASE], size=len(release), sha256=_sha(release)))
+    result = fetch_release(RELEASE, out, base_url=served.base)
+    assert result.path.read_bytes() == release and result.sha256 == _sha(release)
+    assert _folder_holds(out) == [DSRL_RELEASES[RELEASE].file_name]
+
+
+def test_a_chunked_body_cut_short_is_kept_for_resuming(served: Served, release: bytes,
+                                                       tmp_path: Path) -> None:
+    served.state.framing, served.state.cut_first_after = "chunked", 20_000
+    dest = tmp_path / DSRL_RELEASES[RELEASE].file_name
+    with pytest.raises(FetchError, match="transfer interrupted after 20000 bytes"):
+        fetch_release(RELEASE, tmp_path, base_url=served.base)
+    assert not dest.exists()
+    assert partial_path(dest).read_bytes() == release[:20000]  # every byte that arrived
+    result = fetch_release(RELEASE, tmp_path, base_url=served.base)
+    assert served.state.requests[-1] == (RELEASE_PATH, "bytes=20000-")
+    assert result.resumed_from == 20000 and dest.read_bytes() == release
+
+
+def test_a_stale_partial_is_started_over(served: Served, release: bytes,
+                                         tmp_path: Path) -> None:
+    dest = tmp_path / DSRL_RELEASES[RELEASE].file_name
+    partial_path(dest).write_bytes(PAGE[:5000])  # an earlier run stored a page's first bytes
+    result = fetch_release(RELEASE, tmp_path, base_url=served.base)
+    # The server honoured the Range request; the joined file failed its check and was
+    # downloaded once more from the start.
+    assert served.state.requests == [(RELEASE_PATH, "bytes=5000-"), (RELEASE_PATH, None)]
+    assert result.resumed_from == 0 and dest.read_bytes() == release
+    assert not partial_path(dest).exists()
+
+
+# Each form of a bad file under the final name: its bytes from the good release, and a pin.
+BAD_FILES = {
+    "html-page": (lambda good, tmp: PAGE, False),
+    "empty": (lambda good, tmp: b"", False),
+    "truncated": (lambda good, tmp: good[:len(good) // 2], False),
+    "damaged-chunk": (_flip_in_a_chunk, False),
+    "another-dsrl-file": (lambda good, tmp: _release_bytes(tmp, seed=1), True),
+}
+
+
+@pytest.mark.parametrize("form", list(BAD_FILES))
+def test_a_bad_file_under_the_final_name_is_replaced(
+        form: str, served: Served, release: bytes, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    make, pinned = BAD_FILES[form]
+    if pinned:
+        _pin(monkeypatch, size=len(release), sha256=_sha(release))
+    out = tmp_path / "data"
+    out.mkdir()
+    dest = out / DSRL_RELEASES[RELEASE].file_name
+    dest.write_bytes(make(release, tmp_path))
+    result = fetch_release(RELEASE, out, base_url=served.base)
+    assert served.state.requests == [(RELEASE_PATH, None)]
+    assert dest.read_bytes() == release and result.sha256 == _sha(release)
+    assert result.replaced is not None and str(dest) in result.replaced
+    assert "failed its check" in result.replaced
+    assert _folder_holds(out) == [dest.name]
+    # Now it is good, and trusted without a download.
+    assert fetch_release(RELEASE, out, base_url=served.base).replaced is None
+    assert len(served.state.requests) == 1
+
+
+def test_a_bad_file_stays_until_a_good_one_replaces_it(served: Served, release: bytes,
+                                                       tmp_path: Path) -> None:
+    dest = tmp_path / DSRL_RELEASES[RELEASE].file_name
+    dest.write_bytes(PAGE)
+    served.state.files[RELEASE_PATH] = PAGE
+    with pytest.raises(FetchError, match="not an HDF5 file"):
+        fetch_release(RELEASE, tmp_path, base_url=served.base)
+    assert dest.read_bytes() == PAGE and not partial_path(dest).exists()
+
+
+def test_hf_endpoint_names_a_hub_mirror(served: Served, release: bytes, tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    mirrored = "/" + DSRL_REPO_PATH + DSRL_RELEASES[RELEASE].file_name
+    served.state.files = {mirrored: release}
+    monkeypatch.setenv("HF_ENDPOINT", served.base.rstrip("/"))
+    assert release_url(RELEASE) == served.base.rstrip("/") + mirrored
+    result = fetch_release(RELEASE, tmp_path)
+    assert served.state.requests == [(mirrored, None)]
+    assert result.path.read_bytes() == release
+    monkeypatch.setenv("GEODT_DSRL_URL", "http://other.test/d/")  # the more specific one wins
+    assert release_url(RELEASE) == "http://other.test/d/" + DSRL_RELEASES[RELEASE].file_name
+
+
+BAD_BASE_URLS = {
+    "ipv6-unclosed": ("http://[::1", "not a valid URL"),
+    "ftp": ("ftp://mirror.test/dsrl/", "scheme 'ftp'; expected an http:// or https:// URL"),
+    "no-scheme": ("mirror.test/dsrl", "no scheme"),
+    "no-host": ("http:///dsrl/", "no host name"),
+    "port-out-of-range": ("http://mirror.test:99999/", "not a valid URL (Port out of range"),
+    "port-not-a-number": ("http://mirror.test:80a/", "not a valid URL"),
+    "space": ("http://mirror.test/my files/", "spaces or control characters"),
+    "query": ("http://mirror.test/d?x=1", "?query or #fragment"),
+}
+
+
+@pytest.mark.parametrize("form", list(BAD_BASE_URLS))
+def test_a_malformed_base_url_is_named(form: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    url, reason = BAD_BASE_URLS[form]
+    with pytest.raises(FetchError) as excinfo:
+        release_url(RELEASE, url)
+    assert (excinfo.value.path, excinfo.value.key) == (url, "--base-url")
+    assert reason in excinfo.value.reason
+    monkeypatch.setenv("GEODT_DSRL_URL", url)
+    with pytest.raises(FetchError) as excinfo:
+        release_url(RELEASE)
+    assert (excinfo.value.path, excinfo.value.key) == (url, "$GEODT_DSRL_URL")
+    monkeypatch.delenv("GEODT_DSRL_URL")
+    monkeypatch.setenv("HF_ENDPOINT", url)
+    with pytest.raises(FetchError) as excinfo:
+        release_url(RELEASE)
+    assert (excinfo.value.path, excinfo.value.key) == (url, "$HF_ENDPOINT")
+
+
+# --- the command: one line naming the URL or the folder, nothing left behind -------------------
+
+
+def _fetch(*args: object) -> Result:
+    return CliRunner().invoke(app, ["dataset", "fetch", RELEASE, *map(str, args)])
+
+
+def test_the_command_reports_a_bad_download_in_one_line(served: Served, tmp_path: Path) -> None:
+    served.state.files[RELEASE_PATH] = PAGE
+    manifest = tmp_path / "m.yaml"
+    result = _fetch("--out", tmp_path / "data", "--manifest", manifest, "--base-url", served.base)
+    one_error_line(result, served.base + RELEASE_PATH[1:], "not an HDF5 file")
+    assert "Traceback" not in result.output and not manifest.exists()
+    assert _folder_holds(tmp_path / "data") == []
+
+
+def test_the_command_notes_a_replaced_file(served: Served, release: bytes,
+                                           tmp_path: Path) -> None:
+    dest = tmp_path / DSRL_RELEASES[RELEASE].file_name
+    dest.write_bytes(PAGE)
+    manifest = tmp_path / "m.yaml"
+    result = _fetch("--out", tmp_path, "--manifest", manifest, "--base-url", served.base)
+    assert result.exit_code == 0, result.output
+    assert result.stderr.startswith(f"note: {dest} failed its check"), result.stderr
+    assert dest.read_bytes() == release
+    assert load_manifest(manifest).entry(RELEASE).file_sha256 == _sha(release)
+
+
+def test_the_command_names_a_file_standing_where_the_folder_would_be(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("not a folder")
+    one_error_line(_fetch("--out", tmp_path / "afile" / "sub", "--manifest", tmp_path / "m.yaml",
+                          "--base-url", "http://127.0.0.1:9/"),
+                   f"{tmp_path / 'afile'}: is a file; expected a folder")
+
+
+@pytest.mark.parametrize("form", list(BAD_BASE_URLS))
+def test_the_command_names_a_malformed_base_url(form: str, tmp_path: Path) -> None:
+    url, reason = BAD_BASE_URLS[form]
+    result = _fetch("--out", tmp_path, "--manifest", tmp_path / "m.yaml", "--base-url", url)
+    one_error_line(result, f"error: {url}: --base-url: ", reason)
+    assert _folder_holds(tmp_path) == []

@@ -9,8 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset.errors import MissingKeyError, NotAFileError, UnknownFormatError
-from dataset.model import COLUMN_NAMES, FLAG_COLUMNS, DatasetMeta, Trajectories, concatenate
+from dataset.errors import MetadataError, MissingKeyError, NotAFileError, UnknownFormatError
+from dataset.model import (
+    COLUMN_NAMES,
+    FLAG_COLUMNS,
+    DatasetMeta,
+    Trajectories,
+    canonical_episode_meta,
+    concatenate,
+)
+from dataset.signals import deliver_pending
 
 # Steps per chunk when streaming; whole episodes are never split across chunks.
 DEFAULT_CHUNK_ROWS = 65536
@@ -68,6 +76,29 @@ class Format(ABC):
 
 
 NO_EPISODES = "no episodes to write (the data holds none)"
+
+
+def writable_chunks(chunks: Iterable[Trajectories]) -> Iterator[Trajectories]:
+    """The chunks a writer takes: per-episode metadata made canonical (refused, naming the field
+    and the type, when no format can carry it alike; see `canonical_episode_field`) and of the
+    first chunk's fields and types in every chunk; a signal deferred during the write is acted
+    on between chunks (`dataset.signals`)."""
+    types: dict[str, np.dtype] | None = None
+    for chunk in chunks:
+        deliver_pending()
+        fields = canonical_episode_meta(chunk.episode_meta)
+        found = {name: values.dtype for name, values in fields.items()}
+        if types is None:
+            types = found
+        elif list(found) != list(types):
+            raise MetadataError(None, "episode_meta", f"fields changed between chunks: "
+                                f"{list(types)} then {list(found)}")
+        elif chunk.n_episodes and found != types:
+            name = next(n for n in types if found[n] != types[n])
+            raise MetadataError(None, f"episode_meta.{name}", f"{found[name]} from episode "
+                                f"{chunk.first_episode}, {types[name]} before; one type per "
+                                "field")
+        yield Trajectories(chunk.columns, chunk.meta, fields, chunk.first_episode)
 
 
 def short_reason(exc: BaseException) -> str:

@@ -30,6 +30,7 @@ from dataset.errors import (
     CorruptFileError,
     ForeignStorageError,
     LimitError,
+    MetadataError,
     MissingKeyError,
     ShapeError,
 )
@@ -42,6 +43,7 @@ from dataset.formats.base import (
     columns_with_flags,
     register,
     short_reason,
+    writable_chunks,
 )
 from dataset.model import (
     COLUMN_NAMES,
@@ -51,12 +53,14 @@ from dataset.model import (
     DatasetMeta,
     Trajectories,
     canonical_column,
+    canonical_episode_field,
     check_column_shapes,
     check_episode_lengths,
     concatenate,
     episode_ends,
     episode_groups,
 )
+from dataset.signals import deliver_pending
 
 META_ATTR = "geodt_meta"
 EPISODE_GROUP = "geodt_episodes"
@@ -71,8 +75,9 @@ TARGET_CHUNK_BYTES = 1 << 20
 CHUNK_CACHE_BYTES = 2 << 20
 # Steps gathered before an append, so that each gzip chunk is rewritten only once or twice.
 FLUSH_ROWS = 1 << 16
-# DSRL file names: <EnvName>-<max cost>-<n trajectories>.hdf5
-_DSRL_NAME = re.compile(r"^(Safety\w+?-v\d+)-")
+# DSRL file names: <EnvName>-<max cost>-<n trajectories>.hdf5. A hidden copy of one (a download
+# being verified, `.<name>.download`) reads as the file it is to become.
+_DSRL_NAME = re.compile(r"^\.?(Safety\w+?-v\d+)-")
 # Deflate, the strongest filter an HDF5 file here may use, expands its output at most 1032-fold
 # (a 258-byte match in 2 bits). A file whose datasets declare more bytes than that, with a
 # margin for the smallest files, does not store them: chunks never written read as fill values.
@@ -200,7 +205,28 @@ def _read_episode_meta(handle: h5py.File, path: Path, meta: DatasetMeta, n_episo
     if any(isinstance(item, h5py.Dataset) for item in group.values()):
         raise ShapeError(path, EPISODE_GROUP, f"holds datasets; format_version "
                          f"{meta.format_version} keeps per-episode metadata in its attributes")
-    return {key: _text_or_numbers(group.attrs[key]) for key in group.attrs}
+    return {key: _episode_field(key, _read_attr(group, key, path), path)
+            for key in group.attrs}
+
+
+def _read_attr(group: h5py.Group, key: str, path: Path) -> np.ndarray:
+    """An attribute of the episode group; one h5py cannot read (a type it does not map to
+    numpy) is a MetadataError naming it."""
+    try:
+        return np.asarray(group.attrs[key])
+    except (OSError, TypeError, ValueError) as exc:
+        raise MetadataError(path, f"episode_meta.{key}", f"attribute of a type that cannot be "
+                            f"read ({short_reason(exc)})") from exc
+
+
+def _episode_field(key: str, values: np.ndarray, path: Path) -> np.ndarray:
+    """A stored per-episode field as the canonical model holds it (HDF5 strings as str)."""
+    try:
+        text = _text_or_numbers(values)
+    except UnicodeDecodeError as exc:
+        raise MetadataError(path, f"episode_meta.{key}", f"a string that is not UTF-8 "
+                            f"({exc.reason} at byte {exc.start})") from None
+    return canonical_episode_field(key, text, str(path))
 
 
 def _episode_datasets(group: h5py.Group, path: Path, n_episodes: int) -> dict[str, np.ndarray]:
@@ -214,7 +240,7 @@ def _episode_datasets(group: h5py.Group, path: Path, n_episodes: int) -> dict[st
         if ds.shape != (n_episodes,):
             raise ShapeError(path, f"episode_meta.{key}", f"shape {ds.shape}; expected one "
                              f"value per episode ({n_episodes},)")
-        fields[key] = _text_or_numbers(ds[()])
+        fields[key] = _episode_field(key, ds[()], path)
     return fields
 
 
@@ -287,7 +313,7 @@ class Hdf5Format(Format):
             sink = _GuardedFile(raw)
             with h5py.File(sink, "w") as handle:
                 writer = _StreamWriter(handle, compression, sink)
-                for chunk in chunks:
+                for chunk in writable_chunks(chunks):
                     writer.append(chunk)
                 writer.finish()
             sink.check()
@@ -425,6 +451,7 @@ class _StreamWriter:
             ds = self.handle[name]
             ds.resize(self.rows + n, axis=0)
             ds[self.rows:] = chunk.columns[name]
+            deliver_pending()  # between two library calls: a safe point to stop at
         for key, values in chunk.episode_meta.items():
             self.episode_parts[key].append(np.asarray(values, dtype=self.episode_dtypes[key]))
         self.rows += n

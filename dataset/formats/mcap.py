@@ -46,6 +46,7 @@ from dataset.formats.base import (
     columns_with_flags,
     register,
     short_reason,
+    writable_chunks,
 )
 from dataset.model import (
     BOOL,
@@ -804,7 +805,7 @@ class McapFormat(Format):
         kind = _compression(compression, path)
         with atomic_path(path) as tmp, open(tmp, "wb") as handle:
             writer = _EpisodeWriter(handle, path, kind, int(chunk_bytes))
-            for chunk in chunks:
+            for chunk in writable_chunks(chunks):
                 writer.append(chunk)
             writer.finish(meta)
 

@@ -40,6 +40,7 @@ from dataset.formats.base import (
     columns_with_flags,
     register,
     short_reason,
+    writable_chunks,
 )
 from dataset.model import (
     COLUMN_NAMES,
@@ -47,6 +48,7 @@ from dataset.model import (
     DatasetMeta,
     Trajectories,
     canonical_column,
+    canonical_episode_field,
     check_column_shapes,
     check_episode_length,
     check_episode_lengths,
@@ -55,6 +57,7 @@ from dataset.model import (
     starts_from_ends,
 )
 from dataset.parsing import load_json
+from dataset.signals import deliver_pending
 
 SCHEMA_KEY = b"geodt"
 EPISODE_PREFIX = "ep_"
@@ -266,9 +269,32 @@ def _to_numpy(name: str, column: pa.Array | pa.ChunkedArray, part: Path) -> np.n
     return canonical_column(name, values, str(part))
 
 
-def _episode_values(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
+def _episode_values(column: pa.Array | pa.ChunkedArray, part: Path, name: str) -> np.ndarray:
+    """A batch's `ep_<name>` column as numpy; nulls are refused (no other format has them, and
+    numpy would read an integer column holding one as floats)."""
+    if column.null_count:
+        raise MetadataError(part, EPISODE_PREFIX + name, f"holds {column.null_count} nulls; a "
+                            "per-episode field holds a value for every episode")
     values = column.to_numpy(zero_copy_only=False)
     return values.astype(object) if values.dtype.kind in "OUS" else values
+
+
+def _is_episode_type(kind: pa.DataType) -> bool:
+    """Arrow types a per-episode field may be stored as (read as bool, int64, float64, str)."""
+    return (pa.types.is_boolean(kind) or pa.types.is_integer(kind)
+            or pa.types.is_floating(kind) or pa.types.is_string(kind)
+            or pa.types.is_large_string(kind))
+
+
+def _check_episode_types(schema: pa.Schema, part: Path, fields: list[str]) -> None:
+    """Refuse, before reading, an `ep_` column of a type no other format carries (lists,
+    structs, timestamps, binary, decimals, ...), naming the part, the column and the type."""
+    for name in fields:
+        index = schema.get_field_index(EPISODE_PREFIX + name)
+        kind = schema.field(index).type if index >= 0 else None
+        if kind is not None and not _is_episode_type(kind):
+            raise MetadataError(part, EPISODE_PREFIX + name, f"stored as {kind}; a per-episode "
+                                "field is a bool, integer, float or string column")
 
 
 class ParquetFormat(Format):
@@ -320,10 +346,12 @@ class ParquetFormat(Format):
         wanted = [*names, *[EPISODE_PREFIX + f for f in episode_fields]]
         carry: dict[str, np.ndarray] | None = None
         first_episode = steps = 0
-        for part in parts:
+        for part, (_, schema) in zip(parts, footers, strict=True):
+            _check_episode_types(schema, part, episode_fields)
             for batch in _batches(part, wanted, batch_rows):
                 cols = {n: _to_numpy(n, batch.column(n), part) for n in names}
-                eps = {f: _episode_values(batch.column(EPISODE_PREFIX + f)) for f in episode_fields}
+                eps = {f: _episode_values(batch.column(EPISODE_PREFIX + f), part, f)
+                       for f in episode_fields}
                 cols = {**cols, **{EPISODE_PREFIX + f: v for f, v in eps.items()}}
                 if carry is not None:
                     cols = {k: np.concatenate([carry[k], cols[k]]) for k in cols}
@@ -347,17 +375,27 @@ class ParquetFormat(Format):
 
     def write(self, path: Path, chunks: Iterable[Trajectories], rows_per_part: int | None = None,
               **options: object) -> None:
-        with atomic_path(path) as tmp:
-            if rows_per_part:
+        chunks = writable_chunks(chunks)
+        if rows_per_part:
+            with atomic_path(path) as tmp:
                 tmp.mkdir()
                 totals, parts = _write_parts(tmp, chunks, rows_per_part)
                 write_text_atomic(tmp / FOLDER_SIDECAR, totals.sidecar(parts))
-            else:
+            return
+        side = path.with_name(path.name + ".json")
+        wrote_side = False
+        try:
+            with atomic_path(path) as tmp:
                 totals = _write_file(tmp, chunks)
+                deliver_pending()  # a Ctrl-C during the data stops here, before the sidecar
                 # Written before the file is renamed into place, so that a failure to write it
                 # leaves no new file; it names the final file, not the temporary one.
-                write_text_atomic(path.with_name(path.name + ".json"),
-                                  totals.sidecar([path.name]))
+                write_text_atomic(side, totals.sidecar([path.name]))
+                wrote_side = True
+        except BaseException:
+            if wrote_side:  # the file did not land after all (a late Ctrl-C): nor does this
+                side.unlink(missing_ok=True)
+            raise
 
 
 def _batches(part: Path, wanted: list[str], batch_rows: int) -> Iterator[pa.RecordBatch]:
@@ -392,7 +430,7 @@ def _block(cols: dict[str, np.ndarray], names: list[str], episode_fields: list[s
     for name in episode_fields:
         values = cols[EPISODE_PREFIX + name]
         _check_constant(values, starts, ends, part, name, first[0])
-        eps[name] = values[starts]
+        eps[name] = canonical_episode_field(name, values[starts], str(part))
     return Trajectories(steps, meta, eps, first[0])
 
 
