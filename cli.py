@@ -30,8 +30,9 @@ app = typer.Typer(help="geodt: safe multi-task offline RL toolkit.", no_args_is_
 dataset_app = typer.Typer(help="Validate, convert, describe, split and fetch datasets.",
                           no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
-console = Console(soft_wrap=True)
-err_console = Console(stderr=True)
+# Emoji codes off: a `:fire:` in a path or id is printed as it is, not as a picture.
+console = Console(soft_wrap=True, emoji=False)
+err_console = Console(stderr=True, emoji=False)
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 1, 2
 
@@ -222,7 +223,7 @@ def stats_command(
         for header in headers(rows):
             table.add_column(header, justify="right" if header == "Trajectories" else "left")
         for row in rows:
-            table.add_row(*row_cells(row))
+            table.add_row(*map(escape, row_cells(row)))
         console.print(table)
     else:
         print(render(rows, fmt))
@@ -250,6 +251,8 @@ def split_command(
 
     if (path is None) == (manifest is None):
         raise bad_input("give exactly one of PATH or --manifest FILE")
+    if seed < 0:
+        raise bad_input(f"--seed: {seed}; expected >= 0")
     if manifest is not None:
         entries = load_manifest(manifest).datasets
         splits = [make_split(e.id, e.content_hash, e.episodes, eval_fraction, seed)
@@ -379,6 +382,7 @@ def collect_command(
     from collect.job import PPOSettings
     from collect.progress import SweepProgress
     from collect.sweep import GridFilter, SweepSpec, run_sweep
+    from dataset.atomic import check_folder_path
     from dataset.manifest import data_root
 
     window = None
@@ -396,13 +400,14 @@ def collect_command(
         grid_filter=GridFilter() if grid_filter else None, warmup=warmup, manifest=manifest,
         ppo=PPOSettings(n_steps=n_steps))
     spec.check()
+    check_folder_path(spec.out)
     with SweepProgress(console) as progress:
         result = run_sweep(spec, progress.update)
-    table = Table(title=f"{spec.env_id}: episodes per threshold (Table 4 style)")
+    table = Table(title=escape(f"{spec.env_id}: episodes per threshold (Table 4 style)"))
     for header in ("Threshold", "Trajectories", "Average Reward", "Average Cost"):
         table.add_column(header)
     for row in result.summary:
-        table.add_row(*row)
+        table.add_row(*map(escape, row))
     console.print(table)
     plain(f"dataset {result.dataset} ({result.entry.episodes} episodes, content hash "
                   f"{result.entry.content_hash}); manifest {manifest}")
@@ -487,7 +492,6 @@ def eval_command(
     Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
     OSRL's three CDT pairs: geodt eval RUN_DIR --target 450,10 --target 500,20 --target 550,50
     """
-    from dataset.atomic import check_folder_path
     from evaluate import runner as ev
     from report.build import plot_task_sweeps
 
@@ -499,13 +503,13 @@ def eval_command(
     ev.check_target_options(target_cost, target_return, pairs, sweep=budgets is not None)
     per_seed = episodes if episodes is not None else (5 if budgets is not None else 20)
     ev.check_run_options(seeds, per_seed, envs, env_workers)
+    folder = out or run_dir / ev.EVAL_FOLDER
+    ev.check_destination(folder, ev.SWEEP_FILE if budgets is not None else ev.EVAL_FILE)
     run = ev.load_run(run_dir, checkpoint, manifest, device)
     selected = ev.select_tasks(run.data, task)
     plan = ev.plan_targets(selected, list(budgets) if budgets is not None else target_cost,
                            target_return, pairs)
     n_targets = sum(len(targets) for targets in plan.values())
-    folder = out or run_dir / ev.EVAL_FOLDER
-    check_folder_path(folder)
     with counting_progress() as progress:
         bar = progress.add_task("episodes", total=n_targets * len(seeds) * per_seed)
 
@@ -528,7 +532,7 @@ def eval_command(
     for header in ev.RESULT_HEADERS:
         table.add_column(header, no_wrap=True)
     for row in ev.result_rows(result):
-        table.add_row(*row)
+        table.add_row(*map(escape, row))
     console.print(table)
     plain(f"wrote {ev.write_json(folder / ev.EVAL_FILE, result)}")
 

@@ -8,12 +8,20 @@ Resuming after Ctrl-C or `kill -9` loads the checkpoint (policy, cost critic, bo
 Lagrange state, timestep count, RNG states, committed shards), removes any shard written after it,
 and continues. Episodes that were in progress are dropped (a Bullet env's state cannot be saved),
 so committed episodes are never lost or duplicated.
+
+The checkpoint holds tensors and plain values only (NumPy's global state in its dict form, the
+key as a list of ints) and is read with `torch.load(weights_only=True)`: a file whose pickle
+names any other object, such as a `__reduce__` that would run code, or one written by an earlier
+version that kept a numpy array, is refused without being unpickled.
 """
 
 from __future__ import annotations
 
 import json
+import pickle
 import random
+import re
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -159,7 +167,7 @@ def _save(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore, 
         "counters": {"num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
                      "policy_updates": model.policy_updates, "episode_num": model._episode_num},
         "store": store.state(),
-        "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+        "rng": {"python": random.getstate(), "numpy": _numpy_state(),
                 "torch": th.get_rng_state(), "envs": [e.rng_state() for e in envs]},
         "attempt": attempt,
     }
@@ -169,9 +177,50 @@ def _save(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore, 
         th.save(state, tmp)
 
 
+def _numpy_state() -> dict:
+    """NumPy's global generator state as plain values (no array)."""
+    state = np.random.get_state(legacy=False)
+    inner = state["state"]
+    return {**state, "state": {"key": [int(v) for v in inner["key"]], "pos": int(inner["pos"])}}
+
+
+def _set_numpy_state(state: dict) -> None:
+    inner = state["state"]
+    np.random.set_state({**state, "state": {"key": np.asarray(inner["key"], dtype=np.uint32),
+                                            "pos": inner["pos"]}})
+
+
+_REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+) was not an allowed global")
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A job's checkpoint read with `torch.load(weights_only=True)`; RunFolderError naming the
+    file when it is damaged or its pickle names anything but tensors and plain values."""
+    try:
+        with warnings.catch_warnings():  # torch warns of pickle protocols it was not written with
+            warnings.simplefilter("ignore")
+            state = th.load(path, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = _REFUSED_GLOBAL.search(str(exc))
+        if found is None:
+            raise RunFolderError(path, None, "not a readable checkpoint (UnpicklingError)") \
+                from None
+        raise RunFolderError(path, None, f"its pickle names {found.group(1)}; a checkpoint may "
+                             "hold only tensors and plain values, so it is refused without being "
+                             "unpickled (that could run code). One written by an earlier geodt "
+                             "holds numpy arrays this way: remove the run's folder to start it "
+                             "again") from None
+    except Exception as exc:  # RuntimeError, EOFError, ... for a damaged file
+        raise RunFolderError(path, None, f"not a readable checkpoint ({type(exc).__name__})") \
+            from None
+    if not isinstance(state, dict):
+        raise RunFolderError(path, None, f"holds a {type(state).__name__}; not a job checkpoint")
+    return state
+
+
 def _restore(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore,
              path: Path) -> int:
-    state = th.load(path, weights_only=False)
+    state = load_checkpoint(path)
     model.policy.load_state_dict(state["policy"])
     model.policy.optimizer.load_state_dict(state["policy_optimizer"])
     model.cost_critic.load_state_dict(state["cost_critic"])
@@ -183,7 +232,7 @@ def _restore(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStor
     model.policy_updates, model._episode_num = counters["policy_updates"], counters["episode_num"]
     store.restore(state["store"]["committed"], state["store"]["episodes"])
     random.setstate(state["rng"]["python"])
-    np.random.set_state(state["rng"]["numpy"])
+    _set_numpy_state(state["rng"]["numpy"])
     th.set_rng_state(state["rng"]["torch"])
     for env, rng in zip(envs, state["rng"]["envs"], strict=True):
         env.set_rng_state(rng)

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from dataset.atomic import write_text_atomic
-from dataset.errors import DatasetError
+from dataset.atomic import check_folder_path, temporary_sibling, write_error, write_text_atomic
+from dataset.errors import DatasetError, NotAFileError
 from dataset.stats import mean_std, plus_minus
 from evaluate.metrics import is_safe, normalized_cost, normalized_reward
 from evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
@@ -91,7 +91,8 @@ def checkpoint_path(folder: Path, checkpoint: str) -> Path:
 
 def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = None,
              device: str = "auto") -> LoadedRun:
-    """Rebuild a run's model and data from its checkpoint."""
+    """Rebuild a run's model and data from its checkpoint (`device` is checked first)."""
+    target = pick_device(device, "--device")
     path = checkpoint_path(folder, checkpoint)
     state = read_checkpoint(path)
     try:
@@ -108,7 +109,6 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
     check_statistics(path, state, data)
     model = build_model(config.model.name, model_settings(config, data))
     load_weights(model, state["model"], path)
-    target = pick_device(device)
     return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target))
 
 
@@ -314,6 +314,8 @@ def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
     """Refuse run options out of range, naming the command-line option."""
     if not seeds:
         raise EvalInputError(None, "--seed", "at least one seed is needed")
+    if min(seeds) < 0:
+        raise EvalInputError(None, "--seed", f"{min(seeds)}; expected seeds >= 0")
     _refuse_repeats("--seed", seeds)
     if episodes < 1:
         raise EvalInputError(None, "--episodes", f"{episodes}; expected >= 1")
@@ -398,6 +400,24 @@ def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
                                       "target_return": targets[0].returns, "points": points,
                                       "episodes": records}
     return {**run_header(run, seeds, episodes, SWEEP_SCHEMA), "tasks": results}
+
+
+def check_destination(folder: Path, *names: str) -> None:
+    """Refuse, before any work, a folder that the files `names` cannot be written in:
+    NotAFileError when it or its nearest existing parent is a file, or one of `names` there is a
+    folder; WriteError (the line the first write would give) when that parent refuses a new
+    file. Nothing is left behind."""
+    check_folder_path(folder)
+    for name in names:
+        if (folder / name).is_dir():
+            raise NotAFileError(folder / name, None, "is a folder; expected a file name to write")
+    existing = next((p for p in (folder, *folder.parents) if p.exists()), Path("."))
+    probe = temporary_sibling(existing / names[0])
+    try:
+        probe.touch(exist_ok=False)
+        probe.unlink()
+    except OSError as exc:
+        raise write_error(folder / names[0], exc) from None
 
 
 def write_json(path: Path, result: dict[str, Any]) -> Path:

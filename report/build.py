@@ -37,9 +37,17 @@ import numpy as np
 from dataset.atomic import atomic_path, write_text_atomic
 from dataset.envs import ROBOTS
 from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
+from dataset.parsing import load_json
 from dataset.stats import plus_minus
 from evaluate import metrics
-from evaluate.runner import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
+from evaluate.runner import (
+    EVAL_FILE,
+    EVAL_FOLDER,
+    EVAL_SCHEMA,
+    SWEEP_FILE,
+    SWEEP_SCHEMA,
+    check_destination,
+)
 from train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
 from train.models.geodt import GeoDTConfig
 
@@ -244,10 +252,12 @@ def parse_eval(file: Path, data: Any) -> EvalRun:
 
 
 def _read_json(file: Path) -> Any:
+    """A result file's JSON, parsed with the dataset layer's bounds (nesting depth)."""
     try:
-        return json.loads(file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CorruptFileError(file, None, f"not valid JSON ({exc})") from None
+        text = file.read_bytes()
+    except OSError as exc:
+        raise CorruptFileError(file, None, f"cannot read ({exc.strerror or exc})") from None
+    return load_json(text, file, None, CorruptFileError)
 
 
 def load_eval(path: str | Path) -> EvalRun:
@@ -1113,6 +1123,7 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
     report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs))
     out = Path(out)
     markdown = render_markdown(report)
+    check_destination(out, *report_files(report, fmt))  # before any file is written
     files = []
     if fmt in ("markdown", "both"):
         write_text_atomic(out / "report.md", markdown)
@@ -1126,3 +1137,11 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
     if report.curves:
         files.append(plot_budget_sweep(report.curves, out / FIGURE_BUDGET))
     return ReportOutput(markdown, files)
+
+
+def report_files(report: Report, fmt: str) -> list[str]:
+    """The names `write_report` writes into its folder, in the order it writes them."""
+    names = [name for name, wanted in (("report.md", fmt in ("markdown", "both")),
+                                       ("report.tex", fmt in ("latex", "both"))) if wanted]
+    names += [FIGURE_SCALING, FIGURE_SWEEP] if report.scaling else []
+    return names + ([FIGURE_BUDGET] if report.curves else [])

@@ -3,21 +3,33 @@
 `geodt train --resume` and `geodt eval` both read `last.pt` / `best.pt` here, so a damaged file,
 a file of another kind, or one made on other data is one error naming the file and the key
 (exit 2) rather than a traceback, and a run never goes on silently on data it was not trained on.
+
+A checkpoint holds tensors and plain values only (numbers, strings, None, and lists, tuples and
+dicts of them): it is read with `torch.load(weights_only=True)`, which builds nothing else, so a
+file whose pickle names any other object (a `__reduce__` that would run code, or a numpy array
+of a checkpoint written before this rule) is refused without being unpickled.
+`save_checkpoint` checks the rule before writing.
 """
 
 from __future__ import annotations
 
+import pickle
+import re
+import warnings
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from dataset.atomic import atomic_path
 from dataset.errors import DatasetError
 from dataset.formats.base import short_reason
 
-__all__ = ["CHECKPOINT_KEYS", "RESUMABLE", "RunFolderError", "changed_settings",
-           "check_resumable", "check_statistics", "load_weights", "read_checkpoint"]
+__all__ = ["CHECKPOINT_KEYS", "PLAIN_TYPES", "RESUMABLE", "RunFolderError", "changed_settings",
+           "check_plain", "check_resumable", "check_statistics", "load_plain", "load_weights",
+           "read_checkpoint", "save_checkpoint"]
 
 # What every checkpoint of `Trainer.checkpoint_state` holds and its readers rely on.
 CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "step")
@@ -28,17 +40,75 @@ RESUMABLE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.
              "train.gradient_diagnostic", "train.diagnostic_every", "train.device")
 
 
+# What a checkpoint may hold besides tensors: what `torch.load(weights_only=True)` builds.
+PLAIN_TYPES = (str, int, float, bool, bytes, type(None))
+# The object a refused pickle names, in torch's weights-only error ("GLOBAL numpy.x.y was not").
+_REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+) was not an allowed global")
+_REFUSED_DETAIL = re.compile(r"WeightsUnpickler error:\s*(.+)")
+
+
 class RunFolderError(DatasetError):
     """A run folder or checkpoint is missing, damaged, or does not fit the requested run."""
 
 
-def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """A checkpoint's contents, refused by name when the file is not one of ours."""
+def check_plain(state: Any) -> None:
+    """Refuse (TypeError naming the key) a value `load_plain` would not read back: anything
+    but tensors, plain scalars, and lists, tuples and dicts (str or int keys) of them. Types are
+    matched exactly: a numpy float is a float subclass, but its pickle names numpy."""
+    stack: list[tuple[str, Any]] = [("", state)]
+    while stack:
+        where, value = stack.pop()
+        kind = type(value)
+        if kind in (dict, OrderedDict):
+            for key, item in value.items():
+                if type(key) not in (str, int):
+                    raise TypeError(f"checkpoint{where}: key {key!r} is a {type(key).__name__}")
+                stack.append((f"{where}.{key}", item))
+        elif kind in (list, tuple, torch.Size):
+            stack.extend((f"{where}[{i}]", item) for i, item in enumerate(value))
+        elif kind not in PLAIN_TYPES and not isinstance(value, torch.Tensor):
+            raise TypeError(f"checkpoint{where}: a {kind.__module__}.{kind.__qualname__}; a "
+                            "checkpoint holds only tensors and plain values")
+
+
+def save_checkpoint(state: dict[str, Any], path: Path) -> None:
+    """Write `state` atomically after `check_plain`."""
+    check_plain(state)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_plain(path: Path, device: torch.device | str = "cpu",
+               error: type[DatasetError] = RunFolderError,
+               refused_hint: str = "train the run again") -> Any:
+    """Read a checkpoint with `torch.load(weights_only=True)`; `error(path, None, reason)` when
+    it is unreadable or its pickle names an object other than tensors and plain values (it is
+    not unpickled; `refused_hint` says what to do about one of an earlier geodt)."""
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
-    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
-        raise RunFolderError(path, None, "not a readable checkpoint "
-                             f"({short_reason(exc)})") from None
+        with warnings.catch_warnings():  # torch warns of pickle protocols it was not written with
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise error(path, None, _unpickling_reason(str(exc), refused_hint)) from None
+    except Exception as exc:  # torch raises RuntimeError, EOFError, ... for a damaged file
+        raise error(path, None, f"not a readable checkpoint ({short_reason(exc)})") from None
+
+
+def _unpickling_reason(message: str, refused_hint: str) -> str:
+    found = _REFUSED_GLOBAL.search(message)
+    if found:
+        return (f"its pickle names {found.group(1)}; a checkpoint may hold only tensors and "
+                "plain values, so it is refused without being unpickled (that could run code). "
+                f"One written by an earlier geodt holds numpy arrays this way: {refused_hint}")
+    detail = _REFUSED_DETAIL.search(message)
+    reason = detail.group(1).strip() if detail else message.strip().split("\n")[0][:200]
+    return f"not a readable checkpoint (UnpicklingError: {reason})"
+
+
+def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """A checkpoint's contents, refused by name when the file is not one of ours (see the
+    module docstring for what is refused unread)."""
+    state = load_plain(path, device)
     if not isinstance(state, dict):
         raise RunFolderError(path, None, f"holds a {type(state).__name__}; not a geodt "
                              "checkpoint")

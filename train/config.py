@@ -26,9 +26,8 @@ from collections.abc import Iterable
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
-import yaml
-
-from dataset.errors import ManifestError
+from dataset.errors import ManifestError, OptionError
+from dataset.parsing import load_yaml
 
 # Table 5 of the paper, the part the trainer owns; heads and context are defaults of each model's
 # own config class (train/models), the one place they are written down.
@@ -49,6 +48,10 @@ AT_LEAST: dict[str, int] = {
     "train.select_episodes": 1,
 }
 ABOVE_ZERO = ("train.learning_rate", "train.grad_clip", "train.reward_scale")
+# Devices a run may name: `auto` picks CUDA when this machine has it, else the CPU.
+DEVICE_NAME = re.compile(r"auto|cpu|cuda(:[0-9]+)?")
+DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
+SHOWN_SET = 80  # characters of a refused `--set` an error line repeats
 
 
 @dataclass
@@ -221,13 +224,14 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def _scalar(raw: str, item: str) -> Any:
+    """The YAML value of one `--set`, parsed with the manifest's bounds (`load_yaml`)."""
     if not raw.strip():
         return ""
     try:
-        return yaml.safe_load(raw)
-    except yaml.YAMLError as exc:
-        raise ManifestError(None, "--set", f"{item!r}: not a YAML value "
-                            f"({str(exc).splitlines()[0]})") from None
+        return load_yaml(raw, None, ManifestError)
+    except ManifestError as exc:
+        shown = item if len(item) <= SHOWN_SET else f"{item[:SHOWN_SET]}..."
+        raise ManifestError(None, "--set", f"{shown!r}: {exc.reason}") from None
 
 
 def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
@@ -272,11 +276,35 @@ def check(config: RunConfig) -> None:
     if config.train.select not in SELECTIONS:
         raise ManifestError(None, "train.select", f"{config.train.select!r}; expected one of "
                             f"{', '.join(SELECTIONS)}")
+    if not DEVICE_NAME.fullmatch(config.train.device):
+        raise ManifestError(None, "train.device", f"{config.train.device!r}; expected "
+                            f"{DEVICE_CHOICES}")
     if config.train.cost_transform not in COST_TRANSFORMS:
         raise ManifestError(None, "train.cost_transform", f"{config.train.cost_transform!r}; "
                             f"expected one of {', '.join(COST_TRANSFORMS)}")
     _check_data(config.data)
     _check_model(config)
+
+
+def usable_device(name: str, where: str) -> str:
+    """The device `name` stands for on this machine (`auto` resolved); a name that is not one
+    of DEVICE_CHOICES, or a CUDA device this machine lacks, is an OptionError naming `where`."""
+    import torch
+
+    if not isinstance(name, str) or not DEVICE_NAME.fullmatch(name):
+        raise OptionError(None, where, f"{name!r}; expected {DEVICE_CHOICES}")
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        index, count = int(name.partition(":")[2] or 0), torch.cuda.device_count()
+        if not torch.cuda.is_available():
+            why = (f"torch {torch.__version__} is built without CUDA" if torch.version.cuda is None
+                   else "no CUDA device is visible")
+            raise OptionError(None, where, f"{name!r}: {why}; use cpu or auto")
+        if index >= count:
+            raise OptionError(None, where, f"{name!r}: this machine has {count} CUDA device(s), "
+                              f"numbered from 0")
+    return name
 
 
 def _check_data(data: DataConfig) -> None:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import yaml
 
-from dataset.atomic import atomic_path, write_text_atomic
+from dataset.atomic import write_text_atomic
 from dataset.errors import DatasetError
 from dataset.manifest import parse_manifest, read_manifest_text
 from train.checkpoint import (
@@ -35,8 +35,9 @@ from train.checkpoint import (
     check_statistics,
     load_weights,
     read_checkpoint,
+    save_checkpoint,
 )
-from train.config import RunConfig, model_config, resolve
+from train.config import RunConfig, model_config, resolve, usable_device
 from train.data import MultiTaskData
 from train.diagnostics import diagnose
 from train.memory import reuse_freed_memory
@@ -70,10 +71,10 @@ def init_distributed(device: torch.device) -> Distributed:
     return Distributed(torch.distributed.get_rank(), world)
 
 
-def pick_device(name: str) -> torch.device:
-    """`auto` is CUDA when present, else the CPU."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
+def pick_device(name: str, where: str = "train.device") -> torch.device:
+    """`auto` is CUDA when present, else the CPU; a device this machine lacks is refused
+    naming `where` (`usable_device`)."""
+    name = usable_device(name, where)
     if name.startswith("cuda") and "LOCAL_RANK" in os.environ:
         name = f"cuda:{os.environ['LOCAL_RANK']}"
     return torch.device(name)
@@ -195,8 +196,7 @@ class Trainer:
 
     def save(self, name: str) -> None:
         if self.dist.main:
-            with atomic_path(self.folder / name) as tmp:
-                torch.save(self.checkpoint_state(), tmp)
+            save_checkpoint(self.checkpoint_state(), self.folder / name)
 
     def restore(self, path: Path) -> None:
         """Continue from checkpoint `path`: the same data and configuration (but for the
@@ -301,6 +301,7 @@ def train(manifest: Path, overrides: list[str], out: Path | None = None, resume:
           progress: Any = None) -> TrainResult:
     """Train a model from a manifest; `progress(step, total, terms)` is called after each log."""
     config = load_config(manifest, overrides)
+    pick_device(config.train.device)  # a device this machine lacks: refused before any file
     folder = out or default_run_dir(manifest, config)
     checkpoint = prepare_folder(folder, resume)
     trainer = Trainer(manifest, config, folder, resuming=checkpoint is not None)
