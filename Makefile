@@ -23,7 +23,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m demo
+	$(BIN)/python -m cli study run studies/demo.yaml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -565,5 +565,82 @@ def report_command(
         plain(f"wrote {path}", highlight=False)
 
 
+STATUS_WIDTH = 120  # a status table written to a file or pipe: one line per piece
+study_app = typer.Typer(help="Plan and run whole studies (collect, train, eval, report) from "
+                        "one YAML file; see docs/study.md.", no_args_is_help=True)
+app.add_typer(study_app, name="study")
+
+
+@study_app.command("run")
+@reports_errors
+def study_run_command(
+    file: Annotated[Path, typer.Argument(help="A study file (YAML).")],
+    jobs: Annotated[int, typer.Option(help="Pieces at the same time (1: in order, output "
+                                      "shown).")] = 1,
+    backend: Annotated[str, typer.Option(help="local (this machine) or ray (Ray tasks, on "
+                                         "RAY_ADDRESS if set).")] = "local",
+    force: Annotated[bool, typer.Option(help="Redo pieces whose records differ from the plan."
+                                        )] = False,
+    dry_run: Annotated[bool, typer.Option(help="Print the plan and run nothing.")] = False,
+) -> None:
+    """Make whatever the study is missing: collect, check the data, train, evaluate, report.
+
+    A piece is done when its done marker holds the hash of its resolved configuration and
+    inputs; an interrupted piece resumes. Exit 1 when a piece failed, 2 on a bad study file or
+    a stale piece (without --force).
+
+    Example: geodt study run studies/demo.yaml --jobs 2
+    """
+    from study.launch import check_options, outcome, run_study
+    from study.plan import make_plan
+    from study.spec import load_study
+    from study.status import study_status, summary_line
+
+    study = load_study(file)
+    check_options(jobs, backend)
+    if dry_run:
+        plan = make_plan(study)
+        for piece in plan.pieces:
+            note = f"  ({piece.note})" if piece.note else ""
+            plain(f"{piece.state:<8} {piece.id}  [{(piece.hash or 'open')[:12]}]{note}\n"
+                  f"           {piece.command}")
+        plain(summary_line(study_status(plan)))
+        return
+    run = run_study(study, jobs, backend, force, plain)
+    plain(f"\nstudy {study.name}: {len(run.made)} piece(s) made, {len(run.failed)} failed in "
+          f"{run.seconds:.0f} s; {summary_line(study_status(run.plan))}; outputs under "
+          f"{study.out}/")
+    for result in run.failed:
+        err_console.print(outcome(result), markup=False, highlight=False, soft_wrap=True)
+    if run.failed:
+        raise typer.Exit(EXIT_CHECK_FAILED)
+
+
+@study_app.command("status")
+@reports_errors
+def study_status_command(
+    file: Annotated[Path, typer.Argument(help="A study file (YAML).")],
+) -> None:
+    """A table of the study's pieces (done, running, missing, stale) and the time left.
+
+    Example: geodt study status studies/car.yaml
+    """
+    from study.plan import make_plan
+    from study.spec import load_study
+    from study.status import duration, study_status, summary_line
+
+    study = load_study(file)
+    status = study_status(make_plan(study))
+    table = Table(title=escape(f"study {study.name} ({file})"), box=box.SIMPLE)
+    for header in ("piece", "state", "time", "left", "note"):
+        table.add_column(header, no_wrap=header != "note")
+    for row in status.rows:
+        left = "-" if row.piece.state == "done" else duration(row.left)
+        table.add_row(escape(row.piece.id), row.piece.state, duration(row.seconds), left,
+                      escape(row.piece.note))
+    (console if console.is_terminal else Console(width=STATUS_WIDTH)).print(table)
+    plain(summary_line(status))
+
+
 if __name__ == "__main__":
     sys.exit(app())

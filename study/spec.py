@@ -1,0 +1,422 @@
+"""The study file: typed sections, read and checked like the manifests.
+
+Every section is a dataclass; `load_study` reads the YAML, refuses unknown keys, wrong types and
+values out of range with a `StudyError` that names the file and the key (`evaluation.episodes`,
+`methods.cdt.overrides[1]`), and returns a `Study`. The format is in docs/study.md.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import types
+import typing
+from dataclasses import MISSING, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from collect.defaults import DEFAULT_ENVS, DEFAULT_N_STEPS, DEFAULT_STEPS, DEFAULT_WARMUP
+from dataset.errors import DatasetError
+
+STUDY_VERSION = 1
+# Names that become folder names (study, family, method): no separators, no `=`.
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+MODELS = ("geodt", "cdt", "pdt")
+REPORT_FORMATS = ("markdown", "latex", "both")
+LAGRANGIANS = ("pid", "gradient")
+# Settings a study sets itself, never through overrides: the model by `model`, the seed by `seeds`.
+OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
+
+
+class StudyError(DatasetError):
+    """A study file is malformed: unknown key, wrong type, a value out of range."""
+
+
+@dataclass(frozen=True)
+class CollectSettings:
+    """How `geodt collect` makes each pending collectable dataset of a family."""
+
+    thresholds: list[float] | None = None  # None: the collector's per-task defaults
+    steps: int = DEFAULT_STEPS
+    seed: int = 0  # first seed
+    seeds: int = 1  # seeds per threshold: seed, seed + 1, ...
+    envs: int = DEFAULT_ENVS
+    jobs: int | None = None
+    n_steps: int = DEFAULT_N_STEPS
+    warmup: float = DEFAULT_WARMUP
+    grid_filter: bool = True
+    lagrangian: str = "pid"
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        return [
+            (self.thresholds is None or (len(self.thresholds) > 0 and all(
+                math.isfinite(t) and t >= 0 for t in self.thresholds)), "thresholds",
+             "expected a non-empty list of finite numbers >= 0"),
+            (self.thresholds is None or len(set(self.thresholds)) == len(self.thresholds),
+             "thresholds", "each threshold may appear once"),
+            (self.steps >= 1, "steps", "expected an integer >= 1"),
+            (self.envs >= 1, "envs", "expected an integer >= 1"),
+            (self.jobs is None or self.jobs >= 1, "jobs", "expected an integer >= 1 or null"),
+            (self.n_steps >= 1, "n_steps", "expected an integer >= 1"),
+            (0 <= self.warmup < 1, "warmup", "expected a share of the steps in [0, 1)"),
+            (self.lagrangian in LAGRANGIANS, "lagrangian",
+             f"expected one of {', '.join(LAGRANGIANS)}"),
+            (self.seed >= 0, "seed", "expected an integer >= 0"),
+            (self.seeds >= 1, "seeds", "expected an integer >= 1"),
+        ]
+
+
+@dataclass(frozen=True)
+class Family:
+    """One dataset manifest (one robot family) and how to produce its pending datasets."""
+
+    manifest: Path
+    collect: CollectSettings = field(default_factory=CollectSettings)
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class Method:
+    """A model and the `--set` overrides that make it this method (an ablation, say)."""
+
+    model: str
+    overrides: list[str] = field(default_factory=list)
+    seeds: list[int] | None = None  # None: the study's seeds
+    name: str = ""
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        return [(self.model in MODELS, "model", f"expected one of {', '.join(MODELS)}"),
+                *_seed_checks(_or_any(self.seeds), "seeds")]
+
+
+@dataclass(frozen=True)
+class References:
+    """The single-task runs TSRS and ITBS compare with: these methods on each dataset alone."""
+
+    methods: list[str] = field(default_factory=list)
+    seeds: list[int] | None = None  # None: the study's seeds
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        return _seed_checks(_or_any(self.seeds), "seeds")
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """The zero-shot budget sweep (`geodt eval --sweep-costs`) of the multi-task runs."""
+
+    costs: str
+    episodes: int = 5
+    seeds: list[int] | None = None  # None: the evaluation's seeds
+    envs: int = 20
+    methods: list[str] | None = None  # None: every method
+    args: list[str] = field(default_factory=list)
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        return [(_sweep_ok(self.costs), "costs", "expected LO:HI:N with 0 <= LO < HI, N >= 2"),
+                (self.episodes >= 1, "episodes", "expected an integer >= 1"),
+                (self.envs >= 1, "envs", "expected an integer >= 1"),
+                *_seed_checks(_or_any(self.seeds), "seeds")]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """`geodt eval` of every trained run: episodes per seed, seeds, targets."""
+
+    episodes: int = 20
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    envs: int = 20
+    checkpoint: str = "best"
+    target_costs: list[float] = field(default_factory=list)  # empty: each task's kappa
+    target_return: float | None = None  # None: each dataset's maximum return
+    args: list[str] = field(default_factory=list)  # more `geodt eval` options, as typed
+    sweep: Sweep | None = None
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        costs = self.target_costs
+        return [(self.episodes >= 1, "episodes", "expected an integer >= 1"),
+                (self.envs >= 1, "envs", "expected an integer >= 1"),
+                (bool(self.checkpoint.strip()), "checkpoint", "expected best, last or a file"),
+                (all(math.isfinite(c) and c >= 0 for c in costs), "target_costs",
+                 "expected finite numbers >= 0"),
+                (len(set(costs)) == len(costs), "target_costs", "each target may appear once"),
+                (self.target_return is None or math.isfinite(self.target_return),
+                 "target_return", "expected a finite number"),
+                *_seed_checks(self.seeds, "seeds")]
+
+
+@dataclass(frozen=True)
+class ReportSettings:
+    """`geodt report` over every evaluated run of the study."""
+
+    format: str = "markdown"
+    lam: float = 0.5
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        return [(self.format in REPORT_FORMATS, "format",
+                 f"expected one of {', '.join(REPORT_FORMATS)}"),
+                (0 <= self.lam <= 1, "lam", "expected a number in [0, 1]")]
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What each piece asks Ray for (`--backend ray`); the local pool ignores it."""
+
+    cpus: float = 1.0
+    train_gpus: str | float = "auto"  # auto: 1 when CUDA (or a Ray GPU) is present, else 0
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        gpus = self.train_gpus
+        return [(self.cpus > 0 and math.isfinite(self.cpus), "cpus", "expected a number > 0"),
+                (gpus == "auto" or (isinstance(gpus, int | float) and 0 <= gpus < math.inf),
+                 "train_gpus", "expected auto or a number >= 0")]
+
+
+@dataclass(frozen=True)
+class Study:
+    """A whole study file, checked."""
+
+    path: Path
+    name: str
+    out: Path
+    data_root: Path | None
+    families: list[Family]
+    methods: list[Method]
+    seeds: list[int]
+    defaults: list[str] = field(default_factory=list)
+    scale: list[str] = field(default_factory=list)
+    references: References = field(default_factory=References)
+    evaluation: Evaluation = field(default_factory=Evaluation)
+    report: ReportSettings = field(default_factory=ReportSettings)
+    resources: Resources = field(default_factory=Resources)
+    description: str = ""
+
+    def method(self, name: str) -> Method:
+        """The method with this name."""
+        return next(m for m in self.methods if m.name == name)
+
+
+TOP_LEVEL = ("version", "name", "description", "out", "data_root", "datasets", "defaults",
+             "scale", "methods", "seeds", "references", "evaluation", "report", "resources")
+REQUIRED = ("datasets", "methods")
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and check a study file; errors are `StudyError`s naming the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(path, None, "no such study file")
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise StudyError(path, None, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    return parse_study(raw, path)
+
+
+def parse_study(raw: Any, path: Path) -> Study:
+    """Check the parsed YAML of a study file (see `load_study`)."""
+    if not isinstance(raw, dict):
+        raise StudyError(path, None, "expected a mapping at the top level")
+    _refuse_unknown(raw, TOP_LEVEL, "", path)
+    for key in REQUIRED:
+        if key not in raw:
+            raise StudyError(path, key, "required key missing")
+    version = _value(int, raw.get("version", STUDY_VERSION), "version", path)
+    if version != STUDY_VERSION:
+        raise StudyError(path, "version", f"{version}; this toolkit reads version {STUDY_VERSION}")
+    name = _name(_value(str, raw.get("name", path.stem), "name", path), "name", path)
+    seeds = _value(list[int], raw.get("seeds", [0]), "seeds", path)
+    _check(_seed_checks(seeds, "seeds"), "", path)
+    data_root = raw.get("data_root")
+    study = Study(
+        path=path, name=name,
+        out=Path(_value(str, raw.get("out", f"runs/{name}"), "out", path)),
+        data_root=None if data_root is None else Path(_value(str, data_root, "data_root", path)),
+        families=_named(raw["datasets"], Family, "datasets", path),
+        methods=_named(raw["methods"], Method, "methods", path),
+        seeds=seeds,
+        defaults=_overrides(raw.get("defaults", []), "defaults", path),
+        scale=_overrides(raw.get("scale", []), "scale", path),
+        references=_section(References, raw.get("references"), "references", path),
+        evaluation=_section(Evaluation, raw.get("evaluation"), "evaluation", path),
+        report=_section(ReportSettings, raw.get("report"), "report", path),
+        resources=_section(Resources, raw.get("resources"), "resources", path),
+        description=_value(str, raw.get("description", ""), "description", path))
+    _check_names(study, path)
+    return study
+
+
+def _check_names(study: Study, path: Path) -> None:
+    """Method names the other sections use must exist; overrides stay `--set` style."""
+    known = [m.name for m in study.methods]
+    sweep = study.evaluation.sweep
+    for where, names in (("references.methods", study.references.methods),
+                         ("evaluation.sweep.methods", sweep.methods if sweep else None)):
+        for i, name in enumerate(names or []):
+            if name not in known:
+                raise StudyError(path, f"{where}[{i}]", f"{name!r} is not a method of the "
+                                 f"study; methods: {', '.join(known)}")
+        if names and len(set(names)) != len(names):
+            raise StudyError(path, where, "each method may appear once")
+    for method in study.methods:
+        _overrides(method.overrides, f"methods.{method.name}.overrides", path)
+
+
+def _named(raw: Any, cls: type, where: str, path: Path) -> list:
+    """A mapping of name -> section, each read as `cls` with its `name` filled in."""
+    if not isinstance(raw, dict) or not raw:
+        raise StudyError(path, where, f"expected a non-empty mapping of name -> settings, got "
+                         f"{_shown(raw)}")
+    items = []
+    for name, section in raw.items():
+        key = f"{where}.{name}"
+        _name(name, key, path)
+        if section is None:
+            section = {}
+        if not isinstance(section, dict):
+            raise StudyError(path, key, f"expected a mapping, got {_shown(section)}")
+        if "name" in section:
+            raise StudyError(path, f"{key}.name", "unknown key; the name is the mapping's key")
+        items.append(_section(cls, {**section, "name": name}, key, path))
+    return items
+
+
+def _section(cls: type, raw: Any, where: str, path: Path) -> Any:
+    """Read a mapping into the dataclass `cls`: known keys, typed values, then its checks."""
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise StudyError(path, where, f"expected a mapping, got {_shown(raw)}")
+    hints = typing.get_type_hints(cls)
+    # `name` is filled in from the key of a named section (`_named`), never written by hand.
+    allowed = [f.name for f in fields(cls) if f.name != "name"]
+    _refuse_unknown({k: v for k, v in raw.items() if not (k == "name" and "name" in hints)},
+                    allowed, where, path)
+    values = {}
+    for f in fields(cls):
+        key = f"{where}.{f.name}" if where else f.name
+        if f.name in raw:
+            values[f.name] = _value(hints[f.name], raw[f.name], key, path)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise StudyError(path, key, "required key missing")
+    section = cls(**values)
+    if hasattr(section, "checks"):
+        _check(section.checks(), where, path)
+    return section
+
+
+def _check(checks: list[tuple[bool, str, str]], where: str, path: Path) -> None:
+    for ok, key, message in checks:
+        if not ok:
+            raise StudyError(path, f"{where}.{key}" if where else key, message)
+
+
+def _seed_checks(seeds: list[int], key: str) -> list[tuple[bool, str, str]]:
+    return [(len(seeds) > 0, key, "expected at least one seed"),
+            (all(s >= 0 for s in seeds), key, "expected seeds >= 0"),
+            (len(set(seeds)) == len(seeds), key, "each seed may appear once")]
+
+
+def _or_any(seeds: list[int] | None) -> list[int]:
+    """The seeds to check: an unset list (the study's seeds apply) passes."""
+    return [0] if seeds is None else seeds
+
+
+def _sweep_ok(text: str) -> bool:
+    parts = text.split(":")
+    try:
+        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+    except (ValueError, IndexError):
+        return False
+    return len(parts) == 3 and math.isfinite(hi) and 0 <= lo < hi and n >= 2
+
+
+def _refuse_unknown(raw: dict, allowed: Any, where: str, path: Path) -> None:
+    unknown = [k for k in raw if k not in allowed]
+    if unknown:
+        key = f"{where}.{unknown[0]}" if where else str(unknown[0])
+        raise StudyError(path, key, f"unknown key; allowed: {', '.join(allowed)}")
+
+
+def _name(value: Any, where: str, path: Path) -> str:
+    if not isinstance(value, str) or not NAME.fullmatch(value):
+        raise StudyError(path, where, f"{value!r}; a name is letters, digits, '.', '_' and "
+                         "'-', starting with a letter or digit")
+    return value
+
+
+def _overrides(raw: Any, where: str, path: Path) -> list[str]:
+    """A list of `section.key=value` strings, as `geodt train --set` takes them."""
+    items = _value(list[str], raw, where, path)
+    for i, item in enumerate(items):
+        key, sep, _ = item.partition("=")
+        if not sep or "." not in key or not key.strip():
+            raise StudyError(path, f"{where}[{i}]", f"{item!r}; expected section.key=value")
+        if key.strip() in OWN_SETTINGS:
+            raise StudyError(path, f"{where}[{i}]", f"{item!r}; the study sets {key.strip()} "
+                             f"through `{OWN_SETTINGS[key.strip()]}`")
+    return items
+
+
+TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _value(kind: Any, value: Any, where: str, path: Path) -> Any:
+    """`value` as the annotated type `kind` (bool, int, float, str, Path, list[T], T | None,
+    a dataclass), or a `StudyError` naming `where`."""
+    origin = typing.get_origin(kind)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(kind)
+        if value is None and type(None) in options:
+            return None
+        others = [o for o in options if o is not type(None)]
+        if len(others) == 1:  # `X | None`: the error is X's own
+            return _value(others[0], value, where, path)
+        for option in others:
+            try:
+                return _value(option, value, where, path)
+            except StudyError:
+                continue
+        wanted = " or ".join(_type_name(o) for o in options)
+        raise StudyError(path, where, f"expected {wanted}, got {_shown(value)}")
+    if origin is list:
+        if not isinstance(value, list):
+            raise StudyError(path, where, f"expected a list, got {_shown(value)}")
+        (item,) = typing.get_args(kind)
+        return [_value(item, v, f"{where}[{i}]", path) for i, v in enumerate(value)]
+    if isinstance(kind, type) and hasattr(kind, "__dataclass_fields__"):
+        return _section(kind, value, where, path)
+    if kind is Path:
+        return Path(_value(str, value, where, path))
+    return _scalar(kind, value, where, path)
+
+
+def _scalar(kind: type, value: Any, where: str, path: Path) -> Any:
+    if kind is float and isinstance(value, int | float) and not isinstance(value, bool):
+        if not math.isfinite(value):
+            raise StudyError(path, where, f"expected a finite number, got {value!r}")
+        return float(value)
+    if isinstance(value, kind) and (kind is bool or not isinstance(value, bool)):
+        return value
+    raise StudyError(path, where, f"expected {_type_name(kind)}, got {_shown(value)}")
+
+
+def _type_name(kind: Any) -> str:
+    if kind is type(None):
+        return "null"
+    if typing.get_origin(kind) is list:
+        return "a list"
+    if hasattr(kind, "__dataclass_fields__"):
+        return "a mapping"
+    return TYPE_NAMES.get(kind, getattr(kind, "__name__", str(kind)))
+
+
+def _shown(value: Any) -> str:
+    return "null" if value is None else f"{type(value).__name__} {value!r}"

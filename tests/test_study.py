@@ -1,0 +1,365 @@
+"""Studies: the study file's checks, the plan and its hashes, a tiny study end to end (killed
+with SIGKILL in the middle of a training run, then finished by the same command), stale pieces,
+failures, locks, and the Ray backend."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from cli import app
+from collect.random_policy import record_random_episodes
+from dataset import io
+from dataset.manifest import entry_for_file, upsert_entry
+from study.plan import DONE, MISSING, RUNNING, STALE, make_plan
+from study.records import read_json
+from study.spec import parse_study
+from study.status import study_status, summary_line
+from tests.conftest import cli_error, one_error_line
+
+REPO = Path(__file__).resolve().parent.parent
+TRAIN_STEPS = 400  # long enough (a few seconds) to be killed between two checkpoints
+EVALUATION = {"episodes": 1, "seeds": [0], "envs": 1,
+              "sweep": {"costs": "0:10:2", "episodes": 1, "seeds": [0], "envs": 2}}
+
+
+def tiny_study(folder: Path, **changes: object) -> Path:
+    """A study in `folder`: Ball Run collected (one tiny PPO-Lagrangian run) and Ball Circle
+    given (two random-policy episodes), one tiny GeoDT, its evaluation, a budget sweep and the
+    report. `changes` replace top-level sections."""
+    data = folder / "data"
+    circle = data / "ball-circle.hdf5"
+    manifest = folder / "ball.yaml"
+    if not manifest.exists():
+        data.mkdir(parents=True)
+        io.write(circle, record_random_episodes("SafetyBallCircle-v0", 2, seed=1))
+        os.environ["GEODT_DATA"] = str(data)
+        try:
+            upsert_entry(manifest, entry_for_file(circle, "ball-circle"))
+        finally:
+            del os.environ["GEODT_DATA"]
+        raw = yaml.safe_load(manifest.read_text())
+        raw["datasets"].insert(0, {"id": "ball-run", "env_id": "SafetyBallRun-v0",
+                                   "robot": "ball", "task": "run"})
+        raw["prompt"] = {"length": 3}
+        manifest.write_text(yaml.safe_dump(raw, sort_keys=False))
+    study = {
+        "name": "tiny", "out": str(folder / "runs"), "data_root": str(data),
+        "datasets": {"ball": {"manifest": str(manifest), "collect": {
+            "thresholds": [5], "steps": 512, "envs": 2, "n_steps": 128, "warmup": 0,
+            "grid_filter": False, "jobs": 1}}},
+        "defaults": ["model.embed_dim=16", "model.n_layers=1", "model.n_heads=2",
+                     "model.context=4", "model.dropout=0.0"],
+        "scale": [f"train.steps={TRAIN_STEPS}", "train.batch_size=8", "train.log_every=10",
+                  "train.eval_every=50", "train.checkpoint_every=10", "train.warmup_steps=5"],
+        "methods": {"geodt": {"model": "geodt"}},
+        "seeds": [0],
+        "evaluation": EVALUATION,
+        **changes,
+    }
+    path = folder / "tiny.yaml"
+    path.write_text(yaml.safe_dump(study, sort_keys=False))
+    return path
+
+
+def plan_of(path: Path):
+    return make_plan(parse_study(yaml.safe_load(path.read_text()), path))
+
+
+def states(path: Path) -> dict[str, str]:
+    return {p.id: p.state for p in plan_of(path).pieces}
+
+
+# --- the study file ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("change, fragments", [
+    ({"methods": {"geodt": {"model": "gdt"}}}, ["methods.geodt.model", "geodt, cdt, pdt"]),
+    ({"methods": {"geodt": {"model": "geodt", "overrides": ["model.prototypes"]}}},
+     ["methods.geodt.overrides[0]", "section.key=value"]),
+    ({"methods": {"geodt": {"model": "geodt", "overrides": ["train.seed=3"]}}},
+     ["methods.geodt.overrides[0]", "seeds"]),
+    ({"methods": {"geodt": {"model": "geodt", "overrides": ["model.foo=1"]}}},
+     ["methods.geodt", "model.foo: unknown setting for geodt"]),
+    ({"evaluation": {"episodes": "x"}}, ["evaluation.episodes", "expected an integer"]),
+    ({"evaluation": {"episods": 3}}, ["evaluation.episods", "unknown key"]),
+    ({"evaluation": {"sweep": {"costs": "5:1:3"}}}, ["evaluation.sweep.costs", "LO:HI:N"]),
+    ({"evaluation": {"seeds": [0, 0]}}, ["evaluation.seeds", "once"]),
+    ({"references": {"methods": ["cdt"]}}, ["references.methods[0]", "not a method"]),
+    ({"scale": ["train.steps=abc"]}, ["scale", "train.steps", "expected int"]),
+    ({"defaults": ["model.foo=1"]}, ["defaults", "model.foo"]),
+    ({"datasets": {"ball": {"manifest": "nope.yaml"}}}, ["datasets.ball.manifest", "no such"]),
+    ({"datasets": {"ball": {"manifest": "x", "collect": {"steps": 0}}}},
+     ["datasets.ball.collect.steps", ">= 1"]),
+    ({"methods": {"a/b": {"model": "geodt"}}}, ["methods.a/b", "a name is"]),
+    ({"resources": {"train_gpus": "two"}}, ["resources.train_gpus", "auto"]),
+    ({"report": {"lam": 2}}, ["report.lam", "[0, 1]"]),
+    ({"version": 2}, ["version", "version 1"]),
+    ({"seeds": []}, ["seeds", "at least one"]),
+])
+def test_a_bad_study_file_is_one_line_naming_the_key(tmp_path: Path, change: dict,
+                                                     fragments: list[str]) -> None:
+    path = tiny_study(tmp_path, **change)
+    cli_error(["study", "run", path, "--dry-run"], "tiny.yaml", *fragments)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_missing_study_file_and_bad_options(tmp_path: Path) -> None:
+    cli_error(["study", "status", tmp_path / "none.yaml"], "none.yaml", "no such study file")
+    path = tiny_study(tmp_path)
+    cli_error(["study", "run", path, "--jobs", "0"], "--jobs 0")
+    cli_error(["study", "run", path, "--backend", "slurm"], "--backend 'slurm'")
+
+
+def test_ray_backend_without_ray_is_one_line(tmp_path: Path, monkeypatch) -> None:
+    import study.launch as launch
+
+    real = launch.importlib.util.find_spec
+    monkeypatch.setattr(launch.importlib.util, "find_spec",
+                        lambda name, *a: None if name == "ray" else real(name, *a))
+    cli_error(["study", "run", tiny_study(tmp_path), "--backend", "ray"], "--backend ray",
+              "pip install 'geodt[ray]'")
+
+
+# --- the plan ------------------------------------------------------------------------------------
+
+
+def shipped_plan(name: str, folder: Path):
+    """The plan of a study file of the repository, its outputs and data moved to `folder` (so
+    that what this checkout has made does not change it)."""
+    path = REPO / "studies" / f"{name}.yaml"
+    raw = {**yaml.safe_load(path.read_text()), "out": str(folder / "runs" / name),
+           "data_root": str(folder / "data")}
+    return make_plan(parse_study(raw, path))
+
+
+def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
+    """The three study files of the repository plan the pieces they describe (a dry run)."""
+    monkeypatch.chdir(REPO)
+    printed = {}
+    for name in ("demo", "car", "paper"):
+        result = CliRunner().invoke(app, ["study", "run", f"studies/{name}.yaml", "--dry-run"])
+        assert result.exit_code == 0, result.output
+        printed[name] = result.output
+    assert "geodt train --manifest runs/demo/manifests/car.yaml --set model.name=cdt " \
+        "--set train.seed=0 --out runs/demo/car/cdt/seed=0" in printed["demo"]
+    assert "geodt dataset fetch OfflineBallRun-v0" in printed["paper"]
+    kinds = {name: [p.kind for p in shipped_plan(name, tmp_path).pieces]
+             for name in ("demo", "car", "paper")}
+    # demo: 2 collections, 1 data, (2 multi-task + 2 x 2 single-task) runs, their 6 evals,
+    # 2 sweeps (multi-task only), 1 report
+    assert [kinds["demo"].count(k) for k in ("collect", "data", "train", "eval", "sweep",
+                                             "report")] == [2, 1, 6, 6, 2, 1]
+    # car: 7 methods x 3 seeds + 3 references x 4 datasets x 1 seed
+    assert kinds["car"].count("train") == 7 * 3 + 3 * 4
+    assert (kinds["car"].count("fetch"), kinds["car"].count("collect")) == (2, 2)
+    # paper: two families, every run evaluated, sweeps of 3 methods x 3 seeds per family
+    assert kinds["paper"].count("train") == 2 * (7 * 3 + 3 * 4 * 3)
+    assert kinds["paper"].count("sweep") == 2 * 3 * 3
+    car = shipped_plan("car", tmp_path)
+    ablation = next(p for p in car.pieces if p.key == "car/geodt-no-prototype/seed=1")
+    assert ablation.config["run"]["model"]["prototypes"] == 0
+    assert ablation.config["run"]["train"]["seed"] == 1
+    assert ablation.config["run"]["train"]["steps"] == 20000
+    assert ablation.hash is None and ablation.note == "after data"  # data not there yet
+
+
+def test_hashes_follow_what_makes_each_piece(tmp_path: Path) -> None:
+    """The collect hash is known at once; the rest open until its dataset exists. With every
+    dataset given, a changed evaluation changes the eval hashes only, a changed scale the
+    runs' and everything after them."""
+    path = tiny_study(tmp_path)
+    plan = plan_of(path)
+    collect = plan.piece("collect ball-run")
+    assert collect.hash is not None and collect.config["thresholds"] == [5]
+    assert all(p.hash is None for p in plan.pieces if p.kind != "collect")
+    given = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}})
+
+    def hashes(**changes: object) -> dict[str, str]:
+        tiny_study(tmp_path, datasets={"ball": {"manifest": str(given.parent / "given.yaml")}},
+                   **changes)
+        return {p.id: p.hash for p in plan_of(given).pieces}
+
+    base = hashes()
+    assert all(base.values())
+    more_episodes = hashes(evaluation={**EVALUATION, "episodes": 2})
+    assert {k for k in base if base[k] != more_episodes[k]} == \
+        {"eval ball/geodt/seed=0", "report report"}
+    longer = hashes(scale=["train.steps=50"])  # the manifest the runs read holds the scale
+    assert {k for k in base if base[k] != longer[k]} == \
+        {"data ball", "train ball/geodt/seed=0", "eval ball/geodt/seed=0",
+         "sweep ball/geodt/seed=0", "report report"}
+    other_seed = hashes(methods={"geodt": {"model": "geodt", "seeds": [1]}})
+    assert "train ball/geodt/seed=1" in other_seed and other_seed["data ball"] == base["data ball"]
+    assert hashes() == base  # the same file, the same hashes
+
+
+def _complete(folder: Path) -> Path:
+    """The tiny study's manifest with both datasets given (no collection)."""
+    data = folder / "data"
+    run = data / "ball-run.hdf5"
+    if not run.exists():
+        io.write(run, record_random_episodes("SafetyBallRun-v0", 2, seed=2))
+    raw = yaml.safe_load((folder / "ball.yaml").read_text())
+    os.environ["GEODT_DATA"] = str(data)
+    try:
+        raw["datasets"][0] = entry_for_file(run, "ball-run").to_dict()
+    finally:
+        del os.environ["GEODT_DATA"]
+    path = folder / "given.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def test_a_failed_piece_is_reported_and_its_dependents_wait(tmp_path: Path) -> None:
+    """A dataset whose recorded hash is wrong fails the data piece (exit 1, the reason named);
+    the runs after it are not started."""
+    tiny_study(tmp_path)
+    manifest = _complete(tmp_path)
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"][1]["content_hash"] = "0" * 64
+    manifest.write_text(yaml.safe_dump(raw, sort_keys=False))
+    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(manifest)}})
+    result = CliRunner().invoke(app, ["study", "run", str(path)])
+    assert result.exit_code == 1, result.output
+    assert "FAILED data ball: exit 2" in result.stderr
+    assert "ball-circle.content_hash" in result.stderr
+    assert not (tmp_path / "runs" / "ball" / "geodt").exists()
+    attempt = read_json(tmp_path / "runs" / "manifests" / "ball.attempt.json")
+    assert attempt["exit"] == 2
+    assert states(path)["data ball"] == MISSING
+
+
+def test_a_locked_piece_is_running(tmp_path: Path) -> None:
+    """A piece whose lock another process holds shows as running, and status says so."""
+    path = tiny_study(tmp_path)
+    collect = plan_of(path).piece("collect ball-run")
+    lock = collect.records.lock
+    lock.parent.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time\n"
+        f"f = open({str(lock)!r}, 'ab'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+        "print('held', flush=True); time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert states(path)["collect ball-run"] == RUNNING
+        status = study_status(plan_of(path))
+        assert status.counts[RUNNING] == 1
+    finally:
+        holder.kill()
+        holder.wait()
+    assert states(path)["collect ball-run"] == MISSING
+
+
+# --- end to end ----------------------------------------------------------------------------------
+
+
+def _records(folder: Path) -> dict[str, dict]:
+    return {str(p.relative_to(folder)): read_json(p) for p in sorted(folder.rglob("*.done.json"))}
+
+
+def _wait_until_gone(group: int, timeout: float = 30.0) -> None:
+    """Wait until every process of a killed process group has exited (and let go its locks)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        alive = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == group and fields[0] != "Z":
+                alive.append(stat)
+        if not alive:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"processes of group {group} still running")
+
+
+def test_kill_9_in_the_middle_then_the_same_command_finishes(tmp_path: Path) -> None:
+    path = tiny_study(tmp_path)
+    command = [sys.executable, "-m", "cli", "study", "run", str(path), "--jobs", "2"]
+    run_dir = tmp_path / "runs" / "ball" / "geodt" / "seed=0"
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and not (run_dir / "last.pt").exists():
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)  # the study and the training run it started
+    proc.wait()
+    _wait_until_gone(proc.pid)
+    assert (run_dir / "last.pt").exists() and not (run_dir / "train.done.json").exists()
+    before = _records(tmp_path)
+    assert {Path(k).name for k in before} == {"collect.done.json", "ball.done.json"}
+    assert states(path)["train ball/geodt/seed=0"] == MISSING
+
+    resumed = CliRunner().invoke(app, command[3:])  # the same command
+    assert resumed.exit_code == 0, resumed.output
+    after = _records(tmp_path)
+    assert {k: after[k] for k in before} == before  # nothing finished was made again
+    log = (run_dir / "train.log").read_text()
+    assert log.count("$ geodt train") == 2 and log.count("--resume") == 1
+    assert after["runs/ball/geodt/seed=0/train.done.json"]["attempts"] == 2
+    steps = [int(line.split(",")[0]) for line in (run_dir / "train.csv").read_text()
+             .splitlines()[1:]]
+    assert steps == list(range(10, TRAIN_STEPS + 1, 10))  # each logged step once
+    collect_log = (tmp_path / "data" / "collect" / "ball-run" / "collect.log").read_text()
+    assert collect_log.count("$ geodt collect") == 1
+
+    evaluation = json.loads((run_dir / "eval" / "eval.json").read_text())
+    assert set(evaluation["tasks"]) == {"SafetyBallRun-v0", "SafetyBallCircle-v0"}
+    assert all(len(t["episodes"]) == 1 for t in evaluation["tasks"].values())
+    sweep = json.loads((run_dir / "eval" / "sweep.json").read_text())
+    assert [p["target_cost"] for p in sweep["tasks"]["SafetyBallRun-v0"]["points"]] == [0, 10]
+    report = (tmp_path / "runs" / "report" / "report.md").read_text()
+    assert "| GeoDT |" in report
+    assert all(p.state == DONE for p in plan_of(path).pieces)
+
+    again = CliRunner().invoke(app, ["study", "run", str(path)])
+    assert again.exit_code == 0 and "0 piece(s) made" in again.output
+    assert _records(tmp_path) == after
+    status = CliRunner().invoke(app, ["study", "status", str(path)])
+    assert status.exit_code == 0 and "nothing left to make" in status.output
+    assert status.output.count(" done ") == 6
+
+    # Another report option: the report's marker no longer matches; refused, then forced.
+    changed = tiny_study(tmp_path, report={"lam": 0.25})
+    refused = CliRunner().invoke(app, ["study", "run", str(changed)])
+    one_error_line(refused, "report report", "--force")
+    assert states(changed)["report report"] == STALE
+    forced = CliRunner().invoke(app, ["study", "run", str(changed), "--force"])
+    assert forced.exit_code == 0, forced.output
+    final = _records(tmp_path)
+    report_marker = "runs/report/report.done.json"
+    assert final[report_marker]["hash"] == plan_of(changed).piece("report report").hash
+    assert "--lam 0.25" in final[report_marker]["command"]
+    assert {k: v for k, v in final.items() if k != report_marker} == \
+        {k: v for k, v in after.items() if k != report_marker}
+    assert "nothing left to make" in summary_line(study_status(plan_of(changed)))
+
+
+@pytest.mark.skipif(__import__("importlib").util.find_spec("ray") is None,
+                    reason="Ray is not installed (pip install 'geodt[ray]')")
+def test_ray_backend_runs_the_same_pieces(tmp_path: Path) -> None:
+    """The pieces run as Ray tasks (in Ray's worker processes) and record the same way."""
+    tiny_study(tmp_path)
+    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}},
+                      scale=["train.steps=20", "train.batch_size=8", "train.log_every=10",
+                             "train.eval_every=10", "train.checkpoint_every=10"],
+                      evaluation={"episodes": 1, "seeds": [0], "envs": 1})
+    result = CliRunner().invoke(app, ["study", "run", str(path), "--backend", "ray",
+                                      "--jobs", "2"])
+    assert result.exit_code == 0, result.output
+    assert all(p.state == DONE for p in plan_of(path).pieces)
+    data = read_json(tmp_path / "runs" / "manifests" / "ball.attempt.json")
+    assert data["pid"] != os.getpid()  # even the in-process piece ran in a Ray worker
+    assert "| GeoDT |" in (tmp_path / "runs" / "report" / "report.md").read_text()
