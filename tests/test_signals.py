@@ -35,6 +35,21 @@ INTERRUPTED = ("interrupted: finished files and committed work are kept, partial
                "(collect and train continue with --resume)")
 
 
+@pytest.fixture(autouse=True)
+def python_signal_dispositions() -> Iterator[None]:
+    """Python's own SIGINT handler and the default SIGTERM action for each test.
+
+    The runner may hand down others: a background job starts with SIGINT ignored (which its
+    child processes inherit), and an in-process Ray session installs a SIGTERM handler.
+    """
+    saved = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    signal.signal(signal.SIGINT, saved[0])
+    signal.signal(signal.SIGTERM, saved[1])
+
+
 def _left(folder: Path, name: str = "") -> list[str]:
     """What writes (of `name`, if given) left in `folder` (their inputs are kept elsewhere)."""
     return sorted(p.name for p in folder.iterdir() if name in p.name)
