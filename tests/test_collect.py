@@ -23,6 +23,7 @@ from dataset import io
 from dataset.model import concatenate
 from dataset.validate import validate_file
 from tests.conftest import one_error_line
+from tests.processes import live_members
 
 TINY = PPOSettings(n_steps=128, batch_size=128, n_epochs=2)
 
@@ -143,22 +144,9 @@ def test_an_interrupt_stops_every_run(tmp_path: Path, target: str) -> None:
     assert not any((out / "runs" / f"limit-{t}-seed-0" / "done.json").exists()
                    for t in (5, 10, 20))
     deadline = time.time() + 10
-    while time.time() < deadline and _live_members(proc.pid):
+    while time.time() < deadline and live_members(proc.pid):
         time.sleep(0.1)
-    assert _live_members(proc.pid) == []  # no worker is left running
-
-
-def _live_members(group: int) -> list[int]:
-    """Processes of a process group that are not zombies (from /proc)."""
-    members = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == group and fields[0] != "Z":
-            members.append(int(stat.parent.name))
-    return members
+    assert live_members(proc.pid) == []  # no worker is left running
 
 
 def test_sweep_merges_filters_and_summarizes(tmp_path: Path) -> None:

@@ -25,6 +25,7 @@ from study.records import read_json
 from study.spec import parse_study
 from study.status import study_status, summary_line
 from tests.conftest import cli_error, one_error_line
+from tests.processes import live_members
 
 REPO = Path(__file__).resolve().parent.parent
 TRAIN_STEPS = 400  # long enough (a few seconds) to be killed between two checkpoints
@@ -271,15 +272,7 @@ def _wait_until_gone(group: int, timeout: float = 30.0) -> None:
     """Wait until every process of a killed process group has exited (and let go its locks)."""
     deadline = time.time() + timeout
     while time.time() < deadline:
-        alive = []
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[2]) == group and fields[0] != "Z":
-                alive.append(stat)
-        if not alive:
+        if not live_members(group):
             return
         time.sleep(0.05)
     raise AssertionError(f"processes of group {group} still running")
