@@ -1,21 +1,37 @@
-# The Car family: its four datasets (DSRL's Run and Circle are fetched, Reach and Gather
-# collected), GeoDT, CDT and Prompt-DT with 3 seeds each, the four Table 2 ablations of GeoDT,
-# Table 1's step-based baselines (BCQ-L, CPQ, BC-All, BC-Safe), the single-task references of
-# TSRS, and evaluation with 3 seeds x 10 episodes at kappa.
-# geodt study run studies/car.yaml --jobs 4          (or --backend ray, on RAY_ADDRESS if set)
+# The Car family: its four collected datasets (docs/datasets.md; DSRL's Run and Circle files
+# cannot be fetched here), GeoDT, CDT and Prompt-DT with 3 seeds each, the four Table 2 ablations
+# of GeoDT, Table 1's step-based baselines (BCQ-L, CPQ, BC-All, BC-Safe), the single-task
+# references of TSRS, and evaluation with 3 seeds x 10 episodes at kappa. Results: docs/results.md.
+#   GEODT_DATA=/path/to/data geodt study run studies/car.yaml --jobs 2
+# (the data root holds the four Car datasets of manifests/collected.yaml, each made by its
+# command in docs/datasets.md; --backend ray runs on RAY_ADDRESS if set)
 version: 1
 name: car
 description: Car Run, Circle, Reach and Gather; Table 1 and Table 2 methods, TSRS references.
 
 datasets:
   car:
-    manifest: manifests/car.yaml   # pending datasets: fetched (DSRL ids) or collected
-    collect: {}                    # the collector's defaults: 1M steps per run, per-task thresholds
+    manifest: manifests/collected.yaml
+    ids: [car-run, car-circle, car-reach, car-gather]
 
-scale:                             # Table 5's model and batch, a fifth of its steps
-  - train.steps=20000
-  - train.batch_size=512
-  - train.learning_rate=0.0001
+# The scale fits the whole study (45 runs, their evaluations and the budget sweep) into about
+# 3 hours of a 2-core CPU machine: Table 5's models (and their heads, 8/8/1) at half the width
+# (64) and 2 of the 3 layers, a context and prompt of 10 (CDT's Table 5 context), batch 64 and
+# 3000 steps: 192k samples per run, 0.4% of Table 5's 100k x 512. Every method gets the same steps and batch; the
+# Transformers the learning rate below (5e-4, for the smaller batch), the step-based ones
+# OSRL's per-part rates. No checkpoint is chosen: every run is evaluated at its last step.
+defaults:
+  - model.embed_dim=64
+  - model.n_layers=2
+  - model.context=10
+  - prompt.length=10
+scale:
+  - train.steps=3000
+  - train.batch_size=64
+  - train.learning_rate=0.0005
+  - train.log_every=100
+  - train.checkpoint_every=500
+  - train.eval_every=3000            # one held-out (or, for BCQ-L / CPQ, rollout) score, at the end
 
 methods:
   geodt: {model: geodt}
@@ -27,7 +43,7 @@ methods:
   geodt-no-decomposition: {model: geodt, overrides: [model.decomposition=false]}
   geodt-no-lgeo: {model: geodt, overrides: [model.lambda_geo=0]}
   # Table 1's step-based baselines (docs/model.md): they read single transitions, ignore the
-  # Transformer width settings above, and choose best.pt by rollouts (train.select=rollout)
+  # Transformer width settings above
   bcql: {model: bcql}
   cpq: {model: cpq}
   bc-all: {model: bc_all}
@@ -38,10 +54,17 @@ references:                        # each method on each dataset alone, for TSRS
   methods: [geodt, cdt, pdt]
   seeds: [0]
 
-evaluation:                        # at (r_max, kappa) of each task
+evaluation:                        # at (r_max, kappa) of each task, the last checkpoint
   episodes: 10
   seeds: [0, 1, 2]
   envs: 20
+  checkpoint: last
+  sweep:                           # Figure 3: the zero-shot budget sweep of GeoDT and CDT
+    costs: "0:40:5"
+    episodes: 4
+    seeds: [0]
+    envs: 20
+    methods: [geodt, cdt]
 
 report:
   format: both

@@ -41,6 +41,7 @@ from dataset.manifest import (
     DATA_ROOT_ENV,
     DatasetEntry,
     Manifest,
+    PendingEntry,
     data_root,
     parse_manifest,
     read_manifest_text,
@@ -149,7 +150,7 @@ def read_family_manifest(study: Study, family: Family) -> Manifest:
 
 def _family_pieces(study: Study, family: Family, root: Path) -> list[Piece]:
     manifest = read_family_manifest(study, family)
-    entries = manifest.ordered_entries()
+    entries = family_entries(study, family, manifest)
     if not entries:
         raise StudyError(study.path, f"datasets.{family.name}.manifest",
                          f"{family.manifest} lists no datasets")
@@ -169,6 +170,22 @@ def _family_pieces(study: Study, family: Family, root: Path) -> list[Piece]:
             pieces += _train_pieces(study, family, study.method(name), sections, data, one,
                                     entry.id)
     return pieces
+
+
+def family_entries(study: Study, family: Family,
+                   manifest: Manifest) -> list[DatasetEntry | PendingEntry]:
+    """The manifest's entries the family trains on: those `ids` names (in the manifest's
+    order), or every entry; an id the manifest lacks is a `StudyError` naming it."""
+    entries = manifest.ordered_entries()
+    if family.ids is None:
+        return entries
+    listed = [e.id for e in entries]
+    for i, dataset_id in enumerate(family.ids):
+        if dataset_id not in listed:
+            raise StudyError(study.path, f"datasets.{family.name}.ids[{i}]",
+                             f"{dataset_id!r} is not in {family.manifest}; it lists "
+                             f"{', '.join(listed)}")
+    return [e for e in entries if e.id in family.ids]
 
 
 def _identity(entry: dict[str, Any]) -> dict[str, Any]:

@@ -75,7 +75,14 @@ class Family:
 
     manifest: Path
     collect: CollectSettings = field(default_factory=CollectSettings)
+    ids: list[str] | None = None  # the manifest's datasets this family trains on; None: all
     name: str = ""
+
+    def checks(self) -> list[tuple[bool, str, str]]:
+        """(ok, key, what is expected) for each value check."""
+        ids = self.ids or []
+        return [(self.ids is None or len(ids) > 0, "ids", "expected a non-empty list or null"),
+                (len(set(ids)) == len(ids), "ids", "each dataset id may appear once")]
 
 
 @dataclass(frozen=True)

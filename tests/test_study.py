@@ -101,6 +101,8 @@ def states(path: Path) -> dict[str, str]:
     ({"datasets": {"ball": {"manifest": "nope.yaml"}}}, ["datasets.ball.manifest", "no such"]),
     ({"datasets": {"ball": {"manifest": "x", "collect": {"steps": 0}}}},
      ["datasets.ball.collect.steps", ">= 1"]),
+    ({"datasets": {"ball": {"manifest": "x", "ids": []}}}, ["datasets.ball.ids", "non-empty"]),
+    ({"datasets": {"ball": {"manifest": "x", "ids": ["a", "a"]}}}, ["datasets.ball.ids", "once"]),
     ({"methods": {"a/b": {"model": "geodt"}}}, ["methods.a/b", "a name is"]),
     ({"resources": {"train_gpus": "two"}}, ["resources.train_gpus", "auto"]),
     ({"report": {"lam": 2}}, ["report.lam", "[0, 1]"]),
@@ -148,6 +150,23 @@ def test_ray_backend_without_ray_is_one_line(tmp_path: Path, monkeypatch) -> Non
               "pip install 'geodt[ray]'")
 
 
+def test_ids_pick_the_family_datasets(tmp_path: Path) -> None:
+    """`datasets.F.ids` trains on those datasets of the manifest alone (nothing is collected for
+    the others); an id the manifest lacks is one line naming it and the ids it has."""
+    tiny_study(tmp_path)
+    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(tmp_path / "ball.yaml"),
+                                                   "ids": ["ball-circle"]}})
+    plan = plan_of(path)
+    assert [p.kind for p in plan.pieces].count("collect") == 0
+    data = plan.piece("data ball")
+    assert [e["id"] for e in data.extra["entries"]] == ["ball-circle"]
+    assert plan.piece("train ball/geodt/seed=0").hash is not None  # nothing left to collect
+    tiny_study(tmp_path, datasets={"ball": {"manifest": str(tmp_path / "ball.yaml"),
+                                            "ids": ["ball-circle", "ball-gather"]}})
+    cli_error(["study", "run", path, "--dry-run"], "tiny.yaml", "datasets.ball.ids[1]",
+              "'ball-gather' is not in", "ball-run, ball-circle")
+
+
 # --- the plan ------------------------------------------------------------------------------------
 
 
@@ -179,7 +198,7 @@ def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
                                              "report")] == [2, 1, 6, 6, 2, 1]
     # car: 11 methods (7 Transformer ones, 4 step-based) x 3 seeds + 3 references x 4 datasets
     assert kinds["car"].count("train") == 11 * 3 + 3 * 4
-    assert (kinds["car"].count("fetch"), kinds["car"].count("collect")) == (2, 2)
+    assert (kinds["car"].count("fetch"), kinds["car"].count("collect")) == (0, 0)  # collected
     # paper: two families, every run evaluated, sweeps of 3 methods x 3 seeds per family
     assert kinds["paper"].count("train") == 2 * (11 * 3 + 3 * 4 * 3)
     assert kinds["paper"].count("sweep") == 2 * 3 * 3
@@ -190,8 +209,10 @@ def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
     assert bcql.config["run"]["model"]["name"] == "bcql"
     assert bcql.config["run"]["train"]["select"] == "rollout"
     assert ablation.config["run"]["train"]["seed"] == 1
-    assert ablation.config["run"]["train"]["steps"] == 20000
-    assert ablation.hash is None and ablation.note == "after data"  # data not there yet
+    assert ablation.config["run"]["train"]["steps"] == 3000
+    assert [e["id"] for e in car.piece("data car").extra["entries"]] == \
+        ["car-run", "car-reach", "car-gather", "car-circle"]  # collected.yaml's order
+    assert ablation.note == "after data"
 
 
 def test_hashes_follow_what_makes_each_piece(tmp_path: Path) -> None:
