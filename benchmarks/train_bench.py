@@ -280,16 +280,16 @@ def ensure_peer_h5py(python: Path) -> str:
     return ""
 
 
-def write_peer_spec(data: Any) -> Path:
-    """The data OSRL's pipeline reads: each task's HDF5 file and its train-split episodes (the
-    rows our sampler draws from), and the padded state dim."""
+def write_peer_spec(data: Any, path: Path = PEER_SPEC) -> Path:
+    """The data OSRL's pipeline reads, written to `path`: each task's HDF5 file and its
+    train-split episodes (the rows our sampler draws from), and the padded state dim."""
     spec = {"state_dim": data.state_dim, "files": [
         {"path": str(task.entry.resolved_path()),
          "episodes": [[int(s), int(n)] for s, n in zip(task.train.starts, task.train.lengths,
                                                        strict=True)]}
         for task in data.tasks]}
-    PEER_SPEC.write_text(json.dumps(spec))
-    return PEER_SPEC
+    path.write_text(json.dumps(spec))
+    return path
 
 
 def run_peer_script(python: Path, script: Path, options: list[str], threads: int) -> dict:
