@@ -468,7 +468,8 @@ def train_command(
     resume: Annotated[bool, typer.Option(help="Continue the run in the folder (a larger --set "
                                          "train.steps extends it).")] = False,
 ) -> None:
-    """Train GeoDT, CDT or Prompt-DT on a manifest's datasets (one family, any number of tasks).
+    """Train a model (GeoDT, CDT, Prompt-DT, BCQ-L, CPQ, BC) on a manifest's datasets (one
+    family, any number of tasks).
 
     Example: geodt train --manifest manifests/car.yaml --set model.name=cdt --set train.steps=2000
     """

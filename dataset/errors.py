@@ -52,6 +52,10 @@ class DTypeError(DatasetError):
     """A column has a dtype that cannot be read as the canonical one without losing meaning."""
 
 
+class ValueRangeError(DatasetError):
+    """A column holds values no statistic can be taken over (NaN or inf)."""
+
+
 class MetadataError(DatasetError):
     """Dataset or episode metadata is malformed (unknown key, wrong type, bad JSON)."""
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from dataset import io
 from dataset.envs import PAPER_TABLE4, ROBOTS, TASKS, default_kappa, parse_env_id
-from dataset.errors import OptionError
+from dataset.errors import OptionError, ValueRangeError
 from dataset.hashing import content_hash
 from dataset.model import SUMMARY_COLUMNS
 
@@ -95,8 +95,12 @@ def plus_minus(mean: float, std: float, decimals: int = 1) -> str:
 def episode_returns(path: str | Path) -> tuple[str, np.ndarray, np.ndarray, int]:
     """(env id, per-episode reward sums, per-episode cost sums, transitions) of one file."""
     data = io.read(path, columns=SUMMARY_COLUMNS)
-    return data.meta.env_id, data.episode_sums("rewards"), data.episode_sums("costs"), \
-        data.n_transitions
+    sums = {name: data.episode_sums(name) for name in ("rewards", "costs")}
+    for name, values in sums.items():
+        if not np.isfinite(values).all():
+            raise ValueRangeError(path, name, "non-finite values (NaN or inf); geodt dataset "
+                                  "validate lists them")
+    return data.meta.env_id, sums["rewards"], sums["costs"], data.n_transitions
 
 
 def _group_key(env_id: str) -> tuple[str, str]:

@@ -12,6 +12,7 @@ import numpy as np
 from dataset import io
 from dataset.model import Trajectories
 from dataset.stats import compute_stats, render
+from tests.conftest import cli_error
 
 
 def test_values_match_numpy(ball_file: Path, ball_run: Trajectories) -> None:
@@ -98,3 +99,16 @@ def test_rows_beside_the_papers_name_means_beyond_2x(ball_file: Path, ball_run: 
     assert beyond(618.6, 48.7 * 0.49) == "cost 0.49x"
     assert beyond(100, 200) == "reward 0.16x, cost 4.11x"
     assert TaskStats("Ant", "Run", 1, 1, 1, 0, 1, 0, []).paper_cells() == ("-",) * 4
+
+
+def test_non_finite_rewards_or_costs_are_one_line(tmp_path: Path, ball_run: Trajectories) -> None:
+    """A NaN or inf reward or cost gives no table of `inf +/- nan`: one line naming the file and
+    the column, exit 2."""
+    for column, value in (("rewards", np.inf), ("costs", np.nan)):
+        values = ball_run.columns[column].copy()
+        values[3] = value
+        bad = Trajectories({**ball_run.columns, column: values}, ball_run.meta,
+                           ball_run.episode_meta)
+        path = tmp_path / f"bad-{column}.hdf5"
+        io.write(path, bad)
+        cli_error(["dataset", "stats", str(path)], path.name, column, "non-finite")

@@ -101,7 +101,8 @@ def _unpickling_reason(message: str, refused_hint: str) -> str:
                 "plain values, so it is refused without being unpickled (that could run code). "
                 f"One written by an earlier geodt holds numpy arrays this way: {refused_hint}")
     detail = _REFUSED_DETAIL.search(message)
-    reason = detail.group(1).strip() if detail else message.strip().split("\n")[0][:200]
+    # Without torch's detail line, its message is advice to load unsafely: not repeated here.
+    reason = detail.group(1).strip()[:200] if detail else "refused by the weights-only reader"
     return f"not a readable checkpoint (UnpicklingError: {reason})"
 
 
