@@ -25,6 +25,7 @@ defaults:
   - model.n_layers=2
   - model.context=10
   - prompt.length=10
+  - train.gradient_diagnostic=true   # Table 3: per-task gradient conflict, every 500 steps
 scale:
   - train.steps=3000
   - train.batch_size=64
