@@ -129,10 +129,26 @@ class TaskResult:
     cost: float
     cost_std: float
     episodes: int
+    # (reward, cost) mean of each run pooled here, in the order the runs were read
+    run_means: tuple[tuple[float, float], ...] = ()
 
     @property
     def safe(self) -> bool:
         return metrics.is_safe(self.cost)
+
+    @property
+    def seed_std(self) -> tuple[float, float] | None:
+        """Population std over the pooled runs (training seeds) of their mean reward and cost;
+        None for a single run."""
+        return seed_spread(self.run_means)
+
+
+def seed_spread(means: Sequence[tuple[float, float]]) -> tuple[float, float] | None:
+    """Population std of per-run (reward, cost) means; None for fewer than two runs."""
+    if len(means) < 2:
+        return None
+    reward, cost = np.asarray(means, np.float64).std(axis=0)
+    return float(reward), float(cost)
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,7 +235,8 @@ def _task_result(file: Path, data: dict[str, Any], name: str) -> TaskResult:
     episodes = _field(file, data, ("tasks", name, "episodes"), list)
     if not episodes:
         raise MetadataError(file, f"tasks.{name}.episodes", "expected at least one episode")
-    return TaskResult(robot, task, *stats, episodes=len(episodes))
+    return TaskResult(robot, task, *stats, episodes=len(episodes),
+                      run_means=((stats[0], stats[2]),))
 
 
 def _checked_header(file: Path, data: Any, schema: str) -> str:
@@ -348,7 +365,8 @@ def pool(results: Sequence[TaskResult]) -> TaskResult:
     counts = [r.episodes for r in results]
     reward = pool_groups([r.reward for r in results], [r.reward_std for r in results], counts)
     cost = pool_groups([r.cost for r in results], [r.cost_std for r in results], counts)
-    return TaskResult(results[0].robot, results[0].task, *reward, *cost, episodes=sum(counts))
+    return TaskResult(results[0].robot, results[0].task, *reward, *cost, episodes=sum(counts),
+                      run_means=tuple(m for r in results for m in r.run_means))
 
 
 def cells(runs: Iterable[EvalRun]) -> dict[CellKey, TaskResult]:
@@ -428,24 +446,44 @@ def _best_rewards(table_cells: dict[CellKey, TaskResult]) -> dict[tuple[str, str
     return {column: _fmt(value) for column, value in best.items()}
 
 
-def _result_cells(result: TaskResult | None, best: str | None, with_std: bool) -> list[Cell]:
+# What a task cell's ± shows: the std over all pooled episodes, over the training seeds, or none.
+EPISODES, SEEDS = "episodes", "seeds"
+
+
+def _result_cells(result: TaskResult | None, best: str | None, spread: str | None) -> list[Cell]:
     if result is None:
         return [Cell(DASH), Cell(DASH)]
     mark = "safe" if result.safe else "unsafe"
     reward_mark = "best" if result.safe and _fmt(result.reward) == best else mark
-    reward = _fmt(result.reward, std=result.reward_std if with_std else None)
-    cost = _fmt(result.cost, std=result.cost_std if with_std else None)
+    stds = (result.reward_std, result.cost_std) if spread == EPISODES else \
+        result.seed_std if spread == SEEDS else None
+    reward = _fmt(result.reward, std=stds[0] if stds else None)
+    cost = _fmt(result.cost, std=stds[1] if stds else None)
     return [Cell(reward, reward_mark), Cell(cost, mark)]
 
 
-def _averages(results: Sequence[TaskResult]) -> list[Cell]:
+def _averages(results: Sequence[TaskResult], spread: str | None = None) -> list[Cell]:
+    """Mean over the tasks of reward and cost; with `spread` SEEDS, ± the std over the runs of
+    each run's own average (when every task pooled the same number of runs, which then line
+    up: the runs were read in one order)."""
     if not results:
         return [Cell(DASH), Cell(DASH)]
-    return [Cell(_fmt(float(np.mean([r.reward for r in results])), 3)),
-            Cell(_fmt(float(np.mean([r.cost for r in results])), 3))]
+    stds = None
+    if spread == SEEDS and len({len(r.run_means) for r in results}) == 1:
+        per_run = np.mean([r.run_means for r in results], axis=0)
+        stds = seed_spread([tuple(m) for m in per_run])
+    return [Cell(_fmt(float(np.mean([r.reward for r in results])), 3,
+                      stds[0] if stds else None)),
+            Cell(_fmt(float(np.mean([r.cost for r in results])), 3,
+                      stds[1] if stds else None))]
 
 
-def task_table(title: str, table_cells: dict[CellKey, TaskResult], with_std: bool,
+def seed_spread_shown(table_cells: dict[CellKey, TaskResult]) -> str | None:
+    """SEEDS when some cell pools several runs (training seeds), else None."""
+    return SEEDS if any(r.seed_std is not None for r in table_cells.values()) else None
+
+
+def task_table(title: str, table_cells: dict[CellKey, TaskResult], spread: str | None,
                note: str = "") -> Table:
     """Rows = methods; columns = robot, task (Reward, Cost), then the average of the row."""
     labels = sorted({k[0] for k in table_cells}, key=_label_order)
@@ -457,8 +495,8 @@ def task_table(title: str, table_cells: dict[CellKey, TaskResult], with_std: boo
         gaps = gaps or None in found
         row = [Cell(label)]
         for column, result in zip(columns, found, strict=True):
-            row += _result_cells(result, best.get(column), with_std)
-        rows.append(row + _averages([r for r in found if r is not None]))
+            row += _result_cells(result, best.get(column), spread)
+        rows.append(row + _averages([r for r in found if r is not None], spread))
     if gaps:
         note = f"{note} {DASH} = no result; a row's average covers the task columns it has."
     robots = list(dict.fromkeys(robot for robot, _ in columns))
@@ -487,14 +525,18 @@ def _n_note(runs: Sequence[EvalRun]) -> str:
 
 
 def table1(runs: Sequence[EvalRun]) -> Table | None:
-    """Table 1: GeoDT, CDT and PDT trained on several tasks at once."""
+    """Table 1: every model (GeoDT, the Transformer and step-based baselines) trained on several
+    tasks at once, GeoDT's ablations left to Table 2."""
     table_cells, chosen = multi_task_cells(r for r in runs if r.n >= 2
                                            and r.label in MODELS.values())
     if not chosen:
         return None
+    spread = seed_spread_shown(table_cells)
     note = ("Normalized reward and cost of one policy trained on all the tasks of its robot "
-            f"({_n_note(chosen)} tasks trained), averaged over evaluation episodes.")
-    return task_table("Table 1: multi-task performance", table_cells, False, note)
+            f"({_n_note(chosen)} tasks trained), averaged over evaluation episodes"
+            + (" and training seeds; ± population std over the training seeds (of each seed's "
+               "mean)." if spread else "."))
+    return task_table("Table 1: multi-task performance", table_cells, spread, note)
 
 
 def table2(runs: Sequence[EvalRun]) -> Table | None:
@@ -504,16 +546,21 @@ def table2(runs: Sequence[EvalRun]) -> Table | None:
     if len(labels) < 2:
         return None
     robots = sorted({k[1] for k in table_cells}, key=ROBOTS.index)
+    spread = seed_spread_shown(table_cells)
     rows = []
     for label in labels:
         row = [Cell(label)]
         for robot in robots:
-            row += _averages([v for k, v in table_cells.items() if k[:2] == (label, robot)])
-        rows.append(row + _averages([v for k, v in table_cells.items() if k[0] == label]))
+            row += _averages([v for k, v in table_cells.items() if k[:2] == (label, robot)],
+                             spread)
+        rows.append(row + _averages([v for k, v in table_cells.items() if k[0] == label],
+                                    spread))
     groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
     headers = ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
     note = ("Averages of normalized reward and cost over each robot's tasks and over all tasks; "
-            f"every variant trained under the same multi-task protocol ({_n_note(chosen)}).")
+            f"every variant trained under the same multi-task protocol ({_n_note(chosen)})"
+            + ("; ± population std over the training seeds of each seed's average." if spread
+               else "."))
     return Table("Table 2: ablations of GeoDT", headers, rows, groups, note)
 
 
@@ -604,7 +651,8 @@ def single_task_tables(runs: Sequence[EvalRun]) -> list[Table]:
         if subset:
             tables.append(task_table(
                 f"Single-task performance on {robot.capitalize()} (Tables 12-15 layout)", subset,
-                True, "Mean ± population std over all evaluation episodes (and training seeds)."))
+                EPISODES, "Mean ± population std over all evaluation episodes (and training "
+                "seeds)."))
     return tables
 
 

@@ -25,7 +25,8 @@ defaults:
   - model.n_layers=2
   - model.context=10
   - prompt.length=10
-  - train.gradient_diagnostic=true   # Table 3: per-task gradient conflict, every 500 steps
+  - train.gradient_diagnostic=true   # Table 3: per-task gradient conflict, at 10 points
+  - train.diagnostic_every=300
 scale:
   - train.steps=3000
   - train.batch_size=64

@@ -224,6 +224,27 @@ def test_training_seeds_are_pooled(tmp_path: Path) -> None:
     assert "GeoDT: runs pooled under this label differ in alpha (1.0, 2.0)." in text
 
 
+def test_multi_task_tables_show_the_spread_over_training_seeds(tmp_path: Path) -> None:
+    """Tables 1 and 2 with several training seeds: each cell the mean ± the population std of
+    the seeds' means, each average ± the std of the seeds' own averages."""
+    seeds = {0: {("car", "run"): (0.90, 0.50), ("car", "circle"): (0.60, 0.20)},
+             1: {("car", "run"): (1.00, 0.70), ("car", "circle"): (0.40, 0.40)}}
+    runs = [write_eval(tmp_path, f"geodt{seed}", "geodt", results, seed=seed)
+            for seed, results in seeds.items()]
+    runs += [write_eval(tmp_path, f"noproto{seed}", "geodt", results, seed=seed, prototypes=0)
+             for seed, results in seeds.items()]
+    text = render_markdown(build_report(report.load_runs(runs)))
+    # run: means 0.95 / 0.60, seed stds 0.05 / 0.10; circle: 0.50 / 0.30, stds 0.10 / 0.10;
+    # seed averages (0.75, 0.35) and (0.70, 0.55): 0.725 +/- 0.025, 0.450 +/- 0.100
+    assert markdown_row(text, "GeoDT", "Table 1: multi-task performance") == \
+        "| GeoDT | ***0.95 +/- 0.05*** | **0.60 +/- 0.10** | ***0.50 +/- 0.10*** | " \
+        "**0.30 +/- 0.10** | 0.725 +/- 0.025 | 0.450 +/- 0.100 |"
+    assert "population std over the training seeds" in text
+    assert markdown_row(text, "GeoDT w/o prototype", "Table 2: ablations of GeoDT") == \
+        "| GeoDT w/o prototype | 0.725 +/- 0.025 | 0.450 +/- 0.100 | 0.725 +/- 0.025 | " \
+        "0.450 +/- 0.100 |"
+
+
 def test_pooling_weighs_every_episode_alike() -> None:
     # run A: episodes 0.8, 1.0 (mean 0.9, std 0.1); run B: 1.0, 1.0, 1.0, 1.4 (mean 1.1,
     # std sqrt(0.03)); all six: mean 6.2 / 6 = 31/30, std that of the six values
