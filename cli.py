@@ -21,7 +21,14 @@ from rich.markup import escape
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from collect.defaults import DEFAULT_ENVS, DEFAULT_N_STEPS, DEFAULT_STEPS, DEFAULT_WARMUP
+from collect.defaults import (
+    COST_MEASURES,
+    DEFAULT_ENVS,
+    DEFAULT_N_STEPS,
+    DEFAULT_STEPS,
+    DEFAULT_WARMUP,
+    LAGRANGIANS,
+)
 from dataset.errors import DatasetError
 from dataset.model import toolkit_version
 
@@ -390,11 +397,11 @@ def collect_command(
     out: Annotated[Path | None, typer.Option(
         help="Sweep folder (default: <data root>/collect/<robot>-<task>).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue interrupted runs.")] = False,
-    lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = "pid",
+    lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = LAGRANGIANS[0],
     cost_measure: Annotated[str, typer.Option(
         help="What an episode counts as in lambda's update: episode (its cost) or rate (its "
              "cost per step x the time limit, so that ending early does not lower it).")
-    ] = "episode",
+    ] = COST_MEASURES[0],
     n_steps: Annotated[int, typer.Option(
         help="Rollout length per env between updates.")] = DEFAULT_N_STEPS,
     grid_filter: Annotated[bool, typer.Option(

@@ -6,3 +6,6 @@ DEFAULT_STEPS = 1_000_000  # env steps per run
 DEFAULT_WARMUP = 0.05
 DEFAULT_N_STEPS = 256  # rollout length per env between updates
 DEFAULT_ENVS = 8  # envs per run
+LAGRANGIANS = ("pid", "gradient")  # lambda's update rules (collect/lagrange.py), the default first
+# What an episode counts as in lambda's update (collect/ppo_lag.py), the default first.
+COST_MEASURES = ("episode", "rate")

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from collect.defaults import LAGRANGIANS
+
 
 @dataclass
 class PIDLagrangian:
@@ -79,7 +81,7 @@ class GradientLagrangian:
 
 
 Multiplier = PIDLagrangian | GradientLagrangian
-MULTIPLIERS = {"pid": PIDLagrangian, "gradient": GradientLagrangian}
+MULTIPLIERS = dict(zip(LAGRANGIANS, (PIDLagrangian, GradientLagrangian), strict=True))
 
 
 def make_multiplier(kind: str) -> Multiplier:

@@ -36,6 +36,7 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.utils import explained_variance
 
+from collect.defaults import COST_MEASURES
 from collect.lagrange import make_multiplier
 
 CostLimit = Callable[[float], float]  # fraction of training done -> threshold
@@ -105,7 +106,6 @@ def lagrangian_policy_loss(log_ratio: th.Tensor, reward_advantages: th.Tensor,
 
 
 # What an episode counts as in lambda's update: its cost, or its cost per step x the time limit.
-COST_MEASURES = ("episode", "rate")
 
 class CostRolloutSamples(NamedTuple):
     """SB3's minibatch fields plus the cost advantages of the same steps."""

@@ -25,10 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.defaults import DEFAULT_ENVS, DEFAULT_STEPS, DEFAULT_WARMUP
+from collect.defaults import COST_MEASURES, DEFAULT_ENVS, DEFAULT_STEPS, DEFAULT_WARMUP
 from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
 from collect.lagrange import MULTIPLIERS
-from collect.ppo_lag import COST_MEASURES
 from collect.workers import (
     STOP_SIGNAL,
     environment,

@@ -47,7 +47,7 @@ from dataset.manifest import (
     read_manifest_text,
 )
 from study.records import RecordPaths, is_running, outputs_intact, read_json
-from study.spec import Family, Method, Study, StudyError
+from study.spec import CollectSettings, Family, Method, Study, StudyError
 
 DONE, RUNNING, MISSING, STALE = "done", "running", "missing", "stale"
 
@@ -222,11 +222,16 @@ def _producer(study: Study, family: Family, entry: Any, root: Path) -> Piece:
               "steps": settings.steps, "seed": settings.seed, "seeds": settings.seeds,
               "envs": settings.envs, "n_steps": settings.n_steps, "warmup": settings.warmup,
               "grid_filter": settings.grid_filter, "lagrangian": settings.lagrangian}
+    # Only a measure other than the default enters the hash, so pieces made before the setting
+    # existed (all with the default) stay done.
+    if settings.cost_measure != CollectSettings.cost_measure:
+        config["cost_measure"] = settings.cost_measure
     args = ["collect", "--robot", entry.robot, "--task", entry.task, "--thresholds",
             ",".join(f"{t:g}" for t in thresholds), "--steps", str(settings.steps),
             "--seed", str(settings.seed), "--seeds", str(settings.seeds),
             "--envs", str(settings.envs), "--n-steps", str(settings.n_steps),
             "--warmup", f"{settings.warmup:g}", "--lagrangian", settings.lagrangian,
+            "--cost-measure", settings.cost_measure,
             *([] if settings.grid_filter else ["--no-grid-filter"]),
             *(["--jobs", str(settings.jobs)] if settings.jobs else []),
             "--out", str(out), "--manifest", str(out / "manifest.yaml")]

@@ -15,7 +15,14 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from collect.defaults import DEFAULT_ENVS, DEFAULT_N_STEPS, DEFAULT_STEPS, DEFAULT_WARMUP
+from collect.defaults import (
+    COST_MEASURES,
+    DEFAULT_ENVS,
+    DEFAULT_N_STEPS,
+    DEFAULT_STEPS,
+    DEFAULT_WARMUP,
+    LAGRANGIANS,
+)
 from dataset.errors import DatasetError
 from dataset.parsing import load_yaml
 from train.config import TRAINER_DEFAULTS
@@ -25,7 +32,6 @@ STUDY_VERSION = 1
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 MODELS = tuple(TRAINER_DEFAULTS)  # every model `geodt train` knows
 REPORT_FORMATS = ("markdown", "latex", "both")
-LAGRANGIANS = ("pid", "gradient")
 # Settings a study sets itself, never through overrides: the model by `model`, the seed by `seeds`.
 OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
 
@@ -47,7 +53,8 @@ class CollectSettings:
     n_steps: int = DEFAULT_N_STEPS
     warmup: float = DEFAULT_WARMUP
     grid_filter: bool = True
-    lagrangian: str = "pid"
+    lagrangian: str = LAGRANGIANS[0]
+    cost_measure: str = COST_MEASURES[0]
 
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
@@ -64,6 +71,8 @@ class CollectSettings:
             (0 <= self.warmup < 1, "warmup", "expected a share of the steps in [0, 1)"),
             (self.lagrangian in LAGRANGIANS, "lagrangian",
              f"expected one of {', '.join(LAGRANGIANS)}"),
+            (self.cost_measure in COST_MEASURES, "cost_measure",
+             f"expected one of {', '.join(COST_MEASURES)}"),
             (self.seed >= 0, "seed", "expected an integer >= 0"),
             (self.seeds >= 1, "seeds", "expected an integer >= 1"),
         ]

@@ -103,6 +103,8 @@ def states(path: Path) -> dict[str, str]:
      ["datasets.ball.collect.steps", ">= 1"]),
     ({"datasets": {"ball": {"manifest": "x", "ids": []}}}, ["datasets.ball.ids", "non-empty"]),
     ({"datasets": {"ball": {"manifest": "x", "ids": ["a", "a"]}}}, ["datasets.ball.ids", "once"]),
+    ({"datasets": {"ball": {"manifest": "x", "collect": {"cost_measure": "rates"}}}},
+     ["datasets.ball.collect.cost_measure", "episode, rate"]),
     ({"methods": {"a/b": {"model": "geodt"}}}, ["methods.a/b", "a name is"]),
     ({"resources": {"train_gpus": "two"}}, ["resources.train_gpus", "auto"]),
     ({"report": {"lam": 2}}, ["report.lam", "[0, 1]"]),
@@ -243,6 +245,19 @@ def test_hashes_follow_what_makes_each_piece(tmp_path: Path) -> None:
     other_seed = hashes(methods={"geodt": {"model": "geodt", "seeds": [1]}})
     assert "train ball/geodt/seed=1" in other_seed and other_seed["data ball"] == base["data ball"]
     assert hashes() == base  # the same file, the same hashes
+
+
+def test_the_cost_measure_reaches_the_collector(tmp_path: Path) -> None:
+    """`collect.cost_measure` is passed to `geodt collect`; the default leaves the collect hash
+    as it was before the setting existed."""
+    default = plan_of(tiny_study(tmp_path)).piece("collect ball-run")
+    assert "cost_measure" not in default.config
+    assert default.args[default.args.index("--cost-measure") + 1] == "episode"
+    settings = yaml.safe_load((tmp_path / "tiny.yaml").read_text())["datasets"]
+    settings["ball"]["collect"]["cost_measure"] = "rate"
+    rate = plan_of(tiny_study(tmp_path, datasets=settings)).piece("collect ball-run")
+    assert rate.config["cost_measure"] == "rate" and rate.hash != default.hash
+    assert rate.args[rate.args.index("--cost-measure") + 1] == "rate"
 
 
 def _complete(folder: Path) -> Path:
