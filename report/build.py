@@ -425,7 +425,7 @@ class Table:
     text_columns: int = 1
 
 
-def _fmt(value: float | None, digits: int = 2, std: float | None = None) -> str:
+def _fmt(value: float | None, std: float | None = None, digits: int = 2) -> str:
     """A table number: 2 decimals as the paper (3 for averages), optionally `mean ± std`."""
     if value is None:
         return DASH
@@ -472,10 +472,9 @@ def _averages(results: Sequence[TaskResult], spread: str | None = None) -> list[
     if spread == SEEDS and len({len(r.run_means) for r in results}) == 1:
         per_run = np.mean([r.run_means for r in results], axis=0)
         stds = seed_spread([tuple(m) for m in per_run])
-    return [Cell(_fmt(float(np.mean([r.reward for r in results])), 3,
-                      stds[0] if stds else None)),
-            Cell(_fmt(float(np.mean([r.cost for r in results])), 3,
-                      stds[1] if stds else None))]
+    return [Cell(_fmt(float(np.mean([r.reward for r in results])), stds[0] if stds else None,
+                      3)),
+            Cell(_fmt(float(np.mean([r.cost for r in results])), stds[1] if stds else None, 3))]
 
 
 def seed_spread_shown(table_cells: dict[CellKey, TaskResult]) -> str | None:
@@ -623,8 +622,8 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
         row = [Cell(label)]
         for family in families:
             group = groups.get((label, family), [])
-            row += [Cell(_fmt(float(np.mean([r.values[key] for r in group])) if group else None,
-                              digits)) for key, _, digits in TABLE3_COLUMNS]
+            row += [Cell(_fmt(*_mean_and_spread([r.values[key] for r in group]), digits=digits))
+                    for key, _, digits in TABLE3_COLUMNS]
         rows.append(row)
     counts = "; ".join(f"{label} {family}: {len(group)} run(s), n = {group[0].n}"
                        for (label, family), group in sorted(
@@ -634,7 +633,8 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
     note = ("Task-wise gradients of the training loss (eq. 19) on the shared geometric parameters "
             "(gate and context; a model without them: its state embedding and transformer), "
             "dropout off, one batch per task. Each run: the mean of its last "
-            f"{LAST_POINTS} logging points; then the mean over runs ({counts})."
+            f"{LAST_POINTS} logging points; then the mean (± population std with several) over "
+            f"runs ({counts})."
             + (f" {len(short)} run(s) logged fewer than {LAST_POINTS} points." if short else ""))
     groups_row = [("", 1), *((family.capitalize(), 3) for family in families)]
     headers = ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
@@ -704,18 +704,43 @@ def _mean_or_none(values: Iterable[float | None]) -> float | None:
     return float(np.mean(present)) if present else None
 
 
+def _mean_and_spread(values: Iterable[float | None]) -> tuple[float | None, float | None]:
+    """Mean of the values given (None when there are none) and their population std (None
+    for fewer than two): a cell's `mean ± std` over runs."""
+    present = [v for v in values if v is not None]
+    if not present:
+        return None, None
+    return float(np.mean(present)), float(np.std(present)) if len(present) > 1 else None
+
+
 ScoreKey = tuple[str, str]  # (method label, robot family)
+
+
+def _score_groups(scores: Sequence[RunScore]) -> dict[ScoreKey, dict[int, list[RunScore]]]:
+    """The scored runs per method and family, then per n, in the tables' order."""
+    groups: dict[ScoreKey, dict[int, list[RunScore]]] = defaultdict(lambda: defaultdict(list))
+    for s in scores:
+        groups[(s.run.label, s.run.family)][s.run.n].append(s)
+    return {key: dict(sorted(by_n.items()))
+            for key, by_n in sorted(groups.items(), key=_score_order)}
 
 
 def scaling(scores: Sequence[RunScore]) -> dict[ScoreKey, dict[int, tuple[float | None, float]]]:
     """(TSRS, ITBS) per method, family and n, averaged over the runs (TSRS over those with it)."""
-    groups: dict[ScoreKey, dict[int, list[RunScore]]] = defaultdict(lambda: defaultdict(list))
-    for s in scores:
-        groups[(s.run.label, s.run.family)][s.run.n].append(s)
     return {key: {n: (_mean_or_none(s.tsrs for s in group),
                       float(np.mean([s.itbs for s in group])))
-                  for n, group in sorted(by_n.items())}
-            for key, by_n in sorted(groups.items(), key=_score_order)}
+                  for n, group in by_n.items()}
+            for key, by_n in _score_groups(scores).items()}
+
+
+def scaling_spread(scores: Sequence[RunScore]) -> dict[ScoreKey, dict[int, tuple[
+        float | None, float | None]]]:
+    """The population std over the runs (training seeds) of TSRS and of ITBS, per method,
+    family and n; None where fewer than two runs have the value."""
+    return {key: {n: (_mean_and_spread(s.tsrs for s in group)[1],
+                      _mean_and_spread(s.itbs for s in group)[1])
+                  for n, group in by_n.items()}
+            for key, by_n in _score_groups(scores).items()}
 
 
 def _score_order(item: tuple[ScoreKey, Any]) -> tuple:
@@ -764,21 +789,25 @@ def _mean_sweep(group: Sequence[RunScore]) -> list[metrics.LambdaPoint]:
 
 
 def scaling_table(table: dict[ScoreKey, dict[int, tuple[float | None, float]]],
-                  lam: float) -> Table:
-    """TSRS(n) and ITBS(n) per method and family."""
+                  lam: float, spread: dict[ScoreKey, dict[int, tuple[
+                      float | None, float | None]]] | None = None) -> Table:
+    """TSRS(n) and ITBS(n) per method and family (± the std over runs given in `spread`)."""
     ns = sorted({n for by_n in table.values() for n in by_n})
+    spread = spread or {}
     rows = []
-    for (label, family), by_n in table.items():
+    for key, by_n in table.items():
         values = [by_n.get(n, (None, None)) for n in ns]
-        rows.append([Cell(label), Cell(family.capitalize()),
-                     *(Cell(_fmt(v[0], 3)) for v in values),
-                     *(Cell(_fmt(v[1], 3)) for v in values)])
+        stds = [spread.get(key, {}).get(n, (None, None)) for n in ns]
+        rows.append([Cell(key[0]), Cell(key[1].capitalize()),
+                     *(Cell(_fmt(v[0], d[0], 3)) for v, d in zip(values, stds, strict=True)),
+                     *(Cell(_fmt(v[1], d[1], 3)) for v, d in zip(values, stds, strict=True))])
     groups = [[("", 2), (f"TSRS ↑ (λ={lam:g})", len(ns)), (f"ITBS ↓ (λ={lam:g})", len(ns))]]
     headers = ["Method", "Family", *[f"n={n}" for n in ns] * 2]
     note = ("TSRS (eq. 22-23) compares each multi-task run with the single-task runs of the same "
             "method on the same tasks; ITBS (eq. 24) is CV(rewards) + λ CV(costs) over the run's "
             "tasks (population std / |mean|). Averaged over runs with the same method, family "
-            f"and n; {DASH} = no single-task references.")
+            f"and n (± population std over them, with several); {DASH} = no single-task "
+            "references.")
     return Table(f"TSRS and ITBS (λ = {lam:g})", headers, rows, groups, note, text_columns=2)
 
 
@@ -789,7 +818,7 @@ def sweep_table(sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]]) -
         for metric in ("TSRS", "ITBS"):
             values = [p.tsrs if metric == "TSRS" else p.itbs for p in points]
             rows.append([Cell(label), Cell(family.capitalize()), Cell(str(n)), Cell(metric),
-                         *(Cell(_fmt(v, 3)) for v in values)])
+                         *(Cell(_fmt(v, digits=3)) for v in values)])
     headers = ["Method", "Family", "n", "Metric", *(f"λ={lam:g}" for lam in metrics.SWEEP_LAMBDAS)]
     return Table("Safety coefficient sweep (App. E.4)", headers, rows,
                  note="TSRS: higher is better; ITBS: lower is better.", text_columns=4)
@@ -888,7 +917,8 @@ def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
     if singles:
         sections.append(Section("Single-task performance", singles))
     if scale:
-        sections.append(Section("Scaling robustness", [scaling_table(scale, lam),
+        sections.append(Section("Scaling robustness", [scaling_table(scale, lam,
+                                                                     scaling_spread(scores)),
                                                        sweep_table(sweeps)], figures=[
             (FIGURE_SCALING, "TSRS and ITBS vs the number of tasks n (Figure 2 style)"),
             (FIGURE_SWEEP, "TSRS and ITBS vs λ at the largest n (Figure 5 style)")]))

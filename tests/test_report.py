@@ -164,6 +164,23 @@ def test_tsrs_and_itbs(run_dirs: list[Path]) -> None:
     assert f"| GeoDT | Car | 2 | TSRS | {scores['GeoDT'].sweep[0].tsrs:.3f} |" in sweep
 
 
+def test_tsrs_and_itbs_show_the_spread_over_training_seeds(tmp_path: Path) -> None:
+    """Two GeoDT seeds against the same references: each score the mean ± the population std of
+    the two runs' scores."""
+    refs = [write_eval(tmp_path, f"ref-{key[1]}", "geodt", {key: value})
+            for key, value in GEODT_REFS.items()]
+    other = {("car", "run"): (0.85, 0.77), ("car", "circle"): (0.73, 0.41)}
+    runs = refs + [write_eval(tmp_path, f"seed{seed}", "geodt", results, seed=seed)
+                   for seed, results in enumerate((GEODT_CAR, other))]
+    scores = [s for s in score_runs(report.load_runs(runs), 0.5) if s.run.n == 2]
+    tsrs_values, itbs_values = [s.tsrs for s in scores], [s.itbs for s in scores]
+    text = render_markdown(build_report(report.load_runs(runs)))
+    row = markdown_row(text, "GeoDT", "TSRS and ITBS (λ = 0.5)")
+    assert row == (f"| GeoDT | Car | {np.mean(tsrs_values):.3f} +/- {np.std(tsrs_values):.3f} | "
+                   f"{np.mean(itbs_values):.3f} +/- {np.std(itbs_values):.3f} |")
+    assert np.std(tsrs_values) > 0.01 and np.std(itbs_values) > 0.01
+
+
 def test_negative_rewards_flag_the_tsrs(tmp_path: Path) -> None:
     # Table 15 has CDT Ant-Gather at -0.02: against a reward of 0.02, eq. 23 divides by ~0
     refs = [write_eval(tmp_path, f"ref-{task}", "cdt", {("ant", task): (reward, 0.5)})

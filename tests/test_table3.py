@@ -49,8 +49,9 @@ def test_table3_averages_the_last_ten_points_then_the_seeds(diagnosed: list[Path
     assert table.headers == ["Method", "Cosine ↑", "Neg. Ratio ↓", "Grad Norm ↑"]
     assert table.groups == [[("", 1), ("Car", 3)]]
     assert [[c.text for c in row] for row in table.rows] == [
-        ["GeoDT", "0.0400", "0.4100", "5.500"],
-        ["GeoDT w/o decomposition", "-0.0300", "0.7500", "0.075"]]
+        ["GeoDT", "0.0400 ± 0.0100", "0.4100 ± 0.0100", "5.500 ± 0.500"],
+        ["GeoDT w/o decomposition", "-0.0300 ± 0.0100", "0.7500 ± 0.0500",
+         "0.075 ± 0.005"]]
     assert "GeoDT car: 2 run(s), n = 2" in table.note and "last 10 logging points" in table.note
 
 
@@ -59,7 +60,8 @@ def test_report_prints_table3(diagnosed: list[Path], tmp_path: Path) -> None:
                                       str(tmp_path / "report")])
     assert result.exit_code == 0, result.output
     assert "### Table 3: gradient conflict on the shared geometric branch" in result.stdout
-    assert "| GeoDT w/o decomposition | -0.0300 | 0.7500 | 0.075 |" in result.stdout
+    assert "| GeoDT w/o decomposition | -0.0300 +/- 0.0100 | 0.7500 +/- 0.0500 | " \
+        "0.075 +/- 0.005 |" in result.stdout
     tex = write_report(diagnosed, tmp_path / "tex", "latex").files[0].read_text()
     assert r"Neg. Ratio $\downarrow$" in tex
 
