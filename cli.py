@@ -590,6 +590,9 @@ def report_command(
     fmt: Annotated[str, typer.Option("--format", help="markdown, latex or both.")] = "markdown",
     lam: Annotated[float, typer.Option(help="Safety coefficient lambda of TSRS and ITBS "
                                        "(eq. 22, 24), in [0, 1].")] = 0.5,
+    with_paper: Annotated[bool, typer.Option(
+        "--paper", help="Print the paper's Tables 1-3 (its numbers for the same methods and "
+                        "columns) after ours.")] = False,
 ) -> None:
     """Paper-style tables (Tables 1-3, 12-15), TSRS/ITBS and their figures from eval results.
 
@@ -602,7 +605,7 @@ def report_command(
     """
     from report.build import write_report
 
-    written = write_report(run_dirs, out, fmt, lam)
+    written = write_report(run_dirs, out, fmt, lam, with_paper)
     print(written.markdown)
     for path in written.files:
         plain(f"wrote {path}", highlight=False)

@@ -48,6 +48,7 @@ from evaluate.runner import (
     SWEEP_SCHEMA,
     check_destination,
 )
+from report import paper
 from train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
 from train.models.geodt import GeoDTConfig
 
@@ -523,11 +524,15 @@ def _n_note(runs: Sequence[EvalRun]) -> str:
     return "; ".join(parts)
 
 
+def _table1_cells(runs: Sequence[EvalRun]) -> tuple[dict[CellKey, TaskResult], list[EvalRun]]:
+    """Table 1's cells and runs: every model's multi-task runs but GeoDT's ablations."""
+    return multi_task_cells(r for r in runs if r.n >= 2 and r.label in MODELS.values())
+
+
 def table1(runs: Sequence[EvalRun]) -> Table | None:
     """Table 1: every model (GeoDT, the Transformer and step-based baselines) trained on several
     tasks at once, GeoDT's ablations left to Table 2."""
-    table_cells, chosen = multi_task_cells(r for r in runs if r.n >= 2
-                                           and r.label in MODELS.values())
+    table_cells, chosen = _table1_cells(runs)
     if not chosen:
         return None
     spread = seed_spread_shown(table_cells)
@@ -561,6 +566,43 @@ def table2(runs: Sequence[EvalRun]) -> Table | None:
             + ("; ± population std over the training seeds of each seed's average." if spread
                else "."))
     return Table("Table 2: ablations of GeoDT", headers, rows, groups, note)
+
+
+PAPER_NOTE = "The paper's numbers for the methods and columns above (report/paper.py)."
+
+
+def paper_table1(runs: Sequence[EvalRun]) -> Table | None:
+    """The paper's Table 1 rows for the methods and task columns of our Table 1."""
+    ours, _ = _table1_cells(runs)
+    columns = {key[1:] for key in ours}
+    labels = {key[0] for key in ours}
+    table_cells = {(label, *column): TaskResult(*column, reward, 0.0, cost, 0.0, episodes=1)
+                   for label, row in paper.TABLE1.items() if label in labels
+                   for column, (reward, cost) in row.items() if column in columns}
+    if not table_cells:
+        return None
+    return task_table("Table 1 in the paper", table_cells, None, PAPER_NOTE)
+
+
+def paper_table2(runs: Sequence[EvalRun]) -> Table | None:
+    """The paper's Table 2 rows for our Table 2's variants and robots; its overall average is
+    over the robots shown (the paper's own covers Car and Ball)."""
+    ours, _ = multi_task_cells(r for r in runs if r.n >= 2 and r.model == "geodt")
+    robots = sorted({k[1] for k in ours}, key=ROBOTS.index)
+    labels = sorted({k[0] for k in ours} & set(paper.TABLE2), key=_label_order)
+    if len({k[0] for k in ours}) < 2 or not labels:
+        return None
+    rows = []
+    for label in labels:
+        pairs = [paper.TABLE2[label].get(robot) for robot in robots]
+        shown = [pair for pair in pairs if pair is not None]
+        overall = tuple(float(np.mean(v)) for v in zip(*shown, strict=True)) if shown else None
+        rows.append([Cell(label), *(Cell(_fmt(pair[i] if pair else None, digits=3))
+                                    for pair in (*pairs, overall) for i in (0, 1))])
+    groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
+    headers = ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
+    return Table("Table 2 in the paper", headers, rows, groups,
+                 f"{PAPER_NOTE} Overall: over the robots shown.")
 
 
 # --- Table 3: gradient conflict (App. B.2) -----------------------------------------------------
@@ -640,6 +682,22 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
     headers = ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
     return Table("Table 3: gradient conflict on the shared geometric branch", headers, rows,
                  [groups_row], note)
+
+
+def paper_table3(runs: Sequence[GradientRun]) -> Table | None:
+    """The paper's Table 3 rows for the methods and families of our Table 3."""
+    groups = _gradient_groups(runs)
+    families = sorted({family for _, family in groups}, key=_family_order)
+    labels = sorted({label for label, _ in groups} & set(paper.TABLE3), key=_label_order)
+    if not labels:
+        return None
+    rows = [[Cell(label), *(Cell(_fmt(values[i] if values else None, digits=digits))
+                            for values in (paper.TABLE3[label].get(f) for f in families)
+                            for i, (_, _, digits) in enumerate(TABLE3_COLUMNS))]
+            for label in labels]
+    groups_row = [("", 1), *((family.capitalize(), 3) for family in families)]
+    headers = ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
+    return Table("Table 3 in the paper", headers, rows, [groups_row], PAPER_NOTE)
 
 
 def single_task_tables(runs: Sequence[EvalRun]) -> list[Table]:
@@ -902,17 +960,21 @@ class Report:
 
 def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
                  curves: Sequence[SweepCurve] = (),
-                 gradients: Sequence[GradientRun] = ()) -> Report:
+                 gradients: Sequence[GradientRun] = (), with_paper: bool = False) -> Report:
     """The tables, notes and figure data of a set of runs (and of their budget sweeps and
-    gradient diagnostics)."""
+    gradient diagnostics); `with_paper` puts the paper's Tables 1-3 after ours."""
     metrics.check_lambda(lam)
     scores = score_runs(runs, lam)
     scale, sweeps = scaling(scores), lambda_sweeps(scores)
-    performance = [t for t in (table1(runs), table2(runs)) if t is not None]
+    ours_and_paper = ((table1, paper_table1), (table2, paper_table2))
+    performance = [t for make, make_paper in ours_and_paper
+                   for t in (make(runs), make_paper(runs) if with_paper else None)
+                   if t is not None]
     sections = [Section("Multi-task performance", performance)] if performance else []
     conflict = table3(gradients)
     if conflict:
-        sections.append(Section("Gradient conflict (App. B.2)", [conflict]))
+        tables = [conflict, paper_table3(gradients) if with_paper else None]
+        sections.append(Section("Gradient conflict (App. B.2)", [t for t in tables if t]))
     singles = single_task_tables(runs)
     if singles:
         sections.append(Section("Single-task performance", singles))
@@ -1194,13 +1256,15 @@ class ReportOutput:
 
 
 def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
-                 fmt: str = "markdown", lam: float = metrics.DEFAULT_LAMBDA) -> ReportOutput:
-    """Read the runs' eval results; write report.md and/or report.tex and the PNGs to `out`."""
+                 fmt: str = "markdown", lam: float = metrics.DEFAULT_LAMBDA,
+                 with_paper: bool = False) -> ReportOutput:
+    """Read the runs' eval results; write report.md and/or report.tex and the PNGs to `out`
+    (`with_paper`: the paper's Tables 1-3 after ours)."""
     if fmt not in FORMATS:
         raise ValueError(f"--format: {fmt!r}; expected one of {', '.join(FORMATS)}")
     metrics.check_lambda(lam)
     runs = load_runs(run_dirs)
-    report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs))
+    report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs), with_paper)
     out = Path(out)
     markdown = render_markdown(report)
     check_destination(out, *report_files(report, fmt))  # before any file is written

@@ -70,6 +70,7 @@ evaluation:                        # at (r_max, kappa) of each task, the last ch
 
 report:
   format: both
+  paper: true                      # the paper's Tables 1-3 after ours
 
 resources:                         # --backend ray: per piece; a GPU per training run with CUDA
   cpus: 1

@@ -370,7 +370,7 @@ def _report_piece(study: Study, runs: list[Piece], evaluations: list[Piece]) -> 
     hashes = {p.id: p.hash for p in evaluations}
     inputs = None if any(h is None for h in hashes.values()) else hashes
     options = ["--out", str(folder), "--format", study.report.format,
-               "--lam", f"{study.report.lam:g}"]
+               "--lam", f"{study.report.lam:g}", *(["--paper"] if study.report.paper else [])]
     args = ["report", *(str(r.extra["folder"]) for r in runs), *options]
     return Piece("report", "report", RecordPaths(folder, "report"),
                  {"options": options, "runs": [r.key for r in runs]}, inputs,

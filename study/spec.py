@@ -173,6 +173,7 @@ class ReportSettings:
 
     format: str = "markdown"
     lam: float = 0.5
+    paper: bool = False  # the paper's Tables 1-3 after ours (`geodt report --paper`)
 
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""

@@ -125,6 +125,25 @@ def test_table1_values_and_marks(run_dirs: list[Path]) -> None:
     assert "***bold italic*** = best safe reward" in text
 
 
+def test_paper_tables_follow_ours(run_dirs: list[Path]) -> None:
+    """`--paper`: the paper's Tables 1 and 2 for the methods and columns of ours, after ours."""
+    runs = report.load_runs(run_dirs)
+    assert "in the paper" not in render_markdown(build_report(runs))
+    text = render_markdown(build_report(runs, with_paper=True))
+    title = "Table 1 in the paper"
+    assert text.index("### Table 1: multi-task") < text.index(f"### {title}") < \
+        text.index("### Table 2: ablations")
+    # the paper's Car Run and Circle values: GeoDT 0.95 / 0.77, 0.73 / 0.61; CDT 0.94 / 0.79,
+    # 0.68 / 0.56 (no PDT: this report has none)
+    assert markdown_row(text, "GeoDT", title) == \
+        "| GeoDT | ***0.95*** | **0.77** | ***0.73*** | **0.61** | 0.840 | 0.690 |"
+    assert markdown_row(text, "CDT", title) == \
+        "| CDT | **0.94** | **0.79** | **0.68** | **0.56** | 0.810 | 0.675 |"
+    assert "| PDT |" not in text.split(f"### {title}")[1].split("###")[0]
+    assert markdown_row(text, "GeoDT w/o prototype", "Table 2 in the paper") == \
+        "| GeoDT w/o prototype | 0.610 | 0.783 | 0.610 | 0.783 |"
+
+
 def test_table2_and_single_task_tables(run_dirs: list[Path]) -> None:
     text = render_markdown(build_report(report.load_runs(run_dirs)))
     title = "Table 2: ablations of GeoDT"

@@ -66,6 +66,15 @@ def test_report_prints_table3(diagnosed: list[Path], tmp_path: Path) -> None:
     assert r"Neg. Ratio $\downarrow$" in tex
 
 
+def test_the_papers_table3_follows_ours(diagnosed: list[Path], tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["report", *map(str, diagnosed), "--out",
+                                      str(tmp_path / "report"), "--paper"])
+    assert result.exit_code == 0, result.output
+    paper = result.stdout.split("### Table 3 in the paper")[1]
+    assert "| GeoDT w/o decomposition | -0.0300 | 0.7500 | 0.079 |" in paper
+    assert "| GeoDT | 0.0420 | 0.4113 | 5.386 |" in paper
+
+
 def test_runs_without_diagnostics_have_no_table3(tmp_path: Path) -> None:
     plain = write_eval(tmp_path, "geodt", "geodt", GEODT_CAR)
     assert "Table 3" not in write_report([plain], tmp_path / "report").markdown
