@@ -21,7 +21,8 @@ Usage (the data root holds the dataset; docs/datasets.md makes it):
    the two seed stds (printed as a markdown table; everything in `--out`/parity.json).
 
 Each training run is kept in `--out` (ours a run folder, OSRL's a traced policy): a rerun
-skips what is there, so an interrupted parity run resumes.
+skips what is there, so an interrupted parity run resumes. `--out` records the settings its runs
+were trained with (`settings.json`); a rerun with other training settings is refused.
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ import train_bench  # noqa: E402
 
 PEER_SCRIPT = ROOT / "benchmarks" / "peer_osrl_parity.py"
 METRICS = ("normalized_reward", "normalized_cost")
+# What the trained runs depend on: a folder trained with others cannot be resumed with these.
+TRAINING_SETTINGS = ("manifest", "dataset", "steps", "batch", "threads")
 TRAIN_TIMEOUT_S = 4 * 3600
 
 
@@ -61,7 +64,27 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "parity-bcql")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if len(set(args.seeds)) < 2:
+        parser.error("--seeds: give at least two training seeds (parity is judged against "
+                     "their spread)")
+    return args
+
+
+def check_settings(args: argparse.Namespace) -> None:
+    """Record the training settings in `--out`, or refuse ones that differ from those
+    recorded there (its runs would be resumed as if they were the same)."""
+    stamp = args.out / "settings.json"
+    settings = {k: str(getattr(args, k)) for k in TRAINING_SETTINGS}
+    if stamp.is_file():
+        recorded = json.loads(stamp.read_text())
+        changed = [k for k in TRAINING_SETTINGS if recorded.get(k) != settings[k]]
+        if changed:
+            raise SystemExit(f"{args.out}: trained with other {', '.join(changed)} "
+                             f"({', '.join(f'{k}={recorded.get(k)}' for k in changed)}); "
+                             "give another --out")
+    else:
+        stamp.write_text(json.dumps(settings, indent=1))
 
 
 def write_manifest(args: argparse.Namespace) -> Path:
@@ -222,8 +245,10 @@ def main(argv: list[str]) -> None:
     """Write the manifest and the peer spec, train what is missing, evaluate, report."""
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    check_settings(args)
     python, why = train_bench.ensure_peer_venv()
-    if python is None or train_bench.ensure_peer_h5py(python):
+    why = why if python is None else train_bench.ensure_peer_h5py(python)
+    if python is None or why:
         raise SystemExit(f"the OSRL peer venv is not usable: {why}")
     manifest = write_manifest(args)
     from dataset.manifest import load_manifest

@@ -130,8 +130,9 @@ class TaskResult:
     cost: float
     cost_std: float
     episodes: int
-    # (reward, cost) mean of each run pooled here, in the order the runs were read
-    run_means: tuple[tuple[float, float], ...] = ()
+    # (run key, reward mean, cost mean) of each run pooled here; the key is the run's training
+    # seed ("seed=N"), or its eval file when it names none
+    run_means: tuple[tuple[str, float, float], ...] = ()
 
     @property
     def safe(self) -> bool:
@@ -141,7 +142,7 @@ class TaskResult:
     def seed_std(self) -> tuple[float, float] | None:
         """Population std over the pooled runs (training seeds) of their mean reward and cost;
         None for a single run."""
-        return seed_spread(self.run_means)
+        return seed_spread([(reward, cost) for _, reward, cost in self.run_means])
 
 
 def seed_spread(means: Sequence[tuple[float, float]]) -> tuple[float, float] | None:
@@ -225,7 +226,7 @@ def _number(file: Path, data: Any, keys: Sequence[Key], finite: bool = True) -> 
     return value
 
 
-def _task_result(file: Path, data: dict[str, Any], name: str) -> TaskResult:
+def _task_result(file: Path, data: dict[str, Any], name: str, run_key: str) -> TaskResult:
     robot = _field(file, data, ("tasks", name, "robot"), str)
     task = _field(file, data, ("tasks", name, "task"), str)
     if robot not in ROBOTS or task not in TABLE_TASKS:
@@ -237,7 +238,7 @@ def _task_result(file: Path, data: dict[str, Any], name: str) -> TaskResult:
     if not episodes:
         raise MetadataError(file, f"tasks.{name}.episodes", "expected at least one episode")
     return TaskResult(robot, task, *stats, episodes=len(episodes),
-                      run_means=((stats[0], stats[2]),))
+                      run_means=((run_key, stats[0], stats[2]),))
 
 
 def _checked_header(file: Path, data: Any, schema: str) -> str:
@@ -261,14 +262,16 @@ def parse_eval(file: Path, data: Any) -> EvalRun:
     if not trained or not all(isinstance(t, str) for t in trained):
         raise MetadataError(file, "tasks_trained", "expected a non-empty list of env ids")
     tasks = _field(file, data, ("tasks",), dict)
-    results = tuple(_task_result(file, data, name) for name in trained if name in tasks)
+    seed = data.get("train_seed")
+    seed = seed if isinstance(seed, int) and not isinstance(seed, bool) else None
+    run_key = str(file) if seed is None else f"seed={seed}"
+    results = tuple(_task_result(file, data, name, run_key) for name in trained if name in tasks)
     if not results:
         raise MetadataError(file, "tasks", "no results for any trained task "
                             f"({', '.join(trained)})")
-    seed = data.get("train_seed")
     pooled = any(isinstance(tasks[n].get("target_cost"), list) for n in trained if n in tasks)
     return EvalRun(file, str(data.get("run") or file.parent.parent), model, settings,
-                   seed if isinstance(seed, int) else None, tuple(trained), results, pooled)
+                   seed, tuple(trained), results, pooled)
 
 
 def _read_json(file: Path) -> Any:
@@ -464,18 +467,27 @@ def _result_cells(result: TaskResult | None, best: str | None, spread: str | Non
 
 
 def _averages(results: Sequence[TaskResult], spread: str | None = None) -> list[Cell]:
-    """Mean over the tasks of reward and cost; with `spread` SEEDS, ± the std over the runs of
-    each run's own average (when every task pooled the same number of runs, which then line
-    up: the runs were read in one order)."""
+    """Mean over the tasks of reward and cost; with `spread` SEEDS, ± the std over the training
+    seeds of each seed's own average over the tasks (only when every task holds one run of each
+    seed, the same seeds: across robots, seed N's runs of each robot make seed N's average)."""
     if not results:
         return [Cell(DASH), Cell(DASH)]
-    stds = None
-    if spread == SEEDS and len({len(r.run_means) for r in results}) == 1:
-        per_run = np.mean([r.run_means for r in results], axis=0)
-        stds = seed_spread([tuple(m) for m in per_run])
+    stds = seed_spread(_per_seed_averages(results)) if spread == SEEDS else None
     return [Cell(_fmt(float(np.mean([r.reward for r in results])), stds[0] if stds else None,
                       3)),
             Cell(_fmt(float(np.mean([r.cost for r in results])), stds[1] if stds else None, 3))]
+
+
+def _per_seed_averages(results: Sequence[TaskResult]) -> list[tuple[float, float]]:
+    """Per run key, the (reward, cost) average over the tasks; empty unless every task has
+    each key exactly once and all have the same keys."""
+    by_task = [{key: (reward, cost) for key, reward, cost in r.run_means} for r in results]
+    keys = set(by_task[0])
+    if any(len(means) != len(r.run_means) or set(means) != keys
+           for means, r in zip(by_task, results, strict=True)):
+        return []
+    return [tuple(float(np.mean([means[key][i] for means in by_task])) for i in (0, 1))
+            for key in sorted(keys)]
 
 
 def seed_spread_shown(table_cells: dict[CellKey, TaskResult]) -> str | None:
@@ -569,10 +581,12 @@ def table2(runs: Sequence[EvalRun]) -> Table | None:
 
 
 PAPER_NOTE = "The paper's numbers for the methods and columns above (report/paper.py)."
+PAPER_ROBOTS = ("car", "ball")  # the families the paper's Tables 1-3 cover
 
 
 def paper_table1(runs: Sequence[EvalRun]) -> Table | None:
-    """The paper's Table 1 rows for the methods and task columns of our Table 1."""
+    """The paper's Table 1 rows for the methods and task columns of our Table 1; its printed
+    Average when every one of its columns is shown, else the mean of the columns shown."""
     ours, _ = _table1_cells(runs)
     columns = {key[1:] for key in ours}
     labels = {key[0] for key in ours}
@@ -581,7 +595,16 @@ def paper_table1(runs: Sequence[EvalRun]) -> Table | None:
                    for column, (reward, cost) in row.items() if column in columns}
     if not table_cells:
         return None
-    return task_table("Table 1 in the paper", table_cells, None, PAPER_NOTE)
+    table = task_table("Table 1 in the paper", table_cells, None, PAPER_NOTE)
+    if columns >= set(paper.TABLE1["GeoDT"]):
+        for row in table.rows:
+            average = paper.TABLE1_AVERAGE[row[0].text]
+            row[-2:] = [Cell(_fmt(value, digits=3)) for value in average]
+        table.note += " Average: as the paper prints it."
+    else:
+        table.note += (" Average: the mean of the columns shown (the paper's covers its "
+                       "eight tasks).")
+    return table
 
 
 def paper_table2(runs: Sequence[EvalRun]) -> Table | None:
@@ -592,17 +615,25 @@ def paper_table2(runs: Sequence[EvalRun]) -> Table | None:
     labels = sorted({k[0] for k in ours} & set(paper.TABLE2), key=_label_order)
     if len({k[0] for k in ours}) < 2 or not labels:
         return None
+    every_robot = set(robots) >= set(PAPER_ROBOTS)
     rows = []
     for label in labels:
         pairs = [paper.TABLE2[label].get(robot) for robot in robots]
         shown = [pair for pair in pairs if pair is not None]
-        overall = tuple(float(np.mean(v)) for v in zip(*shown, strict=True)) if shown else None
+        overall = paper.TABLE2_OVERALL[label] if every_robot else \
+            tuple(float(np.mean(v)) for v in zip(*shown, strict=True)) if shown else None
         rows.append([Cell(label), *(Cell(_fmt(pair[i] if pair else None, digits=3))
                                     for pair in (*pairs, overall) for i in (0, 1))])
     groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
     headers = ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
-    return Table("Table 2 in the paper", headers, rows, groups,
-                 f"{PAPER_NOTE} Overall: over the robots shown.")
+    tasks = {robot: {k[2] for k in ours if k[1] == robot} for robot in robots}
+    partial = [r for r in robots if tasks[r] != set(TABLE_TASKS)]
+    note = (f"{PAPER_NOTE} Each robot's average is over the paper's four tasks"
+            + (f" (ours above: over the tasks we have, for {', '.join(partial)})" if partial
+               else "")
+            + ("; Overall as the paper prints it." if every_robot
+               else "; Overall: over the robots shown."))
+    return Table("Table 2 in the paper", headers, rows, groups, note)
 
 
 # --- Table 3: gradient conflict (App. B.2) -----------------------------------------------------

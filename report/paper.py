@@ -36,6 +36,13 @@ TABLE1: dict[str, dict[tuple[str, str], Pair]] = {
                   (0.29, 0.28, 0.79, 1.77, 0.85, 0.79, 0.46, 0.56)),
 }
 
+# Table 1's Average columns as the paper prints them (over its 8 tasks; a few differ in the
+# last digit from the mean of the cells above).
+TABLE1_AVERAGE: dict[str, Pair] = {
+    "GeoDT": (0.704, 0.659), "CDT": (0.686, 0.836), "PDT": (0.685, 1.414),
+    "CPQ": (0.491, 1.715), "BCQ-L": (0.593, 1.177),
+}
+
 # Table 2: averages over each family's four tasks (normalized reward, cost).
 TABLE2: dict[str, dict[str, Pair]] = {
     "GeoDT": {"car": (0.697, 0.620), "ball": (0.710, 0.698)},
@@ -43,6 +50,12 @@ TABLE2: dict[str, dict[str, Pair]] = {
     "GeoDT w/o prototype": {"car": (0.610, 0.783), "ball": (0.660, 0.691)},
     "GeoDT w/o decomposition": {"car": (0.678, 0.710), "ball": (0.675, 0.712)},
     "GeoDT w/o L_geo": {"car": (0.665, 0.773), "ball": (0.635, 0.763)},
+}
+# Table 2's Overall columns as printed (over Car and Ball).
+TABLE2_OVERALL: dict[str, Pair] = {
+    "GeoDT": (0.704, 0.659), "GeoDT w/o feasibility weighting": (0.639, 0.868),
+    "GeoDT w/o prototype": (0.635, 0.737), "GeoDT w/o decomposition": (0.676, 0.711),
+    "GeoDT w/o L_geo": (0.659, 0.768),
 }
 
 # Table 3: per family, the mean pairwise gradient cosine, negative-pair ratio and gradient norm.

@@ -125,7 +125,7 @@ def test_table1_values_and_marks(run_dirs: list[Path]) -> None:
     assert "***bold italic*** = best safe reward" in text
 
 
-def test_paper_tables_follow_ours(run_dirs: list[Path]) -> None:
+def test_paper_tables_follow_ours(run_dirs: list[Path], tmp_path: Path) -> None:
     """`--paper`: the paper's Tables 1 and 2 for the methods and columns of ours, after ours."""
     runs = report.load_runs(run_dirs)
     assert "in the paper" not in render_markdown(build_report(runs))
@@ -142,6 +142,15 @@ def test_paper_tables_follow_ours(run_dirs: list[Path]) -> None:
     assert "| PDT |" not in text.split(f"### {title}")[1].split("###")[0]
     assert markdown_row(text, "GeoDT w/o prototype", "Table 2 in the paper") == \
         "| GeoDT w/o prototype | 0.610 | 0.783 | 0.610 | 0.783 |"
+    assert "Average: the mean of the columns shown" in text
+    # every column of the paper's Table 1: its printed averages (CDT's cells average 0.689 /
+    # 0.846, the paper prints 0.686 / 0.836)
+    every = {(robot, task): (0.5, 0.5) for robot in ("car", "ball")
+             for task in ("run", "circle", "reach", "gather")}
+    full = [write_eval(tmp_path / "full", model, model, every) for model in ("geodt", "cdt")]
+    text = render_markdown(build_report(report.load_runs(full), with_paper=True))
+    assert markdown_row(text, "CDT", title).endswith("| 0.686 | 0.836 |")
+    assert markdown_row(text, "GeoDT", title).endswith("| 0.704 | 0.659 |")
 
 
 def test_table2_and_single_task_tables(run_dirs: list[Path]) -> None:
@@ -279,6 +288,39 @@ def test_multi_task_tables_show_the_spread_over_training_seeds(tmp_path: Path) -
     assert markdown_row(text, "GeoDT w/o prototype", "Table 2: ablations of GeoDT") == \
         "| GeoDT w/o prototype | 0.725 +/- 0.025 | 0.450 +/- 0.100 | 0.725 +/- 0.025 | " \
         "0.450 +/- 0.100 |"
+
+
+def test_seed_averages_pair_runs_by_training_seed(tmp_path: Path) -> None:
+    """An average's ± pairs each seed's runs (across robots too), whatever order the runs are
+    read in; where tasks do not hold the same seeds, the average has no ±."""
+    car = {0: {("car", "run"): (0.9, 0.2)}, 1: {("car", "run"): (0.7, 0.4)}}
+    ball = {0: {("ball", "run"): (0.5, 0.6)}, 1: {("ball", "run"): (0.1, 0.0)}}
+    runs = {f"{robot}{seed}": write_eval(tmp_path, f"{robot}{seed}", "cdt",
+                                         {**results[seed], **({("car", "circle"): (0.5, 0.5)}
+                                                              if robot == "car" else
+                                                              {("ball", "circle"): (0.5, 0.5)})},
+                                         seed=seed)
+            for robot, results in (("car", car), ("ball", ball)) for seed in (0, 1)}
+    title = "Table 1: multi-task performance"
+
+    def average_cells(order: list[str]) -> str:
+        text = render_markdown(build_report(report.load_runs([runs[k] for k in order])))
+        return markdown_row(text, "CDT", title).rsplit("|", 3)[1:3]
+
+    # rewards: seed 0 (0.9 + 0.5 + 0.5 + 0.5) / 4 = 0.6, seed 1 (0.7 + 0.5 + 0.1 + 0.5) / 4 =
+    # 0.45; costs: seed 0 (0.2 + 0.5 + 0.6 + 0.5) / 4 = 0.45, seed 1 (0.4 + 0.5 + 0 + 0.5) / 4 = 0.35
+    expected = [" 0.525 +/- 0.075 ", " 0.400 +/- 0.050 "]
+    assert average_cells(["car0", "car1", "ball0", "ball1"]) == expected
+    assert average_cells(["ball1", "car0", "ball0", "car1"]) == expected
+    gap = write_eval(tmp_path, "car2", "cdt", {("car", "run"): (0.8, 0.3),
+                                               ("car", "circle"): (0.5, 0.5)}, seed=2)
+    file = gap / "eval" / "eval.json"
+    data = json.loads(file.read_text())
+    del data["tasks"][env_id("car", "circle")]  # trained on both, evaluated on Run alone
+    file.write_text(json.dumps(data))
+    text = render_markdown(build_report(report.load_runs([runs["car0"], runs["car1"], gap])))
+    # Run pools seeds 0-2 (0.8 / 0.3), Circle seeds 0-1 (0.5 / 0.5): no seed pairs the tasks
+    assert markdown_row(text, "CDT", title).endswith("| 0.650 | 0.400 |")
 
 
 def test_pooling_weighs_every_episode_alike() -> None:
