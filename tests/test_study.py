@@ -215,6 +215,8 @@ def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
     assert [e["id"] for e in car.piece("data car").extra["entries"]] == \
         ["car-run", "car-reach", "car-gather", "car-circle"]  # collected.yaml's order
     assert ablation.note == "after data"
+    assert "--paper" in car.piece("report report").args  # report.paper: true
+    assert "--paper" not in shipped_plan("demo", tmp_path).piece("report report").args
 
 
 def test_hashes_follow_what_makes_each_piece(tmp_path: Path) -> None:
