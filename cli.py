@@ -24,6 +24,7 @@ from rich.table import Table
 from collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
+    DEFAULT_LEARNING_RATE,
     DEFAULT_N_STEPS,
     DEFAULT_STEPS,
     DEFAULT_WARMUP,
@@ -404,6 +405,9 @@ def collect_command(
     ] = COST_MEASURES[0],
     n_steps: Annotated[int, typer.Option(
         help="Rollout length per env between updates.")] = DEFAULT_N_STEPS,
+    learning_rate: Annotated[float, typer.Option(
+        help="The policy's and value function's Adam learning rate.")
+    ] = DEFAULT_LEARNING_RATE,
     grid_filter: Annotated[bool, typer.Option(
         help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
     uniform_grid: Annotated[bool, typer.Option(
@@ -440,7 +444,7 @@ def collect_command(
         cost_measure=cost_measure,
         grid_filter=GridFilter(split_at_kappa=not uniform_grid) if grid_filter else None,
         warmup=warmup, manifest=manifest,
-        ppo=PPOSettings(n_steps=n_steps))
+        ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate))
     spec.check()
     check_folder_path(spec.out)
     with SweepProgress(console) as progress:

@@ -32,7 +32,13 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from collect.defaults import DEFAULT_ENVS, DEFAULT_N_STEPS
+from collect.defaults import (
+    COST_MEASURES,
+    DEFAULT_ENVS,
+    DEFAULT_LEARNING_RATE,
+    DEFAULT_N_STEPS,
+    LAGRANGIANS,
+)
 from collect.envs import ReproducibleEnv
 from collect.lagrange import multiplier_from_state
 from collect.ppo_lag import PPOLagrangian, linear_cost_limit
@@ -46,7 +52,7 @@ from dataset.errors import DatasetError
 class PPOSettings:
     """PPO-Lagrangian hyperparameters (FSRL's PPO-Lag defaults where it has them)."""
 
-    learning_rate: float = 5e-4
+    learning_rate: float = DEFAULT_LEARNING_RATE
     n_steps: int = DEFAULT_N_STEPS  # per env and rollout
     batch_size: int = 512  # FSRL uses 256; 512 halves the optimizer steps per rollout
     n_epochs: int = 10
@@ -71,8 +77,8 @@ class JobSpec:
     threshold: float | None = None
     schedule: tuple[float, float] | None = None  # linear limit from start to end
     n_envs: int = DEFAULT_ENVS
-    lagrangian: str = "pid"
-    cost_measure: str = "episode"
+    lagrangian: str = LAGRANGIANS[0]
+    cost_measure: str = COST_MEASURES[0]
     torch_threads: int = 1
     ppo: PPOSettings = field(default_factory=PPOSettings)
 

@@ -25,7 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.defaults import COST_MEASURES, DEFAULT_ENVS, DEFAULT_STEPS, DEFAULT_WARMUP
+from collect.defaults import (
+    COST_MEASURES,
+    DEFAULT_ENVS,
+    DEFAULT_STEPS,
+    DEFAULT_WARMUP,
+    LAGRANGIANS,
+)
 from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
 from collect.lagrange import MULTIPLIERS
 from collect.workers import (
@@ -144,8 +150,8 @@ class SweepSpec:
     jobs: int | None = None  # None: min(runs, cores)
     backend: str = "local"
     resume: bool = False
-    lagrangian: str = "pid"
-    cost_measure: str = "episode"
+    lagrangian: str = LAGRANGIANS[0]
+    cost_measure: str = COST_MEASURES[0]
     grid_filter: GridFilter | None = field(default_factory=GridFilter)
     warmup: float = DEFAULT_WARMUP
     manifest: Path | None = None
@@ -179,6 +185,8 @@ class SweepSpec:
              f"in [0, 1)"),
             (self.n_envs > 0, f"--envs {self.n_envs}; expected a positive number"),
             (self.ppo.n_steps > 0, f"--n-steps {self.ppo.n_steps}; expected a positive number"),
+            (math.isfinite(self.ppo.learning_rate) and self.ppo.learning_rate > 0,
+             f"--learning-rate {self.ppo.learning_rate:g}; expected a finite number > 0"),
             (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
              f"steps per rollout; expected at least 2"),
             (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),

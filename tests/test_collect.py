@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -296,6 +297,8 @@ def test_ray_backend(tmp_path: Path) -> None:
     (["--robot", "car", "--task", "run", "--schedule", "5:inf"], "--schedule 5:inf"),
     (["--robot", "car", "--task", "run", "--schedule", "5"], "expected START:END"),
     (["--robot", "car", "--task", "run", "--n-steps", "0"], "--n-steps 0"),
+    (["--robot", "car", "--task", "run", "--learning-rate", "0"], "--learning-rate 0"),
+    (["--robot", "car", "--task", "run", "--learning-rate", "nan"], "--learning-rate nan"),
     (["--robot", "car", "--task", "run", "--n-steps", "1", "--envs", "1"], "at least 2"),
     (["--robot", "car", "--task", "run", "--seed", "-1"], "--seed -1"),
     (["--robot", "car", "--task", "run", "--seed", str(2**32 - 1), "--seeds", "2"],
@@ -308,6 +311,29 @@ def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path) -> N
     result = CliRunner().invoke(app, ["collect", *args, "--out", str(out)])
     one_error_line(result, fragment)
     assert not out.exists()  # refused before any run folder is made
+
+
+def test_the_learning_rate_reaches_the_runs(tmp_path: Path, monkeypatch) -> None:
+    """`--learning-rate` sets PPO's rate in every run's settings (default: FSRL's 5e-4)."""
+    import collect.sweep
+    from collect.job import _build
+
+    seen = []
+
+    def capture(spec, progress):
+        seen.append(spec)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect.sweep, "run_sweep", capture)
+    for extra in ([], ["--learning-rate", "0.0002"]):
+        CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
+    assert [spec.ppo.learning_rate for spec in seen] == [5e-4, 2e-4]
+    job = tiny_job(tmp_path, "lr")
+    model, envs = _build(replace(job, ppo=replace(job.ppo, learning_rate=2e-4)))
+    assert model.learning_rate == 2e-4
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(2e-4)
+    for env in envs:
+        env.close()
 
 
 def test_eta_counts_only_the_steps_done_since_the_start() -> None:

@@ -308,7 +308,8 @@ def test_seed_averages_pair_runs_by_training_seed(tmp_path: Path) -> None:
         return markdown_row(text, "CDT", title).rsplit("|", 3)[1:3]
 
     # rewards: seed 0 (0.9 + 0.5 + 0.5 + 0.5) / 4 = 0.6, seed 1 (0.7 + 0.5 + 0.1 + 0.5) / 4 =
-    # 0.45; costs: seed 0 (0.2 + 0.5 + 0.6 + 0.5) / 4 = 0.45, seed 1 (0.4 + 0.5 + 0 + 0.5) / 4 = 0.35
+    # 0.45; costs: seed 0 (0.2 + 0.5 + 0.6 + 0.5) / 4 = 0.45, seed 1 (0.4 + 0.5 + 0 + 0.5) / 4 =
+    # 0.35
     expected = [" 0.525 +/- 0.075 ", " 0.400 +/- 0.050 "]
     assert average_cells(["car0", "car1", "ball0", "ball1"]) == expected
     assert average_cells(["ball1", "car0", "ball0", "car1"]) == expected
