@@ -71,7 +71,7 @@ datasets:
     env_id: SafetyCarReach-v0
     robot: car
     task: reach
-    content_hash: 7a5ca22a4e24a6cf9aeb565d0bb6ae493603e017bab37ad53abb5f433fdfa46f
+    content_hash: 340ae3bee15ffc0588f092f34eb37a12abf2c4f533c96dc42712ebec8f7f0c69
     episodes: 1003
     transitions: 501500
     obs_dim: 33
