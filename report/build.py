@@ -555,6 +555,12 @@ def table1(runs: Sequence[EvalRun]) -> Table | None:
     return task_table("Table 1: multi-task performance", table_cells, spread, note)
 
 
+def _average_layout(robots: Sequence[str]) -> tuple[list[list[tuple[str, int]]], list[str]]:
+    """Table 2's header groups and headers: per robot and overall, reward and cost."""
+    groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
+    return groups, ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
+
+
 def table2(runs: Sequence[EvalRun]) -> Table | None:
     """Table 2: GeoDT and its variants, per-robot and overall averages (only with variants)."""
     table_cells, chosen = multi_task_cells(r for r in runs if r.n >= 2 and r.model == "geodt")
@@ -571,8 +577,7 @@ def table2(runs: Sequence[EvalRun]) -> Table | None:
                              spread)
         rows.append(row + _averages([v for k, v in table_cells.items() if k[0] == label],
                                     spread))
-    groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
-    headers = ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
+    groups, headers = _average_layout(robots)
     note = ("Averages of normalized reward and cost over each robot's tasks and over all tasks; "
             f"every variant trained under the same multi-task protocol ({_n_note(chosen)})"
             + ("; ± population std over the training seeds of each seed's average." if spread
@@ -624,8 +629,7 @@ def paper_table2(runs: Sequence[EvalRun]) -> Table | None:
             tuple(float(np.mean(v)) for v in zip(*shown, strict=True)) if shown else None
         rows.append([Cell(label), *(Cell(_fmt(pair[i] if pair else None, digits=3))
                                     for pair in (*pairs, overall) for i in (0, 1))])
-    groups = [[("", 1), *((f"{r.capitalize()} Avg", 2) for r in robots), ("Overall Avg", 2)]]
-    headers = ["Method", *(["Reward", "Cost"] * (len(robots) + 1))]
+    groups, headers = _average_layout(robots)
     tasks = {robot: {k[2] for k in ours if k[1] == robot} for robot in robots}
     partial = [r for r in robots if tasks[r] != set(TABLE_TASKS)]
     note = (f"{PAPER_NOTE} Each robot's average is over the paper's four tasks"
@@ -684,6 +688,12 @@ def _gradient_groups(runs: Sequence[GradientRun]) -> dict[tuple[str, str], list[
             for key, group in groups.items()}
 
 
+def _table3_layout(families: Sequence[str]) -> tuple[list[tuple[str, int]], list[str]]:
+    """Table 3's header group row and headers: the three columns per family."""
+    groups_row = [("", 1), *((family.capitalize(), 3) for family in families)]
+    return groups_row, ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
+
+
 def table3(runs: Sequence[GradientRun]) -> Table | None:
     """Table 3: per method and robot family, the mean over runs of each run's diagnostic."""
     groups = _gradient_groups(runs)
@@ -709,8 +719,7 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
             f"{LAST_POINTS} logging points; then the mean (± population std with several) over "
             f"runs ({counts})."
             + (f" {len(short)} run(s) logged fewer than {LAST_POINTS} points." if short else ""))
-    groups_row = [("", 1), *((family.capitalize(), 3) for family in families)]
-    headers = ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
+    groups_row, headers = _table3_layout(families)
     return Table("Table 3: gradient conflict on the shared geometric branch", headers, rows,
                  [groups_row], note)
 
@@ -726,8 +735,7 @@ def paper_table3(runs: Sequence[GradientRun]) -> Table | None:
                             for values in (paper.TABLE3[label].get(f) for f in families)
                             for i, (_, _, digits) in enumerate(TABLE3_COLUMNS))]
             for label in labels]
-    groups_row = [("", 1), *((family.capitalize(), 3) for family in families)]
-    headers = ["Method", *([h for _, h, _ in TABLE3_COLUMNS] * len(families))]
+    groups_row, headers = _table3_layout(families)
     return Table("Table 3 in the paper", headers, rows, [groups_row], PAPER_NOTE)
 
 
@@ -789,8 +797,7 @@ def score_runs(runs: Sequence[EvalRun], lam: float) -> list[RunScore]:
 
 
 def _mean_or_none(values: Iterable[float | None]) -> float | None:
-    present = [v for v in values if v is not None]
-    return float(np.mean(present)) if present else None
+    return _mean_and_spread(values)[0]
 
 
 def _mean_and_spread(values: Iterable[float | None]) -> tuple[float | None, float | None]:
