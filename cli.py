@@ -584,6 +584,45 @@ def eval_command(
     plain(f"wrote {ev.write_json(folder / ev.EVAL_FILE, result)}")
 
 
+@app.command("probe")
+@reports_errors
+def probe_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run folder written by geodt train.")],
+    windows: Annotated[int, typer.Option(help="Windows drawn per task.")] = 512,
+    seed: Annotated[int, typer.Option(help="Seed of the windows, prompts and shuffle.")] = 0,
+    split: Annotated[str, typer.Option(help="eval (held-out episodes) or train.")] = "eval",
+    checkpoint: Annotated[str, typer.Option(help="best, last or a checkpoint file.")] = "last",
+    manifest: Annotated[Path | None, typer.Option(
+        help="The manifest the run trained on (default: the one its checkpoint names).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Output folder (default RUN_DIR/eval).")
+                   ] = None,
+) -> None:
+    """What a policy's actions respond to: the mean action change when its cost-to-go, return-to-go,
+    states or prompt change, on windows of its datasets (no environment is run).
+
+    Example: geodt probe runs/car/car/cdt/seed=0
+    """
+    from evaluate import runner as ev
+    from evaluate.probe import PROBE_FILE, probe, probe_result
+
+    if split not in ("eval", "train"):
+        raise ev.EvalInputError(None, "--split", f"{split!r}; expected eval or train")
+    folder = out or run_dir / ev.EVAL_FOLDER
+    ev.check_destination(folder, PROBE_FILE)
+    run = ev.load_run(run_dir, checkpoint, manifest, "cpu")
+    probes = probe(run, windows, seed, split)
+    table = Table(title=escape(f"{run_dir}: {run.config.model.name}, mean |action change| over "
+                               f"{windows} {split} windows per task"), box=box.SIMPLE)
+    for header in ("task", "fit", "cost-to-go", "return-to-go", "states", "prompt: same task",
+                   "other tasks"):
+        table.add_column(header)
+    for p in probes:
+        table.add_row(escape(p.task), *(("-" if v is None else f"{v:.3f}") for v in (
+            p.fit, p.cost_to_go, p.return_to_go, p.states, p.prompt_same, p.prompt_other)))
+    console.print(table)
+    plain(f"wrote {ev.write_json(folder / PROBE_FILE, probe_result(run, probes, seed, split))}")
+
+
 @app.command("report")
 @reports_errors
 def report_command(

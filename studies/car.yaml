@@ -1,7 +1,7 @@
 # The Car family: its four collected datasets (docs/datasets.md; DSRL's Run and Circle files
 # cannot be fetched here), GeoDT, CDT and Prompt-DT with 3 seeds each, the four Table 2 ablations
 # of GeoDT, Table 1's step-based baselines (BCQ-L, CPQ, BC-All, BC-Safe), the single-task
-# references of TSRS, and evaluation with 3 seeds x 10 episodes at kappa. Results: docs/results.md.
+# references of TSRS, and evaluation with 3 seeds x 5 episodes at kappa. Results: docs/results.md.
 #   GEODT_DATA=/path/to/data geodt study run studies/car.yaml --jobs 2
 # (the data root holds the four Car datasets of manifests/collected.yaml, each made by its
 # command in docs/datasets.md; --backend ray runs on RAY_ADDRESS if set)
@@ -57,9 +57,9 @@ references:                        # each method on each dataset alone, for TSRS
   seeds: [0]
 
 evaluation:                        # at (r_max, kappa) of each task, the last checkpoint
-  episodes: 10
+  episodes: 5                      # 3 x 5 = 15 per task and run: one wave of the 15 envs
   seeds: [0, 1, 2]
-  envs: 20
+  envs: 15
   checkpoint: last
   sweep:                           # Figure 3: the zero-shot budget sweep of GeoDT and CDT
     costs: "0:40:5"

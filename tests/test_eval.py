@@ -306,3 +306,55 @@ def test_eval_out_at_a_file_is_refused_before_running(runs: dict[str, Path],
     out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), "--out", str(tmp_path / "afile")])
     assert out.exit_code == 2 and "afile: is a file; expected a folder" in out.output
     assert "episodes" not in out.stdout  # no progress: nothing ran
+
+
+def _probes(run) -> dict:
+    from evaluate.probe import probe
+    return {p.task: p for p in probe(run, n=64, seed=3)}
+
+
+def test_probe_measures_what_each_model_reads(runs: dict[str, Path]) -> None:
+    cdt, pdt, geodt = (_probes(load_run(runs[m])) for m in ("cdt", "pdt", "geodt"))
+    for task in cdt:
+        assert cdt[task].prompt_same == 0.0 and cdt[task].prompt_other == 0.0  # no prompt input
+        assert cdt[task].cost_to_go > 1e-4 and cdt[task].states > 1e-4
+        assert pdt[task].cost_to_go == 0.0  # Prompt-DT has no cost token
+        assert pdt[task].prompt_other > 1e-4 and pdt[task].return_to_go > 1e-4
+        assert geodt[task].cost_to_go > 1e-4 and geodt[task].prompt_other > 1e-4
+        assert 0.0 < cdt[task].fit < 2.0
+
+
+def test_probe_cost_change_vanishes_without_the_cost_embedding(runs: dict[str, Path]) -> None:
+    run = load_run(runs["cdt"])
+    before = _probes(run)
+    with torch.no_grad():
+        run.policy.model.embed_cost.weight.zero_()
+    after = _probes(run)
+    for task, p in after.items():
+        assert p.cost_to_go == 0.0 and before[task].cost_to_go > 0.0
+        assert p.return_to_go > 0.0
+
+
+def test_probe_fit_is_the_distance_to_the_logged_action(runs: dict[str, Path]) -> None:
+    from evaluate.probe import probe
+    run = load_run(runs["geodt"])
+    task = run.data.tasks[0]
+    batch = run.data.task_batch(task, 64, run.context, run.prompt, np.random.default_rng(3),
+                                "eval")
+    expected = np.abs(run.policy(batch) - batch["actions"][:, -1]).mean()
+    assert probe(run, n=64, seed=3)[0].fit == pytest.approx(expected, rel=1e-6)
+    assert probe(run, n=64, seed=3) == probe(run, n=64, seed=3)
+
+
+def test_probe_cli_writes_json_and_refuses_a_bad_split(runs: dict[str, Path],
+                                                       tmp_path: Path) -> None:
+    out = CliRunner().invoke(app, ["probe", str(runs["pdt"]), "--windows", "32",
+                                   "--out", str(tmp_path / "p")])
+    assert out.exit_code == 0, out.output
+    result = json.loads((tmp_path / "p" / "probe.json").read_text())
+    assert result["schema"] == "geodt-probe/1" and result["model"] == "pdt"
+    assert [t["task"] for t in result["tasks"]] == [t.entry.id for t in
+                                                   load_run(runs["pdt"]).data.tasks]
+    assert all(t["windows"] == 32 and t["cost_to_go"] == 0.0 for t in result["tasks"])
+    bad = CliRunner().invoke(app, ["probe", str(runs["pdt"]), "--split", "test"])
+    assert bad.exit_code == 2 and "--split" in bad.output
