@@ -20,9 +20,9 @@ datasets:
 # 3000 steps: 192k samples per run, 0.4% of Table 5's 100k x 512. Every method gets the same steps and batch; the
 # Transformers the learning rate below (5e-4, for the smaller batch), the step-based ones
 # OSRL's per-part rates. No checkpoint is chosen: every run is evaluated at its last step.
-# Measured on 2026-12-21 (2-core AMD EPYC, --jobs 2 for most of it): the 98 pieces took 2 h 50 min
-# of wall time in two invocations; a multi-task Transformer run 160-200 s alone, 200-490 s two at
-# a time; an evaluation 50-70 s (hence 3 x 5 episodes, one wave of 15 envs), a sweep about 90 s.
+# Measured on 2026-12-21 (2-core AMD EPYC, mostly --jobs 2): the 98 pieces took about 2 h 40 min
+# of wall time in two invocations; a multi-task Transformer run 160-200 s alone, 200-490 s two
+# at a time; an evaluation 50-70 s (hence 3 x 5 episodes: one wave of 15 envs), a sweep ~90 s.
 defaults:
   - model.embed_dim=64
   - model.n_layers=2
