@@ -1247,9 +1247,36 @@ def plot_sweep(sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]],
     return _save(figure, path)
 
 
+def merge_seed_curves(curves: Sequence[SweepCurve]) -> list[SweepCurve]:
+    """One curve per method and task: the curves of several runs (training seeds) with the same
+    targets become their mean, with the population std over the runs' means as the spread and
+    the run count in the label; a curve without such siblings is kept as it is."""
+    groups: dict[tuple, list[SweepCurve]] = defaultdict(list)
+    for curve in curves:
+        groups[(curve.label, curve.robot, curve.task, curve.targets)].append(curve)
+    merged = []
+    for (label, robot, task, targets), runs in groups.items():
+        if len(runs) == 1:
+            merged.append(runs[0])
+            continue
+        merged.append(SweepCurve(f"{label} ({len(runs)} runs)", robot, task, targets,
+                                 _over_runs([r.reward for r in runs]),
+                                 _over_runs([r.cost for r in runs]),
+                                 max(r.max_episode_cost for r in runs)))
+    return merged
+
+
+def _over_runs(points: list[tuple[tuple[float, float], ...]]) -> tuple[tuple[float, float], ...]:
+    """Per target: the mean over runs of their means, and the population std of those means."""
+    means = np.array([[mean for mean, _ in run] for run in points])
+    return tuple(zip(means.mean(0).tolist(), means.std(0).tolist(), strict=True))
+
+
 def plot_budget_sweep(curves: Sequence[SweepCurve], path: Path) -> Path:
     """Figure 3 style: per task, normalized reward and episode cost against the target cost,
-    one line (mean ± std over seeds) per method."""
+    one line per method (`merge_seed_curves`: with several runs, their mean and the std over
+    them; with one, the std over its seeds or episodes)."""
+    curves = merge_seed_curves(curves)
     tasks = sorted({(c.robot, c.task) for c in curves},
                    key=lambda rt: (ROBOTS.index(rt[0]), TABLE_TASKS.index(rt[1])))
     colors = _colors((c.label, c.robot) for c in curves)

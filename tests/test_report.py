@@ -468,6 +468,25 @@ def test_budget_sweeps_of_several_methods_share_a_figure(run_dirs: list[Path],
     assert (tmp_path / "r" / report.FIGURE_BUDGET).stat().st_size > 1000
 
 
+def test_sweeps_of_several_seeds_become_one_line_with_their_spread() -> None:
+    def curve(label: str, task: str, rewards: list[float], costs: list[float]):
+        return report.SweepCurve(label, "car", task, (0.0, 10.0),
+                                 tuple((r, 0.5) for r in rewards), tuple((c, 9.0) for c in costs),
+                                 30.0)
+
+    seeds = [curve("GeoDT", "run", [0.2, 0.4], [0.0, 10.0]),
+             curve("GeoDT", "run", [0.6, 0.8], [180.0, 20.0])]
+    merged = report.merge_seed_curves([*seeds, curve("CDT", "run", [0.1, 0.1], [5.0, 5.0]),
+                                       curve("GeoDT", "circle", [0.3, 0.3], [1.0, 1.0])])
+    assert [(c.label, c.task) for c in merged] == [("GeoDT (2 runs)", "run"), ("CDT", "run"),
+                                                   ("GeoDT", "circle")]
+    geodt = merged[0]
+    # mean and std over the runs' means
+    assert np.allclose(geodt.reward, [(0.4, 0.2), (0.6, 0.2)])
+    assert np.allclose(geodt.cost, [(90.0, 90.0), (15.0, 5.0)])
+    assert merged[1].cost == ((5.0, 9.0), (5.0, 9.0))  # a single run keeps its own spread
+
+
 def test_malformed_sweep_names_file_and_key(run_dirs: list[Path], tmp_path: Path) -> None:
     path = write_sweep(run_dirs[0], "geodt", 1.0)
     data = json.loads(path.read_text())
