@@ -63,11 +63,11 @@ def _prompt_of(batch: Arrays) -> Arrays:
     return {key: value for key, value in batch.items() if key.startswith("prompt_")}
 
 
-def _to_go_change(act: Callable[[Arrays], np.ndarray], batch: Arrays, base: np.ndarray,
-                  key: str, high: float) -> float:
+def _to_go_change(act: Callable[[Arrays], np.ndarray], batch: Arrays, key: str,
+                  high: float) -> float:
     """Action change between every `key` entry at 0 and every one at `high` (model units)."""
-    low_action = act({**batch, key: np.zeros_like(batch[key])})
-    return float(np.abs(act({**batch, key: np.full_like(batch[key], high)}) - low_action).mean())
+    at_zero = act({**batch, key: np.zeros_like(batch[key])})
+    return _change(act, batch, at_zero, **{key: np.full_like(batch[key], high)})
 
 
 def probe(run: LoadedRun, n: int = 512, seed: int = 0, split: str = "eval") -> list[TaskProbe]:
@@ -85,19 +85,19 @@ def probe(run: LoadedRun, n: int = 512, seed: int = 0, split: str = "eval") -> l
         batch = batches[task.entry.id]
         base = act(batch)
         others = [_change(act, batch, base, **_prompt_of(other))
-                  for name, other in batches.items() if name != task.entry.id]
+                  for name, other in batches.items() if name != task.entry.id] if redraws else []
         results.append(TaskProbe(
             task=task.entry.id, windows=n,
             fit=float(np.abs(base - batch["actions"][:, -1]).mean()),
-            cost_to_go=_to_go_change(act, batch, base, "costs_to_go",
+            cost_to_go=_to_go_change(act, batch, "costs_to_go",
                                      max(max_episode_cost(task), task.entry.kappa)
                                      / data.cost_unit(task)),
-            return_to_go=_to_go_change(act, batch, base, "returns_to_go",
+            return_to_go=_to_go_change(act, batch, "returns_to_go",
                                        float(task.entry.reward_range[1]) * data.reward_scale),
             states=_change(act, batch, base, states=batch["states"][rng.permutation(n)]),
             prompt_same=_change(act, batch, base, **_prompt_of(redraws[task.entry.id]))
             if redraws else None,
-            prompt_other=float(np.mean(others)) if redraws and others else None))
+            prompt_other=float(np.mean(others)) if others else None))
     return results
 
 
