@@ -36,10 +36,10 @@ from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_jo
 from collect.lagrange import MULTIPLIERS
 from collect.workers import (
     STOP_SIGNAL,
+    collector_environment,
     environment,
     init_stoppable_worker,
     run_stoppable,
-    worker_threads,
 )
 from dataset import io
 from dataset.atomic import write_text_atomic
@@ -264,7 +264,7 @@ def run_local(jobs: list[JobSpec], workers: int, resume: bool,
               progress: ProgressFn | None) -> list[JobResult]:
     """Run jobs in a process pool; workers start with forkserver and import the envs themselves."""
     context = multiprocessing.get_context("forkserver")
-    with environment(worker_threads(jobs[0].torch_threads)), \
+    with environment(collector_environment(jobs[0].torch_threads)), \
             ProcessPoolExecutor(max_workers=workers, mp_context=context,
                                 initializer=init_stoppable_worker) as pool:
         futures = [pool.submit(run_stoppable, run_job, job, resume) for job in jobs]
@@ -311,7 +311,7 @@ def run_ray(jobs: list[JobSpec], workers: int, resume: bool,
     started = not ray.is_initialized()
     if started:
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": worker_threads(jobs[0].torch_threads)})
+                 runtime_env={"env_vars": collector_environment(jobs[0].torch_threads)})
     try:
         task = ray.remote(num_cpus=1)(run_job)
         refs = [task.remote(job, resume) for job in jobs]

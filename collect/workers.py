@@ -9,10 +9,16 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
-__all__ = ["STOP_SIGNAL", "THREAD_VARIABLES", "environment", "init_stoppable_worker",
-           "run_stoppable", "stop_requested", "worker_threads"]
+__all__ = ["BLAS_CODE_PATH", "STOP_SIGNAL", "THREAD_VARIABLES", "collector_environment",
+           "environment", "init_stoppable_worker", "run_stoppable", "stop_requested",
+           "worker_threads"]
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# MKL's conditional numerical reproducibility: with it unset MKL picks its kernels by processor
+# and a collection's bits differ between machines (docs/datasets.md); the AVX2 path runs on
+# every x86-64 processor of the last decade. A value the user sets (the empty string included,
+# which keeps MKL's own choice) is left as it is.
+BLAS_CODE_PATH = ("MKL_CBWR", "AVX2")
 
 
 def worker_threads(threads: int) -> dict[str, str]:
@@ -20,6 +26,13 @@ def worker_threads(threads: int) -> dict[str, str]:
     otherwise each start one thread per core and slow each other down (measured: 0.63 -> 0.75
     of raw env speed on BallReach with two jobs on two cores)."""
     return {name: os.environ.get(name, str(threads)) for name in THREAD_VARIABLES}
+
+
+def collector_environment(threads: int) -> dict[str, str]:
+    """Environment of the collector's job processes: capped threads, and one BLAS code path so
+    that the same command and seed give the same bits on another processor."""
+    name, default = BLAS_CODE_PATH
+    return {**worker_threads(threads), name: os.environ.get(name, default)}
 
 
 @contextmanager

@@ -14,12 +14,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from cli import app
 from collect.job import JobSpec, PPOSettings, run_job
 from collect.random_policy import record_random_episodes
 from collect.sweep import GridFilter, SweepSpec, run_sweep
+from collect.workers import THREAD_VARIABLES, collector_environment
 from dataset import io
 from dataset.model import concatenate
 from dataset.validate import validate_file
@@ -86,6 +88,28 @@ def _collect_args(out: Path, steps: int) -> list[str]:
     return ["collect", "--robot", "ball", "--task", "run", "--thresholds", "5", "--steps",
             str(steps), "--envs", "2", "--n-steps", "128", "--out", str(out), "--manifest",
             str(out / "m.yaml"), "--no-grid-filter", "--warmup", "0"]
+
+
+def _collected_hash(out: Path, env: dict[str, str]) -> str:
+    subprocess.run([sys.executable, "-m", "cli", *_collect_args(out, 1024)], env=env, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return yaml.safe_load((out / "m.yaml").read_text())["datasets"][0]["content_hash"]
+
+
+def test_the_collector_pins_one_blas_code_path(tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """With MKL_CBWR unset, the job processes run MKL's AVX2 path, so the bits do not depend on
+    which kernels MKL would pick for this processor (on this machine its own choice gives other
+    bits even for this short run); a value the user sets is kept."""
+    bare = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+    assert (_collected_hash(tmp_path / "unset", bare)
+            == _collected_hash(tmp_path / "avx2", {**bare, "MKL_CBWR": "AVX2"}))
+    monkeypatch.setenv("MKL_CBWR", "")
+    assert collector_environment(1)["MKL_CBWR"] == ""
+    for name in ("MKL_CBWR", *THREAD_VARIABLES):
+        monkeypatch.delenv(name, raising=False)
+    assert collector_environment(3) == {"OMP_NUM_THREADS": "3", "OPENBLAS_NUM_THREADS": "3",
+                                        "MKL_NUM_THREADS": "3", "MKL_CBWR": "AVX2"}
 
 
 def test_kill_and_resume(tmp_path: Path) -> None:
