@@ -63,11 +63,12 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str,
 
 def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
     """Total steps/s of `processes` copies of `fn(seed=...)` run at once (forkserver workers)."""
-    from collect.workers import environment, worker_threads
+    from collect.workers import collector_environment, environment
 
     context = multiprocessing.get_context("forkserver")
-    # Both sides run in workers set up as the collector sets up its own (BLAS threads capped).
-    with environment(worker_threads(1)), \
+    # Both sides run in workers set up as the collector sets up its own (BLAS threads capped,
+    # MKL's code path fixed).
+    with environment(collector_environment(1)), \
             ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
         start = time.perf_counter()
         futures = [pool.submit(fn, seed=seed) for seed in range(processes)]

@@ -1,21 +1,22 @@
-"""Train OSRL's own BCQ-L on one task's train-split transitions; run inside the peer venv.
+"""Train OSRL's own BCQ-L or CPQ on one task's train-split transitions; run in the peer venv.
 
-Usage: `python peer_osrl_parity.py --spec SPEC.json --steps 5000 --batch 256 --seed 0
---episode-len 200 --cost-limit 10 --out policy.pt [--threads 1]`.
+Usage: `python peer_osrl_parity.py --algo bcql --spec SPEC.json --steps 5000 --batch 256
+--seed 0 --episode-len 200 --cost-limit 10 --out policy.pt [--threads 1]`.
 
-SPEC (written by `parity_bcql.py`, as `train_bench.write_peer_spec` writes it) names the task's
+SPEC (written by `parity_qlearning.py`, as `train_bench.write_peer_spec` writes it) names the task's
 HDF5 file and its train-split episodes as (start, length) rows. Their transitions are OSRL's
 `TransitionDataset` columns: raw observations and next observations, actions, rewards times
 `--reward-scale` (OSRL's BCQ-L config: 0.1), costs, and `done` = the DSRL `terminals`. Each step
 draws `--batch` transitions uniformly with replacement (OSRL's sampler without its density
-weights) and calls `BCQLTrainer.train_one_step`. The model is built by
-`peer_osrl_qlearning.build` (OSRL's defaults, sizes as OSRL's BCQ-L config gives them).
+weights) and calls the trainer's `train_one_step`. The model is built by
+`peer_osrl_qlearning.build` (OSRL's defaults, sizes as OSRL's configs give them).
 
-At the end the policy `obs -> actor(obs, vae.decode(obs, z = 0))` is traced with TorchScript and
-saved to `--out` (through a temporary name), so geodt's evaluation can run it without OSRL. The
-latent at 0 is how geodt's BCQ-L acts (OSRL's `act` draws a clipped latent each step), so both
-policies are evaluated the same way. Prints one JSON line: the seconds of training and the
-last logged losses.
+At the end the policy is traced with TorchScript and saved to `--out` (through a temporary
+name), so geodt's evaluation can run it without OSRL: for BCQ-L `obs -> actor(obs,
+vae.decode(obs, z = 0))`, the latent at 0 being how geodt's BCQ-L acts (OSRL's `act` draws a
+clipped latent each step); for CPQ the actor's deterministic action (tanh of its mean), as
+OSRL's `act` and geodt's CPQ give it. Both sides are so evaluated the same way. Prints one JSON
+line: the seconds of training and the last logged losses.
 
 Nothing from geodt is imported here.
 """
@@ -40,6 +41,7 @@ COLUMNS = ("observations", "next_observations", "actions", "rewards", "costs", "
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """The command line (module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", choices=("bcql", "cpq"), default="bcql")
     parser.add_argument("--spec", required=True)
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--batch", type=int, default=256)
@@ -66,8 +68,8 @@ def read_transitions(spec_path: str) -> tuple[dict[str, np.ndarray], int]:
 
 
 def model_args(args: argparse.Namespace, state_dim: int, act_dim: int) -> argparse.Namespace:
-    """What `peer_osrl_qlearning.build` reads, with OSRL's BCQ-L sizes."""
-    return argparse.Namespace(algo="bcql", state_dim=state_dim, act_dim=act_dim,
+    """What `peer_osrl_qlearning.build` reads, with OSRL's sizes (the same for both)."""
+    return argparse.Namespace(algo=args.algo, state_dim=state_dim, act_dim=act_dim,
                               actor_hidden=[256, 256], critic_hidden=[256, 256], vae_hidden=400,
                               samples=args.samples, cost_limit=args.cost_limit,
                               episode_len=args.episode_len)
@@ -87,8 +89,8 @@ def train(torch: Any, trainer: Any, data: dict[str, np.ndarray], args: argparse.
     return time.perf_counter() - start
 
 
-def save_policy(torch: Any, model: Any, state_dim: int, path: str) -> None:
-    """Trace `obs -> actor(obs, vae.decode(obs, 0))` and save it (a temporary name first)."""
+def deterministic_policy(torch: Any, model: Any, algo: str) -> Any:
+    """The module `obs -> action` that evaluation runs (module docstring)."""
 
     class ZeroLatentPolicy(torch.nn.Module):
         def __init__(self) -> None:
@@ -99,7 +101,20 @@ def save_policy(torch: Any, model: Any, state_dim: int, path: str) -> None:
             z = torch.zeros(obs.shape[0], self.vae.latent_dim, dtype=obs.dtype)
             return self.actor(obs, self.vae.decode(obs, z))
 
-    policy = ZeroLatentPolicy().eval()
+    class MeanActionPolicy(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.actor = model.actor
+
+        def forward(self, obs: Any) -> Any:
+            return self.actor(obs, True, False)[0]
+
+    return (ZeroLatentPolicy() if algo == "bcql" else MeanActionPolicy()).eval()
+
+
+def save_policy(torch: Any, model: Any, algo: str, state_dim: int, path: str) -> None:
+    """Trace the evaluated policy and save it (a temporary name first)."""
+    policy = deterministic_policy(torch, model, algo)
     with torch.no_grad():
         traced = torch.jit.trace(policy, torch.zeros(2, state_dim))
     partial = f"{path}.partial"
@@ -119,9 +134,9 @@ def main(argv: list[str]) -> None:
     model.train()
     seconds = train(torch, trainer, data, args, device)
     model.to("cpu")
-    save_policy(torch, model, state_dim, args.out)
+    save_policy(torch, model, args.algo, state_dim, args.out)
     print(json.dumps({"seconds": seconds, "steps": args.steps, "batch": args.batch,
-                      "transitions": len(data["rewards"]), "seed": args.seed,
+                      "transitions": len(data["rewards"]), "seed": args.seed, "algo": args.algo,
                       "torch": torch.__version__, "osrl": version("osrl-lib")}))
 
 

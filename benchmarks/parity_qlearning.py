@@ -1,21 +1,24 @@
-"""Parity of our BCQ-L with OSRL's: one task, the same settings, steps and evaluation.
+"""Parity of our BCQ-L or CPQ with OSRL's: one task, the same settings, steps and evaluation.
 
 Usage (the data root holds the dataset; docs/datasets.md makes it):
 
-    GEODT_DATA=/path/to/data python benchmarks/parity_bcql.py --dataset car-run \\
-        --steps 5000 --batch 256 --seeds 0 1 2 --episodes 10 --eval-seeds 0 1 2 --jobs 2
+    GEODT_DATA=/path/to/data python benchmarks/parity_qlearning.py --algo bcql \\
+        --dataset car-run --steps 5000 --batch 256 --seeds 0 1 2 --episodes 10 \\
+        --eval-seeds 0 1 2 --jobs 2
 
 1. A manifest of the one dataset (`--manifest`'s entry `--dataset`, the default split) is
    written to `--out`.
-2. Ours: `geodt train --set model.name=bcql` with OSRL's sizes (`train_bench.Q_SIZES`: hidden
-   256 x 2, VAE 400, 10 samples, no dropout), `--steps` at `--batch`, for each seed.
+2. Ours: `geodt train --set model.name=ALGO` with OSRL's sizes (`train_bench.Q_SIZES`: hidden
+   256 x 2, VAE 400, 10 samples, no dropout), `--steps` at `--batch`, for each seed; `--set`
+   adds overrides to ours alone (e.g. `model.ood_gradient=false`, CPQ's penalty as OSRL's).
 3. OSRL's: `peer_osrl_parity.py` in the peer venv (`train_bench.ensure_peer_venv`) trains
-   `osrl.algorithms.BCQL` with `BCQLTrainer` on the same train-split transitions (raw states, as
-   OSRL trains; rewards x 0.1 as both do), the same steps, batch and seeds; the cost limit is the
-   task's kappa over its time limit, as ours.
+   `osrl.algorithms.BCQL` / `CPQ` with its trainer on the same train-split transitions (raw
+   states, as OSRL trains; rewards x 0.1 as both do), the same steps, batch and seeds; the cost
+   limit is the task's kappa over its time limit, as ours.
 4. Both policies run in geodt's batched rollout (`evaluate.rollout`) on the same episode seeds at
-   (r_max, kappa), both acting with the VAE latent at 0. OSRL's policy gets the raw observation
-   (the rollout's normalized state, unscaled again).
+   (r_max, kappa), acting as geodt's do: BCQ-L with the VAE latent at 0, CPQ with tanh of the
+   actor's mean. OSRL's policy gets the raw observation (the rollout's normalized state, unscaled
+   again).
 5. Per seed: normalized reward and cost, averaged over the episodes; then mean and std over the
    training seeds. Parity holds for a metric when the two means differ by at most the larger of
    the two seed stds (printed as a markdown table; everything in `--out`/parity.json).
@@ -46,13 +49,16 @@ import train_bench  # noqa: E402
 PEER_SCRIPT = ROOT / "benchmarks" / "peer_osrl_parity.py"
 METRICS = ("normalized_reward", "normalized_cost")
 # What the trained runs depend on: a folder trained with others cannot be resumed with these.
-TRAINING_SETTINGS = ("manifest", "dataset", "steps", "batch", "threads")
+TRAINING_SETTINGS = ("algo", "manifest", "dataset", "steps", "batch", "threads", "set")
 TRAIN_TIMEOUT_S = 4 * 3600
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """The command line (module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", choices=sorted(train_bench.Q_MODELS), default="bcql")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="an override of our run alone (repeatable)")
     parser.add_argument("--manifest", type=Path, default=ROOT / "manifests" / "collected.yaml")
     parser.add_argument("--dataset", default="car-run")
     parser.add_argument("--steps", type=int, default=5000)
@@ -63,8 +69,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--envs", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "parity-bcql")
+    parser.add_argument("--out", type=Path, help="default runs/parity-ALGO")
     args = parser.parse_args(argv)
+    args.out = args.out or ROOT / "runs" / f"parity-{args.algo}"
     if len(set(args.seeds)) < 2:
         parser.error("--seeds: give at least two training seeds (parity is judged against "
                      "their spread)")
@@ -102,9 +109,9 @@ def write_manifest(args: argparse.Namespace) -> Path:
 
 
 def our_overrides(args: argparse.Namespace, seed: int) -> list[str]:
-    """Our run's settings: BCQ-L at OSRL's sizes, the parity's steps, batch and seed."""
+    """Our run's settings: the model at OSRL's sizes, the parity's steps, batch and seed."""
     sizes = [f"model.{k}={v}" for k, v in train_bench.Q_SIZES.items()]
-    return ["model.name=bcql", *sizes, f"train.steps={args.steps}",
+    return [f"model.name={args.algo}", *sizes, *args.set, f"train.steps={args.steps}",
             f"train.batch_size={args.batch}", f"train.seed={seed}",
             f"train.eval_every={args.steps}", f"train.checkpoint_every={max(1, args.steps // 5)}",
             f"train.log_every={max(1, args.steps // 20)}", "train.device=cpu"]
@@ -127,7 +134,8 @@ def peer_command(args: argparse.Namespace, python: Path, spec: Path, task: Any,
     if out.is_file():
         return None
     out.parent.mkdir(parents=True, exist_ok=True)
-    return [str(python), str(PEER_SCRIPT), "--spec", str(spec), "--steps", str(args.steps),
+    return [str(python), str(PEER_SCRIPT), "--algo", args.algo, "--spec", str(spec),
+            "--steps", str(args.steps),
             "--batch", str(args.batch), "--seed", str(seed), "--threads", str(args.threads),
             "--episode-len", str(task.horizon), "--cost-limit", f"{task.entry.kappa:g}",
             "--samples", str(train_bench.Q_SIZES["samples"]), "--out", str(out)]
@@ -225,12 +233,13 @@ def verdicts(results: dict[str, list[dict[str, Any]]]) -> dict[str, bool]:
     return out
 
 
-def table(results: dict[str, list[dict[str, Any]]], held: dict[str, bool]) -> str:
+def table(results: dict[str, list[dict[str, Any]]], held: dict[str, bool], algo: str) -> str:
     """The markdown table: per side, each seed and the mean +/- std of both metrics."""
     lines = ["| Side | " + " | ".join(f"seed {r['seed']}" for r in results["ours"])
              + " | Reward mean +/- std | Cost mean +/- std |",
              "|---|" + "---|" * (len(results["ours"]) + 2)]
-    for side, label in (("ours", "geodt BCQ-L"), ("osrl", "OSRL BCQ-L")):
+    name = train_bench.Q_MODELS[algo]
+    for side, label in (("ours", f"geodt {name}"), ("osrl", f"OSRL {name}")):
         seeds = " | ".join(f"{r['normalized_reward']:.3f} / {r['normalized_cost']:.3f}"
                            for r in results[side])
         stats = " | ".join("{:.3f} +/- {:.3f}".format(*spread(results[side], m)) for m in METRICS)
@@ -265,7 +274,7 @@ def main(argv: list[str]) -> None:
                            for k, v in vars(args).items()},
               "results": results, "within_spread": held}
     (args.out / "parity.json").write_text(json.dumps(report, indent=1))
-    print(table(results, held))
+    print(table(results, held, args.algo))
 
 
 if __name__ == "__main__":
