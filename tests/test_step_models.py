@@ -22,6 +22,7 @@ from train.models.transition import (
     EnsembleCritic,
     PIDMultiplier,
     TransitionConfig,
+    Transitions,
     frozen,
     per_step_cost_limit,
 )
@@ -118,7 +119,6 @@ def _with_steps(b: ModelBatch, rewards: list[float], costs: list[float],
 
 
 def test_bcql_targets_mix_the_twins_and_mask_only_the_reward_at_the_end() -> None:
-    from train.models.transition import Transitions
 
     model = small("bcql")
     _constant(model.critic_target, [1.0, 3.0])  # 0.75 * 1 + 0.25 * 3 = 1.5
@@ -132,7 +132,6 @@ def test_bcql_targets_mix_the_twins_and_mask_only_the_reward_at_the_end() -> Non
 @pytest.mark.parametrize("cost_value, feasible", [(0.5, True), (50.0, False)])
 def test_cpq_worth_nothing_beyond_an_overspending_next_action(cost_value: float,
                                                                feasible: bool) -> None:
-    from train.models.transition import Transitions
 
     model = small("cpq")
     _constant(model.critic_target, [1.0, 3.0])  # the minimum: 1
@@ -165,6 +164,24 @@ def test_the_multipliers_rise_while_costs_exceed_the_limit_in_training_only() ->
     limit = cpq.config.qc_scale * t["cost/q_limit"]
     assert t["loss/ood_penalty"] == pytest.approx(-t["cost/alpha"] * (t["cost/q_ood"] - limit),
                                                   rel=1e-5)
+
+
+@pytest.mark.parametrize("acting", [False, True])
+def test_cpq_penalty_reaches_the_cost_critic_only_when_asked(acting: bool) -> None:
+    """OSRL's loss (the default) takes qc_ood from the target cost critic without a gradient;
+    `ood_gradient=true` takes it from the cost critic, whose parameters the penalty then moves."""
+    model = small("cpq", **({"ood_gradient": True} if acting else {})).train()
+    assert model.config.ood_gradient is acting
+    _constant(model.cost_critic, [-40.0, -50.0])
+    _constant(model.cost_critic_target, [-40.0, -50.0])
+    t = Transitions.of(batch(), model.config.cost_limit, model.config.gamma)
+    qc_ood = model.ood_cost(t)
+    # the members' minimum (-50) on the quarter of the draws that count as unlikely, 0 elsewhere
+    assert float(qc_ood.mean()) == pytest.approx(-50.0 * 0.25)
+    assert qc_ood.requires_grad is acting
+    if acting:
+        qc_ood.mean().backward()
+        assert any(float(p.grad.abs().sum()) > 0 for p in model.cost_critic.parameters())
 
 
 def eval_terms(model: torch.nn.Module) -> dict[str, float]:

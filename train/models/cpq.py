@@ -12,8 +12,10 @@ target following at tau, and a conditional VAE of the data's actions (`transitio
   up by the loss term -alpha (qc_ood - qc_limit), qc_limit = 1.5 q_limit. alpha follows
   alpha += alpha_lr (qc_limit - qc_ood), clipped to [0, alpha_max]: it grows while the unlikely
   actions look cheap. OSRL computes qc_ood with the target cost critic under no_grad, which
-  leaves the term without any gradient; `ood_gradient` (default true) takes it from the cost
-  critic itself so that the penalty acts, and false reproduces OSRL's loss.
+  leaves the term without any gradient; `ood_gradient=false` (default) is OSRL's loss, true takes
+  qc_ood from the cost critic itself so that the penalty acts. On CarRun the acting penalty
+  drove the cost value of the policy's actions far above the limit and starved the actor
+  (docs/benchmarks.md, CPQ parity), and with OSRL's loss ours matches OSRL's CPQ.
 - Actor: maximise mean(1[Qc(s, a) <= q_limit] Q(s, a)) for a drawn from the actor.
 - q_limit = limit (1 - gamma^T) / (1 - gamma) / T per task (see `transition.per_step_cost_limit`).
 
@@ -44,7 +46,7 @@ class CPQConfig(ValueConfig):
     qc_scale: float = 1.5
     alpha_lr: float = 1e-3
     alpha_max: float = 1.0
-    ood_gradient: bool = True
+    ood_gradient: bool = False
 
     POSITIVE = (*ValueConfig.POSITIVE, "qc_scale", "alpha_lr", "alpha_max")
 
