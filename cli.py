@@ -408,6 +408,8 @@ def collect_command(
     learning_rate: Annotated[float, typer.Option(
         help="The policy's and value function's Adam learning rate.")
     ] = DEFAULT_LEARNING_RATE,
+    log_std_init: Annotated[float, typer.Option(
+        help="The policy's initial log std of its actions (0: std 1, SB3's default).")] = 0.0,
     grid_filter: Annotated[bool, typer.Option(
         help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
     uniform_grid: Annotated[bool, typer.Option(
@@ -444,7 +446,8 @@ def collect_command(
         cost_measure=cost_measure,
         grid_filter=GridFilter(split_at_kappa=not uniform_grid) if grid_filter else None,
         warmup=warmup, manifest=manifest,
-        ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate))
+        ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate,
+                        log_std_init=log_std_init))
     spec.check()
     check_folder_path(spec.out)
     with SweepProgress(console) as progress:

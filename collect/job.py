@@ -63,6 +63,7 @@ class PPOSettings:
     vf_coef: float = 0.25
     max_grad_norm: float = 0.5
     net_arch: tuple[int, ...] = (128, 128)
+    log_std_init: float = 0.0  # the Gaussian policy's initial log std (SB3's default)
 
 
 @dataclass
@@ -156,13 +157,14 @@ def _build(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
     limit = linear_cost_limit(*spec.schedule) if spec.schedule else spec.threshold
     ppo = asdict(spec.ppo)
     net_arch = list(ppo.pop("net_arch"))
+    policy_kwargs = {"net_arch": net_arch, "log_std_init": ppo.pop("log_std_init")}
     facts = task_facts(spec.env_id)
     model = PPOLagrangian("MlpPolicy", vec, cost_limit=limit, lagrangian=spec.lagrangian,
                           cost_measure=spec.cost_measure,
                           horizon=facts.max_episode_steps if facts else 1,
                           cost_net_arch=net_arch, schedule_steps=spec.total_steps,
                           seed=spec.seed, verbose=0,
-                          policy_kwargs={"net_arch": net_arch}, **ppo)
+                          policy_kwargs=policy_kwargs, **ppo)
     return model, envs
 
 

@@ -187,6 +187,8 @@ class SweepSpec:
             (self.ppo.n_steps > 0, f"--n-steps {self.ppo.n_steps}; expected a positive number"),
             (math.isfinite(self.ppo.learning_rate) and self.ppo.learning_rate > 0,
              f"--learning-rate {self.ppo.learning_rate:g}; expected a finite number > 0"),
+            (math.isfinite(self.ppo.log_std_init), f"--log-std-init {self.ppo.log_std_init:g}; "
+             f"expected a finite number"),
             (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
              f"steps per rollout; expected at least 2"),
             (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),
