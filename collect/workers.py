@@ -14,11 +14,12 @@ __all__ = ["BLAS_CODE_PATH", "STOP_SIGNAL", "THREAD_VARIABLES", "collector_envir
            "worker_threads"]
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-# MKL's conditional numerical reproducibility: with it unset MKL picks its kernels by processor
-# and a collection's bits differ between machines (docs/datasets.md); the AVX2 path runs on
-# every x86-64 processor of the last decade. A value the user sets (the empty string included,
-# which keeps MKL's own choice) is left as it is.
-BLAS_CODE_PATH = ("MKL_CBWR", "AVX2")
+# MKL's conditional numerical reproducibility switch. Left unset, MKL picks its kernels by
+# processor, so a collection's bits can differ between processor types (docs/datasets.md);
+# `MKL_CBWR=AVX2` fixes one path for every x86-64 processor with AVX2, at about 10% of the
+# collector's speed (docs/benchmarks.md). The collector leaves the choice to the user and passes
+# a value the user set on to its job processes (Ray's included).
+BLAS_CODE_PATH = "MKL_CBWR"
 
 
 def worker_threads(threads: int) -> dict[str, str]:
@@ -29,10 +30,10 @@ def worker_threads(threads: int) -> dict[str, str]:
 
 
 def collector_environment(threads: int) -> dict[str, str]:
-    """Environment of the collector's job processes: capped threads, and one BLAS code path so
-    that the same command and seed give the same bits on another processor."""
-    name, default = BLAS_CODE_PATH
-    return {**worker_threads(threads), name: os.environ.get(name, default)}
+    """Environment of the collector's job processes: capped threads, and MKL's code path when
+    the user fixed one (`MKL_CBWR`)."""
+    chosen = os.environ.get(BLAS_CODE_PATH)
+    return {**worker_threads(threads), **({BLAS_CODE_PATH: chosen} if chosen is not None else {})}
 
 
 @contextmanager

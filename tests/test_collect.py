@@ -96,20 +96,20 @@ def _collected_hash(out: Path, env: dict[str, str]) -> str:
     return yaml.safe_load((out / "m.yaml").read_text())["datasets"][0]["content_hash"]
 
 
-def test_the_collector_pins_one_blas_code_path(tmp_path: Path,
-                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    """With MKL_CBWR unset, the job processes run MKL's AVX2 path, so the bits do not depend on
-    which kernels MKL would pick for this processor (on this machine its own choice gives other
-    bits even for this short run); a value the user sets is kept."""
+def test_the_collector_leaves_mkl_its_choice_unless_told(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With MKL_CBWR unset, the job processes run with MKL's own kernel choice (the bits of an
+    empty MKL_CBWR: the datasets of manifests/collected.yaml were collected so); a code path the
+    user fixes reaches them."""
     bare = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
     assert (_collected_hash(tmp_path / "unset", bare)
-            == _collected_hash(tmp_path / "avx2", {**bare, "MKL_CBWR": "AVX2"}))
-    monkeypatch.setenv("MKL_CBWR", "")
-    assert collector_environment(1)["MKL_CBWR"] == ""
+            == _collected_hash(tmp_path / "empty", {**bare, "MKL_CBWR": ""}))
     for name in ("MKL_CBWR", *THREAD_VARIABLES):
         monkeypatch.delenv(name, raising=False)
     assert collector_environment(3) == {"OMP_NUM_THREADS": "3", "OPENBLAS_NUM_THREADS": "3",
-                                        "MKL_NUM_THREADS": "3", "MKL_CBWR": "AVX2"}
+                                        "MKL_NUM_THREADS": "3"}
+    monkeypatch.setenv("MKL_CBWR", "AVX2")
+    assert collector_environment(1)["MKL_CBWR"] == "AVX2"
 
 
 def test_kill_and_resume(tmp_path: Path) -> None:
