@@ -1267,9 +1267,10 @@ def merge_seed_curves(curves: Sequence[SweepCurve]) -> list[SweepCurve]:
 
 
 def _over_runs(points: list[tuple[tuple[float, float], ...]]) -> tuple[tuple[float, float], ...]:
-    """Per target: the mean over runs of their means, and the population std of those means."""
-    means = np.array([[mean for mean, _ in run] for run in points])
-    return tuple(zip(means.mean(0).tolist(), means.std(0).tolist(), strict=True))
+    """Per target: the mean over runs (two or more) of their means, and the population std of
+    those means (`_mean_and_spread`)."""
+    per_target = zip(*([mean for mean, _ in run] for run in points), strict=True)
+    return tuple(_mean_and_spread(means) for means in per_target)
 
 
 def plot_budget_sweep(curves: Sequence[SweepCurve], path: Path) -> Path:
