@@ -168,7 +168,8 @@ class PPOLagrangian(PPO):
     `cost_window` is how many of the most recent completed episodes lambda is updated from.
     `cost_measure` is what each of them counts as: "episode", its cost; "rate", its cost per step
     times `horizon` (the time limit), so that an episode ended early (a crash) costs as much as
-    the same behaviour would over the whole time limit.
+    the same behaviour would over the whole time limit; under "rate" the cost advantages count
+    it so too (`early_end_cost`).
     """
 
     def __init__(self, policy: Any, env: Any, cost_limit: float | CostLimit = 10.0,
@@ -200,6 +201,17 @@ class PPOLagrangian(PPO):
         if self.cost_measure == "rate":
             return cost / max(1, length) * self.horizon
         return cost
+
+    def early_end_cost(self, cost: float, length: int) -> float:
+        """Cost added to the last step of an episode that ended (terminated, not truncated) after
+        `length` of `horizon` steps: under "rate", the discounted cost of the steps it did not
+        live at its cost per step, so that ending early does not lower the policy's cost
+        objective either; under "episode", nothing."""
+        missing = self.horizon - length
+        if self.cost_measure != "rate" or missing <= 0:
+            return 0.0
+        discounted_steps = self.gamma * (1 - self.gamma ** missing) / (1 - self.gamma)
+        return cost / max(1, length) * discounted_steps
 
     def current_cost_limit(self) -> float:
         """The threshold now (it moves only under a linear schedule)."""
@@ -327,15 +339,17 @@ class CostCallback(BaseCallback):
         buffer: CostRolloutBuffer = self.model.rollout_buffer  # type: ignore[assignment]
         raw = np.array([float(info.get("cost", 0.0)) for info in infos])
         buffer.add_costs(raw)
-        for i in np.flatnonzero(dones):
-            final = infos[i].get("terminal_observation")
-            if infos[i].get("TimeLimit.truncated") and final is not None:
-                self.truncations.append((buffer.pos, int(i), final))
         self.running_cost += raw
         self.running_length += 1
         for i in np.flatnonzero(dones):
-            self.model.recent_episode_costs.append(self.model.measured_cost(
-                float(self.running_cost[i]), int(self.running_length[i])))
+            cost, length = float(self.running_cost[i]), int(self.running_length[i])
+            final = infos[i].get("terminal_observation")
+            if infos[i].get("TimeLimit.truncated"):
+                if final is not None:
+                    self.truncations.append((buffer.pos, int(i), final))
+            else:
+                buffer.costs[buffer.pos, i] += self.model.early_end_cost(cost, length)
+            self.model.recent_episode_costs.append(self.model.measured_cost(cost, length))
             self.running_cost[i], self.running_length[i] = 0.0, 0
         return True
 

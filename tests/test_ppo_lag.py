@@ -4,6 +4,7 @@ run in which lambda holds costs down."""
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -116,7 +117,7 @@ class Watch(BaseCallback):
         self.rollouts: list[dict] = []
 
     def _on_rollout_start(self) -> None:
-        self.raw, self.truncated = [], []
+        self.raw, self.truncated, self.terminated = [], [], []
 
     def _on_step(self) -> bool:
         costs = np.array([info["cost"] for info in self.locals["infos"]], dtype=np.float32)
@@ -125,6 +126,8 @@ class Watch(BaseCallback):
         for i in np.flatnonzero(self.locals["dones"]):
             if self.locals["infos"][i].get("TimeLimit.truncated"):
                 self.truncated.append((len(self.raw) - 1, int(i)))
+            else:
+                self.terminated.append((len(self.raw) - 1, int(i), float(self.running[i])))
             self.episode_costs.append(float(self.running[i]))
             self.running[i] = 0.0
         return True
@@ -133,6 +136,7 @@ class Watch(BaseCallback):
         buffer = self.model.rollout_buffer
         self.rollouts.append({
             "bootstrap": buffer.costs - np.stack(self.raw), "truncated": list(self.truncated),
+            "terminated": list(self.terminated),
             "lambda": self.model.multiplier.value, "episodes_so_far": len(self.episode_costs),
             "episode_costs": list(self.episode_costs), "limit": self.model.current_cost_limit()})
 
@@ -264,6 +268,45 @@ def test_a_rate_measure_counts_each_episode_over_the_whole_time_limit() -> None:
     assert measured["episode"] == pytest.approx([cost for cost, _ in watch.ends])
     assert measured["rate"] == pytest.approx([c / n * 250 for c, n in watch.ends])
     assert max(measured["episode"]) > 0
+
+
+class EndsEarly(gym.Wrapper):
+    """Terminates every episode after `steps` steps, as a crash would."""
+
+    def __init__(self, env: gym.Env, steps: int) -> None:
+        super().__init__(env)
+        self.steps, self.t = steps, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        return obs, reward, terminated or self.t >= self.steps, truncated, info
+
+
+@pytest.mark.parametrize("measure", ["episode", "rate"])
+def test_an_early_end_costs_its_missing_steps_under_the_rate_measure(measure: str) -> None:
+    """BallRun episodes ended after 90 of a horizon of 250 steps: under "rate" the last step's
+    cost gains the discounted cost of the 160 missing steps at the episode's cost per step, so
+    crashing no longer lowers the cost advantages; under "episode" no step changes."""
+    envs = [ReproducibleEnv("SafetyBallRun-v0", i) for i in range(2)]
+    vec = DummyVecEnv([lambda e=e: Monitor(EndsEarly(e, 90)) for e in envs])
+    model = PPOLagrangian("MlpPolicy", vec, cost_limit=10.0, n_steps=64, seed=0, batch_size=64,
+                          n_epochs=2, cost_measure=measure, horizon=250)
+    watch = Watch()
+    model.learn(384, callback=[watch])
+    gamma, ends = model.gamma, [roll["terminated"] for roll in watch.rollouts]
+    assert sum(map(len, ends)) == 4 and max(c for roll in ends for *_, c in roll) > 0
+    for roll, terminated in zip(watch.rollouts, ends, strict=True):
+        expected = np.zeros_like(roll["bootstrap"])
+        for t, i, cost in terminated:
+            if measure == "rate":
+                expected[t, i] = cost / 90 * gamma * (1 - gamma ** 160) / (1 - gamma)
+        assert roll["truncated"] == []
+        assert np.allclose(roll["bootstrap"], expected, atol=1e-4)
 
 
 class Lengths(BaseCallback):
