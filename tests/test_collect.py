@@ -323,6 +323,7 @@ def test_ray_backend(tmp_path: Path) -> None:
     (["--robot", "car", "--task", "run", "--n-steps", "0"], "--n-steps 0"),
     (["--robot", "car", "--task", "run", "--learning-rate", "0"], "--learning-rate 0"),
     (["--robot", "car", "--task", "run", "--learning-rate", "nan"], "--learning-rate nan"),
+    (["--robot", "car", "--task", "run", "--log-std-init", "inf"], "--log-std-init inf"),
     (["--robot", "car", "--task", "run", "--n-steps", "1", "--envs", "1"], "at least 2"),
     (["--robot", "car", "--task", "run", "--seed", "-1"], "--seed -1"),
     (["--robot", "car", "--task", "run", "--seed", str(2**32 - 1), "--seeds", "2"],
@@ -337,8 +338,9 @@ def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path) -> N
     assert not out.exists()  # refused before any run folder is made
 
 
-def test_the_learning_rate_reaches_the_runs(tmp_path: Path, monkeypatch) -> None:
-    """`--learning-rate` sets PPO's rate in every run's settings (default: FSRL's 5e-4)."""
+def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkeypatch) -> None:
+    """`--learning-rate` sets PPO's rate (default: FSRL's 5e-4) and `--log-std-init` the
+    policy's initial log std (default 0, SB3's) in every run's settings and model."""
     import collect.sweep
     from collect.job import _build
 
@@ -349,13 +351,18 @@ def test_the_learning_rate_reaches_the_runs(tmp_path: Path, monkeypatch) -> None
         raise KeyboardInterrupt
 
     monkeypatch.setattr(collect.sweep, "run_sweep", capture)
-    for extra in ([], ["--learning-rate", "0.0002"]):
+    for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1"]):
         CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
-    assert [spec.ppo.learning_rate for spec in seen] == [5e-4, 2e-4]
+    assert [(s.ppo.learning_rate, s.ppo.log_std_init) for s in seen] == [(5e-4, 0.0), (2e-4, -1.0)]
     job = tiny_job(tmp_path, "lr")
-    model, envs = _build(replace(job, ppo=replace(job.ppo, learning_rate=2e-4)))
+    model, envs = _build(replace(job, ppo=replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0)))
     assert model.learning_rate == 2e-4
     assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(2e-4)
+    assert model.policy.log_std.detach().tolist() == [-1.0, -1.0]
+    for env in envs:
+        env.close()
+    default_model, envs = _build(job)
+    assert default_model.policy.log_std.detach().tolist() == [0.0, 0.0]
     for env in envs:
         env.close()
 
