@@ -177,7 +177,7 @@ def test_cpq_penalty_reaches_the_cost_critic_only_when_asked(acting: bool) -> No
     t = Transitions.of(batch(), model.config.cost_limit, model.config.gamma)
     qc_ood = model.ood_cost(t)
     # the members' minimum (-50) on the quarter of the draws that count as unlikely, 0 elsewhere
-    assert float(qc_ood.mean()) == pytest.approx(-50.0 * 0.25)
+    assert float(qc_ood.detach().mean()) == pytest.approx(-50.0 * 0.25)
     assert qc_ood.requires_grad is acting
     if acting:
         qc_ood.mean().backward()
