@@ -199,7 +199,7 @@ class PPOLagrangian(PPO):
     def measured_cost(self, cost: float, length: int) -> float:
         """What an episode of `length` steps and `cost` counts as (`cost_measure`)."""
         if self.cost_measure == "rate":
-            return cost / max(1, length) * self.horizon
+            return _cost_per_step(cost, length) * self.horizon
         return cost
 
     def early_end_cost(self, cost: float, length: int) -> float:
@@ -211,7 +211,7 @@ class PPOLagrangian(PPO):
         if self.cost_measure != "rate" or missing <= 0:
             return 0.0
         discounted_steps = self.gamma * (1 - self.gamma ** missing) / (1 - self.gamma)
-        return cost / max(1, length) * discounted_steps
+        return _cost_per_step(cost, length) * discounted_steps
 
     def current_cost_limit(self) -> float:
         """The threshold now (it moves only under a linear schedule)."""
@@ -324,6 +324,11 @@ class PPOLagrangian(PPO):
         return super().learn(total_timesteps, CallbackList([CostCallback(), *extra]), **kwargs)
 
 
+def _cost_per_step(cost: float, length: int) -> float:
+    """An episode's cost per step (its length at least 1)."""
+    return cost / max(1, length)
+
+
 class CostCallback(BaseCallback):
     """The Lagrangian part of PPO-Lagrangian, run at SB3's rollout hooks."""
 
@@ -343,8 +348,8 @@ class CostCallback(BaseCallback):
         self.running_length += 1
         for i in np.flatnonzero(dones):
             cost, length = float(self.running_cost[i]), int(self.running_length[i])
-            final = infos[i].get("terminal_observation")
             if infos[i].get("TimeLimit.truncated"):
+                final = infos[i].get("terminal_observation")
                 if final is not None:
                     self.truncations.append((buffer.pos, int(i), final))
             else:
