@@ -410,6 +410,9 @@ def collect_command(
     ] = DEFAULT_LEARNING_RATE,
     log_std_init: Annotated[float, typer.Option(
         help="The policy's initial log std of its actions (0: std 1, SB3's default).")] = 0.0,
+    cost_window: Annotated[int | None, typer.Option(
+        help="How many of the latest completed episodes lambda is updated from (default: one "
+             "per env).")] = None,
     grid_filter: Annotated[bool, typer.Option(
         help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
     uniform_grid: Annotated[bool, typer.Option(
@@ -447,7 +450,7 @@ def collect_command(
         grid_filter=GridFilter(split_at_kappa=not uniform_grid) if grid_filter else None,
         warmup=warmup, manifest=manifest,
         ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate,
-                        log_std_init=log_std_init))
+                        log_std_init=log_std_init, cost_window=cost_window))
     spec.check()
     check_folder_path(spec.out)
     with SweepProgress(console) as progress:

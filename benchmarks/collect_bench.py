@@ -4,6 +4,13 @@ stepping, with the same number of processes and envs, side by side in one run.
     .venv/bin/python benchmarks/collect_bench.py [--steps 40000] [--processes 2] [--envs 4]
 
 Target: collector >= 0.7 x raw. Also prints the time per 1M collected transitions.
+
+Raw stepping is measured just before and just after the collector, and the collector is
+compared with their mean: this machine's speed drifts by up to a third within minutes, which
+would otherwise move the ratio as much as anything the collector does. Every worker imports
+torch, stable-baselines3 and the env package and builds one optimizer before it is timed, on
+both sides: a real collection pays those few seconds once per job of 500k-1M steps, a
+40k-step measurement would pay them every time. Env construction is still timed on both sides.
 """
 
 from __future__ import annotations
@@ -61,20 +68,39 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str,
     return result.timesteps, time.perf_counter() - start
 
 
+def warm_worker() -> None:
+    """Pool initializer: the one-off imports of a job (torch, SB3, the envs; torch's first
+    optimizer imports its compiler stack) done before anything is timed."""
+    import torch as th
+
+    import collect.job  # noqa: F401
+    from collect.envs import import_bullet_envs
+
+    import_bullet_envs()
+    th.optim.Adam(th.nn.Linear(1, 1).parameters())
+
+
 def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
-    """Total steps/s of `processes` copies of `fn(seed=...)` run at once (forkserver workers)."""
+    """Total steps/s of `processes` copies of `fn(seed=...)` run at once (forkserver workers,
+    warmed by `warm_worker`)."""
     from collect.workers import collector_environment, environment
 
     context = multiprocessing.get_context("forkserver")
     # Both sides run in workers set up as the collector sets up its own (BLAS threads capped,
-    # MKL's code path fixed).
+    # MKL left its choice unless MKL_CBWR is set).
     with environment(collector_environment(1)), \
-            ProcessPoolExecutor(max_workers=processes, mp_context=context) as pool:
+            ProcessPoolExecutor(max_workers=processes, mp_context=context,
+                                initializer=warm_worker) as pool:
+        list(pool.map(_ready, range(processes)))  # every worker started and warmed
         start = time.perf_counter()
         futures = [pool.submit(fn, seed=seed) for seed in range(processes)]
         results = [f.result() for f in futures]
         wall = time.perf_counter() - start
     return sum(r[0] for r in results) / wall
+
+
+def _ready(_: int) -> None:
+    time.sleep(0.5)  # long enough that each of the pool's workers takes one
 
 
 def main() -> None:
@@ -87,22 +113,24 @@ def main() -> None:
     rows = []
     try:
         for env_id in ENVS:
-            raw = in_processes(partial(raw_steps, env_id, args.envs, args.steps), args.processes)
+            raw = partial(raw_steps, env_id, args.envs, args.steps)
+            before = in_processes(raw, args.processes)
             ours = in_processes(partial(collector_steps, env_id, args.envs, args.steps,
                                         folder=folder), args.processes)
-            rows.append((env_id, raw, ours))
+            after = in_processes(raw, args.processes)
+            rows.append((env_id, before, after, ours))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     print(f"processes {args.processes}, envs per process {args.envs}, "
           f"{args.steps} env steps per process\n")
-    print("| env | raw random steps/s | collector steps/s (PPO-Lag training) | ratio | target "
-          "| time per 1M transitions |")
+    print("| env | raw random steps/s (before / after) | collector steps/s (PPO-Lag training) "
+          "| ratio to the raw mean | target | time per 1M transitions |")
     print("|---|---|---|---|---|---|")
-    for env_id, raw, ours in rows:
-        ratio = ours / raw
+    for env_id, before, after, ours in rows:
+        ratio = ours / ((before + after) / 2)
         verdict = "PASS" if ratio >= TARGET else "FAIL"
-        print(f"| {env_id} | {raw:.0f} | {ours:.0f} | {ratio:.2f} | >= {TARGET} {verdict} "
-              f"| {1e6 / ours / 60:.1f} min |")
+        print(f"| {env_id} | {before:.0f} / {after:.0f} | {ours:.0f} | {ratio:.2f} "
+              f"| >= {TARGET} {verdict} | {1e6 / ours / 60:.1f} min |")
 
 
 if __name__ == "__main__":

@@ -64,6 +64,7 @@ class PPOSettings:
     max_grad_norm: float = 0.5
     net_arch: tuple[int, ...] = (128, 128)
     log_std_init: float = 0.0  # the Gaussian policy's initial log std (SB3's default)
+    cost_window: int | None = None  # latest episodes lambda is updated from (None: one per env)
 
 
 @dataclass

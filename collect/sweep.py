@@ -189,6 +189,8 @@ class SweepSpec:
              f"--learning-rate {self.ppo.learning_rate:g}; expected a finite number > 0"),
             (math.isfinite(self.ppo.log_std_init), f"--log-std-init {self.ppo.log_std_init:g}; "
              f"expected a finite number"),
+            (self.ppo.cost_window is None or self.ppo.cost_window > 0,
+             f"--cost-window {self.ppo.cost_window}; expected a positive number of episodes"),
             (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
              f"steps per rollout; expected at least 2"),
             (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),
