@@ -25,6 +25,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -89,9 +90,12 @@ def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
     # Both sides run in workers set up as the collector sets up its own (BLAS threads capped,
     # MKL left its choice unless MKL_CBWR is set).
     with environment(collector_environment(1)), \
+            context.Manager() as manager, \
             ProcessPoolExecutor(max_workers=processes, mp_context=context,
                                 initializer=warm_worker) as pool:
-        list(pool.map(_ready, range(processes)))  # every worker started and warmed
+        # `processes` tasks that wait for each other: each one on its own worker, all warmed
+        barrier = manager.Barrier(processes)
+        list(pool.map(_wait_for_all, [barrier] * processes))
         start = time.perf_counter()
         futures = [pool.submit(fn, seed=seed) for seed in range(processes)]
         results = [f.result() for f in futures]
@@ -99,8 +103,8 @@ def in_processes(fn: Callable[..., tuple[int, float]], processes: int) -> float:
     return sum(r[0] for r in results) / wall
 
 
-def _ready(_: int) -> None:
-    time.sleep(0.5)  # long enough that each of the pool's workers takes one
+def _wait_for_all(barrier: Any) -> None:
+    barrier.wait()
 
 
 def main() -> None:
