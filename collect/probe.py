@@ -57,7 +57,8 @@ def play(model: PPOLagrangian, env: ReproducibleEnv, episodes: int,
                     episode[key] += float(value)
         episode["ended early"] = float(terminated and not truncated)
         played.append(episode)
-    keys = dict.fromkeys(key for episode in played for key in episode)
+    terms = sorted({key for episode in played for key in episode if key.startswith("cost_")})
+    keys = ["return", "cost", *terms, "length", "ended early"]
     return {key: float(np.mean([episode.get(key, 0.0) for episode in played])) for key in keys}
 
 
