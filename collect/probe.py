@@ -23,12 +23,17 @@ import numpy as np
 import torch as th
 
 from collect.envs import ReproducibleEnv
-from collect.job import JobSpec, _build, load_checkpoint
+from collect.job import JobSpec, RunFolderError, _build, load_checkpoint
 from collect.ppo_lag import PPOLagrangian
 
 
 def load_run_policy(run_dir: Path) -> tuple[PPOLagrangian, JobSpec]:
-    """The run's model with its checkpoint's policy, built as the run built it (one env)."""
+    """The run's model with its checkpoint's policy, built as the run built it (one env);
+    RunFolderError naming the file when the folder is not a run that has checkpointed."""
+    for name in ("config.json", "checkpoint.pt"):
+        if not (run_dir / name).is_file():
+            raise RunFolderError(run_dir / name, None, "no such file; expected a run folder "
+                                 "(<sweep>/runs/<run id>) that has written a checkpoint")
     spec = JobSpec.from_dict(json.loads((run_dir / "config.json").read_text()))
     one_env = replace(spec, n_envs=1, ppo=replace(spec.ppo, batch_size=spec.ppo.n_steps))
     model, envs = _build(one_env)
@@ -85,7 +90,10 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     for run in args.runs:
-        result = probe_run(run, args.episodes, args.seed)
+        try:
+            result = probe_run(run, args.episodes, args.seed)
+        except RunFolderError as error:
+            raise SystemExit(f"error: {error.one_line()}") from None
         std = ", ".join(f"{v:.3f}" for v in result["std"].values())
         print(f"{run}  (action std {std})")
         for name in ("sampled", "mean"):

@@ -78,3 +78,12 @@ def test_the_mean_action_ignores_the_sampling_seed(trained_run: Path) -> None:
 
     assert episode(True, 1) == episode(True, 2)
     assert episode(False, 1) != episode(False, 2)
+
+
+def test_a_folder_that_is_not_a_run_is_refused_in_one_line(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "collect.probe", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert done.returncode == 1
+    assert done.stderr.strip() == (
+        f"error: {tmp_path / 'config.json'}: no such file; expected a run folder "
+        "(<sweep>/runs/<run id>) that has written a checkpoint")
