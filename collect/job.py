@@ -131,7 +131,7 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(folder / "config.json", asdict(spec))
     th.set_num_threads(spec.torch_threads)
-    model, envs = _build(spec)
+    model, envs = build_model(spec)
     store = ShardStore(folder / "shards")
     attempt = _restore(model, envs, store, checkpoint) if checkpoint.exists() else 0
     if not checkpoint.exists():
@@ -151,7 +151,8 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     return result
 
 
-def _build(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
+def build_model(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
+    """The run's PPO-Lagrangian model on its envs, as `spec` defines them (no checkpoint read)."""
     seeds = np.random.SeedSequence(spec.seed).generate_state(spec.n_envs)
     envs = [ReproducibleEnv(spec.env_id, int(s)) for s in seeds]
     vec = DummyVecEnv([lambda e=e: Monitor(e) for e in envs])

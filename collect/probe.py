@@ -23,7 +23,7 @@ import numpy as np
 import torch as th
 
 from collect.envs import ReproducibleEnv
-from collect.job import JobSpec, RunFolderError, _build, load_checkpoint
+from collect.job import JobSpec, RunFolderError, build_model, load_checkpoint
 from collect.ppo_lag import PPOLagrangian
 
 
@@ -36,7 +36,7 @@ def load_run_policy(run_dir: Path) -> tuple[PPOLagrangian, JobSpec]:
                                  "(<sweep>/runs/<run id>) that has written a checkpoint")
     spec = JobSpec.from_dict(json.loads((run_dir / "config.json").read_text()))
     one_env = replace(spec, n_envs=1, ppo=replace(spec.ppo, batch_size=spec.ppo.n_steps))
-    model, envs = _build(one_env)
+    model, envs = build_model(one_env)
     for env in envs:
         env.close()
     model.policy.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["policy"])

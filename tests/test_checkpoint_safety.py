@@ -173,7 +173,7 @@ def test_a_job_checkpoint_restores_exactly(tmp_path: Path) -> None:
     job.run_job(spec)
     first = Path(spec.run_dir) / "checkpoint.pt"
     saved = job.load_checkpoint(first)
-    model, envs = job._build(spec)
+    model, envs = job.build_model(spec)
     store = job.ShardStore(Path(spec.run_dir) / "shards")
     assert job._restore(model, envs, store, first) == saved["attempt"] + 1
     job._save(model, envs, store, tmp_path / "again.pt", saved["attempt"])

@@ -289,7 +289,7 @@ def test_a_schedule_resumes_at_its_own_point(tmp_path: Path, monkeypatch) -> Non
     with pytest.raises(KeyboardInterrupt):
         run_job(spec)
     monkeypatch.undo()
-    model, envs = job_module._build(spec)
+    model, envs = job_module.build_model(spec)
     store = job_module.ShardStore(Path(spec.run_dir) / "shards")
     job_module._restore(model, envs, store, Path(spec.run_dir) / "checkpoint.pt")
     assert model.num_timesteps == 1792
@@ -344,7 +344,7 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
     initial log std (default 0, SB3's) and `--cost-window` lambda's episode window (default:
     one episode per env) in every run's settings and model."""
     import collect.sweep
-    from collect.job import _build
+    from collect.job import build_model
 
     seen = []
 
@@ -358,15 +358,15 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
     assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window) for s in seen] == [
         (5e-4, 0.0, None), (2e-4, -1.0, 32)]
     job = tiny_job(tmp_path, "lr")
-    model, envs = _build(replace(job, ppo=replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0,
-                                                  cost_window=32)))
+    settings = replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0, cost_window=32)
+    model, envs = build_model(replace(job, ppo=settings))
     assert model.learning_rate == 2e-4
     assert model.recent_episode_costs.maxlen == 32
     assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(2e-4)
     assert model.policy.log_std.detach().tolist() == [-1.0, -1.0]
     for env in envs:
         env.close()
-    default_model, envs = _build(job)
+    default_model, envs = build_model(job)
     assert default_model.policy.log_std.detach().tolist() == [0.0, 0.0]
     assert default_model.recent_episode_costs.maxlen == job.n_envs
     for env in envs:

@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 import torch as th
 
+from collect.envs import ReproducibleEnv
 from collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
-from collect.probe import play, probe_run
+from collect.probe import load_run_policy, play, probe_run
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +42,6 @@ def test_the_probe_replays_the_checkpoint_policy(trained_run: Path) -> None:
 def test_play_averages_each_term_over_every_episode(trained_run: Path) -> None:
     """Three episodes played together give the mean of the same three played one by one, a
     cost term one of them never reported counting 0 there."""
-    from collect.envs import ReproducibleEnv
-    from collect.probe import load_run_policy
-
     model, spec = load_run_policy(trained_run)
     env = ReproducibleEnv(spec.env_id, 0)
     model.set_random_seed(0)
@@ -66,9 +64,6 @@ def test_the_probe_command_prints_both_lines(trained_run: Path) -> None:
 def test_the_mean_action_ignores_the_sampling_seed(trained_run: Path) -> None:
     """"mean" takes the policy's mean action (the sampling seed changes nothing), "sampled"
     draws from it (another seed, other episodes)."""
-    from collect.envs import ReproducibleEnv
-    from collect.probe import load_run_policy
-
     model, spec = load_run_policy(trained_run)
 
     def episode(deterministic: bool, sampling_seed: int) -> dict[str, float]:
