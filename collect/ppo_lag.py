@@ -26,7 +26,8 @@ lambda / (1 + lambda) of the policy gradient whatever the scales.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -279,6 +280,7 @@ class PPOLagrangian(PPO):
             self._n_updates += 1
             if stop:
                 break
+        self.check_finite_policy()
         buffer = self.rollout_buffer
         self.logger.record("train/explained_variance", explained_variance(
             buffer.values.flatten(), buffer.returns.flatten()))
@@ -321,7 +323,33 @@ class PPOLagrangian(PPO):
 
     def learn(self, total_timesteps: int, callback: Any = None, **kwargs: Any) -> PPOLagrangian:
         extra = callback if isinstance(callback, list) else [callback] if callback else []
-        return super().learn(total_timesteps, CallbackList([CostCallback(), *extra]), **kwargs)
+        with unchecked_distributions():
+            return super().learn(total_timesteps, CallbackList([CostCallback(), *extra]),
+                                 **kwargs)
+
+    def check_finite_policy(self) -> None:
+        """FloatingPointError naming the first policy parameter that is not finite."""
+        for name, parameter in self.policy.named_parameters():
+            if not th.isfinite(parameter).all():
+                raise FloatingPointError(
+                    f"policy parameter {name} is not finite after the update at "
+                    f"{self.num_timesteps} env steps (a NaN or inf reward, cost or observation "
+                    f"reached the loss)")
+
+
+@contextmanager
+def unchecked_distributions() -> Iterator[None]:
+    """torch.distributions without their argument checks, as before once the block ends.
+
+    The checks only validate (no value changes) and take about 40% of the policy's forward pass
+    at 8 envs per rollout step; the one failure they would catch here, a policy gone NaN, is
+    caught once per update by `check_finite_policy`."""
+    previous = th.distributions.Distribution._validate_args
+    th.distributions.Distribution.set_default_validate_args(False)
+    try:
+        yield
+    finally:
+        th.distributions.Distribution.set_default_validate_args(previous)
 
 
 def _cost_per_step(cost: float, length: int) -> float:

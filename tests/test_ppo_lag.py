@@ -324,3 +324,35 @@ class Lengths(BaseCallback):
             self.ends.append((float(self.cost[i]), int(self.length[i])))
             self.cost[i], self.length[i] = 0.0, 0
         return True
+
+
+class ValidationSeen(BaseCallback):
+    """Records torch.distributions' argument-check default at every rollout step."""
+
+    def _on_training_start(self) -> None:
+        self.seen: set[bool] = set()
+
+    def _on_step(self) -> bool:
+        self.seen.add(bool(th.distributions.Distribution._validate_args))
+        return True
+
+
+def test_learning_runs_without_distribution_checks_and_restores_them() -> None:
+    model = _model(threshold=10.0, n_steps=32)
+    watch = ValidationSeen()
+    before = th.distributions.Distribution._validate_args
+    model.learn(64, callback=[watch])
+    assert watch.seen == {False}
+    assert th.distributions.Distribution._validate_args == before
+
+
+def test_a_policy_gone_nan_stops_the_run_naming_its_parameter() -> None:
+    model = _model(threshold=10.0, n_steps=32)
+    model.check_finite_policy()
+    with th.no_grad():  # the actions stay finite; the first update spreads the NaN
+        model.policy.value_net.bias[0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"value_net\.bias is not finite after the "
+                       r"update at 0 env steps"):
+        model.check_finite_policy()
+    with pytest.raises(FloatingPointError, match=r"is not finite after the update at 64 env"):
+        model.learn(64)
