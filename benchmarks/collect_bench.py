@@ -15,7 +15,8 @@ stepper beside the collector is measured over the very same minutes; but a raw s
 flatters that ratio, so the ratio to raw stepping alone, just before and after, is printed too.
 Every worker imports torch, stable-baselines3 and the env package and builds one optimizer
 before it is timed, on both sides: a real collection pays those few seconds once per job of
-500k-1M steps. Env construction is timed on both sides.
+500k-1M steps. Env construction is timed for the collector and the raw stepper beside it,
+not in the raw-only windows (short ones, where it would weigh more than in a job).
 """
 
 from __future__ import annotations
@@ -40,15 +41,19 @@ TARGET = 0.7
 RAW_STEPS_BETWEEN_CHECKS = 32
 
 
-def raw_steps(env_id: str, n_envs: int, seed: int, finished: Any) -> tuple[int, float]:
+def raw_steps(env_id: str, n_envs: int, seed: int, finished: Any,
+              time_construction: bool = True) -> tuple[int, float]:
     """Step `n_envs` envs with random actions until `finished` (an Event) is set; (env steps,
-    seconds)."""
+    seconds, from before the envs are made or, without `time_construction`, from the first
+    step)."""
     from collect.envs import ReproducibleEnv
 
-    start = time.perf_counter()  # env construction counts on both sides
+    start = time.perf_counter()
     envs = [ReproducibleEnv(env_id, seed + i) for i in range(n_envs)]
     for env in envs:
         env.reset()
+    if not time_construction:
+        start = time.perf_counter()
     rng = np.random.default_rng(seed)
     done_steps = 0
     while done_steps == 0 or not finished.is_set():
@@ -127,8 +132,8 @@ def measure_round(env_id: str, args: argparse.Namespace, folder: str, round_inde
 
         def raw_alone() -> float:
             finished = manager.Event()
-            steppers = [pool.submit(raw_steps, env_id, args.envs, seed, finished)
-                        for seed in seeds]
+            steppers = [pool.submit(raw_steps, env_id, args.envs, seed, finished,
+                                    time_construction=False) for seed in seeds]
             time.sleep(args.raw_seconds)
             finished.set()
             return _rate(f.result() for f in steppers)
