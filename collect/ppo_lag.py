@@ -341,7 +341,7 @@ class PPOLagrangian(PPO):
 def unchecked_distributions() -> Iterator[None]:
     """torch.distributions without their argument checks, as before once the block ends.
 
-    The checks only validate (no value changes) and take about 40% of the policy's forward pass
+    The checks only validate (no value changes) and take about a third of the policy's forward pass
     at 8 envs per rollout step; the one failure they would catch here, a policy gone NaN, is
     caught once per update by `check_finite_policy`."""
     previous = th.distributions.Distribution._validate_args
