@@ -25,8 +25,9 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m cli study run studies/demo.yaml
 
+# --durations: the slowest tests, to keep the suite within its 15 minutes on 2 cores.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 # The checks kept out of `make test` (two-process DDP training, many interrupted writes).
 test-slow: $(STAMP)

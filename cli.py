@@ -413,6 +413,9 @@ def collect_command(
     cost_window: Annotated[int | None, typer.Option(
         help="How many of the latest completed episodes lambda is updated from (default: one "
              "per env).")] = None,
+    lambda_max: Annotated[float | None, typer.Option(
+        help="The most the Lagrange multiplier may grow to, so that the reward keeps a weight "
+             "of at least 1 / (1 + it) (default: no bound).")] = None,
     grid_filter: Annotated[bool, typer.Option(
         help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
     uniform_grid: Annotated[bool, typer.Option(
@@ -450,7 +453,8 @@ def collect_command(
         grid_filter=GridFilter(split_at_kappa=not uniform_grid) if grid_filter else None,
         warmup=warmup, manifest=manifest,
         ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate,
-                        log_std_init=log_std_init, cost_window=cost_window))
+                        log_std_init=log_std_init, cost_window=cost_window,
+                        lambda_max=lambda_max))
     spec.check()
     check_folder_path(spec.out)
     with SweepProgress(console) as progress:

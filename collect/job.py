@@ -65,6 +65,7 @@ class PPOSettings:
     net_arch: tuple[int, ...] = (128, 128)
     log_std_init: float = 0.0  # the Gaussian policy's initial log std (SB3's default)
     cost_window: int | None = None  # latest episodes lambda is updated from (None: one per env)
+    lambda_max: float | None = None  # the most lambda may grow to (None: no bound)
 
 
 @dataclass

@@ -17,6 +17,9 @@ return lambda >= 0.
   lr 0.035) on the loss -lambda (Jc - d), then lambda = max(0, lambda); lambda_0 = 0.001. Adam
   moves lambda by about lr per update whatever the size of the violation (plain SGD with the
   same lr moved it by ~3 for a violation of 85).
+
+Either can hold lambda at most `upper_bound` (OmniSafe's `lagrangian_upper_bound`; None: no
+bound), so that the reward keeps a weight of at least 1 / (1 + upper_bound) in the policy's loss.
 """
 
 from __future__ import annotations
@@ -24,6 +27,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from collect.defaults import LAGRANGIANS
+
+
+def bounded(value: float, upper_bound: float | None) -> float:
+    """`value` held in [0, upper_bound] (no upper bound when it is None)."""
+    value = max(0.0, value)
+    return value if upper_bound is None else min(value, upper_bound)
 
 
 @dataclass
@@ -34,6 +43,7 @@ class PIDLagrangian:
     ki: float = 0.005
     kd: float = 0.1
     integral_limit: float = 3.0
+    upper_bound: float | None = None
     integral: float = 0.0
     previous_error: float = 0.0
     value: float = 0.0
@@ -43,7 +53,8 @@ class PIDLagrangian:
         self.integral = min(max(0.0, self.integral + error), self._integral_bound())
         derivative = max(0.0, error - self.previous_error)
         self.previous_error = error
-        self.value = max(0.0, self.kp * error + self.ki * self.integral + self.kd * derivative)
+        raw = self.kp * error + self.ki * self.integral + self.kd * derivative
+        self.value = bounded(raw, self.upper_bound)
         return self.value
 
     def _integral_bound(self) -> float:
@@ -58,6 +69,7 @@ class GradientLagrangian:
     """Multiplier moved by Adam ascent on the constraint violation; its state is Adam's."""
 
     lr: float = 0.035
+    upper_bound: float | None = None
     value: float = 0.001
     beta1: float = 0.9
     beta2: float = 0.999
@@ -73,7 +85,8 @@ class GradientLagrangian:
         self.second_moment = self.beta2 * self.second_moment + (1 - self.beta2) * gradient ** 2
         first = self.first_moment / (1 - self.beta1 ** self.steps)
         second = self.second_moment / (1 - self.beta2 ** self.steps)
-        self.value = max(0.0, self.value - self.lr * first / (second ** 0.5 + self.eps))
+        self.value = bounded(self.value - self.lr * first / (second ** 0.5 + self.eps),
+                             self.upper_bound)
         return self.value
 
     def state_dict(self) -> dict:
@@ -84,11 +97,11 @@ Multiplier = PIDLagrangian | GradientLagrangian
 MULTIPLIERS = dict(zip(LAGRANGIANS, (PIDLagrangian, GradientLagrangian), strict=True))
 
 
-def make_multiplier(kind: str) -> Multiplier:
-    """A fresh multiplier of the named kind (`pid` or `gradient`)."""
+def make_multiplier(kind: str, upper_bound: float | None = None) -> Multiplier:
+    """A fresh multiplier of the named kind (`pid` or `gradient`), held at most `upper_bound`."""
     if kind not in MULTIPLIERS:
         raise ValueError(f"lagrangian {kind!r}; expected one of {', '.join(MULTIPLIERS)}")
-    return MULTIPLIERS[kind]()
+    return MULTIPLIERS[kind](upper_bound=upper_bound)
 
 
 def multiplier_from_state(state: dict) -> Multiplier:

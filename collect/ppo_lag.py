@@ -166,7 +166,8 @@ class PPOLagrangian(PPO):
 
     `schedule_steps` is the length of the whole run in env steps: a moving cost limit is read at
     `num_timesteps / schedule_steps`, which a restored run gets back with its step count.
-    `cost_window` is how many of the most recent completed episodes lambda is updated from.
+    `cost_window` is how many of the most recent completed episodes lambda is updated from;
+    `lambda_max` the most lambda may grow to (None: no bound).
     `cost_measure` is what each of them counts as: "episode", its cost; "rate", its cost per step
     times `horizon` (the time limit), so that an episode ended early (a crash) costs as much as
     the same behaviour would over the whole time limit; under "rate" the cost advantages count
@@ -176,13 +177,14 @@ class PPOLagrangian(PPO):
     def __init__(self, policy: Any, env: Any, cost_limit: float | CostLimit = 10.0,
                  lagrangian: str = "pid", cost_net_arch: Sequence[int] = (128, 128),
                  schedule_steps: int = 1, cost_window: int | None = None,
-                 cost_measure: str = "episode", horizon: int = 1, **kwargs: Any) -> None:
+                 cost_measure: str = "episode", horizon: int = 1,
+                 lambda_max: float | None = None, **kwargs: Any) -> None:
         if cost_measure not in COST_MEASURES:
             raise ValueError(f"cost measure {cost_measure!r}; expected one of "
                              f"{', '.join(COST_MEASURES)}")
         self.cost_measure, self.horizon = cost_measure, max(1, int(horizon))
         self.cost_limit = cost_limit if callable(cost_limit) else constant_cost_limit(cost_limit)
-        self.multiplier = make_multiplier(lagrangian)
+        self.multiplier = make_multiplier(lagrangian, lambda_max)
         self.cost_net_arch = tuple(cost_net_arch)
         self.schedule_steps = max(1, int(schedule_steps))
         self.policy_updates = 0

@@ -191,6 +191,9 @@ class SweepSpec:
              f"expected a finite number"),
             (self.ppo.cost_window is None or self.ppo.cost_window > 0,
              f"--cost-window {self.ppo.cost_window}; expected a positive number of episodes"),
+            (self.ppo.lambda_max is None or (math.isfinite(self.ppo.lambda_max)
+                                             and self.ppo.lambda_max > 0),
+             f"--lambda-max {self.ppo.lambda_max}; expected a finite number > 0"),
             (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
              f"steps per rollout; expected at least 2"),
             (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),

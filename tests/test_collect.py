@@ -325,6 +325,8 @@ def test_ray_backend(tmp_path: Path) -> None:
     (["--robot", "car", "--task", "run", "--learning-rate", "nan"], "--learning-rate nan"),
     (["--robot", "car", "--task", "run", "--log-std-init", "inf"], "--log-std-init inf"),
     (["--robot", "car", "--task", "run", "--cost-window", "0"], "--cost-window 0"),
+    (["--robot", "car", "--task", "run", "--lambda-max", "0"], "--lambda-max 0"),
+    (["--robot", "car", "--task", "run", "--lambda-max", "inf"], "--lambda-max inf"),
     (["--robot", "car", "--task", "run", "--n-steps", "1", "--envs", "1"], "at least 2"),
     (["--robot", "car", "--task", "run", "--seed", "-1"], "--seed -1"),
     (["--robot", "car", "--task", "run", "--seed", str(2**32 - 1), "--seeds", "2"],
@@ -341,8 +343,9 @@ def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path) -> N
 
 def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkeypatch) -> None:
     """`--learning-rate` sets PPO's rate (default: FSRL's 5e-4), `--log-std-init` the policy's
-    initial log std (default 0, SB3's) and `--cost-window` lambda's episode window (default:
-    one episode per env) in every run's settings and model."""
+    initial log std (default 0, SB3's), `--cost-window` lambda's episode window (default:
+    one episode per env) and `--lambda-max` lambda's bound (default none) in every run's
+    settings and model."""
     import collect.sweep
     from collect.job import build_model
 
@@ -353,15 +356,19 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
         raise KeyboardInterrupt
 
     monkeypatch.setattr(collect.sweep, "run_sweep", capture)
-    for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1", "--cost-window", "32"]):
+    for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1", "--cost-window", "32",
+                       "--lambda-max", "2.5"]):
         CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
-    assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window) for s in seen] == [
-        (5e-4, 0.0, None), (2e-4, -1.0, 32)]
+    assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window, s.ppo.lambda_max)
+            for s in seen] == [(5e-4, 0.0, None, None), (2e-4, -1.0, 32, 2.5)]
     job = tiny_job(tmp_path, "lr")
-    settings = replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0, cost_window=32)
+    settings = replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0, cost_window=32,
+                       lambda_max=2.5)
     model, envs = build_model(replace(job, ppo=settings))
     assert model.learning_rate == 2e-4
     assert model.recent_episode_costs.maxlen == 32
+    assert model.multiplier.upper_bound == 2.5
+    assert model.multiplier.update(1000.0, 10.0) == 2.5
     assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(2e-4)
     assert model.policy.log_std.detach().tolist() == [-1.0, -1.0]
     for env in envs:

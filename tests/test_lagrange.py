@@ -81,6 +81,24 @@ def test_gradient_update_follows_torch_adam() -> None:
     assert values[0] > before and values[-1] == 0.0
 
 
+def test_an_upper_bound_holds_lambda_and_lets_it_fall_sooner() -> None:
+    """`upper_bound` caps lambda for both rules; under it they compute as without it."""
+    for kind in ("pid", "gradient"):
+        free, held = make_multiplier(kind), make_multiplier(kind, upper_bound=1.5)
+        pairs = [(free.update(180.0, 10.0), held.update(180.0, 10.0)) for _ in range(150)]
+        assert max(h for _, h in pairs) == 1.5, kind
+        assert all(h == min(f, 1.5) for f, h in pairs), kind
+        assert pairs[-1][0] > 1.5, kind  # without the bound lambda is above it by then
+    # The gradient rule's lambda is its state: held at the bound, it falls below it within 30
+    # updates of a constraint that holds, where the free one (at 5.5) is still above 1.5.
+    falls = [(free.update(0.0, 10.0), held.update(0.0, 10.0)) for _ in range(30)]
+    assert falls[-1][1] < 1.5 < falls[-1][0]
+    with_bound = PIDLagrangian(upper_bound=2.0)
+    with_bound.update(500.0, 10.0)
+    assert with_bound.value == 2.0
+    assert multiplier_from_state(with_bound.state_dict()) == with_bound
+
+
 def test_state_round_trip() -> None:
     pid = PIDLagrangian()
     pid.update(30, 10)
