@@ -378,6 +378,17 @@ def _floats(text: str, option: str) -> list[float]:
         raise ValueError(f"{option}: {text!r}; expected numbers separated by commas") from None
 
 
+def _interval(text: str | None, option: str) -> tuple[float, float] | None:
+    """START:END as two numbers (None when the option is not given)."""
+    if not text:
+        return None
+    try:
+        start, end = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"{option}: {text!r}; expected START:END") from None
+    return start, end
+
+
 @app.command("collect")
 @reports_errors
 def collect_command(
@@ -416,6 +427,9 @@ def collect_command(
     lambda_max: Annotated[float | None, typer.Option(
         help="The most the Lagrange multiplier may grow to, so that the reward keeps a weight "
              "of at least 1 / (1 + it) (default: no bound).")] = None,
+    std_anneal: Annotated[str | None, typer.Option(
+        help="START:END - fix the policy's action std and move it linearly from START to END "
+             "over each run (default: a learned std).")] = None,
     grid_filter: Annotated[bool, typer.Option(
         help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
     uniform_grid: Annotated[bool, typer.Option(
@@ -437,24 +451,19 @@ def collect_command(
     from dataset.atomic import check_folder_path
     from dataset.manifest import data_root
 
-    window = None
-    if schedule:
-        try:
-            start, end = (float(v) for v in schedule.split(":"))
-        except ValueError:
-            raise ValueError(f"--schedule: {schedule!r}; expected START:END") from None
-        window = (start, end)
     spec = SweepSpec(
         robot=robot, task=task, out=out or data_root() / "collect" / f"{robot}-{task}",
         thresholds=_floats(thresholds, "--thresholds") if thresholds is not None else None,
-        schedule=window, seeds=list(range(seed, seed + seeds)), steps=steps, n_envs=envs,
+        schedule=_interval(schedule, "--schedule"), seeds=list(range(seed, seed + seeds)),
+        steps=steps, n_envs=envs,
         jobs=jobs, backend=backend, resume=resume, lagrangian=lagrangian,
         cost_measure=cost_measure,
         grid_filter=GridFilter(split_at_kappa=not uniform_grid) if grid_filter else None,
         warmup=warmup, manifest=manifest,
         ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate,
                         log_std_init=log_std_init, cost_window=cost_window,
-                        lambda_max=lambda_max))
+                        lambda_max=lambda_max,
+                        std_anneal=_interval(std_anneal, "--std-anneal")))
     spec.check()
     check_folder_path(spec.out)
     with SweepProgress(console) as progress:

@@ -41,7 +41,7 @@ from collect.defaults import (
 )
 from collect.envs import ReproducibleEnv
 from collect.lagrange import multiplier_from_state
-from collect.ppo_lag import PPOLagrangian, linear_cost_limit
+from collect.ppo_lag import PPOLagrangian, linear_schedule
 from collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
 from collect.workers import stop_requested
 from dataset.envs import task_facts
@@ -66,6 +66,7 @@ class PPOSettings:
     log_std_init: float = 0.0  # the Gaussian policy's initial log std (SB3's default)
     cost_window: int | None = None  # latest episodes lambda is updated from (None: one per env)
     lambda_max: float | None = None  # the most lambda may grow to (None: no bound)
+    std_anneal: tuple[float, float] | None = None  # fixed action std, start -> end over the run
 
 
 @dataclass
@@ -88,7 +89,10 @@ class JobSpec:
     @classmethod
     def from_dict(cls, data: dict) -> JobSpec:
         data = dict(data)
-        data["ppo"] = PPOSettings(**{**data["ppo"], "net_arch": tuple(data["ppo"]["net_arch"])})
+        ppo = {**data["ppo"], "net_arch": tuple(data["ppo"]["net_arch"])}
+        if ppo.get("std_anneal") is not None:
+            ppo["std_anneal"] = tuple(ppo["std_anneal"])
+        data["ppo"] = PPOSettings(**ppo)
         if data.get("schedule") is not None:
             data["schedule"] = tuple(data["schedule"])
         return cls(**data)
@@ -157,7 +161,7 @@ def build_model(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
     seeds = np.random.SeedSequence(spec.seed).generate_state(spec.n_envs)
     envs = [ReproducibleEnv(spec.env_id, int(s)) for s in seeds]
     vec = DummyVecEnv([lambda e=e: Monitor(e) for e in envs])
-    limit = linear_cost_limit(*spec.schedule) if spec.schedule else spec.threshold
+    limit = linear_schedule(*spec.schedule) if spec.schedule else spec.threshold
     ppo = asdict(spec.ppo)
     net_arch = list(ppo.pop("net_arch"))
     policy_kwargs = {"net_arch": net_arch, "log_std_init": ppo.pop("log_std_init")}

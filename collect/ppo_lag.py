@@ -25,6 +25,7 @@ lambda / (1 + lambda) of the policy gradient whatever the scales.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable, Generator, Iterator, Sequence
 from contextlib import contextmanager
@@ -40,7 +41,7 @@ from stable_baselines3.common.utils import explained_variance
 from collect.defaults import COST_MEASURES
 from collect.lagrange import make_multiplier
 
-CostLimit = Callable[[float], float]  # fraction of training done -> threshold
+CostLimit = Callable[[float], float]  # fraction of training done -> threshold (or a std)
 COST_CRITIC_BATCH = 1024
 STANDARDISE_EPS = 1e-8
 
@@ -74,8 +75,9 @@ def constant_cost_limit(threshold: float) -> CostLimit:
     return lambda _done: threshold
 
 
-def linear_cost_limit(start: float, end: float) -> CostLimit:
-    """A threshold that moves linearly from `start` to `end` over the run (DSRL style)."""
+def linear_schedule(start: float, end: float) -> CostLimit:
+    """A value (a threshold, DSRL style; an action std) that moves linearly from `start` to
+    `end` over the run."""
     return lambda done: start + (end - start) * min(max(done, 0.0), 1.0)
 
 
@@ -172,13 +174,17 @@ class PPOLagrangian(PPO):
     times `horizon` (the time limit), so that an episode ended early (a crash) costs as much as
     the same behaviour would over the whole time limit; under "rate" the cost advantages count
     it so too (`early_end_cost`).
+    `std_anneal` (start, end), when given, fixes the policy's action std (no longer learned) and
+    moves it linearly from start to end over the run, set before each rollout from the same
+    `num_timesteps / schedule_steps` (OmniSafe's `exploration_noise_anneal`).
     """
 
     def __init__(self, policy: Any, env: Any, cost_limit: float | CostLimit = 10.0,
                  lagrangian: str = "pid", cost_net_arch: Sequence[int] = (128, 128),
                  schedule_steps: int = 1, cost_window: int | None = None,
                  cost_measure: str = "episode", horizon: int = 1,
-                 lambda_max: float | None = None, **kwargs: Any) -> None:
+                 lambda_max: float | None = None,
+                 std_anneal: tuple[float, float] | None = None, **kwargs: Any) -> None:
         if cost_measure not in COST_MEASURES:
             raise ValueError(f"cost measure {cost_measure!r}; expected one of "
                              f"{', '.join(COST_MEASURES)}")
@@ -186,6 +192,7 @@ class PPOLagrangian(PPO):
         self.cost_limit = cost_limit if callable(cost_limit) else constant_cost_limit(cost_limit)
         self.multiplier = make_multiplier(lagrangian, lambda_max)
         self.cost_net_arch = tuple(cost_net_arch)
+        self.std_anneal = std_anneal
         self.schedule_steps = max(1, int(schedule_steps))
         self.policy_updates = 0
         self.last_episode_cost = float("nan")
@@ -198,6 +205,27 @@ class PPOLagrangian(PPO):
         obs_dim = int(np.prod(self.observation_space.shape))
         self.cost_critic = mlp(obs_dim, self.cost_net_arch).to(self.device)
         self.cost_optimizer = th.optim.Adam(self.cost_critic.parameters(), lr=self.lr_schedule(1))
+        if self.std_anneal is not None:
+            self.policy.log_std.requires_grad_(False)  # Adam skips a parameter without grad
+            self.set_annealed_std()
+
+    def annealed_std(self) -> float | None:
+        """The action std `std_anneal` gives now (None without it)."""
+        if self.std_anneal is None:
+            return None
+        return float(linear_schedule(*self.std_anneal)(self.num_timesteps / self.schedule_steps))
+
+    def set_annealed_std(self) -> None:
+        """Set the policy's (fixed) log std to the annealed std of this point of the run."""
+        std = self.annealed_std()
+        if std is not None:
+            with th.no_grad():
+                self.policy.log_std.fill_(math.log(std))
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> bool:
+        """SB3's rollout, with the annealed std set first (so a restored run sets it too)."""
+        self.set_annealed_std()
+        return super().collect_rollouts(*args, **kwargs)
 
     def measured_cost(self, cost: float, length: int) -> float:
         """What an episode of `length` steps and `cost` counts as (`cost_measure`)."""

@@ -166,6 +166,7 @@ class SweepSpec:
     def _checks(self) -> list[tuple[bool, str]]:
         thresholds = self.thresholds or []
         schedule = self.schedule or ()
+        anneal = self.ppo.std_anneal or ()
         shown = ",".join(f"{t:g}" for t in thresholds)
         rollout = self.ppo.n_steps * self.n_envs
         return [
@@ -194,6 +195,11 @@ class SweepSpec:
             (self.ppo.lambda_max is None or (math.isfinite(self.ppo.lambda_max)
                                              and self.ppo.lambda_max > 0),
              f"--lambda-max {self.ppo.lambda_max}; expected a finite number > 0"),
+            (all(math.isfinite(v) and v > 0 for v in anneal),
+             f"--std-anneal {':'.join(f'{v:g}' for v in anneal)}; expected START:END, finite "
+             f"numbers > 0"),
+            (not anneal or self.ppo.log_std_init == 0, f"--std-anneal with --log-std-init "
+             f"{self.ppo.log_std_init:g}; the annealed std sets the policy's std from the start"),
             (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
              f"steps per rollout; expected at least 2"),
             (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),

@@ -11,7 +11,7 @@ from collect.lagrange import (
     make_multiplier,
     multiplier_from_state,
 )
-from collect.ppo_lag import gae, linear_cost_limit
+from collect.ppo_lag import gae, linear_schedule
 
 
 def test_pid_update_by_hand() -> None:
@@ -128,5 +128,5 @@ def test_cost_gae_with_a_truncation_by_hand() -> None:
 
 
 def test_linear_schedule() -> None:
-    limit = linear_cost_limit(5.0, 100.0)
+    limit = linear_schedule(5.0, 100.0)
     assert (limit(0.0), limit(0.5), limit(1.0), limit(2.0)) == (5.0, 52.5, 100.0, 100.0)
