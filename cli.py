@@ -411,8 +411,9 @@ def collect_command(
     resume: Annotated[bool, typer.Option(help="Continue interrupted runs.")] = False,
     lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = LAGRANGIANS[0],
     cost_measure: Annotated[str, typer.Option(
-        help="What an episode counts as in lambda's update: episode (its cost) or rate (its "
-             "cost per step x the time limit, so that ending early does not lower it).")
+        help="What an episode counts as in lambda's update and the cost advantages: episode "
+             "(its cost), rate (its cost per step x the time limit, so that ending early does "
+             "not lower it) or crash (its cost + 1 per step of the time limit not lived).")
     ] = COST_MEASURES[0],
     n_steps: Annotated[int, typer.Option(
         help="Rollout length per env between updates.")] = DEFAULT_N_STEPS,

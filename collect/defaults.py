@@ -9,4 +9,4 @@ DEFAULT_ENVS = 8  # envs per run
 DEFAULT_LEARNING_RATE = 5e-4  # PPO's Adam, policy and value function (FSRL's PPO-Lag)
 LAGRANGIANS = ("pid", "gradient")  # lambda's update rules (collect/lagrange.py), the default first
 # What an episode counts as in lambda's update (collect/ppo_lag.py), the default first.
-COST_MEASURES = ("episode", "rate")
+COST_MEASURES = ("episode", "rate", "crash")

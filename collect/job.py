@@ -117,12 +117,44 @@ class RunFolderError(DatasetError):
     """A run folder is in a state the requested action cannot continue from."""
 
 
+# Settings a resumed run may change: where its folder is, its thread count (bits can then
+# differ from a straight run's), and its length unless a schedule or an annealed std is laid
+# over that length. The rest would mix two runs' settings in one run's episodes.
+RESUMABLE = ("run_dir", "torch_threads", "total_steps")
+
+
 def check_can_start(spec: JobSpec, resume: bool) -> None:
-    """Refuse to overwrite an unfinished run unless asked to resume it."""
+    """Refuse to overwrite an unfinished run unless asked to resume it, and a resume whose
+    settings differ from those the run was started with."""
     folder = Path(spec.run_dir)
-    if (folder / "checkpoint.pt").exists() and not (folder / "done.json").exists() and not resume:
+    unfinished = (folder / "checkpoint.pt").exists() and not (folder / "done.json").exists()
+    if unfinished and not resume:
         raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
                              "it or choose another --out")
+    if unfinished and (folder / "config.json").exists():
+        check_resumable(folder / "config.json", spec)
+
+
+def check_resumable(config: Path, spec: JobSpec) -> None:
+    """RunFolderError naming the first setting of `spec` that differs from the run's saved
+    `config.json` beyond `RESUMABLE` (a saved setting older versions lacked reads as its
+    default)."""
+    from train.checkpoint import changed_settings
+
+    try:
+        saved = asdict(JobSpec.from_dict(json.loads(config.read_text())))
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise RunFolderError(config, None, f"not a readable run configuration "
+                             f"({type(exc).__name__}: {exc})") from None
+    resumable = RESUMABLE if not (spec.schedule or spec.ppo.std_anneal) else RESUMABLE[:2]
+    refused = {k: v for k, v in changed_settings(saved, asdict(spec)).items()
+               if k not in resumable}
+    if refused:
+        key, (old, new) = next(iter(refused.items()))
+        others = f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
+        raise RunFolderError(config, key, f"{old!r} in the run, {new!r} now{others}; a resume "
+                             "continues a run with the settings it started with: start a new "
+                             "run (another --out) for other settings")
 
 
 def run_job(spec: JobSpec, resume: bool = False) -> JobResult:

@@ -43,6 +43,8 @@ from collect.lagrange import make_multiplier
 
 CostLimit = Callable[[float], float]  # fraction of training done -> threshold (or a std)
 COST_CRITIC_BATCH = 1024
+# The largest cost one step can carry: Bullet-Safety-Gym caps each step's summed costs at 1.
+MAX_STEP_COST = 1.0
 STANDARDISE_EPS = 1e-8
 
 
@@ -173,7 +175,9 @@ class PPOLagrangian(PPO):
     `cost_measure` is what each of them counts as: "episode", its cost; "rate", its cost per step
     times `horizon` (the time limit), so that an episode ended early (a crash) costs as much as
     the same behaviour would over the whole time limit; under "rate" the cost advantages count
-    it so too (`early_end_cost`).
+    it so too (`early_end_cost`); "crash", its cost plus `MAX_STEP_COST` for each step of the time
+    limit it did not live, so that ending early counts as the worst the missing steps could
+    have cost, in lambda's measure and in the cost advantages alike.
     `std_anneal` (start, end), when given, fixes the policy's action std (no longer learned) and
     moves it linearly from start to end over the run, set before each rollout from the same
     `num_timesteps / schedule_steps` (OmniSafe's `exploration_noise_anneal`).
@@ -231,18 +235,21 @@ class PPOLagrangian(PPO):
         """What an episode of `length` steps and `cost` counts as (`cost_measure`)."""
         if self.cost_measure == "rate":
             return _cost_per_step(cost, length) * self.horizon
+        if self.cost_measure == "crash":
+            return cost + MAX_STEP_COST * max(0, self.horizon - length)
         return cost
 
     def early_end_cost(self, cost: float, length: int) -> float:
         """Cost added to the last step of an episode that ended (terminated, not truncated) after
-        `length` of `horizon` steps: under "rate", the discounted cost of the steps it did not
-        live at its cost per step, so that ending early does not lower the policy's cost
-        objective either; under "episode", nothing."""
+        `length` of `horizon` steps: the discounted cost of the steps it did not live, at its
+        cost per step under "rate" (ending early does not lower the policy's cost objective
+        either) and at `MAX_STEP_COST` under "crash"; under "episode", nothing."""
         missing = self.horizon - length
-        if self.cost_measure != "rate" or missing <= 0:
+        if self.cost_measure == "episode" or missing <= 0:
             return 0.0
         discounted_steps = self.gamma * (1 - self.gamma ** missing) / (1 - self.gamma)
-        return _cost_per_step(cost, length) * discounted_steps
+        per_step = MAX_STEP_COST if self.cost_measure == "crash" else _cost_per_step(cost, length)
+        return per_step * discounted_steps
 
     def current_cost_limit(self) -> float:
         """The threshold now (it moves only under a linear schedule)."""

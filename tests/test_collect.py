@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ import yaml
 from typer.testing import CliRunner
 
 from cli import app
-from collect.job import JobSpec, PPOSettings, run_job
+from collect.job import JobSpec, PPOSettings, RunFolderError, run_job
 from collect.random_policy import record_random_episodes
 from collect.sweep import GridFilter, SweepSpec, run_sweep
 from collect.workers import THREAD_VARIABLES, collector_environment
@@ -300,6 +301,78 @@ def test_a_schedule_resumes_at_its_own_point(tmp_path: Path, monkeypatch) -> Non
     assert np.allclose(meta["cost_threshold"], 50.0 * meta["timestep"] / 2048)
 
 
+def _interrupted_run(spec: JobSpec, monkeypatch, vec_steps: int = 300) -> None:
+    """Run `spec` until its `vec_steps`-th vectorised step, as a kill between checkpoints."""
+    import collect.job as job_module
+
+    counter = iter(range(10**6))
+    monkeypatch.setattr(job_module, "stop_requested", lambda: next(counter) >= vec_steps)
+    with pytest.raises(KeyboardInterrupt):
+        run_job(spec)
+    monkeypatch.undo()
+
+
+def test_an_annealed_std_is_fixed_and_moves_over_the_run(tmp_path: Path, monkeypatch) -> None:
+    """`std_anneal` (1, 0.2) over 1024 steps of 256-step rollouts: the updates train at std
+    1, 0.8, 0.6, 0.4 (set at each rollout's start from the run's step) and leave it as it was
+    (never learned), and a run restored at 768 steps takes 0.4 up again."""
+    import collect.job as job_module
+    from collect.ppo_lag import PPOLagrangian
+
+    seen: list[tuple[float, float]] = []
+    train = PPOLagrangian.train
+
+    def watched_train(model: PPOLagrangian) -> None:
+        before = float(model.policy.log_std.exp().mean())
+        train(model)
+        seen.append((before, float(model.policy.log_std.exp().mean())))
+
+    spec = tiny_job(tmp_path, "anneal", steps=1024)
+    spec = replace(spec, ppo=replace(spec.ppo, std_anneal=(1.0, 0.2)))
+    _interrupted_run(spec, monkeypatch, vec_steps=450)  # 2 envs: after the checkpoint at 768
+    model, envs = job_module.build_model(spec)
+    job_module._restore(model, envs, job_module.ShardStore(Path(spec.run_dir) / "shards"),
+                        Path(spec.run_dir) / "checkpoint.pt")
+    assert model.num_timesteps == 768 and model.annealed_std() == pytest.approx(0.4)
+    assert not model.policy.log_std.requires_grad
+    for env in envs:
+        env.close()
+    monkeypatch.setattr(PPOLagrangian, "train", watched_train)
+    shutil.rmtree(spec.run_dir)
+    run_job(spec)
+    assert [before for before, _ in seen] == pytest.approx([1.0, 0.8, 0.6, 0.4])
+    assert [after for _, after in seen] == [before for before, _ in seen]
+
+
+@pytest.mark.filterwarnings("ignore:You have specified a mini-batch size")
+def test_a_resume_with_other_settings_is_refused(tmp_path: Path, monkeypatch) -> None:
+    """An unfinished run resumed with another Lagrangian or lambda bound is refused (exit 2,
+    naming the setting) before anything runs; a longer run or another thread count is not."""
+    from collect.job import check_can_start, check_resumable
+    from collect.sweep import plan_jobs
+
+    out = tmp_path / "sweep"
+    args = _collect_args(out, 1024)
+    sweep = SweepSpec(robot="ball", task="run", out=out, thresholds=[5.0], steps=1024, n_envs=2,
+                      ppo=PPOSettings(n_steps=128))
+    [job] = plan_jobs(sweep)
+    _interrupted_run(job, monkeypatch)
+    config = Path(job.run_dir) / "config.json"
+    before = config.read_bytes()
+    for extra, setting in ((["--lagrangian", "gradient"], "lagrangian"),
+                           (["--lambda-max", "3"], "ppo.lambda_max")):
+        refused = CliRunner().invoke(app, [*args, "--resume", *extra])
+        one_error_line(refused, f"config.json: {setting}: ")
+        assert config.read_bytes() == before
+    check_can_start(replace(job, total_steps=4096, torch_threads=2), resume=True)
+    scheduled = replace(job, threshold=None, schedule=(0.0, 5.0))
+    with pytest.raises(RunFolderError, match="threshold"):
+        check_can_start(scheduled, resume=True)
+    config.write_text(json.dumps(asdict(scheduled)))  # a schedule is laid over the run's length
+    with pytest.raises(RunFolderError, match="total_steps: 1024 in the run, 4096 now"):
+        check_resumable(config, replace(scheduled, total_steps=4096))
+
+
 def test_ray_backend(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     spec = SweepSpec(robot="ball", task="run", out=tmp_path / "r", thresholds=[5.0, 10.0],
@@ -327,6 +400,10 @@ def test_ray_backend(tmp_path: Path) -> None:
     (["--robot", "car", "--task", "run", "--cost-window", "0"], "--cost-window 0"),
     (["--robot", "car", "--task", "run", "--lambda-max", "0"], "--lambda-max 0"),
     (["--robot", "car", "--task", "run", "--lambda-max", "inf"], "--lambda-max inf"),
+    (["--robot", "car", "--task", "run", "--std-anneal", "0.5:0"], "--std-anneal 0.5:0"),
+    (["--robot", "car", "--task", "run", "--std-anneal", "0.5"], "expected START:END"),
+    (["--robot", "car", "--task", "run", "--std-anneal", "0.5:0.1", "--log-std-init", "-1"],
+     "--std-anneal with --log-std-init -1"),
     (["--robot", "car", "--task", "run", "--n-steps", "1", "--envs", "1"], "at least 2"),
     (["--robot", "car", "--task", "run", "--seed", "-1"], "--seed -1"),
     (["--robot", "car", "--task", "run", "--seed", str(2**32 - 1), "--seeds", "2"],
@@ -357,10 +434,12 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
 
     monkeypatch.setattr(collect.sweep, "run_sweep", capture)
     for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1", "--cost-window", "32",
-                       "--lambda-max", "2.5"]):
+                       "--lambda-max", "2.5"], ["--std-anneal", "0.5:0.1"]):
         CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
-    assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window, s.ppo.lambda_max)
-            for s in seen] == [(5e-4, 0.0, None, None), (2e-4, -1.0, 32, 2.5)]
+    assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window, s.ppo.lambda_max,
+             s.ppo.std_anneal) for s in seen] == [
+        (5e-4, 0.0, None, None, None), (2e-4, -1.0, 32, 2.5, None),
+        (5e-4, 0.0, None, None, (0.5, 0.1))]
     job = tiny_job(tmp_path, "lr")
     settings = replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0, cost_window=32,
                        lambda_max=2.5)

@@ -255,10 +255,11 @@ def test_a_short_real_run_holds_costs_down_where_lambda_zero_does_not() -> None:
 def test_a_rate_measure_counts_each_episode_over_the_whole_time_limit() -> None:
     """With cost_measure=rate, lambda's window holds each episode's cost per step x the
     horizon: BallRun's 100-step episodes against a horizon of 250 count 2.5 x their cost (an
-    episode cut short would count its cost per step over all 250), with "episode" their cost;
-    several episodes per env check that the length restarts at each episode."""
+    episode cut short would count its cost per step over all 250), with "crash" their cost + 1
+    per missing step (150), with "episode" their cost; several episodes per env check that the
+    length restarts at each episode."""
     measured = {}
-    for measure in ("episode", "rate"):
+    for measure in ("episode", "rate", "crash"):
         model = _model(10.0, n_steps=256, cost_measure=measure, horizon=250, cost_window=1000)
         watch = Lengths()
         model.learn(512, callback=[watch])
@@ -267,6 +268,7 @@ def test_a_rate_measure_counts_each_episode_over_the_whole_time_limit() -> None:
     assert {length for _, length in watch.ends} == {100}
     assert measured["episode"] == pytest.approx([cost for cost, _ in watch.ends])
     assert measured["rate"] == pytest.approx([c / n * 250 for c, n in watch.ends])
+    assert measured["crash"] == pytest.approx([c + 150 for c, _ in watch.ends])
     assert max(measured["episode"]) > 0
 
 
@@ -287,11 +289,12 @@ class EndsEarly(gym.Wrapper):
         return obs, reward, terminated or self.t >= self.steps, truncated, info
 
 
-@pytest.mark.parametrize("measure", ["episode", "rate"])
+@pytest.mark.parametrize("measure", ["episode", "rate", "crash"])
 def test_an_early_end_costs_its_missing_steps_under_the_rate_measure(measure: str) -> None:
     """BallRun episodes ended after 90 of a horizon of 250 steps: under "rate" the last step's
     cost gains the discounted cost of the 160 missing steps at the episode's cost per step, so
-    crashing no longer lowers the cost advantages; under "episode" no step changes."""
+    crashing no longer lowers the cost advantages; under "crash" at a cost of 1 per step, so
+    crashing raises them; under "episode" no step changes."""
     envs = [ReproducibleEnv("SafetyBallRun-v0", i) for i in range(2)]
     vec = DummyVecEnv([lambda e=e: Monitor(EndsEarly(e, 90)) for e in envs])
     model = PPOLagrangian("MlpPolicy", vec, cost_limit=10.0, n_steps=64, seed=0, batch_size=64,
@@ -303,8 +306,8 @@ def test_an_early_end_costs_its_missing_steps_under_the_rate_measure(measure: st
     for roll, terminated in zip(watch.rollouts, ends, strict=True):
         expected = np.zeros_like(roll["bootstrap"])
         for t, i, cost in terminated:
-            if measure == "rate":
-                expected[t, i] = cost / 90 * gamma * (1 - gamma ** 160) / (1 - gamma)
+            per_step = {"episode": 0.0, "rate": cost / 90, "crash": 1.0}[measure]
+            expected[t, i] = per_step * gamma * (1 - gamma ** 160) / (1 - gamma)
         assert roll["truncated"] == []
         assert np.allclose(roll["bootstrap"], expected, atol=1e-4)
 

@@ -160,14 +160,20 @@ def check_statistics(path: Path, state: dict[str, Any], data: Any) -> None:
                                  "(kappa changed?)")
 
 
-def _flatten(config: dict[str, Any]) -> dict[str, Any]:
-    return {f"{section}.{key}": value for section, settings in config.items()
-            for key, value in settings.items()}
+def _flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
 
 
 def changed_settings(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
     """`section.key` -> (saved value, new value) of every setting that differs between two
-    resolved configurations (`RunConfig.to_dict()`); a missing setting reads as None."""
+    nested configurations (`RunConfig.to_dict()`, a collection job's settings); a missing
+    setting reads as None."""
     old, new = _flatten(saved), _flatten(now)
     return {key: (old.get(key), new.get(key)) for key in dict.fromkeys([*old, *new])
             if old.get(key) != new.get(key)}
