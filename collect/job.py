@@ -124,15 +124,27 @@ RESUMABLE = ("run_dir", "torch_threads", "total_steps")
 
 
 def check_can_start(spec: JobSpec, resume: bool) -> None:
-    """Refuse to overwrite an unfinished run unless asked to resume it, and a resume whose
-    settings differ from those the run was started with."""
+    """Refuse to overwrite an unfinished run unless asked to resume it, and to continue (or
+    reuse, when finished) a run with settings other than those it was started with."""
     folder = Path(spec.run_dir)
-    unfinished = (folder / "checkpoint.pt").exists() and not (folder / "done.json").exists()
-    if unfinished and not resume:
+    started = (folder / "checkpoint.pt").exists()
+    if started and not (folder / "done.json").exists() and not resume:
         raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
                              "it or choose another --out")
-    if unfinished and (folder / "config.json").exists():
+    if started and (folder / "config.json").exists():
         check_resumable(folder / "config.json", spec)
+
+
+def finished_result(spec: JobSpec) -> JobResult | None:
+    """The run's result if it has finished (its `done.json`), else None."""
+    done = Path(spec.run_dir) / "done.json"
+    return JobResult(**json.loads(done.read_text())) if done.exists() else None
+
+
+def extends(spec: JobSpec) -> bool:
+    """Whether `spec` asks a finished run for more steps than it ran."""
+    result = finished_result(spec)
+    return result is not None and spec.total_steps > result.timesteps
 
 
 def check_resumable(config: Path, spec: JobSpec) -> None:
@@ -161,9 +173,11 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     """Train PPO-Lagrangian for `spec.total_steps` env steps, recording every episode."""
     folder = Path(spec.run_dir)
     done = folder / "done.json"
-    if done.exists():
-        return JobResult(**json.loads(done.read_text()))
     check_can_start(spec, resume)
+    finished = finished_result(spec)
+    if finished is not None and not (resume and extends(spec)):
+        return finished
+    done.unlink(missing_ok=True)  # an extended run is unfinished until it reaches its steps
     checkpoint = folder / "checkpoint.pt"
     folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(folder / "config.json", asdict(spec))
@@ -182,6 +196,7 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     if stop_requested():  # learn() returned early: the pool's owner stops the run
         raise KeyboardInterrupt
     recorder.commit()
+    _save(model, envs, store, checkpoint, attempt)  # so that `--resume --steps` can extend it
     result = JobResult(spec.run_id, [str(p) for p in store.paths()], store.episodes,
                        model.num_timesteps)
     write_json_atomic(done, asdict(result))

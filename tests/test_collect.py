@@ -19,7 +19,7 @@ import yaml
 from typer.testing import CliRunner
 
 from cli import app
-from collect.job import JobSpec, PPOSettings, RunFolderError, run_job
+from collect.job import JobSpec, PPOSettings, RunFolderError, load_checkpoint, run_job
 from collect.random_policy import record_random_episodes
 from collect.sweep import GridFilter, SweepSpec, run_sweep
 from collect.workers import THREAD_VARIABLES, collector_environment
@@ -371,6 +371,29 @@ def test_a_resume_with_other_settings_is_refused(tmp_path: Path, monkeypatch) ->
     config.write_text(json.dumps(asdict(scheduled)))  # a schedule is laid over the run's length
     with pytest.raises(RunFolderError, match="total_steps: 1024 in the run, 4096 now"):
         check_resumable(config, replace(scheduled, total_steps=4096))
+
+
+def test_a_resume_with_more_steps_extends_a_finished_run(tmp_path: Path) -> None:
+    """A finished run is reused as it is, unless resumed with more steps: it then continues from
+    its final checkpoint, keeps its episodes and adds later ones."""
+    spec = tiny_job(tmp_path, "extend", steps=512)
+    first = run_job(spec)
+    checkpoint = load_checkpoint(Path(spec.run_dir) / "checkpoint.pt")
+    assert checkpoint["counters"]["num_timesteps"] == 512  # saved at the end, not a rollout back
+    before = concatenate([io.read(p) for p in first.shards])
+    longer = replace(spec, total_steps=1024)
+    assert run_job(spec, resume=True) == first == run_job(longer)
+    extended = run_job(longer, resume=True)
+    assert extended.timesteps == 1024 and extended.episodes > first.episodes
+    data = concatenate([io.read(p) for p in extended.shards])
+    meta = data.episode_meta
+    assert list(meta["run_episode"]) == list(range(data.n_episodes))
+    assert meta["timestep"].max() > 512
+    kept = data.take_episodes(np.arange(data.n_episodes) < first.episodes)
+    assert np.array_equal(kept.columns["observations"], before.columns["observations"])
+    assert run_job(longer, resume=True) == extended
+    with pytest.raises(RunFolderError, match="lagrangian"):
+        run_job(replace(longer, lagrangian="gradient"))
 
 
 def test_ray_backend(tmp_path: Path) -> None:
