@@ -1,8 +1,10 @@
 """One collection job: PPO-Lagrangian at one threshold (or one linear schedule) and one seed.
 
-A job's folder holds `config.json`, `checkpoint.pt` (written at every rollout boundary, after the
-policy update), `shards/` (episodes committed atomically before each checkpoint), `logs/attempt-N/`
-(SB3's CSV and TensorBoard output), `progress.json` and, when finished, `done.json`.
+A job's folder holds `config.json`, `checkpoint.pt` (written at every rollout boundary, after
+the policy update, and at the end), `shards/` (episodes committed atomically before each
+checkpoint), `logs/attempt-N/` (SB3's CSV and TensorBoard output), `progress.json` and, when
+finished, `done.json`. A resume must keep the run's settings (`check_resumable`); one with more
+steps extends a finished run from its final checkpoint.
 
 Resuming after Ctrl-C or `kill -9` loads the checkpoint (policy, cost critic, both optimizers,
 Lagrange state, timestep count, RNG states, committed shards), removes any shard written after it,
