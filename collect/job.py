@@ -129,12 +129,26 @@ def check_can_start(spec: JobSpec, resume: bool) -> None:
     """Refuse to overwrite an unfinished run unless asked to resume it, and to continue (or
     reuse, when finished) a run with settings other than those it was started with."""
     folder = Path(spec.run_dir)
-    started = (folder / "checkpoint.pt").exists()
-    if started and not (folder / "done.json").exists() and not resume:
+    checkpoint, finished = folder / "checkpoint.pt", (folder / "done.json").exists()
+    if checkpoint.exists() and not finished and not resume:
         raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
                              "it or choose another --out")
-    if started and (folder / "config.json").exists():
+    if (checkpoint.exists() or finished) and (folder / "config.json").exists():
         check_resumable(folder / "config.json", spec)
+    if resume and extends(spec):
+        check_extendable(checkpoint, finished_result(spec))
+
+
+def check_extendable(checkpoint: Path, result: JobResult | None) -> None:
+    """Refuse to extend a finished run whose checkpoint is not at its end (one written before
+    runs saved a final checkpoint): continuing from it would collect its last rollout again
+    and replace that rollout's committed episodes."""
+    steps = (load_checkpoint(checkpoint)["counters"]["num_timesteps"] if checkpoint.exists()
+             else None)
+    if result is not None and steps != result.timesteps:
+        raise RunFolderError(checkpoint, None, f"the run finished at {result.timesteps} steps "
+                             f"but its checkpoint holds {steps}; it cannot be extended without "
+                             "replacing episodes it recorded: start a new run (another --out)")
 
 
 def finished_result(spec: JobSpec) -> JobResult | None:

@@ -179,8 +179,9 @@ class PPOLagrangian(PPO):
     limit it did not live, so that ending early counts as the worst the missing steps could
     have cost, in lambda's measure and in the cost advantages alike.
     `std_anneal` (start, end), when given, fixes the policy's action std (no longer learned) and
-    moves it linearly from start to end over the run, set before each rollout from the same
-    `num_timesteps / schedule_steps` (OmniSafe's `exploration_noise_anneal`).
+    moves it linearly from start toward end over the run, set before each rollout from the same
+    `num_timesteps / schedule_steps` (so the last of N rollouts acts at (N - 1) / N of the way;
+    OmniSafe's `exploration_noise_anneal`).
     """
 
     def __init__(self, policy: Any, env: Any, cost_limit: float | CostLimit = 10.0,

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from typer.testing import CliRunner
 
@@ -338,6 +339,9 @@ def test_an_annealed_std_is_fixed_and_moves_over_the_run(tmp_path: Path, monkeyp
     for env in envs:
         env.close()
     monkeypatch.setattr(PPOLagrangian, "train", watched_train)
+    run_job(spec, resume=True)
+    assert [before for before, _ in seen] == pytest.approx([0.4])  # the restored run's rollout
+    seen.clear()
     shutil.rmtree(spec.run_dir)
     run_job(spec)
     assert [before for before, _ in seen] == pytest.approx([1.0, 0.8, 0.6, 0.4])
@@ -394,6 +398,15 @@ def test_a_resume_with_more_steps_extends_a_finished_run(tmp_path: Path) -> None
     assert run_job(longer, resume=True) == extended
     with pytest.raises(RunFolderError, match="lagrangian"):
         run_job(replace(longer, lagrangian="gradient"))
+    # A run finished before runs saved a final checkpoint: its checkpoint is a rollout back.
+    checkpoint_path = Path(spec.run_dir) / "checkpoint.pt"
+    state = load_checkpoint(checkpoint_path)
+    state["counters"]["num_timesteps"] = 768
+    torch.save(state, checkpoint_path)
+    shards = sorted(p.read_bytes() for p in Path(spec.run_dir, "shards").iterdir())
+    with pytest.raises(RunFolderError, match="finished at 1024 steps but its checkpoint holds 768"):
+        run_job(replace(spec, total_steps=2048), resume=True)
+    assert sorted(p.read_bytes() for p in Path(spec.run_dir, "shards").iterdir()) == shards
 
 
 def test_ray_backend(tmp_path: Path) -> None:
