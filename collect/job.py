@@ -122,30 +122,30 @@ class RunFolderError(DatasetError):
 # Settings a resumed run may change: where its folder is, its thread count (bits can then
 # differ from a straight run's), and its length unless a schedule or an annealed std is laid
 # over that length. The rest would mix two runs' settings in one run's episodes.
-RESUMABLE = ("run_dir", "torch_threads", "total_steps")
+RESUMABLE = frozenset({"run_dir", "torch_threads", "total_steps"})
 
 
 def check_can_start(spec: JobSpec, resume: bool) -> None:
     """Refuse to overwrite an unfinished run unless asked to resume it, and to continue (or
     reuse, when finished) a run with settings other than those it was started with."""
     folder = Path(spec.run_dir)
-    checkpoint, finished = folder / "checkpoint.pt", (folder / "done.json").exists()
-    if checkpoint.exists() and not finished and not resume:
+    checkpoint, finished = folder / "checkpoint.pt", finished_result(spec)
+    if checkpoint.exists() and finished is None and not resume:
         raise RunFolderError(folder, None, "holds an unfinished run; pass --resume to continue "
                              "it or choose another --out")
     if (checkpoint.exists() or finished) and (folder / "config.json").exists():
         check_resumable(folder / "config.json", spec)
-    if resume and extends(spec):
-        check_extendable(checkpoint, finished_result(spec))
+    if resume and finished is not None and extends(spec, finished):
+        check_extendable(checkpoint, finished)
 
 
-def check_extendable(checkpoint: Path, result: JobResult | None) -> None:
+def check_extendable(checkpoint: Path, result: JobResult) -> None:
     """Refuse to extend a finished run whose checkpoint is not at its end (one written before
     runs saved a final checkpoint): continuing from it would collect its last rollout again
     and replace that rollout's committed episodes."""
     steps = (load_checkpoint(checkpoint)["counters"]["num_timesteps"] if checkpoint.exists()
              else None)
-    if result is not None and steps != result.timesteps:
+    if steps != result.timesteps:
         raise RunFolderError(checkpoint, None, f"the run finished at {result.timesteps} steps "
                              f"but its checkpoint holds {steps}; it cannot be extended without "
                              "replacing episodes it recorded: start a new run (another --out)")
@@ -157,32 +157,30 @@ def finished_result(spec: JobSpec) -> JobResult | None:
     return JobResult(**json.loads(done.read_text())) if done.exists() else None
 
 
-def extends(spec: JobSpec) -> bool:
-    """Whether `spec` asks a finished run for more steps than it ran."""
-    result = finished_result(spec)
-    return result is not None and spec.total_steps > result.timesteps
+def extends(spec: JobSpec, finished: JobResult | None) -> bool:
+    """Whether `spec` asks the run that finished with `finished` for more steps than it ran."""
+    return finished is not None and spec.total_steps > finished.timesteps
 
 
 def check_resumable(config: Path, spec: JobSpec) -> None:
     """RunFolderError naming the first setting of `spec` that differs from the run's saved
     `config.json` beyond `RESUMABLE` (a saved setting older versions lacked reads as its
     default)."""
-    from train.checkpoint import changed_settings
+    from train.checkpoint import refused_change
 
     try:
         saved = asdict(JobSpec.from_dict(json.loads(config.read_text())))
     except (OSError, ValueError, TypeError, KeyError) as exc:
         raise RunFolderError(config, None, f"not a readable run configuration "
                              f"({type(exc).__name__}: {exc})") from None
-    resumable = RESUMABLE if not (spec.schedule or spec.ppo.std_anneal) else RESUMABLE[:2]
-    refused = {k: v for k, v in changed_settings(saved, asdict(spec)).items()
-               if k not in resumable}
+    laid_over_length = spec.schedule or spec.ppo.std_anneal
+    resumable = RESUMABLE - {"total_steps"} if laid_over_length else RESUMABLE
+    refused = refused_change(saved, asdict(spec), resumable, "run")
     if refused:
-        key, (old, new) = next(iter(refused.items()))
-        others = f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
-        raise RunFolderError(config, key, f"{old!r} in the run, {new!r} now{others}; a resume "
-                             "continues a run with the settings it started with: start a new "
-                             "run (another --out) for other settings")
+        key, change = refused
+        raise RunFolderError(config, key, f"{change}; a resume continues a "
+                             "run with the settings it started with: start a new run (another "
+                             "--out) for other settings")
 
 
 def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
@@ -191,7 +189,7 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     done = folder / "done.json"
     check_can_start(spec, resume)
     finished = finished_result(spec)
-    if finished is not None and not (resume and extends(spec)):
+    if finished is not None and not (resume and extends(spec, finished)):
         return finished
     done.unlink(missing_ok=True)  # an extended run is unfinished until it reaches its steps
     checkpoint = folder / "checkpoint.pt"

@@ -41,7 +41,8 @@ from stable_baselines3.common.utils import explained_variance
 from collect.defaults import COST_MEASURES
 from collect.lagrange import make_multiplier
 
-CostLimit = Callable[[float], float]  # fraction of training done -> threshold (or a std)
+Schedule = Callable[[float], float]  # fraction of training done -> value (threshold, std)
+CostLimit = Schedule
 COST_CRITIC_BATCH = 1024
 # The largest cost one step can carry: Bullet-Safety-Gym caps each step's summed costs at 1.
 MAX_STEP_COST = 1.0
@@ -77,7 +78,7 @@ def constant_cost_limit(threshold: float) -> CostLimit:
     return lambda _done: threshold
 
 
-def linear_schedule(start: float, end: float) -> CostLimit:
+def linear_schedule(start: float, end: float) -> Schedule:
     """A value (a threshold, DSRL style; an action std) that moves linearly from `start` to
     `end` over the run."""
     return lambda done: start + (end - start) * min(max(done, 0.0), 1.0)
@@ -197,7 +198,7 @@ class PPOLagrangian(PPO):
         self.cost_limit = cost_limit if callable(cost_limit) else constant_cost_limit(cost_limit)
         self.multiplier = make_multiplier(lagrangian, lambda_max)
         self.cost_net_arch = tuple(cost_net_arch)
-        self.std_anneal = std_anneal
+        self.std_schedule = linear_schedule(*std_anneal) if std_anneal is not None else None
         self.schedule_steps = max(1, int(schedule_steps))
         self.policy_updates = 0
         self.last_episode_cost = float("nan")
@@ -210,15 +211,15 @@ class PPOLagrangian(PPO):
         obs_dim = int(np.prod(self.observation_space.shape))
         self.cost_critic = mlp(obs_dim, self.cost_net_arch).to(self.device)
         self.cost_optimizer = th.optim.Adam(self.cost_critic.parameters(), lr=self.lr_schedule(1))
-        if self.std_anneal is not None:
+        if self.std_schedule is not None:
             self.policy.log_std.requires_grad_(False)  # Adam skips a parameter without grad
             self.set_annealed_std()
 
     def annealed_std(self) -> float | None:
         """The action std `std_anneal` gives now (None without it)."""
-        if self.std_anneal is None:
+        if self.std_schedule is None:
             return None
-        return float(linear_schedule(*self.std_anneal)(self.num_timesteps / self.schedule_steps))
+        return float(self.std_schedule(self.num_timesteps / self.schedule_steps))
 
     def set_annealed_std(self) -> None:
         """Set the policy's (fixed) log std to the annealed std of this point of the run."""

@@ -29,7 +29,7 @@ from dataset.formats.base import short_reason
 
 __all__ = ["CHECKPOINT_KEYS", "PLAIN_TYPES", "RESUMABLE", "RunFolderError", "changed_settings",
            "check_plain", "check_resumable", "check_statistics", "load_plain", "load_weights",
-           "read_checkpoint", "save_checkpoint"]
+           "read_checkpoint", "refused_change", "save_checkpoint"]
 
 # What every checkpoint of `Trainer.checkpoint_state` holds and its readers rely on.
 CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "step")
@@ -179,6 +179,19 @@ def changed_settings(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tu
             if old.get(key) != new.get(key)}
 
 
+def refused_change(saved: dict[str, Any], now: dict[str, Any],
+                   allowed: tuple[str, ...] | frozenset[str],
+                   saved_in: str) -> tuple[str, str] | None:
+    """(key, "OLD in the SAVED_IN, NEW now (and N more)") of the first setting that differs
+    between two configurations beyond `allowed`, or None when none does."""
+    refused = {k: v for k, v in changed_settings(saved, now).items() if k not in allowed}
+    if not refused:
+        return None
+    key, (old, new) = next(iter(refused.items()))
+    others = f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
+    return key, f"{old!r} in the {saved_in}, {new!r} now{others}"
+
+
 def check_resumable(path: Path, state: dict[str, Any], now: dict[str, Any]) -> None:
     """A resume may change only `RESUMABLE` settings, and `train.steps` not below the
     checkpoint's step. The checkpoint's configuration is resolved first, so a setting added
@@ -189,13 +202,12 @@ def check_resumable(path: Path, state: dict[str, Any], now: dict[str, Any]) -> N
         saved = resolve(state["config"], []).to_dict()
     except DatasetError as exc:
         raise RunFolderError(path, f"config.{exc.key}", exc.reason) from None
-    refused = {k: v for k, v in changed_settings(saved, now).items() if k not in RESUMABLE}
+    refused = refused_change(saved, now, RESUMABLE, "checkpoint")
     if refused:
-        key, (old, new) = next(iter(refused.items()))
-        others = f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
-        raise RunFolderError(path, f"config.{key}", f"{old!r} in the checkpoint, {new!r} now"
-                             f"{others}; a resume may change only {', '.join(RESUMABLE)}: start "
-                             "a new run for the rest")
+        key, change = refused
+        raise RunFolderError(path, f"config.{key}", f"{change}; a "
+                             f"resume may change only {', '.join(RESUMABLE)}: start a new run "
+                             "for the rest")
     steps, step = now["train"]["steps"], int(state["step"])
     if steps < step:
         raise RunFolderError(path, "config.train.steps", f"{steps} is below the checkpoint's "
