@@ -23,7 +23,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m cli study run studies/demo.yaml
+	$(BIN)/python -m geodt study run studies/demo.yaml
 
 # --durations: the slowest tests, to keep the suite within its 15 minutes on 2 cores.
 test: $(STAMP)

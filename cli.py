@@ -15,13 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
-from rich import box
-from rich.console import Console
-from rich.markup import escape
-from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
-from rich.table import Table
-
-from collect.defaults import (
+from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
     DEFAULT_LEARNING_RATE,
@@ -30,11 +24,16 @@ from collect.defaults import (
     DEFAULT_WARMUP,
     LAGRANGIANS,
 )
-from dataset.errors import DatasetError
-from dataset.model import toolkit_version
+from geodt.core.errors import GeodtError
+from geodt.dataset.model import toolkit_version
+from rich import box
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
 
 if TYPE_CHECKING:
-    from dataset.manifest import DatasetEntry
+    from geodt.dataset.manifest import DatasetEntry
 
 app = typer.Typer(help="geodt: safe multi-task offline RL toolkit.", no_args_is_help=True,
                   pretty_exceptions_enable=False)
@@ -61,7 +60,7 @@ def main(
                                           help="Print the version and exit.")] = False,
 ) -> None:
     """geodt: collect, version and train on safe offline RL datasets."""
-    from dataset.signals import sigterm_as_interrupt
+    from geodt.core.signals import sigterm_as_interrupt
 
     ctx.call_on_close(sigterm_as_interrupt())  # SIGTERM stops a command as Ctrl-C does
 
@@ -85,7 +84,7 @@ def reports_errors(func: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
-        except DatasetError as exc:
+        except GeodtError as exc:
             raise bad_input(exc.one_line()) from None
         except ValueError as exc:
             raise bad_input(str(exc)) from None
@@ -104,7 +103,7 @@ def interrupted(what_is_kept: str) -> typer.Exit:
 
 
 def _format_names() -> str:
-    from dataset.formats import format_names
+    from geodt.dataset.formats import format_names
     return ", ".join(format_names())
 
 
@@ -115,7 +114,7 @@ def info_command(path: Annotated[Path, typer.Argument(help="A dataset file.")]) 
 
     Example: geodt dataset info data/SafetyCarRun-v0-40-651.hdf5
     """
-    from dataset import io
+    from geodt.dataset import io
 
     described = io.info(path)
     meta = described.meta
@@ -139,7 +138,7 @@ def validate_command(
 
     Example: geodt dataset validate data/*.hdf5 --json
     """
-    from dataset.validate import validate_files
+    from geodt.dataset.validate import validate_files
 
     reports = validate_files(paths)
     if as_json:
@@ -177,7 +176,7 @@ def convert_command(
 
     Example: geodt dataset convert data/car-run.hdf5 data/car-run.parquet
     """
-    from dataset import io
+    from geodt.dataset import io
 
     if part_rows is not None:
         if part_rows < 1:
@@ -218,7 +217,7 @@ def stats_command(
 
     Example: geodt dataset stats --manifest manifests/car.yaml --format latex
     """
-    from dataset.stats import (
+    from geodt.dataset.stats import (
         OUTPUT_FORMATS,
         compute_stats,
         headers,
@@ -233,7 +232,7 @@ def stats_command(
         raise bad_input(f"--ddof: {ddof}; expected 0 (population std) or more (1: sample std)")
     files = list(paths or [])
     if manifest is not None:
-        from dataset.manifest import load_manifest
+        from geodt.dataset.manifest import load_manifest
         files += [e.resolved_path() for e in load_manifest(manifest).datasets]
     if not files:
         raise bad_input("give dataset files or --manifest FILE")
@@ -265,9 +264,9 @@ def split_command(
 
     Example: geodt dataset split --manifest manifests/car.yaml --eval-fraction 0.1 --seed 0
     """
-    from dataset import io
-    from dataset.manifest import load_manifest
-    from dataset.split import make_split, save_splits
+    from geodt.dataset import io
+    from geodt.dataset.manifest import load_manifest
+    from geodt.dataset.split import make_split, save_splits
 
     if (path is None) == (manifest is None):
         raise bad_input("give exactly one of PATH or --manifest FILE")
@@ -306,7 +305,7 @@ def register_command(
 
     Example: geodt dataset register data/car-run.hdf5 --manifest manifests/mine.yaml --id car-run
     """
-    from dataset.manifest import entry_for_file, upsert_entry
+    from geodt.dataset.manifest import entry_for_file, upsert_entry
 
     bounds = _parse_range(reward_range) if reward_range else None
     entry = entry_for_file(path, dataset_id, kappa, bounds)
@@ -339,9 +338,9 @@ def fetch_command(
 
     Example: geodt dataset fetch OfflineCarRun-v0
     """
-    from dataset.envs import DSRL_RELEASES
-    from dataset.fetch import partial_path
-    from dataset.fetch_manifest import plan_fetch
+    from geodt.dataset.envs import DSRL_RELEASES
+    from geodt.dataset.fetch import partial_path
+    from geodt.dataset.fetch_manifest import plan_fetch
 
     plan = plan_fetch(name, out, base_url)  # a bad name, URL or folder: one line, before any bar
     try:
@@ -356,7 +355,7 @@ def fetch_command(
 
 def _fetch_with_progress(name: str, out: Path | None, manifest: Path, base_url: str | None
                          ) -> DatasetEntry:
-    from dataset.fetch_manifest import fetch_into_manifest
+    from geodt.dataset.fetch_manifest import fetch_into_manifest
 
     with Progress(TextColumn("{task.description}"), BarColumn(), DownloadColumn(),
                   TimeRemainingColumn(), console=err_console, transient=True) as progress:
@@ -446,11 +445,11 @@ def collect_command(
 
     Example: geodt collect --robot ball --task reach --thresholds 5,10,20,40 --jobs 2
     """
-    from collect.job import PPOSettings
-    from collect.progress import SweepProgress
-    from collect.sweep import GridFilter, SweepSpec, run_sweep
-    from dataset.atomic import check_folder_path
-    from dataset.manifest import data_root
+    from geodt.collect.job import PPOSettings
+    from geodt.collect.progress import SweepProgress
+    from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep
+    from geodt.core.atomic import check_folder_path
+    from geodt.dataset.manifest import data_root
 
     spec = SweepSpec(
         robot=robot, task=task, out=out or data_root() / "collect" / f"{robot}-{task}",
@@ -504,7 +503,7 @@ def train_command(
 
     Example: geodt train --manifest manifests/car.yaml --set model.name=cdt --set train.steps=2000
     """
-    from train.trainer import load_config, train
+    from geodt.train.trainer import load_config, train
 
     config = load_config(manifest, set_ or [])
     console.print_json(json.dumps(config.to_dict()))
@@ -559,8 +558,8 @@ def eval_command(
     Example: geodt eval runs/train/car-geodt-seed0 --target-cost 10 --target-cost 20
     OSRL's three CDT pairs: geodt eval RUN_DIR --target 450,10 --target 500,20 --target 550,50
     """
-    from evaluate import runner as ev
-    from report.build import plot_task_sweeps
+    from geodt.evaluate import runner as ev
+    from geodt.report.build import plot_task_sweeps
 
     seeds = seed or [0, 1, 2]
     budgets = ev.parse_sweep(sweep_costs) if sweep_costs else None
@@ -622,8 +621,8 @@ def probe_command(
 
     Example: geodt probe runs/car/car/cdt/seed=0
     """
-    from evaluate import runner as ev
-    from evaluate.probe import PROBE_FILE, probe, probe_result
+    from geodt.evaluate import runner as ev
+    from geodt.evaluate.probe import PROBE_FILE, probe, probe_result
 
     if split not in ("eval", "train"):
         raise ev.EvalInputError(None, "--split", f"{split!r}; expected eval or train")
@@ -666,7 +665,7 @@ def report_command(
 
     Example: geodt report runs/train/car-geodt-seed0 runs/train/car-cdt-seed0 --format both
     """
-    from report.build import write_report
+    from geodt.report.build import write_report
 
     written = write_report(run_dirs, out, fmt, lam, with_paper)
     print(written.markdown)
@@ -700,10 +699,10 @@ def study_run_command(
 
     Example: geodt study run studies/demo.yaml --jobs 2
     """
-    from study.launch import check_options, outcome, run_study
-    from study.plan import make_plan
-    from study.spec import load_study
-    from study.status import study_status, summary_line
+    from geodt.study.launch import check_options, outcome, run_study
+    from geodt.study.plan import make_plan
+    from geodt.study.spec import load_study
+    from geodt.study.status import study_status, summary_line
 
     study = load_study(file)
     check_options(jobs, backend)
@@ -734,9 +733,9 @@ def study_status_command(
 
     Example: geodt study status studies/car.yaml
     """
-    from study.plan import make_plan
-    from study.spec import load_study
-    from study.status import duration, study_status, summary_line
+    from geodt.study.plan import make_plan
+    from geodt.study.spec import load_study
+    from geodt.study.status import duration, study_status, summary_line
 
     study = load_study(file)
     status = study_status(make_plan(study))

@@ -46,7 +46,7 @@ def raw_steps(env_id: str, n_envs: int, seed: int, finished: Any,
     """Step `n_envs` envs with random actions until `finished` (an Event) is set; (env steps,
     seconds, from before the envs are made or, without `time_construction`, from the first
     step)."""
-    from collect.envs import ReproducibleEnv
+    from geodt.collect.envs import ReproducibleEnv
 
     start = time.perf_counter()
     envs = [ReproducibleEnv(env_id, seed + i) for i in range(n_envs)]
@@ -72,7 +72,7 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str, seed: int
     """Run one PPO-Lagrangian collection job with the collector's default PPO settings, then
     set `finished`; (env steps, seconds from start to finish, env construction and shard writes
     included)."""
-    from collect.job import JobSpec, run_job
+    from geodt.collect.job import JobSpec, run_job
 
     spec = JobSpec(run_id=f"bench-{seed}", env_id=env_id, seed=seed, total_steps=steps,
                    run_dir=str(Path(folder) / f"{env_id}-{seed}"), threshold=10.0,
@@ -88,10 +88,9 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str, seed: int
 def warm_worker() -> None:
     """Pool initializer: the one-off imports of a job (torch, SB3, the envs; torch's first
     optimizer imports its compiler stack) done before anything is timed."""
+    import geodt.collect.job  # noqa: F401
     import torch as th
-
-    import collect.job  # noqa: F401
-    from collect.envs import import_bullet_envs
+    from geodt.collect.envs import import_bullet_envs
 
     import_bullet_envs()
     th.optim.Adam(th.nn.Linear(1, 1).parameters())
@@ -115,7 +114,7 @@ class Round(NamedTuple):
 def measure_round(env_id: str, args: argparse.Namespace, folder: str, round_index: int) -> Round:
     """Raw steppers alone, then `args.pairs` collector jobs beside as many raw steppers, then raw
     steppers alone again, in forkserver workers warmed by `warm_worker`."""
-    from collect.workers import collector_environment, environment
+    from geodt.collect.workers import collector_environment, environment
 
     processes = 2 * args.pairs
     context = multiprocessing.get_context("forkserver")

@@ -94,8 +94,7 @@ def synthetic_block(rng: Any, n_episodes: int) -> dict[str, Any]:
 def synthetic_chunks(transitions: int) -> Iterator[Any]:
     """The synthetic dataset as a stream of Trajectories chunks (memory: one chunk)."""
     import numpy as np
-
-    from dataset.model import DatasetMeta, Trajectories
+    from geodt.dataset.model import DatasetMeta, Trajectories
 
     rng = np.random.default_rng(SEED)
     meta = DatasetMeta.for_env(ENV_ID, OBS_DIM, ACT_DIM, source="geodt benchmark (synthetic)")
@@ -110,7 +109,7 @@ def synthetic_chunks(transitions: int) -> Iterator[Any]:
 
 def op_generate(args: list[str]) -> Callable[[], dict]:
     """Write the synthetic file `args[0]` of `args[1]` transitions through `dataset.io.write`."""
-    from dataset import io
+    from geodt.dataset import io
 
     def run() -> dict:
         io.write(args[0], synthetic_chunks(int(args[1])))
@@ -139,7 +138,7 @@ def op_h5py_floor(args: list[str]) -> Callable[[], dict]:
 
 def op_ours_read(args: list[str]) -> Callable[[], dict]:
     """Ours: `dataset.io.read(path)` (all columns) and its episode ends."""
-    from dataset import io
+    from geodt.dataset import io
 
     def run() -> dict:
         data = io.read(args[0])
@@ -150,7 +149,7 @@ def op_ours_read(args: list[str]) -> Callable[[], dict]:
 
 def op_ours_stats(args: list[str]) -> Callable[[], dict]:
     """Ours: `dataset.stats.compute_stats([path])` (reads rewards, costs and flags only)."""
-    from dataset.stats import compute_stats
+    from geodt.dataset.stats import compute_stats
 
     def run() -> dict:
         rows = compute_stats([args[0]])
@@ -161,7 +160,7 @@ def op_ours_stats(args: list[str]) -> Callable[[], dict]:
 
 def op_convert(args: list[str]) -> Callable[[], dict]:
     """Ours: `dataset.io.convert(src, dst)`; the format follows dst's extension."""
-    from dataset import io
+    from geodt.dataset import io
 
     def run() -> dict:
         result = io.convert(args[0], args[1])

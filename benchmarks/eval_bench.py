@@ -54,7 +54,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def modes(args: argparse.Namespace) -> list[tuple[str, int, int]]:
     """(label, envs stepped together, env worker processes) of each side."""
-    from evaluate.envgroup import worker_count
+    from geodt.evaluate.envgroup import worker_count
 
     sides = [("batched", args.envs, 0)]
     workers = worker_count(args.envs, args.env_workers)
@@ -65,10 +65,10 @@ def modes(args: argparse.Namespace) -> list[tuple[str, int, int]]:
 
 def build(model_name: str):
     """Data, task and policy of the benchmark: Table 5 settings of the model."""
-    from evaluate.rollout import Policy
-    from train.data import MultiTaskData
-    from train.models import build_model
-    from train.trainer import load_config, model_settings, pick_device
+    from geodt.evaluate.rollout import Policy
+    from geodt.train.data import MultiTaskData
+    from geodt.train.models import build_model
+    from geodt.train.trainer import load_config, model_settings, pick_device
 
     config = load_config(MANIFEST, [f"model.name={model_name}"])
     data = MultiTaskData(MANIFEST)
@@ -81,7 +81,7 @@ def build(model_name: str):
 def timed_rollout(policy, data, task, jobs, n_envs: int, workers: int, context: int,
                   prompt: int) -> tuple[float, float]:
     """(seconds to build the envs, seconds to run the jobs on them)."""
-    from evaluate.rollout import make_envs, rollout
+    from geodt.evaluate.rollout import make_envs, rollout
 
     start = time.perf_counter()
     with make_envs(task.entry.env_id, n_envs, workers) as envs:
@@ -96,7 +96,7 @@ def main(argv: list[str]) -> None:
 
     torch.set_num_threads(args.threads)
     print(f"data: {ensure_data()}", file=sys.stderr)
-    from evaluate.rollout import Job, Target
+    from geodt.evaluate.rollout import Job, Target
 
     data, policy, context, prompt, device = build(args.model)
     [task] = [t for t in data.tasks if t.entry.env_id == args.task]

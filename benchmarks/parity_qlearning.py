@@ -96,7 +96,7 @@ def check_settings(args: argparse.Namespace) -> None:
 
 def write_manifest(args: argparse.Namespace) -> Path:
     """The manifest of the one dataset, in `args.out`."""
-    from dataset.manifest import parse_manifest, read_manifest_text, save_manifest
+    from geodt.dataset.manifest import parse_manifest, read_manifest_text, save_manifest
 
     manifest = parse_manifest(read_manifest_text(args.manifest), args.manifest)
     entries = [e for e in manifest.datasets if e.id == args.dataset]
@@ -123,7 +123,7 @@ def our_command(args: argparse.Namespace, manifest: Path, seed: int) -> list[str
     if (folder / "last.pt").is_file() and (folder / "parity.done").is_file():
         return None
     sets = [a for o in our_overrides(args, seed) for a in ("--set", o)]
-    return [sys.executable, str(ROOT / "cli.py"), "train", "--manifest", str(manifest), *sets,
+    return [sys.executable, "-m", "geodt", "train", "--manifest", str(manifest), *sets,
             "--out", str(folder), *(["--resume"] if (folder / "last.pt").is_file() else [])]
 
 
@@ -193,8 +193,8 @@ def osrl_policy(path: Path, task: Any):
 def evaluate_policy(policy: Any, data: Any, task: Any, args: argparse.Namespace,
                     context: int) -> dict[str, Any]:
     """Episodes at (r_max, kappa) on the evaluation seeds; the mean normalized reward and cost."""
-    from evaluate.rollout import rollout
-    from evaluate.runner import episode_record, make_jobs, summarize, task_targets
+    from geodt.evaluate.rollout import rollout
+    from geodt.evaluate.runner import episode_record, make_jobs, summarize, task_targets
 
     jobs = make_jobs(task_targets(task, None, None), args.eval_seeds, args.episodes)
     outcomes = rollout(policy, data, task, jobs, args.envs, context, 0)
@@ -204,7 +204,7 @@ def evaluate_policy(policy: Any, data: Any, task: Any, args: argparse.Namespace,
 
 def evaluate_all(args: argparse.Namespace) -> dict[str, list[dict[str, Any]]]:
     """Every trained seed of both sides, evaluated the same way."""
-    from evaluate.runner import load_run
+    from geodt.evaluate.runner import load_run
 
     results: dict[str, list[dict[str, Any]]] = {"ours": [], "osrl": []}
     for seed in args.seeds:
@@ -260,9 +260,9 @@ def main(argv: list[str]) -> None:
     if python is None or why:
         raise SystemExit(f"the OSRL peer venv is not usable: {why}")
     manifest = write_manifest(args)
-    from dataset.manifest import load_manifest
-    from train.config import resolve
-    from train.data import MultiTaskData
+    from geodt.dataset.manifest import load_manifest
+    from geodt.train.config import resolve
+    from geodt.train.data import MultiTaskData
 
     config = resolve(load_manifest(manifest).sections, our_overrides(args, args.seeds[0]))
     data = MultiTaskData.for_run(manifest, config)

@@ -122,9 +122,9 @@ def ensure_data() -> str:
               "seed": DATA_SEED}
     if MANIFEST.exists() and stamp.exists() and json.loads(stamp.read_text()) == wanted:
         return "cached"
-    from collect.random_policy import record_random_episodes
-    from dataset import io
-    from dataset.manifest import entry_for_file, upsert_entry
+    from geodt.collect.random_policy import record_random_episodes
+    from geodt.dataset import io
+    from geodt.dataset.manifest import entry_for_file, upsert_entry
 
     if WORK.exists():
         shutil.rmtree(WORK)
@@ -205,7 +205,7 @@ class Ours:
 
     def build(self, folder: Path) -> None:
         """Our trainer for this configuration, on the benchmark's manifest."""
-        from train.trainer import Trainer, load_config
+        from geodt.train.trainer import Trainer, load_config
 
         config = load_config(MANIFEST, [f"model.name={self.model}", *self.overrides,
                                         f"train.batch_size={self.batch}"])

@@ -1,6 +1,6 @@
 """Training curves of sweeps, drawn from the recorded episodes themselves.
 
-    python -m collect.curves SOURCE... --out docs/img/curves.png [--window 20] [--last 100]
+    python -m geodt.collect.curves SOURCE... --out docs/img/curves.png [--window 20] [--last 100]
         [--only RUN_ID ...]
 
 A SOURCE is a merged dataset (its kept episodes) or a sweep folder (`geodt collect --out`: every
@@ -19,9 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from dataset import io
-from dataset.model import SUMMARY_COLUMNS, concatenate
+from geodt.dataset import io
+from geodt.dataset.model import SUMMARY_COLUMNS, concatenate
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:

@@ -29,25 +29,24 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import configure
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
-
-from collect.defaults import (
+from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
     DEFAULT_LEARNING_RATE,
     DEFAULT_N_STEPS,
     LAGRANGIANS,
 )
-from collect.envs import ReproducibleEnv
-from collect.lagrange import multiplier_from_state
-from collect.ppo_lag import PPOLagrangian, linear_schedule
-from collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
-from collect.workers import stop_requested
-from dataset.envs import task_facts
-from dataset.errors import DatasetError
+from geodt.collect.envs import ReproducibleEnv
+from geodt.collect.lagrange import multiplier_from_state
+from geodt.collect.ppo_lag import PPOLagrangian, linear_schedule
+from geodt.collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
+from geodt.collect.workers import stop_requested
+from geodt.core.errors import RunFolderError
+from geodt.dataset.envs import task_facts
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 
 @dataclass
@@ -115,10 +114,6 @@ class JobResult:
     timesteps: int
 
 
-class RunFolderError(DatasetError):
-    """A run folder is in a state the requested action cannot continue from."""
-
-
 # Settings a resumed run may change: where its folder is, its thread count (bits can then
 # differ from a straight run's), and its length unless a schedule or an annealed std is laid
 # over that length. The rest would mix two runs' settings in one run's episodes.
@@ -166,7 +161,7 @@ def check_resumable(config: Path, spec: JobSpec) -> None:
     """RunFolderError naming the first setting of `spec` that differs from the run's saved
     `config.json` beyond `RESUMABLE` (a saved setting older versions lacked reads as its
     default)."""
-    from train.checkpoint import refused_change
+    from geodt.core.settings import refused_change
 
     try:
         saved = asdict(JobSpec.from_dict(json.loads(config.read_text())))
@@ -252,7 +247,7 @@ def _save(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore, 
                 "torch": th.get_rng_state(), "envs": [e.rng_state() for e in envs]},
         "attempt": attempt,
     }
-    from dataset.atomic import atomic_path
+    from geodt.core.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         th.save(state, tmp)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from collect.defaults import LAGRANGIANS
+from geodt.collect.defaults import LAGRANGIANS
 
 
 def bounded(value: float, upper_bound: float | None) -> float:

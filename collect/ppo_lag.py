@@ -33,13 +33,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+from geodt.collect.defaults import COST_MEASURES
+from geodt.collect.lagrange import make_multiplier
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.utils import explained_variance
-
-from collect.defaults import COST_MEASURES
-from collect.lagrange import make_multiplier
 
 Schedule = Callable[[float], float]  # fraction of training done -> value (threshold, std)
 CostLimit = Schedule

@@ -1,6 +1,6 @@
 """Replay a collection run's latest policy: episodes with its action noise and with its mean.
 
-    python -m collect.probe RUN_DIR... [--episodes 8] [--seed 0]
+    python -m geodt.collect.probe RUN_DIR... [--episodes 8] [--seed 0]
 
 A RUN_DIR is one run of a sweep (`<sweep>/runs/limit-10-seed-0`). Its checkpoint's policy plays
 `episodes` episodes in a fresh env twice: sampling its actions as the collector did (what the
@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
-
-from collect.envs import ReproducibleEnv
-from collect.job import JobSpec, RunFolderError, build_model, load_checkpoint
-from collect.ppo_lag import PPOLagrangian
+from geodt.collect.envs import ReproducibleEnv
+from geodt.collect.job import JobSpec, build_model, load_checkpoint
+from geodt.collect.ppo_lag import PPOLagrangian
+from geodt.core.errors import RunFolderError
 
 
 def load_run_policy(run_dir: Path) -> tuple[PPOLagrangian, JobSpec]:

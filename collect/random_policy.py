@@ -6,9 +6,8 @@ Used by `make demo` and by the tests, which need real episodes without training 
 from __future__ import annotations
 
 import numpy as np
-
-from collect.envs import ReproducibleEnv
-from dataset.model import DatasetMeta, Trajectories
+from geodt.collect.envs import ReproducibleEnv
+from geodt.dataset.model import DatasetMeta, Trajectories
 
 
 def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0,

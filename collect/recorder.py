@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from geodt.dataset import io
+from geodt.dataset.model import DatasetMeta, Trajectories, concatenate
 from stable_baselines3.common.callbacks import BaseCallback
-
-from dataset import io
-from dataset.model import DatasetMeta, Trajectories, concatenate
 
 SHARD_PATTERN = "shard-{:05d}.hdf5"
 
@@ -151,6 +150,6 @@ class EpisodeRecorder(BaseCallback):
 
 def write_json_atomic(path: Path, data: dict) -> None:
     """Small JSON state files (progress, done markers) are written atomically too."""
-    from dataset.atomic import write_text_atomic
+    from geodt.core.atomic import write_text_atomic
 
     write_text_atomic(path, json.dumps(data, indent=1))

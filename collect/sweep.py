@@ -24,29 +24,28 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from collect.defaults import (
+from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
     DEFAULT_STEPS,
     DEFAULT_WARMUP,
     LAGRANGIANS,
 )
-from collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
-from collect.lagrange import MULTIPLIERS
-from collect.workers import (
+from geodt.collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
+from geodt.collect.lagrange import MULTIPLIERS
+from geodt.collect.workers import (
     STOP_SIGNAL,
     collector_environment,
     environment,
     init_stoppable_worker,
     run_stoppable,
 )
-from dataset import io
-from dataset.atomic import write_text_atomic
-from dataset.envs import ROBOTS, TASK_FACTS, TASKS, default_kappa
-from dataset.manifest import DatasetEntry, entry_for_file, upsert_entry
-from dataset.model import SUMMARY_COLUMNS, Trajectories
-from dataset.stats import mean_std, plus_minus
+from geodt.core.atomic import write_text_atomic
+from geodt.dataset import io
+from geodt.dataset.envs import ROBOTS, TASK_FACTS, TASKS, default_kappa
+from geodt.dataset.manifest import DatasetEntry, entry_for_file, upsert_entry
+from geodt.dataset.model import SUMMARY_COLUMNS, Trajectories
+from geodt.dataset.stats import mean_std, plus_minus
 
 DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
     "run": (5, 10, 20, 40), "circle": (10, 20, 40, 80), "reach": (5, 10, 20, 40),

@@ -25,13 +25,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from dataset import io
-from dataset.atomic import make_parent
-from dataset.envs import DSRL_RELEASES
-from dataset.errors import CorruptFileError, DatasetError, FetchError, HashMismatchError
-from dataset.hashing import file_sha256
-from dataset.io import DatasetInfo
-from dataset.locks import file_lock
+from geodt.core.atomic import make_parent
+from geodt.core.errors import GeodtError
+from geodt.core.locks import file_lock
+from geodt.dataset import io
+from geodt.dataset.envs import DSRL_RELEASES
+from geodt.dataset.errors import CorruptFileError, FetchError, HashMismatchError
+from geodt.dataset.hashing import file_sha256
+from geodt.dataset.io import DatasetInfo
 
 # DSRL's public mirror: a Hugging Face dataset repository, read over its plain file URLs.
 HUB_ENDPOINT = "https://huggingface.co"
@@ -162,7 +163,7 @@ def _download_locked(url: str, dest: Path, progress: Progress | None, timeout: f
     start, content_type = _transfer(url, partial, expected, progress, timeout, chunk_size)
     try:
         verified = _verify(url, partial, expected, content_type)
-    except DatasetError:
+    except GeodtError:
         partial.unlink(missing_ok=True)
         if start > 0:  # the bytes of the earlier run may be what is wrong: once more, afresh
             return _download_locked(url, dest, progress, timeout, chunk_size, expected)
@@ -332,7 +333,7 @@ def _verify(url: str, path: Path, expected: Expected, content_type: str = "") ->
     if expected.check is not None:
         try:
             info = expected.check(path)
-        except DatasetError as exc:
+        except GeodtError as exc:
             sent = f" (sent as {content_type})" if content_type else ""
             raise FetchError(url, exc.key, f"the file{sent} is not usable: {exc.reason}"
                              ) from None
@@ -393,7 +394,7 @@ def fetch_release(
     if dest.is_file():
         try:
             return replace(_verify(str(dest), dest, expected), path=dest)
-        except DatasetError as exc:
+        except GeodtError as exc:
             where = f" {exc.key}:" if exc.key else ""
             replaced = f"{dest} failed its check and was downloaded anew:{where} {exc.reason}"
     result = download(url, dest, progress=progress, expected=expected)

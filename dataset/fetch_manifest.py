@@ -6,10 +6,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from dataset.atomic import check_folder_path
-from dataset.envs import DSRL_RELEASES
-from dataset.fetch import Progress, fetch_release, release_url
-from dataset.manifest import DatasetEntry, data_root, entry_for_file, upsert_entry
+from geodt.core.atomic import check_folder_path
+from geodt.dataset.envs import DSRL_RELEASES
+from geodt.dataset.fetch import Progress, fetch_release, release_url
+from geodt.dataset.manifest import DatasetEntry, data_root, entry_for_file, upsert_entry
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,7 @@ import hashlib
 from collections.abc import Iterable, Mapping
 
 import numpy as np
-
-from dataset.model import COLUMN_NAMES, COLUMN_SPECS, Trajectories
+from geodt.dataset.model import COLUMN_NAMES, COLUMN_SPECS, Trajectories
 
 HASH_PREFIX = b"geodt-content-v1\n"
 

@@ -12,14 +12,15 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-import dataset.formats.hdf5  # noqa: F401  (registers the format)
-import dataset.formats.mcap  # noqa: F401
-import dataset.formats.parquet  # noqa: F401
-from dataset.errors import CorruptFileError, DatasetError, WriteError
-from dataset.formats import DEFAULT_CHUNK_ROWS, FileSummary, Format, format_for_path
-from dataset.formats.base import short_reason
-from dataset.hashing import ContentHasher
-from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories
+import geodt.dataset.formats.hdf5  # noqa: F401  (registers the format)
+import geodt.dataset.formats.mcap  # noqa: F401
+import geodt.dataset.formats.parquet  # noqa: F401
+from geodt.core.errors import GeodtError, WriteError
+from geodt.dataset.errors import CorruptFileError
+from geodt.dataset.formats import DEFAULT_CHUNK_ROWS, FileSummary, Format, format_for_path
+from geodt.dataset.formats.base import short_reason
+from geodt.dataset.hashing import ContentHasher
+from geodt.dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories
 
 
 def detect(path: str | Path, fmt: str | None = None) -> Format:
@@ -36,7 +37,7 @@ def naming(path: str | Path) -> Iterator[None]:
     """Give the dataset errors raised inside that name no file the path `path`."""
     try:
         yield
-    except DatasetError as exc:
+    except GeodtError as exc:
         if exc.path is not None:
             raise
         raise type(exc)(path, exc.key, exc.reason) from exc

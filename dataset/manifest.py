@@ -19,14 +19,13 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-
-from dataset import io
-from dataset.atomic import write_text_atomic
-from dataset.envs import default_kappa
-from dataset.errors import HashMismatchError, ManifestError, ShapeError
-from dataset.hashing import file_sha256
-from dataset.locks import file_lock
-from dataset.parsing import load_yaml
+from geodt.core.atomic import write_text_atomic
+from geodt.core.locks import file_lock
+from geodt.core.parsing import load_yaml
+from geodt.dataset import io
+from geodt.dataset.envs import default_kappa
+from geodt.dataset.errors import HashMismatchError, ManifestError, ShapeError
+from geodt.dataset.hashing import file_sha256
 
 MANIFEST_VERSION = 1
 DATA_ROOT_ENV = "GEODT_DATA"

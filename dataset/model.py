@@ -17,10 +17,10 @@ from importlib import metadata as importlib_metadata
 from typing import Any
 
 import numpy as np
-
-from dataset.envs import ACTION_HIGH, ACTION_LOW, parse_env_id, task_facts
-from dataset.errors import DTypeError, LimitError, MetadataError, ShapeError
-from dataset.parsing import load_json
+from geodt.core.errors import LimitError
+from geodt.core.parsing import load_json
+from geodt.dataset.envs import ACTION_HIGH, ACTION_LOW, parse_env_id, task_facts
+from geodt.dataset.errors import DTypeError, MetadataError, ShapeError
 
 # 2: HDF5 files keep per-episode metadata in attributes (1: in datasets); other formats
 # are unchanged. Readers read every version from 1 to this one.

@@ -18,8 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-
-from dataset.model import Trajectories
+from geodt.dataset.model import Trajectories
 
 __all__ = [
     "EPISODE_WEIGHTINGS",

@@ -15,10 +15,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-
-from dataset.atomic import write_text_atomic
-from dataset.errors import HashMismatchError, ManifestError
-from dataset.parsing import load_json
+from geodt.core.atomic import write_text_atomic
+from geodt.core.parsing import load_json
+from geodt.dataset.errors import HashMismatchError, ManifestError
 
 DEFAULT_EVAL_FRACTION = 0.1  # App. C.3: 90/10 train/eval by trajectory
 

@@ -25,12 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from dataset import io
-from dataset.envs import PAPER_TABLE4, ROBOTS, TASKS, default_kappa, parse_env_id
-from dataset.errors import OptionError, ValueRangeError
-from dataset.hashing import content_hash
-from dataset.model import SUMMARY_COLUMNS
+from geodt.core.errors import OptionError
+from geodt.dataset import io
+from geodt.dataset.envs import PAPER_TABLE4, ROBOTS, TASKS, default_kappa, parse_env_id
+from geodt.dataset.errors import ValueRangeError
+from geodt.dataset.hashing import content_hash
+from geodt.dataset.model import SUMMARY_COLUMNS
 
 OUTPUT_FORMATS = ("table", "markdown", "csv", "json", "latex")
 HEADERS = ("Domain", "Task", "Trajectories", "Average Reward", "Average Cost")

@@ -16,12 +16,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from dataset import io
-from dataset.envs import binary_cost_task, task_facts
-from dataset.errors import DatasetError
-from dataset.formats import FileSummary
-from dataset.model import BOOL, COLUMN_SPECS, FLOAT32, DatasetMeta, Trajectories
+from geodt.core.errors import GeodtError
+from geodt.dataset import io
+from geodt.dataset.envs import binary_cost_task, task_facts
+from geodt.dataset.formats import FileSummary
+from geodt.dataset.model import BOOL, COLUMN_SPECS, FLOAT32, DatasetMeta, Trajectories
 
 ERROR, WARNING = "error", "warning"
 
@@ -90,7 +89,7 @@ def validate_file(path: str | Path) -> FileReport:
                 first_index=report.n_transitions - 1))
         if report.n_transitions == 0:
             report.findings.append(Finding(ERROR, "empty", "", "the file holds no steps"))
-    except DatasetError as exc:
+    except GeodtError as exc:
         # A folder's part (or a linked file) is named: the report already names the dataset.
         where = f"{exc.path}: " if exc.path not in (None, str(path)) else ""
         report.findings.append(Finding(ERROR, type(exc).__name__, exc.key or "",

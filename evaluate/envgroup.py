@@ -36,9 +36,8 @@ from multiprocessing.process import BaseProcess
 from typing import Any, TypeVar
 
 import numpy as np
-
-from collect.envs import ReproducibleEnv
-from collect.workers import environment, worker_threads
+from geodt.collect.envs import ReproducibleEnv
+from geodt.collect.workers import environment, worker_threads
 
 __all__ = ["EnvGroup", "StepResult", "worker_count"]
 

@@ -23,8 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from dataset.stats import mean_std
+from geodt.dataset.stats import mean_std
 
 EPS = 1e-8
 DEFAULT_LAMBDA = 0.5

@@ -30,12 +30,11 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from dataset.sampling import sample_prompts
-from evaluate.envgroup import EnvGroup
-from train.data import MultiTaskData, TaskData
-from train.memory import reuse_freed_memory
-from train.models.batch import ModelBatch
+from geodt.dataset.sampling import sample_prompts
+from geodt.evaluate.envgroup import EnvGroup
+from geodt.train.data import MultiTaskData, TaskData
+from geodt.train.memory import reuse_freed_memory
+from geodt.train.models.batch import ModelBatch
 
 __all__ = ["EpisodeOutcome", "Job", "Policy", "Target", "job_seed", "make_envs", "rollout"]
 

@@ -33,17 +33,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from dataset.atomic import check_folder_path, temporary_sibling, write_error, write_text_atomic
-from dataset.errors import DatasetError, NotAFileError
-from dataset.stats import mean_std, plus_minus
-from evaluate.metrics import is_safe, normalized_cost, normalized_reward
-from evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
-from train.checkpoint import RunFolderError, check_statistics, load_weights, read_checkpoint
-from train.config import RunConfig, resolve
-from train.data import MultiTaskData, TaskData
-from train.models import build_model
-from train.trainer import model_settings, pick_device
+from geodt.core.atomic import check_folder_path, temporary_sibling, write_error, write_text_atomic
+from geodt.core.errors import GeodtError, RunFolderError
+from geodt.dataset.errors import NotAFileError
+from geodt.dataset.stats import mean_std, plus_minus
+from geodt.evaluate.metrics import is_safe, normalized_cost, normalized_reward
+from geodt.evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
+from geodt.train.checkpoint import check_statistics, load_weights, read_checkpoint
+from geodt.train.config import RunConfig, resolve
+from geodt.train.data import MultiTaskData, TaskData
+from geodt.train.models import build_model
+from geodt.train.trainer import model_settings, pick_device
 
 EVAL_SCHEMA = "geodt-eval/1"
 SWEEP_SCHEMA = "geodt-sweep/1"
@@ -53,7 +53,7 @@ EVAL_FILE = "eval.json"
 SWEEP_FILE = "sweep.json"
 
 
-class EvalInputError(DatasetError):
+class EvalInputError(GeodtError):
     """An evaluation option has a value that cannot be used."""
 
 
@@ -97,7 +97,7 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
     state = read_checkpoint(path)
     try:
         config = resolve(state["config"], [])
-    except DatasetError as exc:
+    except GeodtError as exc:
         raise RunFolderError(path, f"config.{exc.key}", exc.reason) from None
     manifest = manifest or (Path(state["manifest"]) if state.get("manifest") else None)
     if manifest is None:

@@ -33,14 +33,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from dataset.atomic import atomic_path, write_text_atomic
-from dataset.envs import ROBOTS
-from dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
-from dataset.parsing import load_json
-from dataset.stats import plus_minus
-from evaluate import metrics
-from evaluate.runner import (
+from geodt.core.atomic import atomic_path, write_text_atomic
+from geodt.core.parsing import load_json
+from geodt.dataset.envs import ROBOTS
+from geodt.dataset.errors import CorruptFileError, MetadataError, MissingKeyError, NotAFileError
+from geodt.dataset.stats import plus_minus
+from geodt.evaluate import metrics
+from geodt.evaluate.runner import (
     EVAL_FILE,
     EVAL_FOLDER,
     EVAL_SCHEMA,
@@ -48,9 +47,9 @@ from evaluate.runner import (
     SWEEP_SCHEMA,
     check_destination,
 )
-from report import paper
-from train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
-from train.models.geodt import GeoDTConfig
+from geodt.report import paper
+from geodt.train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
+from geodt.train.models.geodt import GeoDTConfig
 
 FORMATS = ("markdown", "latex", "both")
 DEFAULT_OUT = Path("runs/report")

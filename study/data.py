@@ -13,11 +13,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dataset.manifest import DatasetEntry, Manifest, save_manifest, verify_entry
-from dataset.stats import compute_stats, render
-from dataset.validate import validate_file
-from study.plan import Piece
-from study.spec import StudyError
+from geodt.dataset.manifest import DatasetEntry, Manifest, save_manifest, verify_entry
+from geodt.dataset.stats import compute_stats, render
+from geodt.dataset.validate import validate_file
+from geodt.study.plan import Piece
+from geodt.study.spec import StudyError
 
 
 def make_data(piece: Piece, say: Callable[[str], None]) -> None:

@@ -18,11 +18,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-from collect.sweep import usable_cores
-from collect.workers import environment
-from study.pieces import PieceResult, RunContext, execute
-from study.plan import STALE, Piece, Plan, make_plan
-from study.spec import Study, StudyError
+from geodt.collect.sweep import usable_cores
+from geodt.collect.workers import environment
+from geodt.study.pieces import PieceResult, RunContext, execute
+from geodt.study.plan import STALE, Piece, Plan, make_plan
+from geodt.study.spec import Study, StudyError
 
 BACKENDS = ("local", "ray")
 RAY_MISSING = "--backend ray needs Ray, which is not installed: pip install 'geodt[ray]'"

@@ -7,7 +7,7 @@
 2. for a stale piece (only under `--force`), remove what it made before;
 3. add the run-time flags (`--resume` for an interrupted collection or training run) and write
    the attempt record;
-4. run `python -m cli ARGS` with its output appended to the piece's log (and echoed when asked);
+4. run `python -m geodt ARGS` with its output appended to the piece's log (and echoed when asked);
    the command inherits the lock, so a piece whose launcher was killed stays locked until its
    command ends too;
 5. on exit status 0, record the outputs and write the done marker, last.
@@ -28,10 +28,9 @@ from pathlib import Path
 from typing import IO, Any
 
 import yaml
-
-from dataset.errors import DatasetError
-from study.plan import STALE, Piece, record_names
-from study.records import (
+from geodt.core.errors import GeodtError
+from geodt.study.plan import STALE, Piece, record_names
+from geodt.study.records import (
     attempt_record,
     describe_outputs,
     held_lock,
@@ -78,7 +77,7 @@ def execute(piece: Piece, ctx: RunContext) -> PieceResult:
             if marker and marker.get("hash") == piece.hash and outputs_intact(marker):
                 return PieceResult(piece.id, True, skipped=True, log=log)
             return _attempt(piece, ctx, lock)
-    except DatasetError as exc:
+    except GeodtError as exc:
         return PieceResult(piece.id, False, exit=2, message=exc.one_line(), log=log)
     except Exception as exc:  # this piece failed (a file it could not write...); others go on
         return PieceResult(piece.id, False, exit=1, message=f"{type(exc).__name__}: {exc}",
@@ -112,7 +111,7 @@ def _attempt(piece: Piece, ctx: RunContext, lock: IO[bytes]) -> PieceResult:
     if code == 0:
         try:
             outputs, info = finish(piece)
-        except DatasetError as exc:
+        except GeodtError as exc:
             code, message = 2, exc.one_line()
     write_json(piece.records.attempt, {**record, "exit": code, "seconds": seconds})
     if code != 0:
@@ -161,7 +160,7 @@ def run_args(piece: Piece) -> list[str]:
 def _remove_unresumable(piece: Piece) -> None:
     """A run of this piece that stopped before its first checkpoint leaves logs only: they go,
     so that the run starts again in its folder."""
-    from train.trainer import RUN_FILES
+    from geodt.train.trainer import RUN_FILES
 
     folder = piece.records.folder
     for name in RUN_FILES:
@@ -183,14 +182,14 @@ def child_env(ctx: RunContext) -> dict[str, str]:
 
 def run_command(args: list[str], log_path: Path, lock: IO[bytes],
                 ctx: RunContext) -> tuple[int, str]:
-    """Run `geodt ARGS` (as `python -m cli`), its output appended to `log_path` and echoed when
+    """Run `geodt ARGS` (as `python -m geodt`), its output appended to `log_path` and echoed when
     `ctx.echo`; returns the exit status and, on failure, the last error line."""
     header = f"\n$ geodt {shlex.join(args)}\n"
     with log_path.open("ab") as log:
         log.write(header.encode())
         log.flush()
         start = log.tell()
-        process = subprocess.Popen([sys.executable, "-m", "cli", *args], cwd=ctx.cwd,
+        process = subprocess.Popen([sys.executable, "-m", "geodt", *args], cwd=ctx.cwd,
                                    env=child_env(ctx), stdout=log, stderr=subprocess.STDOUT,
                                    stdin=subprocess.DEVNULL, pass_fds=(lock.fileno(),))
     if ctx.echo:
@@ -246,13 +245,13 @@ def last_error(log_path: Path, start: int) -> str:
 
 def run_in_process(piece: Piece, ctx: RunContext) -> tuple[int, str]:
     """A piece without a command (data): its text goes to the log, and out when echoed."""
-    from study.data import make_data
+    from geodt.study.data import make_data
 
     lines: list[str] = []
     try:
         make_data(piece, lines.append)
         code, message = 0, ""
-    except DatasetError as exc:
+    except GeodtError as exc:
         code, message = 2, exc.one_line()
         lines.append(f"error: {message}")
     except Exception as exc:  # the piece fails, the study goes on; the log keeps the trace
@@ -271,7 +270,7 @@ def finish(piece: Piece) -> tuple[list[Path], dict[str, Any]]:
     record (a produced dataset's manifest entry)."""
     folder = piece.records.folder
     if piece.kind in ("collect", "fetch"):
-        from dataset.manifest import load_manifest
+        from geodt.dataset.manifest import load_manifest
 
         manifest = load_manifest(piece.extra["manifest"], verify=False)
         entry = manifest.entry(piece.extra["dataset"])
@@ -293,7 +292,7 @@ def check_run_config(piece: Piece) -> None:
     """The configuration the run saved must be the one the plan resolved."""
     saved = yaml.safe_load((piece.records.folder / "config.yaml").read_text())
     if saved != piece.config["run"]:
-        from study.spec import StudyError
+        from geodt.study.spec import StudyError
 
         raise StudyError(piece.records.folder / "config.yaml", None, "the run's resolved "
                          "configuration differs from the study's plan")

@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from collect.sweep import DEFAULT_THRESHOLDS
-from dataset.envs import DSRL_RELEASES
-from dataset.errors import DatasetError
-from dataset.manifest import (
+from geodt.collect.sweep import DEFAULT_THRESHOLDS
+from geodt.core.errors import GeodtError
+from geodt.dataset.envs import DSRL_RELEASES
+from geodt.dataset.manifest import (
     DATA_ROOT_ENV,
     DatasetEntry,
     Manifest,
@@ -46,8 +46,8 @@ from dataset.manifest import (
     parse_manifest,
     read_manifest_text,
 )
-from study.records import RecordPaths, is_running, outputs_intact, read_json
-from study.spec import CollectSettings, Family, Method, Study, StudyError
+from geodt.study.records import RecordPaths, is_running, outputs_intact, read_json
+from geodt.study.spec import CollectSettings, Family, Method, Study, StudyError
 
 DONE, RUNNING, MISSING, STALE = "done", "running", "missing", "stale"
 
@@ -266,18 +266,18 @@ def overrides(method: Method, seed: int) -> list[str]:
 def study_sections(study: Study, manifest: Manifest) -> dict[str, Any]:
     """The sections of the manifests the study's runs train on: the family manifest's, with
     the study's `defaults` and then its `scale` written in."""
-    from train.config import parse_overrides, resolve
+    from geodt.train.config import parse_overrides, resolve
 
     sections = dict(manifest.sections)
     try:
         resolve(sections, [])
-    except DatasetError as exc:
+    except GeodtError as exc:
         raise type(exc)(manifest.path, exc.key, exc.reason) from None
     for where, items in (("defaults", study.defaults), ("scale", study.scale)):
         try:
             sections = merged(sections, parse_overrides(items))
             resolve(sections, [])
-        except DatasetError as exc:
+        except GeodtError as exc:
             raise StudyError(study.path, where, f"{exc.key}: {exc.reason}") from None
     return sections
 
@@ -296,11 +296,11 @@ def resolved_config(study: Study, method: Method, sections: dict[str, Any],
                     seed: int) -> dict[str, Any]:
     """The run's configuration as `geodt train` resolves it, or a `StudyError` naming the
     method (whose settings, with the defaults and the scale, do not resolve)."""
-    from train.config import resolve
+    from geodt.train.config import resolve
 
     try:
         return resolve(sections, overrides(method, seed)).to_dict()
-    except DatasetError as exc:
+    except GeodtError as exc:
         raise StudyError(study.path, f"methods.{method.name}",
                          f"{exc.key}: {exc.reason} (with the defaults and scale)") from None
 
@@ -427,7 +427,7 @@ def foreign_files(piece: Piece) -> bool:
     if piece.kind not in ("collect", "train") or not folder.is_dir():
         return False
     if piece.kind == "train":
-        from train.trainer import RUN_FILES
+        from geodt.train.trainer import RUN_FILES
 
         return any((folder / name).exists() for name in RUN_FILES)
     return any(name not in record_names(piece) for name in os.listdir(folder))

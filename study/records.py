@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from dataset.atomic import write_text_atomic
+from geodt.core.atomic import write_text_atomic
 
 RECORD_SCHEMA = "geodt-study-piece/1"
 

@@ -15,7 +15,7 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from collect.defaults import (
+from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
     DEFAULT_N_STEPS,
@@ -23,9 +23,9 @@ from collect.defaults import (
     DEFAULT_WARMUP,
     LAGRANGIANS,
 )
-from dataset.errors import DatasetError
-from dataset.parsing import load_yaml
-from train.config import TRAINER_DEFAULTS
+from geodt.core.errors import GeodtError
+from geodt.core.parsing import load_yaml
+from geodt.train.config import TRAINER_DEFAULTS
 
 STUDY_VERSION = 1
 # Names that become folder names (study, family, method): no separators, no `=`.
@@ -36,7 +36,7 @@ REPORT_FORMATS = ("markdown", "latex", "both")
 OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
 
 
-class StudyError(DatasetError):
+class StudyError(GeodtError):
     """A study file is malformed: unknown key, wrong type, a value out of range."""
 
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from study.plan import DONE, RUNNING, Piece, Plan
-from study.records import read_json
+from geodt.study.plan import DONE, RUNNING, Piece, Plan
+from geodt.study.records import read_json
 
 # Work units per second of each kind (see the module docstring): collect env steps, train
 # samples (steps x batch size), eval and sweep episodes, data datasets, report runs.

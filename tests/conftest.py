@@ -7,12 +7,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.dataset.model import Trajectories
 from typer.testing import CliRunner
-
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
-from dataset.model import Trajectories
 
 
 @pytest.fixture(scope="session")

@@ -19,10 +19,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-
-from dataset import io
-from dataset.model import DatasetMeta, Trajectories
-from dataset.signals import sigterm_as_interrupt
+from geodt.core.signals import sigterm_as_interrupt
+from geodt.dataset import io
+from geodt.dataset.model import DatasetMeta, Trajectories
 
 CHUNKS = 10
 STEPS = 16000  # per chunk: 80 episodes of 200 steps

@@ -6,16 +6,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from geodt.dataset import augment, io
+from geodt.dataset.augment import RelabelSettings, grid_filter, pareto_front, relabel
+from geodt.dataset.errors import ManifestError
+from geodt.dataset.manifest import entry_for_file, upsert_entry
+from geodt.dataset.model import Trajectories
+from geodt.dataset.sampling import EpisodeTable, cost_weights, sample_prompts, sample_windows
+from geodt.train.config import DataConfig, resolve
+from geodt.train.data import MultiTaskData
 
-from dataset import augment, io
-from dataset.augment import RelabelSettings, grid_filter, pareto_front, relabel
-from dataset.errors import ManifestError
-from dataset.manifest import entry_for_file, upsert_entry
-from dataset.model import Trajectories
-from dataset.sampling import EpisodeTable, cost_weights, sample_prompts, sample_windows
 from tests.conftest import cli_error
-from train.config import DataConfig, resolve
-from train.data import MultiTaskData
 
 from .test_sampling import LENGTHS, flat_index, make_data, reference_to_go
 
@@ -137,7 +137,7 @@ def test_copies_carry_their_shifts_into_windows_and_prompts() -> None:
 
 def write_tiny(tmp_path: Path, n: int = 8) -> Path:
     """A manifest over n short BallRun episodes (costs planted on every 5th step)."""
-    from collect.random_policy import record_random_episodes
+    from geodt.collect.random_policy import record_random_episodes
 
     data = record_random_episodes("SafetyBallRun-v0", n, seed=4)
     columns = {k: v.copy() for k, v in data.columns.items()}
@@ -204,7 +204,7 @@ def test_bad_data_settings_are_one_line(tmp_path: Path, setting: str, message: s
 def test_a_manifest_data_section_is_read(tmp_path: Path) -> None:
     manifest = write_tiny(tmp_path, n=2)
     manifest.write_text(manifest.read_text() + "data:\n  state_norm: none\n")
-    from train.trainer import load_config
+    from geodt.train.trainer import load_config
 
     assert load_config(manifest, []).data.state_norm == "none"
     manifest.write_text(manifest.read_text().replace("state_norm: none", "state_norm: 3"))

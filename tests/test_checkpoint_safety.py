@@ -11,19 +11,19 @@ import re
 import shutil
 from pathlib import Path
 
+import geodt.collect.job as job
 import numpy as np
 import pytest
 import torch
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.train.checkpoint import check_plain, load_plain, read_checkpoint, save_checkpoint
+from geodt.train.seeding import restore_rng_state, rng_state
+from geodt.train.trainer import train
 from typer.testing import CliRunner
 
-import collect.job as job
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
 from tests.conftest import cli_error, one_error_line
-from train.checkpoint import check_plain, load_plain, read_checkpoint, save_checkpoint
-from train.seeding import restore_rng_state, rng_state
-from train.trainer import train
 
 from .test_train import make_manifest, tiny_sections
 

@@ -11,20 +11,20 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+import geodt.evaluate.runner  # noqa: F401 (imported before a test drops privileges)
+import geodt.report.build  # noqa: F401
 import pytest
 import torch
 import yaml
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.train.trainer import train
 from typer.testing import CliRunner
 
-import evaluate.runner  # noqa: F401 (imported before a test drops privileges)
-import report.build  # noqa: F401
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
 from tests.conftest import cli_error, one_error_line
 from tests.test_hostile import unprivileged
 from tests.test_report import GEODT_CAR, write_eval
-from train.trainer import train
 
 from .test_train import make_manifest, tiny_sections
 

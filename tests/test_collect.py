@@ -17,16 +17,17 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from geodt.cli import app
+from geodt.collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
+from geodt.collect.random_policy import record_random_episodes
+from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep
+from geodt.collect.workers import THREAD_VARIABLES, collector_environment
+from geodt.core.errors import RunFolderError
+from geodt.dataset import io
+from geodt.dataset.model import concatenate
+from geodt.dataset.validate import validate_file
 from typer.testing import CliRunner
 
-from cli import app
-from collect.job import JobSpec, PPOSettings, RunFolderError, load_checkpoint, run_job
-from collect.random_policy import record_random_episodes
-from collect.sweep import GridFilter, SweepSpec, run_sweep
-from collect.workers import THREAD_VARIABLES, collector_environment
-from dataset import io
-from dataset.model import concatenate
-from dataset.validate import validate_file
 from tests.conftest import one_error_line
 from tests.processes import live_members
 
@@ -93,7 +94,7 @@ def _collect_args(out: Path, steps: int) -> list[str]:
 
 
 def _collected_hash(out: Path, env: dict[str, str]) -> str:
-    subprocess.run([sys.executable, "-m", "cli", *_collect_args(out, 1024)], env=env, check=True,
+    subprocess.run([sys.executable, "-m", "geodt", *_collect_args(out, 1024)], env=env, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return yaml.safe_load((out / "m.yaml").read_text())["datasets"][0]["content_hash"]
 
@@ -117,7 +118,7 @@ def test_the_collector_leaves_mkl_its_choice_unless_told(tmp_path: Path,
 def test_kill_and_resume(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     args = _collect_args(out, 6144)
-    proc = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-m", "geodt", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     shards = out / "runs" / "limit-5-seed-0" / "shards"
     deadline = time.time() + 120
@@ -150,7 +151,7 @@ def test_an_interrupt_stops_every_run(tmp_path: Path, target: str) -> None:
     workers), instead of waiting for them to finish."""
     out = tmp_path / "sweep"
     args = [*_collect_args(out, 1_000_000), "--thresholds", "5,10,20", "--jobs", "2"]
-    proc = subprocess.Popen([sys.executable, "-m", "cli", *args], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-m", "geodt", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=_default_sigint)
     progress = [out / "runs" / f"limit-{t}-seed-0" / "progress.json" for t in (5, 10)]
@@ -239,7 +240,7 @@ def test_a_grid_cut_at_kappa_keeps_safe_and_unsafe_alike() -> None:
     assert len(kept_uniform) == len(kept_split) == 50
     assert np.sum(costs[kept_uniform] <= 10) == 5  # only the cell [0, 10)
     assert np.sum(costs[kept_split] <= 10) == 25  # five cells of 2 over [0, 10]
-    from collect.sweep import _split_cell
+    from geodt.collect.sweep import _split_cell
     assert list(_split_cell(np.array([0.0, 10.0, 10.001, 100.0]), 10, 10.0)) == [0, 4, 5, 9]
     cells = np.minimum((costs[kept_split[costs[kept_split] <= 10]] / 2).astype(int), 4)
     assert np.array_equal(np.bincount(cells, minlength=5), [5] * 5)
@@ -282,7 +283,7 @@ def test_a_schedule_resumes_at_its_own_point(tmp_path: Path, monkeypatch) -> Non
     """A 0:50 schedule over 2048 steps stopped after its checkpoint at 1792 steps: the restored
     run's limit is 50 x 1792 / 2048 = 43.75 before its first rollout, not the schedule's start,
     and every episode of the resumed run carries the limit of its own step."""
-    import collect.job as job_module
+    import geodt.collect.job as job_module
 
     spec = tiny_job(tmp_path, "sched-resume", steps=2048)  # 2 envs x 128 = 256 steps a rollout
     spec.threshold, spec.schedule = None, (0.0, 50.0)
@@ -304,7 +305,7 @@ def test_a_schedule_resumes_at_its_own_point(tmp_path: Path, monkeypatch) -> Non
 
 def _interrupted_run(spec: JobSpec, monkeypatch, vec_steps: int = 300) -> None:
     """Run `spec` until its `vec_steps`-th vectorised step, as a kill between checkpoints."""
-    import collect.job as job_module
+    import geodt.collect.job as job_module
 
     counter = iter(range(10**6))
     monkeypatch.setattr(job_module, "stop_requested", lambda: next(counter) >= vec_steps)
@@ -317,8 +318,8 @@ def test_an_annealed_std_is_fixed_and_moves_over_the_run(tmp_path: Path, monkeyp
     """`std_anneal` (1, 0.2) over 1024 steps of 256-step rollouts: the updates train at std
     1, 0.8, 0.6, 0.4 (set at each rollout's start from the run's step) and leave it as it was
     (never learned), and a run restored at 768 steps takes 0.4 up again."""
-    import collect.job as job_module
-    from collect.ppo_lag import PPOLagrangian
+    import geodt.collect.job as job_module
+    from geodt.collect.ppo_lag import PPOLagrangian
 
     seen: list[tuple[float, float]] = []
     train = PPOLagrangian.train
@@ -352,8 +353,8 @@ def test_an_annealed_std_is_fixed_and_moves_over_the_run(tmp_path: Path, monkeyp
 def test_a_resume_with_other_settings_is_refused(tmp_path: Path, monkeypatch) -> None:
     """An unfinished run resumed with another Lagrangian or lambda bound is refused (exit 2,
     naming the setting) before anything runs; a longer run or another thread count is not."""
-    from collect.job import check_can_start, check_resumable
-    from collect.sweep import plan_jobs
+    from geodt.collect.job import check_can_start, check_resumable
+    from geodt.collect.sweep import plan_jobs
 
     out = tmp_path / "sweep"
     args = _collect_args(out, 1024)
@@ -459,8 +460,8 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
     initial log std (default 0, SB3's), `--cost-window` lambda's episode window (default:
     one episode per env) and `--lambda-max` lambda's bound (default none) in every run's
     settings and model."""
-    import collect.sweep
-    from collect.job import build_model
+    import geodt.collect.sweep as collect_sweep
+    from geodt.collect.job import build_model
 
     seen = []
 
@@ -468,7 +469,7 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
         seen.append(spec)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(collect.sweep, "run_sweep", capture)
+    monkeypatch.setattr(collect_sweep, "run_sweep", capture)
     for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1", "--cost-window", "32",
                        "--lambda-max", "2.5"], ["--std-anneal", "0.5:0.1"]):
         CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
@@ -496,9 +497,8 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
 
 
 def test_eta_counts_only_the_steps_done_since_the_start() -> None:
+    from geodt.collect.progress import EtaColumn, SweepProgress, eta_seconds
     from rich.console import Console
-
-    from collect.progress import EtaColumn, SweepProgress, eta_seconds
 
     # A resumed run had 500 of 1000 steps; 100 more took 10 s: 400 left at 10 steps/s.
     assert eta_seconds(600, 1000, 500, 10.0) == pytest.approx(40.0)
@@ -519,7 +519,7 @@ def test_eta_counts_only_the_steps_done_since_the_start() -> None:
 def test_default_jobs_are_one_per_core_with_one_thread_each(
         thresholds: list[float], jobs: int | None, workers: int, threads: int,
         monkeypatch) -> None:
-    import collect.sweep as sweep
+    import geodt.collect.sweep as sweep
 
     monkeypatch.setattr(sweep, "usable_cores", lambda: 2)
     spec = SweepSpec(robot="ball", task="reach", out=Path("unused"), thresholds=thresholds,

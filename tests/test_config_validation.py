@@ -7,13 +7,12 @@ from pathlib import Path
 
 import pytest
 import yaml
+from geodt.cli import app
+from geodt.dataset.errors import ManifestError
+from geodt.dataset.manifest import parse_manifest
+from geodt.train.config import resolve
+from geodt.train.trainer import load_config
 from typer.testing import CliRunner
-
-from cli import app
-from dataset.errors import ManifestError
-from dataset.manifest import parse_manifest
-from train.config import resolve
-from train.trainer import load_config
 
 MANIFESTS = sorted(Path(__file__).resolve().parent.parent.joinpath("manifests").glob("*.yaml"))
 

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from collect.curves import moving_average
+from geodt.collect.curves import moving_average
 
 
 def test_moving_average_by_hand() -> None:
@@ -19,10 +18,10 @@ def test_moving_average_by_hand() -> None:
 def test_plot_and_summary_from_a_sweep(tmp_path: Path) -> None:
     """A dataset gives its kept episodes; the sweep folder gives every episode of every run,
     warm-up included, each run in the order its episodes ended."""
-    from collect.curves import plot_sweep, read_runs, summary_lines
-    from collect.job import PPOSettings
-    from collect.sweep import SweepSpec, run_sweep
-    from dataset import io
+    from geodt.collect.curves import plot_sweep, read_runs, summary_lines
+    from geodt.collect.job import PPOSettings
+    from geodt.collect.sweep import SweepSpec, run_sweep
+    from geodt.dataset import io
 
     spec = SweepSpec(robot="ball", task="run", out=tmp_path, thresholds=[5.0, 20.0], steps=400,
                      n_envs=1, warmup=0.5, grid_filter=None,

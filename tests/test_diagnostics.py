@@ -7,9 +7,8 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from dataset.errors import MetadataError
-from train.diagnostics import (
+from geodt.dataset.errors import MetadataError
+from geodt.train.diagnostics import (
     average_last,
     gradient_conflict,
     read_gradient_log,
@@ -17,8 +16,8 @@ from train.diagnostics import (
     task_gradient,
     task_gradients,
 )
-from train.models import GeoDTConfig, build_model, random_batch
-from train.trainer import train
+from geodt.train.models import GeoDTConfig, build_model, random_batch
+from geodt.train.trainer import train
 
 from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
 

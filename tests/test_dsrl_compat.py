@@ -11,11 +11,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-
-from dataset import io
-from dataset.errors import DatasetError
-from dataset.formats.hdf5 import EPISODE_GROUP, META_ATTR
-from dataset.model import COLUMN_NAMES, Trajectories, with_meta
+from geodt.core.errors import GeodtError
+from geodt.dataset import io
+from geodt.dataset.formats.hdf5 import EPISODE_GROUP, META_ATTR
+from geodt.dataset.model import COLUMN_NAMES, Trajectories, with_meta
 
 ROOT = Path(__file__).resolve().parents[1]
 # The peer venv `benchmarks/dataset_bench.py` builds (dsrl 0.1.0 without its deps); tests only use
@@ -189,5 +188,5 @@ def test_datasets_in_the_group_of_a_version_2_file_are_an_error(tmp_path: Path,
     io.write(path, ball_run)
     with h5py.File(path, "r+") as handle:
         handle[EPISODE_GROUP].create_dataset("env_seed", data=np.arange(ball_run.n_episodes))
-    with pytest.raises(DatasetError, match=f"{EPISODE_GROUP}: holds datasets"):
+    with pytest.raises(GeodtError, match=f"{EPISODE_GROUP}: holds datasets"):
         io.read(path)

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from evaluate.envgroup import EnvGroup
+from geodt.evaluate.envgroup import EnvGroup
 
 RUN = "SafetyCarRun-v0"
 

@@ -5,10 +5,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-
-from collect.envs import import_bullet_envs, real_std_streams
-from collect.random_policy import record_random_episodes
-from dataset.envs import TASK_FACTS, default_kappa, parse_env_id, task_facts
+from geodt.collect.envs import import_bullet_envs, real_std_streams
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset.envs import TASK_FACTS, default_kappa, parse_env_id, task_facts
 
 
 @pytest.mark.parametrize("facts", list(TASK_FACTS.values()), ids=lambda f: f.env_id)

@@ -10,18 +10,17 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from geodt.cli import app
+from geodt.collect.envs import ReproducibleEnv
+from geodt.collect.random_policy import record_random_episodes
+from geodt.core.errors import GeodtError
+from geodt.dataset import io
+from geodt.evaluate.rollout import Job, Target, Windows, job_seed, rollout
+from geodt.evaluate.runner import EvalInputError, evaluate, load_run, parse_sweep
+from geodt.train.data import MultiTaskData
+from geodt.train.models.batch import ModelBatch
+from geodt.train.trainer import train
 from typer.testing import CliRunner
-
-from cli import app
-from collect.envs import ReproducibleEnv
-from collect.random_policy import record_random_episodes
-from dataset import io
-from dataset.errors import DatasetError
-from evaluate.rollout import Job, Target, Windows, job_seed, rollout
-from evaluate.runner import EvalInputError, evaluate, load_run, parse_sweep
-from train.data import MultiTaskData
-from train.models.batch import ModelBatch
-from train.trainer import train
 
 from .test_train import make_manifest, tiny_sections
 
@@ -167,7 +166,7 @@ def test_eval_cli_writes_results(runs: dict[str, Path]) -> None:
 
 def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
     run = load_run(runs["cdt"])
-    from evaluate.runner import evaluate
+    from geodt.evaluate.runner import evaluate
 
     first = evaluate(run, seeds=[3], episodes=2, n_envs=2, tasks=[RUN])
     again = evaluate(run, seeds=[3], episodes=2, n_envs=2, tasks=[RUN])
@@ -178,7 +177,7 @@ def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
 
 
 def test_prompt_dt_evaluates_with_eval_split_prompts(runs: dict[str, Path]) -> None:
-    from evaluate.runner import evaluate
+    from geodt.evaluate.runner import evaluate
 
     run = load_run(runs["pdt"])
     assert run.prompt == 5 and run.config.model.name == "pdt"
@@ -296,7 +295,7 @@ def test_a_changed_kappa_is_refused(runs: dict[str, Path], car_manifest: Path,
     manifest = tmp_path / "kappa.yaml"
     manifest.write_text(yaml.safe_dump(raw))
     shutil.copy(car_manifest.with_name("car.splits.json"), tmp_path / "kappa.splits.json")
-    with pytest.raises(DatasetError, match=r"cost_unit: the run divided cost-to-go by 10"):
+    with pytest.raises(GeodtError, match=r"cost_unit: the run divided cost-to-go by 10"):
         load_run(runs["cdt"], manifest=manifest)
 
 
@@ -309,7 +308,7 @@ def test_eval_out_at_a_file_is_refused_before_running(runs: dict[str, Path],
 
 
 def _probes(run) -> dict:
-    from evaluate.probe import probe
+    from geodt.evaluate.probe import probe
     return {p.task: p for p in probe(run, n=64, seed=3)}
 
 
@@ -336,7 +335,7 @@ def test_probe_cost_change_vanishes_without_the_cost_embedding(runs: dict[str, P
 
 
 def test_probe_fit_is_the_distance_to_the_logged_action(runs: dict[str, Path]) -> None:
-    from evaluate.probe import probe
+    from geodt.evaluate.probe import probe
     run = load_run(runs["geodt"])
     task = run.data.tasks[0]
     batch = run.data.task_batch(task, 64, run.context, run.prompt, np.random.default_rng(3),

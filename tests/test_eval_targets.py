@@ -7,13 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
-from evaluate.rollout import Target
-from evaluate.runner import (
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.evaluate.rollout import Target
+from geodt.evaluate.runner import (
     EvalInputError,
     TargetPair,
     evaluate,
@@ -22,8 +20,10 @@ from evaluate.runner import (
     plan_targets,
     target_label,
 )
+from geodt.train.trainer import train
+from typer.testing import CliRunner
+
 from tests.conftest import cli_error
-from train.trainer import train
 
 from .test_train import make_manifest, tiny_sections
 

@@ -15,12 +15,12 @@ from pathlib import Path
 import h5py
 import pytest
 from click.testing import Result
-from typer.testing import CliRunner
-
-from cli import app
-from dataset.envs import DSRL_RELEASES
-from dataset.errors import FetchError, HashMismatchError, LockError
-from dataset.fetch import (
+from geodt.cli import app
+from geodt.core.errors import LockError
+from geodt.core.locks import file_lock
+from geodt.dataset.envs import DSRL_RELEASES
+from geodt.dataset.errors import FetchError, HashMismatchError
+from geodt.dataset.fetch import (
     DEFAULT_BASE_URL,
     DSRL_REPO_PATH,
     download,
@@ -29,8 +29,9 @@ from dataset.fetch import (
     release_url,
     verify_file,
 )
-from dataset.locks import file_lock
-from dataset.manifest import load_manifest
+from geodt.dataset.manifest import load_manifest
+from typer.testing import CliRunner
+
 from tests import hostile
 from tests.conftest import one_error_line
 
@@ -216,14 +217,14 @@ def test_keyboard_interrupt_keeps_partial(served: Served, tmp_path: Path) -> Non
 
 def test_a_body_of_unknown_size_stops_at_the_cap(served: Served, tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("dataset.fetch.MAX_UNANNOUNCED_BYTES", SIZE // 2)
+    monkeypatch.setattr("geodt.dataset.fetch.MAX_UNANNOUNCED_BYTES", SIZE // 2)
     served.state.framing = "close"  # no Content-Length, and no pinned size
     dest = tmp_path / "data.bin"
     with pytest.raises(FetchError, match="cap for a file of unknown size") as excinfo:
         download(served.url, dest, chunk_size=16 * 1024)
     assert f"({SIZE // 2} bytes)" in str(excinfo.value)
     assert list(tmp_path.iterdir()) == []
-    monkeypatch.setattr("dataset.fetch.MAX_UNANNOUNCED_BYTES", SIZE)
+    monkeypatch.setattr("geodt.dataset.fetch.MAX_UNANNOUNCED_BYTES", SIZE)
     assert download(served.url, dest).size == SIZE  # a body at the cap is kept
 
 

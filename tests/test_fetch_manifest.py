@@ -6,15 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from geodt.cli import app
+from geodt.dataset import fetch
+from geodt.dataset.envs import DSRL_RELEASES
+from geodt.dataset.errors import HashMismatchError
+from geodt.dataset.fetch_manifest import fetch_into_manifest
+from geodt.dataset.manifest import load_manifest
+from geodt.dataset.model import Trajectories
 from typer.testing import CliRunner
 
-from cli import app
-from dataset import fetch
-from dataset.envs import DSRL_RELEASES
-from dataset.errors import HashMismatchError
-from dataset.fetch_manifest import fetch_into_manifest
-from dataset.manifest import load_manifest
-from dataset.model import Trajectories
 from tests.conftest import write_raw_hdf5
 from tests.test_fetch import RELEASE, Served, _no_proxy, served  # noqa: F401  (fixtures)
 

@@ -6,9 +6,8 @@ import hashlib
 from dataclasses import replace
 
 import numpy as np
-
-from dataset.hashing import content_hash
-from dataset.model import COLUMN_NAMES, Trajectories
+from geodt.dataset.hashing import content_hash
+from geodt.dataset.model import COLUMN_NAMES, Trajectories
 
 
 def reference_hash(data: Trajectories) -> str:

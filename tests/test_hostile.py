@@ -19,37 +19,30 @@ from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
 
+import geodt.dataset.formats.mcap as mcap_format
+import geodt.dataset.model as model
 import h5py
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-import dataset.formats.mcap as mcap_format
-import dataset.model as model
-from cli import app
-from dataset import io
-from dataset.errors import (
-    DatasetError,
-    ForeignStorageError,
-    LimitError,
-    ManifestError,
-    MetadataError,
-    OptionError,
-    WriteError,
-)
-from dataset.hashing import content_hash
-from dataset.locks import lock_path
-from dataset.manifest import (
+from geodt.cli import app
+from geodt.core.errors import GeodtError, LimitError, OptionError, WriteError
+from geodt.core.locks import lock_path
+from geodt.core.parsing import MAX_NESTING, MAX_YAML_NODES
+from geodt.dataset import io
+from geodt.dataset.errors import ForeignStorageError, ManifestError, MetadataError
+from geodt.dataset.hashing import content_hash
+from geodt.dataset.manifest import (
     entry_for_file,
     load_manifest,
     parse_manifest,
     upsert_entry,
 )
-from dataset.model import DatasetMeta, Trajectories
-from dataset.parsing import MAX_NESTING, MAX_YAML_NODES
-from dataset.sampling import EpisodeTable, sample_windows
-from dataset.split import load_split
-from dataset.stats import compute_stats, render
+from geodt.dataset.model import DatasetMeta, Trajectories
+from geodt.dataset.sampling import EpisodeTable, sample_windows
+from geodt.dataset.split import load_split
+from geodt.dataset.stats import compute_stats, render
+from typer.testing import CliRunner
+
 from tests import hostile
 from tests.conftest import one_error_line
 
@@ -68,7 +61,7 @@ def synthetic(lengths: tuple[int, ...] = (10, 6), fields: bool = True) -> Trajec
     return Trajectories(columns, DatasetMeta.for_env("SafetyBallRun-v0", 7, 2), episode_meta)
 
 
-def assert_refused(path: Path, error: type[DatasetError], *fragments: str) -> None:
+def assert_refused(path: Path, error: type[GeodtError], *fragments: str) -> None:
     """`io.read` raises `error` with every fragment; `info`, `stats`, `convert` and `register`
     print one error line holding them (exit 2) and write nothing; `validate` reports it (exit 1)."""
     with pytest.raises(error) as caught:
@@ -429,7 +422,7 @@ def test_register_and_split_in_a_read_only_folder_are_one_error(shared_dir: Path
 FULL_DISK_DRIVER = """
 import json, resource, signal, sys
 from typer.testing import CliRunner
-from cli import app
+from geodt.cli import app
 source, folder, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG instead
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
@@ -467,7 +460,7 @@ def _no_space(*args: object, **kwargs: object) -> None:
 
 
 @pytest.mark.parametrize("fmt, patch", [
-    ("hdf5", "dataset.formats.hdf5._GuardedFile._write_all"),
+    ("hdf5", "geodt.dataset.formats.hdf5._GuardedFile._write_all"),
     ("parquet", "pyarrow.parquet.ParquetWriter.write_table"),
 ])
 def test_no_space_left_is_one_error(tmp_path: Path, fmt: str, patch: str,
@@ -487,7 +480,7 @@ def test_no_space_left_is_one_error(tmp_path: Path, fmt: str, patch: str,
 RACER = """
 import sys, time
 from pathlib import Path
-from dataset.manifest import DatasetEntry, upsert_entry
+from geodt.dataset.manifest import DatasetEntry, upsert_entry
 manifest, folder, name, count = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4])
 (folder / f"ready-{name}").touch()
 while not (folder / "go").exists():
@@ -533,10 +526,10 @@ def test_a_manifest_held_locked_is_refused_after_the_wait(tmp_path: Path,
     data = tmp_path / "x.hdf5"
     io.write(data, synthetic())
     entry = entry_for_file(data)
-    monkeypatch.setattr("dataset.locks.LOCK_TIMEOUT_S", 0.2)
+    monkeypatch.setattr("geodt.core.locks.LOCK_TIMEOUT_S", 0.2)
     with open(lock_path(manifest), "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX)
-        with pytest.raises(DatasetError, match=r"locked by another process \(waited 0.2 s\)"):
+        with pytest.raises(GeodtError, match=r"locked by another process \(waited 0.2 s\)"):
             upsert_entry(manifest, entry)
     assert not manifest.exists()
 

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from collect.lagrange import (
+from geodt.collect.lagrange import (
     GradientLagrangian,
     PIDLagrangian,
     make_multiplier,
     multiplier_from_state,
 )
-from collect.ppo_lag import gae, linear_schedule
+from geodt.collect.ppo_lag import gae, linear_schedule
 
 
 def test_pid_update_by_hand() -> None:

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from geodt.dataset.errors import HashMismatchError, ManifestError, ShapeError
+from geodt.dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
+from geodt.dataset.model import Trajectories
 
-from dataset.errors import HashMismatchError, ManifestError, ShapeError
-from dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
-from dataset.model import Trajectories
 from tests.conftest import cli_error, write_raw_hdf5
 
 
@@ -41,8 +41,8 @@ def test_entry_records_counts_hash_and_normalizers(manifest_path: Path,
 
 
 def test_gather_kappa_is_one(tmp_path: Path, ball_file: Path) -> None:
-    from dataset import io
-    from dataset.model import with_meta
+    from geodt.dataset import io
+    from geodt.dataset.model import with_meta
 
     data = with_meta(io.read(ball_file), env_id="SafetyBallGather-v0", task="gather")
     path = tmp_path / "g.parquet"

@@ -10,23 +10,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from mcap.reader import make_reader
-from mcap.records import Chunk, Footer
-from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
-from mcap.writer import Writer
-from mcap_protobuf.decoder import DecoderFactory
-
-from dataset.errors import (
+from geodt.core.errors import GeodtError
+from geodt.dataset.errors import (
     CorruptFileError,
-    DatasetError,
     MissingKeyError,
     NotAFileError,
     ShapeError,
     UnknownFormatError,
 )
-from dataset.formats import format_for_path, get_format
-from dataset.formats.mcap import (
+from geodt.dataset.formats import format_for_path, get_format
+from geodt.dataset.formats.mcap import (
     METADATA_NAME,
     RECORD_CRC_KEY,
     SCHEMA_NAME,
@@ -38,8 +31,14 @@ from dataset.formats.mcap import (
     episode_schema,
     record_crc,
 )
-from dataset.hashing import content_hash
-from dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories, concatenate
+from geodt.dataset.hashing import content_hash
+from geodt.dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories, concatenate
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
+from mcap.records import Chunk, Footer
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
+from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory
 
 LENGTHS = (5, 7, 1)
 OBS, ACT = 4, 2
@@ -375,7 +374,7 @@ def test_every_flipped_byte_is_caught_or_harmless(written: Path, data: Trajector
         written.write_bytes(bytes(damaged))
         try:
             back = FMT.read(written)
-        except DatasetError:
+        except GeodtError:
             continue
         # Bytes no check covers (the library name, message indexes) must not change the data.
         assert content_hash(back) == expected, offset

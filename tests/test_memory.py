@@ -7,8 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-
-from train.memory import reuse_freed_memory
+from geodt.train.memory import reuse_freed_memory
 
 PAGES_OF_16_MIB = (16 << 20) // 4096
 

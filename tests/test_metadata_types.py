@@ -13,13 +13,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from geodt.dataset import io
+from geodt.dataset.errors import MetadataError
+from geodt.dataset.formats.hdf5 import EPISODE_GROUP
+from geodt.dataset.formats.mcap import _EpisodeWriter
+from geodt.dataset.model import DatasetMeta, Trajectories
 from mcap.writer import CompressionType
 
-from dataset import io
-from dataset.errors import MetadataError
-from dataset.formats.hdf5 import EPISODE_GROUP
-from dataset.formats.mcap import _EpisodeWriter
-from dataset.model import DatasetMeta, Trajectories
 from tests import hostile
 from tests.conftest import cli_error
 

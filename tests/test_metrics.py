@@ -6,8 +6,7 @@ import math
 
 import numpy as np
 import pytest
-
-from evaluate.metrics import (
+from geodt.evaluate.metrics import (
     SWEEP_LAMBDAS,
     coefficient_of_variation,
     is_safe,

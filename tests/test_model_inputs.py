@@ -11,14 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from dataset import io
-from dataset.manifest import entry_for_file, upsert_entry
-from dataset.model import Trajectories
-from evaluate.rollout import Job, Slots, Target
-from train.config import DataConfig
-from train.data import MultiTaskData, TaskData
-from train.models.batch import to_batch
+from geodt.dataset import io
+from geodt.dataset.manifest import entry_for_file, upsert_entry
+from geodt.dataset.model import Trajectories
+from geodt.evaluate.rollout import Job, Slots, Target
+from geodt.train.config import DataConfig
+from geodt.train.data import MultiTaskData, TaskData
+from geodt.train.models.batch import to_batch
 
 from .conftest import copy_columns
 

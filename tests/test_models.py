@@ -6,8 +6,7 @@ import math
 
 import pytest
 import torch
-
-from train.models import (
+from geodt.train.models import (
     CDTConfig,
     GeoDTConfig,
     ModelBatch,
@@ -19,20 +18,20 @@ from train.models import (
     random_batch,
     transformer,
 )
-from train.models.batch import PROMPT_FIELDS
-from train.models.context import (
+from geodt.train.models.batch import PROMPT_FIELDS
+from geodt.train.models.context import (
     feasibility_weights,
     prototype_balancing_loss,
     prototype_usage_stats,
 )
-from train.models.decomposition import (
+from geodt.train.models.decomposition import (
     GeometryPredictor,
     GeometrySemanticGate,
     geometry_consistency_loss,
     geometry_target,
 )
-from train.models.policy import policy_loss
-from train.models.transformer import FastDropout, keep_mask
+from geodt.train.models.policy import policy_loss
+from geodt.train.models.transformer import FastDropout, keep_mask
 
 D_STATE, D_ACT, B, H, K = 6, 2, 3, 5, 4
 TINY = dict(state_dim=D_STATE, act_dim=D_ACT, embed_dim=16, n_layers=2, n_heads=2,

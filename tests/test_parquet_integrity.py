@@ -8,14 +8,14 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.core.errors import GeodtError
+from geodt.dataset import io
+from geodt.dataset.errors import CorruptFileError, MissingKeyError, ShapeError
+from geodt.dataset.hashing import content_hash
+from geodt.dataset.model import Trajectories
 from typer.testing import CliRunner
-
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
-from dataset.errors import CorruptFileError, DatasetError, MissingKeyError, ShapeError
-from dataset.hashing import content_hash
-from dataset.model import Trajectories
 
 runner = CliRunner()
 
@@ -36,7 +36,7 @@ def folder(tmp_path: Path, five: Trajectories) -> Path:
     return path
 
 
-def assert_refused(path: Path, error: type[DatasetError], *fragments: str) -> None:
+def assert_refused(path: Path, error: type[GeodtError], *fragments: str) -> None:
     """Both the summary and a full read refuse `path`; the CLI prints one line and exits 2."""
     for action in (io.summary, io.read):
         with pytest.raises(error) as caught:
@@ -107,7 +107,7 @@ def test_folder_without_sidecar_is_refused(folder: Path) -> None:
 
 def test_malformed_sidecar_is_refused(folder: Path) -> None:
     (folder / "_geodt.json").write_text('{"parts": "part-00000.parquet"}')
-    with pytest.raises(DatasetError, match="_geodt.json"):
+    with pytest.raises(GeodtError, match="_geodt.json"):
         io.read(folder)
 
 

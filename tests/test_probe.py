@@ -8,10 +8,9 @@ from pathlib import Path
 
 import pytest
 import torch as th
-
-from collect.envs import ReproducibleEnv
-from collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
-from collect.probe import load_run_policy, play, probe_run
+from geodt.collect.envs import ReproducibleEnv
+from geodt.collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
+from geodt.collect.probe import load_run_policy, play, probe_run
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +54,7 @@ def test_play_averages_each_term_over_every_episode(trained_run: Path) -> None:
 
 
 def test_the_probe_command_prints_both_lines(trained_run: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "collect.probe", str(trained_run),
+    out = subprocess.run([sys.executable, "-m", "geodt.collect.probe", str(trained_run),
                           "--episodes", "1"], capture_output=True, text=True, check=True).stdout
     assert "action std" in out
     assert "  sampled: return" in out and "  mean: return" in out
@@ -76,7 +75,7 @@ def test_the_mean_action_ignores_the_sampling_seed(trained_run: Path) -> None:
 
 
 def test_a_folder_that_is_not_a_run_is_refused_in_one_line(tmp_path: Path) -> None:
-    done = subprocess.run([sys.executable, "-m", "collect.probe", str(tmp_path)],
+    done = subprocess.run([sys.executable, "-m", "geodt.collect.probe", str(tmp_path)],
                           capture_output=True, text=True)
     assert done.returncode == 1
     assert done.stderr.strip() == (

@@ -12,13 +12,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from geodt.cli import app
+from geodt.core.errors import GeodtError
+from geodt.evaluate.metrics import itbs, tsrs
+from geodt.report import build as report
+from geodt.report.build import build_report, method_label, render_latex, render_markdown, score_runs
 from typer.testing import CliRunner
 
-from cli import app
-from dataset.errors import DatasetError
-from evaluate.metrics import itbs, tsrs
-from report import build as report
-from report.build import build_report, method_label, render_latex, render_markdown, score_runs
 from tests.conftest import one_error_line
 
 runner = CliRunner()
@@ -101,8 +101,8 @@ def test_method_labels() -> None:
 
 
 def test_labels_follow_the_model_config() -> None:
-    from train.config import model_defaults
-    from train.models.geodt import GeoDTConfig
+    from geodt.train.config import model_defaults
+    from geodt.train.models.geodt import GeoDTConfig
 
     names = {f.name for f in fields(GeoDTConfig)}
     assert {key for key, _, _ in report.ABLATIONS} <= names
@@ -344,7 +344,7 @@ def test_an_empty_episode_list_is_refused(tmp_path: Path) -> None:
     data = json.loads(file.read_text())
     data["tasks"]["SafetyCarRun-v0"]["episodes"] = []
     file.write_text(json.dumps(data))
-    with pytest.raises(DatasetError) as caught:
+    with pytest.raises(GeodtError) as caught:
         report.load_eval(run)
     assert caught.value.key == "tasks.SafetyCarRun-v0.episodes"
     assert "at least one episode" in str(caught.value)
@@ -429,7 +429,7 @@ def test_bad_documents(tmp_path: Path, change: dict[str, Any], key: str) -> None
     run = write_eval(tmp_path, "bad", "cdt", CDT_CAR)
     file = run / "eval" / "eval.json"
     file.write_text(json.dumps({**json.loads(file.read_text()), **change}))
-    with pytest.raises(DatasetError) as caught:
+    with pytest.raises(GeodtError) as caught:
         report.load_eval(run)
     assert caught.value.path == str(file) and caught.value.key == key
 

@@ -8,13 +8,13 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from geodt.cli import app
+from geodt.core.settings import changed_settings
+from geodt.train.selection import Score
+from geodt.train.trainer import train
 from typer.testing import CliRunner
 
-from cli import app
 from tests.conftest import cli_error
-from train.checkpoint import changed_settings
-from train.selection import Score
-from train.trainer import train
 
 from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
 

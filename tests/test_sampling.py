@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from dataset.model import DatasetMeta, Trajectories
-from dataset.sampling import EpisodeTable, sample_prompts, sample_windows, to_go
+from geodt.dataset.model import DatasetMeta, Trajectories
+from geodt.dataset.sampling import EpisodeTable, sample_prompts, sample_windows, to_go
 
 OBS, ACT = 3, 2
 LENGTHS = (3, 25, 8)

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from geodt.dataset.errors import ManifestError
+from geodt.evaluate.runner import evaluate, load_run
+from geodt.train.config import resolve
+from geodt.train.selection import SELECT_SEED_OFFSET, Score, rollout_key
+from geodt.train.trainer import train
 
-from dataset.errors import ManifestError
-from evaluate.runner import evaluate, load_run
 from tests.conftest import cli_error
-from train.config import resolve
-from train.selection import SELECT_SEED_OFFSET, Score, rollout_key
-from train.trainer import train
 
 from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
 

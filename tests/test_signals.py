@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from geodt.core.atomic import atomic_path
+from geodt.core.signals import deferred_signals, deliver_pending, sigterm_as_interrupt
+from geodt.dataset import io
+from geodt.dataset.model import concatenate
 
-from dataset import io
-from dataset.atomic import atomic_path
-from dataset.model import concatenate
-from dataset.signals import deferred_signals, deliver_pending, sigterm_as_interrupt
 from tests.signal_writer import CHUNKS, STEPS, chunk
 
 REPO = Path(__file__).resolve().parents[1]
@@ -171,7 +171,8 @@ def test_the_command_exits_130_and_leaves_nothing(tmp_path: Path, source: Path,
                                                   size: int) -> None:
     out = tmp_path / "out"
     out.mkdir()
-    command = [sys.executable, "cli.py", "dataset", "convert", str(source), str(out / f"x.{fmt}")]
+    command = [sys.executable, "-m", "geodt", "dataset", "convert", str(source),
+               str(out / f"x.{fmt}")]
     process = subprocess.Popen(command, cwd=REPO, text=True, stdin=subprocess.DEVNULL,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

@@ -6,9 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-
-from dataset.errors import HashMismatchError, ManifestError
-from dataset.split import indices_hash, load_split, make_split, save_splits, split_file_for
+from geodt.dataset.errors import HashMismatchError, ManifestError
+from geodt.dataset.split import indices_hash, load_split, make_split, save_splits, split_file_for
 
 
 def test_default_split_is_90_10_and_covers_every_episode() -> None:

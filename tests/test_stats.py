@@ -8,10 +8,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+from geodt.dataset import io
+from geodt.dataset.model import Trajectories
+from geodt.dataset.stats import compute_stats, render
 
-from dataset import io
-from dataset.model import Trajectories
-from dataset.stats import compute_stats, render
 from tests.conftest import cli_error
 
 
@@ -54,8 +54,8 @@ def test_render_formats(ball_file: Path, ball_run: Trajectories) -> None:
 
 def test_details_give_safe_share_best_returns_and_the_content_hash(
         tmp_path: Path, ball_file: Path, ball_run: Trajectories) -> None:
-    from dataset.hashing import content_hash
-    from dataset.stats import safe_front, scatter_plot
+    from geodt.dataset.hashing import content_hash
+    from geodt.dataset.stats import safe_front, scatter_plot
 
     rewards = np.array([5.0, 9.0, 7.0, 3.0])
     costs = np.array([10.0, 10.5, 0.0, 40.0])
@@ -79,8 +79,8 @@ def test_details_give_safe_share_best_returns_and_the_content_hash(
 
 def test_rows_beside_the_papers_name_means_beyond_2x(ball_file: Path, ball_run: Trajectories
                                                      ) -> None:
-    from dataset.envs import PAPER_TABLE4
-    from dataset.stats import PAPER_HEADERS, TaskStats
+    from geodt.dataset.envs import PAPER_TABLE4
+    from geodt.dataset.stats import PAPER_HEADERS, TaskStats
 
     [row] = compute_stats([ball_file], beside_paper=True)
     paper = PAPER_TABLE4[("ball", "run")]

@@ -9,16 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from collect.random_policy import record_random_episodes
-from dataset import io
-from dataset.errors import ManifestError
-from dataset.model import concatenate
-from train.config import resolve
-from train.data import MultiTaskData
-from train.models import build_model, random_batch
-from train.models.batch import ModelBatch
-from train.models.transition import (
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.dataset.errors import ManifestError
+from geodt.dataset.model import concatenate
+from geodt.train.config import resolve
+from geodt.train.data import MultiTaskData
+from geodt.train.models import build_model, random_batch
+from geodt.train.models.batch import ModelBatch
+from geodt.train.models.transition import (
     EnsembleCritic,
     PIDMultiplier,
     TransitionConfig,
@@ -26,7 +25,7 @@ from train.models.transition import (
     frozen,
     per_step_cost_limit,
 )
-from train.trainer import train
+from geodt.train.trainer import train
 
 from .test_train import csv_rows, make_manifest
 
@@ -370,9 +369,8 @@ def test_batches_carry_each_steps_reward_cost_and_time_limit(tmp_path: Path,
 
 
 def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:  # noqa: F811
+    from geodt.cli import app
     from typer.testing import CliRunner
-
-    from cli import app
 
     runner = CliRunner()
     runs = []
@@ -401,14 +399,14 @@ def test_torchrun_two_cpu_processes(tmp_path: Path, car_files, name: str) -> Non
     manifest = make_manifest(tmp_path, car_files, **step_sections(name, 10))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-               "-m", "cli", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
+               "-m", "geodt", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
     subprocess.run(command, check=True, env=env, timeout=300)
     assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)["step"] == 10
     assert [int(row["step"]) for row in csv_rows(tmp_path / "ddp" / "train.csv")] == [10]
 
 
 def test_the_gradient_diagnostic_reads_the_actor() -> None:
-    from train.diagnostics import shared_parameters
+    from geodt.train.diagnostics import shared_parameters
 
     for name in STEP_MODELS:
         model = small(name)

@@ -14,16 +14,16 @@ from pathlib import Path
 
 import pytest
 import yaml
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.dataset.manifest import entry_for_file, upsert_entry
+from geodt.study.plan import DONE, MISSING, RUNNING, STALE, make_plan
+from geodt.study.records import read_json
+from geodt.study.spec import parse_study
+from geodt.study.status import study_status, summary_line
 from typer.testing import CliRunner
 
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
-from dataset.manifest import entry_for_file, upsert_entry
-from study.plan import DONE, MISSING, RUNNING, STALE, make_plan
-from study.records import read_json
-from study.spec import parse_study
-from study.status import study_status, summary_line
 from tests.conftest import cli_error, one_error_line
 from tests.processes import live_members
 
@@ -143,7 +143,7 @@ def test_study_files_are_read_as_strictly_as_manifests(tmp_path: Path) -> None:
 
 
 def test_ray_backend_without_ray_is_one_line(tmp_path: Path, monkeypatch) -> None:
-    import study.launch as launch
+    import geodt.study.launch as launch
 
     real = launch.importlib.util.find_spec
     monkeypatch.setattr(launch.importlib.util, "find_spec",
@@ -347,7 +347,7 @@ def _wait_until_gone(group: int, timeout: float = 30.0) -> None:
 
 def test_kill_9_in_the_middle_then_the_same_command_finishes(tmp_path: Path) -> None:
     path = tiny_study(tmp_path)
-    command = [sys.executable, "-m", "cli", "study", "run", str(path), "--jobs", "2"]
+    command = [sys.executable, "-m", "geodt", "study", "run", str(path), "--jobs", "2"]
     run_dir = tmp_path / "runs" / "ball" / "geodt" / "seed=0"
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from geodt.cli import app
+from geodt.report.build import load_gradients, load_runs, table3, write_report
 from typer.testing import CliRunner
 
-from cli import app
-from report.build import load_gradients, load_runs, table3, write_report
 from tests.conftest import one_error_line
 
 from .test_report import GEODT_CAR, GEODT_REFS, write_eval

@@ -14,17 +14,17 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from geodt.cli import app
+from geodt.collect.random_policy import record_random_episodes
+from geodt.dataset import io
+from geodt.dataset.errors import HashMismatchError, ManifestError
+from geodt.dataset.manifest import entry_for_file, upsert_entry
+from geodt.train.config import resolve
+from geodt.train.data import MultiTaskData
+from geodt.train.trainer import train
 from typer.testing import CliRunner
 
-from cli import app
-from collect.random_policy import record_random_episodes
-from dataset import io
-from dataset.errors import HashMismatchError, ManifestError
-from dataset.manifest import entry_for_file, upsert_entry
 from tests.conftest import cli_error
-from train.config import resolve
-from train.data import MultiTaskData
-from train.trainer import train
 
 TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0}
 
@@ -277,6 +277,6 @@ def test_torchrun_two_cpu_processes(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-               "-m", "cli", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
+               "-m", "geodt", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
     subprocess.run(command, check=True, env=env, timeout=300)
     assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)["step"] == 10

@@ -9,13 +9,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from geodt.cli import app
+from geodt.core.errors import GeodtError
+from geodt.dataset import io
+from geodt.dataset.model import FORMAT_VERSION, Trajectories, episode_ends, with_meta
+from geodt.dataset.validate import ERROR, WARNING, validate_file
 from typer.testing import CliRunner
 
-from cli import app
-from dataset import io
-from dataset.errors import DatasetError
-from dataset.model import FORMAT_VERSION, Trajectories, episode_ends, with_meta
-from dataset.validate import ERROR, WARNING, validate_file
 from tests.conftest import copy_columns, write_raw_hdf5
 
 
@@ -161,7 +161,7 @@ def test_metadata_of_the_wrong_type_is_named(tmp_path: Path, ball_run: Trajector
     with h5py.File(path, "r+") as f:
         meta = json.loads(f.attrs["geodt_meta"])
         f.attrs["geodt_meta"] = json.dumps({**meta, **change})
-    with pytest.raises(DatasetError, match=key) as caught:
+    with pytest.raises(GeodtError, match=key) as caught:
         io.read(path)
     assert caught.value.path == str(path)
     assert [f.key for f in validate_file(path).findings] == [key]
@@ -180,7 +180,7 @@ def test_odd_hdf5_metadata_is_one_error_naming_the_file(tmp_path: Path, ball_run
             f.attrs["geodt_meta"] = np.void(b"\xff\xfe{")
         else:
             f["geodt_episodes"].attrs["env_seed"] = np.arange(ball_run.n_episodes - 1)
-    with pytest.raises(DatasetError) as caught:
+    with pytest.raises(GeodtError) as caught:
         io.read(path)
     assert caught.value.path == str(path)
     result = CliRunner().invoke(app, ["dataset", "info", str(path)])

@@ -22,14 +22,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from geodt.core.atomic import atomic_path
+from geodt.core.errors import GeodtError, RunFolderError
+from geodt.core.settings import refused_change
+from geodt.dataset.formats.base import short_reason
 
-from dataset.atomic import atomic_path
-from dataset.errors import DatasetError
-from dataset.formats.base import short_reason
-
-__all__ = ["CHECKPOINT_KEYS", "PLAIN_TYPES", "RESUMABLE", "RunFolderError", "changed_settings",
+__all__ = ["CHECKPOINT_KEYS", "PLAIN_TYPES", "RESUMABLE",
            "check_plain", "check_resumable", "check_statistics", "load_plain", "load_weights",
-           "read_checkpoint", "refused_change", "save_checkpoint"]
+           "read_checkpoint", "save_checkpoint"]
 
 # What every checkpoint of `Trainer.checkpoint_state` holds and its readers rely on.
 CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "step")
@@ -45,10 +45,6 @@ PLAIN_TYPES = (str, int, float, bool, bytes, type(None))
 # The object a refused pickle names, in torch's weights-only error ("GLOBAL numpy.x.y was not").
 _REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+) was not an allowed global")
 _REFUSED_DETAIL = re.compile(r"WeightsUnpickler error:\s*(.+)")
-
-
-class RunFolderError(DatasetError):
-    """A run folder or checkpoint is missing, damaged, or does not fit the requested run."""
 
 
 def check_plain(state: Any) -> None:
@@ -79,7 +75,7 @@ def save_checkpoint(state: dict[str, Any], path: Path) -> None:
 
 
 def load_plain(path: Path, device: torch.device | str = "cpu",
-               error: type[DatasetError] = RunFolderError,
+               error: type[GeodtError] = RunFolderError,
                refused_hint: str = "train the run again") -> Any:
     """Read a checkpoint with `torch.load(weights_only=True)`; `error(path, None, reason)` when
     it is unreadable or its pickle names an object other than tensors and plain values (it is
@@ -160,47 +156,15 @@ def check_statistics(path: Path, state: dict[str, Any], data: Any) -> None:
                                  "(kappa changed?)")
 
 
-def _flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    flat: dict[str, Any] = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            flat.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat
-
-
-def changed_settings(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """`section.key` -> (saved value, new value) of every setting that differs between two
-    nested configurations (`RunConfig.to_dict()`, a collection job's settings); a missing
-    setting reads as None."""
-    old, new = _flatten(saved), _flatten(now)
-    return {key: (old.get(key), new.get(key)) for key in dict.fromkeys([*old, *new])
-            if old.get(key) != new.get(key)}
-
-
-def refused_change(saved: dict[str, Any], now: dict[str, Any],
-                   allowed: tuple[str, ...] | frozenset[str],
-                   saved_in: str) -> tuple[str, str] | None:
-    """(key, "OLD in the SAVED_IN, NEW now (and N more)") of the first setting that differs
-    between two configurations beyond `allowed`, or None when none does."""
-    refused = {k: v for k, v in changed_settings(saved, now).items() if k not in allowed}
-    if not refused:
-        return None
-    key, (old, new) = next(iter(refused.items()))
-    others = f" (and {len(refused) - 1} more)" if len(refused) > 1 else ""
-    return key, f"{old!r} in the {saved_in}, {new!r} now{others}"
-
-
 def check_resumable(path: Path, state: dict[str, Any], now: dict[str, Any]) -> None:
     """A resume may change only `RESUMABLE` settings, and `train.steps` not below the
     checkpoint's step. The checkpoint's configuration is resolved first, so a setting added
     since it was written reads as its default."""
-    from train.config import resolve
+    from geodt.train.config import resolve
 
     try:
         saved = resolve(state["config"], []).to_dict()
-    except DatasetError as exc:
+    except GeodtError as exc:
         raise RunFolderError(path, f"config.{exc.key}", exc.reason) from None
     refused = refused_change(saved, now, RESUMABLE, "checkpoint")
     if refused:

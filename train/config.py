@@ -26,8 +26,9 @@ from collections.abc import Iterable
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
-from dataset.errors import ManifestError, OptionError
-from dataset.parsing import load_yaml
+from geodt.core.errors import OptionError
+from geodt.core.parsing import load_yaml
+from geodt.dataset.errors import ManifestError
 
 # Table 5 of the paper, the part the trainer owns; heads and context are defaults of each model's
 # own config class (train/models), the one place they are written down.
@@ -98,7 +99,7 @@ class ModelConfig:
 
 def model_defaults(name: str) -> dict[str, Any]:
     """The default settings of a model, from its config class (minus what the trainer sets)."""
-    from train.models import config_class
+    from geodt.train.models import config_class
 
     return {f.name: f.default for f in fields(config_class(name))
             if f.name not in TRAINER_SET and f.default is not MISSING}
@@ -110,7 +111,7 @@ def _model_settings(name: str, section: dict[str, Any],
     other models have (GeoDT's `prototypes` when training CDT) are left out, so that one
     manifest serves every model (`--set model.name=cdt`); a setting no model has, or one that
     `--set` asks for (`asked`) and this model lacks, is an error."""
-    from train.models import MODELS
+    from geodt.train.models import MODELS
 
     settings = model_defaults(name)
     elsewhere = {key for other in MODELS if other != name for key in model_defaults(other)}
@@ -279,8 +280,8 @@ def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
 
 def check(config: RunConfig) -> None:
     """Refuse settings of the right type that cannot be right, naming `section.key`."""
-    from train.models.batch import COST_TRANSFORMS
-    from train.selection import SELECTIONS
+    from geodt.train.models.batch import COST_TRANSFORMS
+    from geodt.train.selection import SELECTIONS
 
     values = {f"{section}.{key}": value for section, settings in config.to_dict().items()
               if section != "model" for key, value in settings.items()}
@@ -330,8 +331,8 @@ def usable_device(name: str, where: str) -> str:
 
 def _check_data(data: DataConfig) -> None:
     """The `data` section: known choices, sizes >= 0."""
-    from dataset.sampling import EPISODE_WEIGHTINGS
-    from train.data import STATE_NORMS
+    from geodt.dataset.sampling import EPISODE_WEIGHTINGS
+    from geodt.train.data import STATE_NORMS
 
     for key, allowed in (("state_norm", STATE_NORMS), ("episode_weighting", EPISODE_WEIGHTINGS)):
         value = getattr(data, key)
@@ -345,7 +346,7 @@ def _check_data(data: DataConfig) -> None:
 
 def _check_selection(config: RunConfig) -> None:
     """`train.select=loss` needs a held-out loss of the policy, which the Q-learners lack."""
-    from train.selection import held_out_term
+    from geodt.train.selection import held_out_term
 
     if config.train.select == "loss" and held_out_term(config.model.name) is None:
         raise ManifestError(None, "train.select", f"'loss' chooses by a held-out likelihood of "
@@ -370,7 +371,7 @@ def _check_model(config: RunConfig) -> None:
 def model_config(config: RunConfig, state_dim: int, act_dim: int) -> Any:
     """The chosen model's own config: the run's model settings, prompt length, cost transform
     and the data dims (`TRAINER_SET`)."""
-    from train.models import config_class
+    from geodt.train.models import config_class
 
     cls = config_class(config.model.name)
     filled = {"prompt": config.prompt.length, "state_dim": state_dim, "act_dim": act_dim,

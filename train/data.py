@@ -27,15 +27,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from dataset import io
-from dataset.augment import RelabelSettings, relabel
-from dataset.envs import task_facts
-from dataset.errors import HashMismatchError, ManifestError
-from dataset.hashing import content_hash
-from dataset.manifest import DatasetEntry, Manifest, how_to_get, load_manifest
-from dataset.model import Trajectories
-from dataset.sampling import (
+from geodt.dataset import io
+from geodt.dataset.augment import RelabelSettings, relabel
+from geodt.dataset.envs import task_facts
+from geodt.dataset.errors import HashMismatchError, ManifestError
+from geodt.dataset.hashing import content_hash
+from geodt.dataset.manifest import DatasetEntry, Manifest, how_to_get, load_manifest
+from geodt.dataset.model import Trajectories
+from geodt.dataset.sampling import (
     EpisodeTable,
     PromptBatch,
     WindowBatch,
@@ -43,10 +42,10 @@ from dataset.sampling import (
     sample_prompts,
     sample_windows,
 )
-from dataset.split import Split, load_split, make_split, save_splits
+from geodt.dataset.split import Split, load_split, make_split, save_splits
 
 if TYPE_CHECKING:
-    from train.config import DataConfig, RunConfig
+    from geodt.train.config import DataConfig, RunConfig
 
 STD_FLOOR = 1e-6
 COST_TRANSFORMS = ("kappa", "none")
@@ -204,7 +203,7 @@ class MultiTaskData:
         """`save_new_splits=False` keeps splits made here unsaved until `save_splits()` (a
         resume saves them only once its checkpoint is known to fit). `options` is the run's
         `data` section (None: its defaults); `seed` seeds the augmentation."""
-        from train.config import DataConfig
+        from geodt.train.config import DataConfig
 
         self.options = options or DataConfig()
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read

@@ -28,9 +28,8 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from dataset.errors import MetadataError
-from train.models.batch import ModelBatch, to_batch
+from geodt.dataset.errors import MetadataError
+from geodt.train.models.batch import ModelBatch, to_batch
 
 GEOMETRIC_PREFIXES = ("gate.", "context.")
 FALLBACK_PREFIXES = ("embed_state.", "transformer.")

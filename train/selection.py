@@ -27,8 +27,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-
-from dataset.errors import ManifestError
+from geodt.dataset.errors import ManifestError
 
 SELECTIONS = ("loss", "rollout")
 SAFE_COST = 1.0  # normalized cost at which a policy is safe (eq. 21)
@@ -70,7 +69,7 @@ def rollout_key(cost: float, reward: float) -> tuple[float, float]:
 def held_out_term(model: str) -> str | None:
     """The loss term `train.select=loss` minimises for a model ("loss/nll" for the
     Transformers, "loss/mse" for BC), or None when it has none (BCQ-L, CPQ)."""
-    from train.models import MODELS
+    from geodt.train.models import MODELS
 
     return getattr(MODELS[model], "HELD_OUT_TERM", "loss/nll")
 
@@ -108,8 +107,8 @@ def score(trainer: Any, eval_terms: dict[str, float]) -> Score:
 
 def rollout_values(trainer: Any) -> dict[str, float]:
     """Mean over tasks of the mean normalized reward and cost of the selection episodes."""
-    from evaluate.metrics import normalized_cost, normalized_reward
-    from evaluate.rollout import Job, Policy, Target, rollout
+    from geodt.evaluate.metrics import normalized_cost, normalized_reward
+    from geodt.evaluate.rollout import Job, Policy, Target, rollout
 
     cfg = trainer.config
     episodes = cfg.train.select_episodes

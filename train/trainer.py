@@ -25,26 +25,24 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
-
-from dataset.atomic import write_text_atomic
-from dataset.errors import DatasetError
-from dataset.manifest import parse_manifest, read_manifest_text
-from train.checkpoint import (
-    RunFolderError,
+from geodt.core.atomic import write_text_atomic
+from geodt.core.errors import GeodtError, RunFolderError
+from geodt.dataset.manifest import parse_manifest, read_manifest_text
+from geodt.train.checkpoint import (
     check_resumable,
     check_statistics,
     load_weights,
     read_checkpoint,
     save_checkpoint,
 )
-from train.config import RunConfig, model_config, resolve, usable_device
-from train.data import MultiTaskData
-from train.diagnostics import diagnose
-from train.memory import reuse_freed_memory
-from train.models import build_model, parameter_groups
-from train.models.batch import ModelBatch, to_batch
-from train.seeding import restore_rng_state, rng_state, seed_everything
-from train.selection import Score, check_selection, held_out_name, held_out_term, score
+from geodt.train.config import RunConfig, model_config, resolve, usable_device
+from geodt.train.data import MultiTaskData
+from geodt.train.diagnostics import diagnose
+from geodt.train.memory import reuse_freed_memory
+from geodt.train.models import build_model, parameter_groups
+from geodt.train.models.batch import ModelBatch, to_batch
+from geodt.train.seeding import restore_rng_state, rng_state, seed_everything
+from geodt.train.selection import Score, check_selection, held_out_name, held_out_term, score
 
 EVAL_SEED_OFFSET = 1_000_003  # the eval batch is fixed: its own generator, reseeded each time
 
@@ -150,7 +148,7 @@ def load_config(manifest: Path, overrides: list[str]) -> RunConfig:
     parsed = parse_manifest(read_manifest_text(manifest), manifest)
     try:
         return resolve(parsed.sections, overrides)
-    except DatasetError as exc:
+    except GeodtError as exc:
         raise type(exc)(manifest, exc.key, exc.reason) from None
 
 

@@ -1,6 +1,6 @@
 """Storage formats behind one registry keyed by format name (`hdf5`, `parquet`, `mcap`)."""
 
-from dataset.formats.base import (
+from geodt.dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     FileSummary,
     Format,

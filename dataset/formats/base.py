@@ -8,9 +8,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from dataset.errors import MetadataError, MissingKeyError, NotAFileError, UnknownFormatError
-from dataset.model import (
+from geodt.core.signals import deliver_pending
+from geodt.dataset.errors import MetadataError, MissingKeyError, NotAFileError, UnknownFormatError
+from geodt.dataset.model import (
     COLUMN_NAMES,
     FLAG_COLUMNS,
     DatasetMeta,
@@ -18,7 +18,6 @@ from dataset.model import (
     canonical_episode_meta,
     concatenate,
 )
-from dataset.signals import deliver_pending
 
 # Steps per chunk when streaming; whole episodes are never split across chunks.
 DEFAULT_CHUNK_ROWS = 65536

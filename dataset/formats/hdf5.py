@@ -24,17 +24,17 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-
-from dataset.atomic import atomic_path
-from dataset.errors import (
+from geodt.core.atomic import atomic_path
+from geodt.core.errors import LimitError
+from geodt.core.signals import deliver_pending
+from geodt.dataset.errors import (
     CorruptFileError,
     ForeignStorageError,
-    LimitError,
     MetadataError,
     MissingKeyError,
     ShapeError,
 )
-from dataset.formats.base import (
+from geodt.dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     NO_EPISODES,
     FileSummary,
@@ -45,7 +45,7 @@ from dataset.formats.base import (
     short_reason,
     writable_chunks,
 )
-from dataset.model import (
+from geodt.dataset.model import (
     COLUMN_NAMES,
     COLUMN_SPECS,
     FLAG_COLUMNS,
@@ -60,7 +60,6 @@ from dataset.model import (
     episode_ends,
     episode_groups,
 )
-from dataset.signals import deliver_pending
 
 META_ATTR = "geodt_meta"
 EPISODE_GROUP = "geodt_episodes"

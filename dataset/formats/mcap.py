@@ -21,24 +21,17 @@ from typing import IO, Any
 
 import numpy as np
 import zstandard
-from google.protobuf import descriptor_pb2
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import McapReader, make_reader
-from mcap.records import Channel, Schema
-from mcap.summary import Summary
-from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
-
-from dataset.atomic import atomic_path
-from dataset.errors import (
+from geodt.core.atomic import atomic_path
+from geodt.core.errors import LimitError
+from geodt.core.parsing import load_json
+from geodt.dataset.errors import (
     CorruptFileError,
-    LimitError,
     MetadataError,
     MissingKeyError,
     ShapeError,
     UnknownFormatError,
 )
-from dataset.formats.base import (
+from geodt.dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     FileSummary,
     Format,
@@ -48,7 +41,7 @@ from dataset.formats.base import (
     short_reason,
     writable_chunks,
 )
-from dataset.model import (
+from geodt.dataset.model import (
     BOOL,
     COLUMN_NAMES,
     COLUMN_SPECS,
@@ -63,7 +56,13 @@ from dataset.model import (
     episode_meta_to_jsonable,
     toolkit_version,
 )
-from dataset.parsing import load_json
+from google.protobuf import descriptor_pb2
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import McapReader, make_reader
+from mcap.records import Channel, Schema
+from mcap.summary import Summary
+from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
 
 TOPIC = "/geodt/episode"
 SCHEMA_NAME = "geodt.Episode"

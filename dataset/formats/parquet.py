@@ -22,16 +22,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from dataset.atomic import atomic_path, write_text_atomic
-from dataset.errors import (
+from geodt.core.atomic import atomic_path, write_text_atomic
+from geodt.core.parsing import load_json
+from geodt.core.signals import deliver_pending
+from geodt.dataset.errors import (
     CorruptFileError,
     MetadataError,
     MissingKeyError,
     NotAFileError,
     ShapeError,
 )
-from dataset.formats.base import (
+from geodt.dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     NO_EPISODES,
     FileSummary,
@@ -42,7 +43,7 @@ from dataset.formats.base import (
     short_reason,
     writable_chunks,
 )
-from dataset.model import (
+from geodt.dataset.model import (
     COLUMN_NAMES,
     COLUMN_SPECS,
     DatasetMeta,
@@ -56,8 +57,6 @@ from dataset.model import (
     episode_ends,
     starts_from_ends,
 )
-from dataset.parsing import load_json
-from dataset.signals import deliver_pending
 
 SCHEMA_KEY = b"geodt"
 EPISODE_PREFIX = "ep_"

@@ -20,16 +20,15 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from geodt.train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput, random_batch
+from geodt.train.models.bc import BC, BCConfig
+from geodt.train.models.bcql import BCQL, BCQLConfig
+from geodt.train.models.cdt import CDT, CDTConfig
+from geodt.train.models.common import count_parameters, parameter_groups
+from geodt.train.models.cpq import CPQ, CPQConfig
+from geodt.train.models.geodt import GeoDT, GeoDTConfig
+from geodt.train.models.pdt import PromptDT, PromptDTConfig
 from torch import nn
-
-from train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput, random_batch
-from train.models.bc import BC, BCConfig
-from train.models.bcql import BCQL, BCQLConfig
-from train.models.cdt import CDT, CDTConfig
-from train.models.common import count_parameters, parameter_groups
-from train.models.cpq import CPQ, CPQConfig
-from train.models.geodt import GeoDT, GeoDTConfig
-from train.models.pdt import PromptDT, PromptDTConfig
 
 __all__ = [
     "BC",

@@ -12,10 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from geodt.train.models.batch import ModelBatch
+from geodt.train.models.transition import TransitionConfig, TransitionModel, last_states
 from torch import Tensor
-
-from train.models.batch import ModelBatch
-from train.models.transition import TransitionConfig, TransitionModel, last_states
 
 __all__ = ["BC", "BCConfig"]
 

@@ -24,10 +24,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
-
-from train.models.batch import ModelBatch
-from train.models.transition import (
+from geodt.train.models.batch import ModelBatch
+from geodt.train.models.transition import (
     PIDMultiplier,
     Transitions,
     ValueConfig,
@@ -35,6 +33,7 @@ from train.models.transition import (
     frozen,
     target_copy,
 )
+from torch import Tensor, nn
 
 __all__ = ["BCQL", "BCQLConfig"]
 

@@ -20,12 +20,11 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from geodt.train.models.batch import ModelBatch, ModelOutput
+from geodt.train.models.common import SequenceModelConfig, expand_dim_mask, masked_mean
+from geodt.train.models.policy import GaussianPolicyHead
+from geodt.train.models.transformer import CausalTransformer
 from torch import Tensor, nn
-
-from train.models.batch import ModelBatch, ModelOutput
-from train.models.common import SequenceModelConfig, expand_dim_mask, masked_mean
-from train.models.policy import GaussianPolicyHead
-from train.models.transformer import CausalTransformer
 
 __all__ = ["CDT", "CDTConfig"]
 

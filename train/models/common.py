@@ -11,9 +11,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+from geodt.train.models.batch import COST_TRANSFORMS
 from torch import Tensor, nn
-
-from train.models.batch import COST_TRANSFORMS
 
 __all__ = [
     "TEMPERATURE_PARAMETER",

@@ -48,9 +48,8 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from geodt.train.models.common import masked_mean, mlp
 from torch import Tensor, nn
-
-from train.models.common import masked_mean, mlp
 
 __all__ = [
     "WEIGHTINGS",

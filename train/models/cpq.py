@@ -28,10 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from geodt.train.models.batch import ModelBatch
+from geodt.train.models.transition import Transitions, ValueConfig, ValueModel, frozen
 from torch import Tensor, nn
-
-from train.models.batch import ModelBatch
-from train.models.transition import Transitions, ValueConfig, ValueModel, frozen
 
 __all__ = ["CPQ", "CPQConfig"]
 

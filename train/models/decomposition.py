@@ -37,9 +37,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from geodt.train.models.common import expand_dim_mask, masked_mean, mlp
 from torch import Tensor, nn
-
-from train.models.common import expand_dim_mask, masked_mean, mlp
 
 __all__ = [
     "NORMALIZATIONS",

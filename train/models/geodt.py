@@ -32,18 +32,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
-
-from train.models.batch import ModelBatch, ModelOutput
-from train.models.common import PromptedModelConfig, masked_mean, mlp
-from train.models.context import (
+from geodt.train.models.batch import ModelBatch, ModelOutput
+from geodt.train.models.common import PromptedModelConfig, masked_mean, mlp
+from geodt.train.models.context import (
     WEIGHTINGS,
     ContextOutput,
     GeometryAwareContext,
     prototype_balancing_loss,
     prototype_usage_stats,
 )
-from train.models.decomposition import (
+from geodt.train.models.decomposition import (
     NORMALIZATIONS,
     GeometryPredictor,
     GeometrySemanticGate,
@@ -51,8 +49,9 @@ from train.models.decomposition import (
     geometry_consistency_loss,
     geometry_target,
 )
-from train.models.policy import GaussianPolicyHead
-from train.models.transformer import CausalTransformer
+from geodt.train.models.policy import GaussianPolicyHead
+from geodt.train.models.transformer import CausalTransformer
+from torch import Tensor, nn
 
 __all__ = ["GeoDT", "GeoDTConfig"]
 

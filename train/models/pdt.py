@@ -19,12 +19,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from geodt.train.models.batch import ModelBatch, ModelOutput
+from geodt.train.models.common import PromptedModelConfig, expand_dim_mask
+from geodt.train.models.policy import GaussianPolicyHead
+from geodt.train.models.transformer import CausalTransformer
 from torch import Tensor, nn
-
-from train.models.batch import ModelBatch, ModelOutput
-from train.models.common import PromptedModelConfig, expand_dim_mask
-from train.models.policy import GaussianPolicyHead
-from train.models.transformer import CausalTransformer
 
 __all__ = ["PromptDT", "PromptDTConfig"]
 

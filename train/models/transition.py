@@ -27,11 +27,10 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
+from geodt.train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput
+from geodt.train.models.common import check_positive_integers, mlp
 from torch import Tensor, nn
 from torch.func import functional_call
-
-from train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput
-from train.models.common import check_positive_integers, mlp
 
 __all__ = ["ActionVAE", "EnsembleCritic", "PIDMultiplier", "TransitionConfig", "TransitionModel",
            "Transitions", "ValueConfig", "ValueModel", "frozen", "last_states",

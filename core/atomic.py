@@ -13,8 +13,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from dataset.errors import NotAFileError, WriteError
-from dataset.signals import deferred_signals, deliver_pending
+from geodt.core.errors import WriteError
+from geodt.core.signals import deferred_signals, deliver_pending
+from geodt.dataset.errors import NotAFileError
 
 
 def temporary_sibling(path: Path) -> Path:

@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-
-from dataset.errors import DatasetError
+from geodt.core.errors import GeodtError
 
 # Deeper than any metadata or manifest written by hand or by this toolkit (they nest 4 levels),
 # far below the depth at which Python's parsers and `copy`/`json.dumps` recurse out of stack.
@@ -53,7 +52,7 @@ def nesting_depth(value: Any) -> int:
 
 
 def load_json(text: str | bytes, path: str | Path | None, key: str | None,
-              error: type[DatasetError]) -> Any:
+              error: type[GeodtError]) -> Any:
     """Parse JSON; `error(path, key, reason)` when it is not JSON or nests too deeply."""
     try:
         value = json.loads(text)
@@ -205,7 +204,7 @@ def _check_integers(root: yaml.Node) -> None:
             stack.extend(reversed(children))
 
 
-def load_yaml(text: str, path: str | Path | None, error: type[DatasetError]) -> Any:
+def load_yaml(text: str, path: str | Path | None, error: type[GeodtError]) -> Any:
     """Parse one YAML document safely (see the module docstring); `error(path, key, reason)`
     for a refusal or a syntax error, the reason starting with the line."""
     loader = _BoundedLoader(text)

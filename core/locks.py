@@ -14,8 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from dataset.atomic import make_parent, write_error
-from dataset.errors import LockError
+from geodt.core.atomic import make_parent, write_error
+from geodt.core.errors import LockError
 
 # How long a command waits for another one's manifest update (each takes milliseconds).
 LOCK_TIMEOUT_S = 60.0
