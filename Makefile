@@ -33,8 +33,14 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
+# The package's modules for the type checker. The folders install as `geodt` (pyproject.toml's
+# package-dir), so mypy reads them through .typecheck/geodt, a link to this folder.
+TYPED := cli.py __main__.py core collect dataset train evaluate report study
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	@mkdir -p .typecheck && ln -sfn .. .typecheck/geodt
+	cd .typecheck && MYPYPATH=. ../$(BIN)/mypy $(addprefix geodt/,$(TYPED))
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/dataset_bench.py
