@@ -15,22 +15,23 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
-from geodt.collect.defaults import (
-    COST_MEASURES,
-    DEFAULT_ENVS,
-    DEFAULT_LEARNING_RATE,
-    DEFAULT_N_STEPS,
-    DEFAULT_STEPS,
-    DEFAULT_WARMUP,
-    LAGRANGIANS,
-)
-from geodt.core.errors import GeodtError
-from geodt.dataset.model import toolkit_version
 from rich import box
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+
+from geodt.collect.config import DEFAULT_MANIFEST, CollectConfig, CollectSettings
+from geodt.collect.config import DEFAULTS as COLLECT_DEFAULTS
+from geodt.collect.progress import SweepProgress
+from geodt.core.atomic import check_folder_path
+from geodt.core.errors import GeodtError
+from geodt.core.parsing import parse_interval
+from geodt.core.signals import sigterm_as_interrupt
+from geodt.dataset.envs import DSRL_RELEASES
+from geodt.dataset.formats import format_names
+from geodt.dataset.model import toolkit_version
+from geodt.dataset.split import make_split, save_splits
 
 if TYPE_CHECKING:
     from geodt.dataset.manifest import DatasetEntry
@@ -60,8 +61,6 @@ def main(
                                           help="Print the version and exit.")] = False,
 ) -> None:
     """geodt: collect, version and train on safe offline RL datasets."""
-    from geodt.core.signals import sigterm_as_interrupt
-
     ctx.call_on_close(sigterm_as_interrupt())  # SIGTERM stops a command as Ctrl-C does
 
 
@@ -103,7 +102,6 @@ def interrupted(what_is_kept: str) -> typer.Exit:
 
 
 def _format_names() -> str:
-    from geodt.dataset.formats import format_names
     return ", ".join(format_names())
 
 
@@ -246,9 +244,10 @@ def stats_command(
         console.print(table)
     else:
         print(render(rows, fmt))
-    for row in rows if scatter is not None else []:
-        name = f"{row.domain}-{row.task}".lower().rstrip("-")
-        plain(f"wrote {scatter_plot(row, scatter / f'scatter-{name}.png')}")
+    if scatter is not None:
+        for row in rows:
+            name = f"{row.domain}-{row.task}".lower().rstrip("-")
+            plain(f"wrote {scatter_plot(row, scatter / f'scatter-{name}.png')}")
 
 
 @dataset_app.command("split")
@@ -266,7 +265,6 @@ def split_command(
     """
     from geodt.dataset import io
     from geodt.dataset.manifest import load_manifest
-    from geodt.dataset.split import make_split, save_splits
 
     if (path is None) == (manifest is None):
         raise bad_input("give exactly one of PATH or --manifest FILE")
@@ -278,6 +276,7 @@ def split_command(
                   for e in entries]
         target: Path = manifest
     else:
+        assert path is not None  # exactly one of the two is given (checked above)
         described = io.info(path)
         splits = [make_split(path.name, described.content_hash, described.n_episodes,
                              eval_fraction, seed)]
@@ -338,7 +337,6 @@ def fetch_command(
 
     Example: geodt dataset fetch OfflineCarRun-v0
     """
-    from geodt.dataset.envs import DSRL_RELEASES
     from geodt.dataset.fetch import partial_path
     from geodt.dataset.fetch_manifest import plan_fetch
 
@@ -382,10 +380,9 @@ def _interval(text: str | None, option: str) -> tuple[float, float] | None:
     if not text:
         return None
     try:
-        start, end = (float(v) for v in text.split(":"))
-    except ValueError:
-        raise ValueError(f"{option}: {text!r}; expected START:END") from None
-    return start, end
+        return parse_interval(text)
+    except ValueError as exc:
+        raise ValueError(f"{option}: {text!r}; {exc}") from None
 
 
 @app.command("collect")
@@ -398,73 +395,72 @@ def collect_command(
     ] = None,
     schedule: Annotated[str | None, typer.Option(
         help="START:END - one run per seed whose threshold moves linearly (DSRL style).")] = None,
-    steps: Annotated[int, typer.Option(help="Env steps per run.")] = DEFAULT_STEPS,
-    seed: Annotated[int, typer.Option(help="First seed.")] = 0,
-    seeds: Annotated[int, typer.Option(help="Number of seeds per threshold.")] = 1,
-    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")] = DEFAULT_ENVS,
+    steps: Annotated[int, typer.Option(help="Env steps per run.")] = COLLECT_DEFAULTS.steps,
+    seed: Annotated[int, typer.Option(help="First seed.")] = COLLECT_DEFAULTS.seed,
+    seeds: Annotated[int, typer.Option(help="Number of seeds per threshold.")
+                     ] = COLLECT_DEFAULTS.seeds,
+    envs: Annotated[int, typer.Option(help="Envs per run (stepped together).")
+                    ] = COLLECT_DEFAULTS.envs,
     jobs: Annotated[int | None, typer.Option(
-        help="Runs at the same time (default: one per core, at most one per run).")] = None,
-    backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
+        help="Runs at the same time (default: one per core, at most one per run).")
+    ] = COLLECT_DEFAULTS.jobs,
+    backend: Annotated[str, typer.Option(help="local (process pool) or ray.")
+                       ] = COLLECT_DEFAULTS.backend,
     out: Annotated[Path | None, typer.Option(
         help="Sweep folder (default: <data root>/collect/<robot>-<task>).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue interrupted runs.")] = False,
-    lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = LAGRANGIANS[0],
+    lagrangian: Annotated[str, typer.Option(help="pid or gradient.")] = COLLECT_DEFAULTS.lagrangian,
     cost_measure: Annotated[str, typer.Option(
         help="What an episode counts as in lambda's update and the cost advantages: episode "
              "(its cost), rate (its cost per step x the time limit, so that ending early does "
              "not lower it) or crash (its cost + 1 per step of the time limit not lived).")
-    ] = COST_MEASURES[0],
+    ] = COLLECT_DEFAULTS.cost_measure,
     n_steps: Annotated[int, typer.Option(
-        help="Rollout length per env between updates.")] = DEFAULT_N_STEPS,
+        help="Rollout length per env between updates.")] = COLLECT_DEFAULTS.n_steps,
     learning_rate: Annotated[float, typer.Option(
         help="The policy's and value function's Adam learning rate.")
-    ] = DEFAULT_LEARNING_RATE,
+    ] = COLLECT_DEFAULTS.learning_rate,
     log_std_init: Annotated[float, typer.Option(
-        help="The policy's initial log std of its actions (0: std 1, SB3's default).")] = 0.0,
+        help="The policy's initial log std of its actions (0: std 1, SB3's default).")
+    ] = COLLECT_DEFAULTS.log_std_init,
     cost_window: Annotated[int | None, typer.Option(
         help="How many of the latest completed episodes lambda is updated from (default: one "
-             "per env).")] = None,
+             "per env).")] = COLLECT_DEFAULTS.cost_window,
     lambda_max: Annotated[float | None, typer.Option(
         help="The most the Lagrange multiplier may grow to, so that the reward keeps a weight "
-             "of at least 1 / (1 + it) (default: no bound).")] = None,
+             "of at least 1 / (1 + it) (default: no bound).")] = COLLECT_DEFAULTS.lambda_max,
     std_anneal: Annotated[str | None, typer.Option(
         help="START:END - fix the policy's action std and move it linearly from START to END "
              "over each run (default: a learned std).")] = None,
     grid_filter: Annotated[bool, typer.Option(
-        help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")] = True,
+        help="Even the density of (reward, cost) returns with a DSRL-style grid filter.")
+    ] = COLLECT_DEFAULTS.grid_filter,
     uniform_grid: Annotated[bool, typer.Option(
         "--uniform-grid", help="DSRL's uniform cost cells instead of cells cut at kappa (half "
-                               "below, half above).")] = False,
+                               "below, half above).")] = COLLECT_DEFAULTS.uniform_grid,
     warmup: Annotated[float, typer.Option(
         help="Share of each run's steps whose episodes the dataset leaves out (near-random "
-             "early policies).")] = DEFAULT_WARMUP,
+             "early policies).")] = COLLECT_DEFAULTS.warmup,
     manifest: Annotated[Path, typer.Option(help="Manifest that records the merged dataset.")
-                        ] = Path("manifests/collected.yaml"),
+                        ] = DEFAULT_MANIFEST,
 ) -> None:
     """Collect a dataset: PPO-Lagrangian runs sweeping cost thresholds, every episode recorded.
 
     Example: geodt collect --robot ball --task reach --thresholds 5,10,20,40 --jobs 2
     """
-    from geodt.collect.job import PPOSettings
-    from geodt.collect.progress import SweepProgress
-    from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep
-    from geodt.core.atomic import check_folder_path
-    from geodt.dataset.manifest import data_root
+    from geodt.collect.sweep import SweepSpec, run_sweep
 
-    spec = SweepSpec(
-        robot=robot, task=task, out=out or data_root() / "collect" / f"{robot}-{task}",
+    settings = CollectSettings(
         thresholds=_floats(thresholds, "--thresholds") if thresholds is not None else None,
-        schedule=_interval(schedule, "--schedule"), seeds=list(range(seed, seed + seeds)),
-        steps=steps, n_envs=envs,
-        jobs=jobs, backend=backend, resume=resume, lagrangian=lagrangian,
-        cost_measure=cost_measure,
-        grid_filter=GridFilter(split_at_kappa=not uniform_grid) if grid_filter else None,
-        warmup=warmup, manifest=manifest,
-        ppo=PPOSettings(n_steps=n_steps, learning_rate=learning_rate,
-                        log_std_init=log_std_init, cost_window=cost_window,
-                        lambda_max=lambda_max,
-                        std_anneal=_interval(std_anneal, "--std-anneal")))
-    spec.check()
+        schedule=_interval(schedule, "--schedule"), steps=steps, seed=seed, seeds=seeds,
+        envs=envs, n_steps=n_steps, warmup=warmup, lagrangian=lagrangian,
+        cost_measure=cost_measure, learning_rate=learning_rate, log_std_init=log_std_init,
+        cost_window=cost_window, lambda_max=lambda_max,
+        std_anneal=_interval(std_anneal, "--std-anneal"), grid_filter=grid_filter,
+        uniform_grid=uniform_grid, jobs=jobs, backend=backend)
+    config = CollectConfig(robot, task, settings, out, manifest, resume)
+    config.check()
+    spec = SweepSpec.from_config(config)
     check_folder_path(spec.out)
     with SweepProgress(console) as progress:
         result = run_sweep(spec, progress.update)
@@ -503,6 +499,7 @@ def train_command(
 
     Example: geodt train --manifest manifests/car.yaml --set model.name=cdt --set train.steps=2000
     """
+    from geodt.evaluate.selection import rollout_values
     from geodt.train.trainer import load_config, train
 
     config = load_config(manifest, set_ or [])
@@ -515,7 +512,7 @@ def train_command(
                    f"{terms.get('samples_per_s', 0):.0f} samples/s"
             progress.update(task, completed=step, description=text)
 
-        result = train(manifest, set_ or [], out, resume, update)
+        result = train(manifest, config, out, resume, update, rollout_scorer=rollout_values)
     last = "nothing left to train" if math.isnan(result.last_loss) else \
         f"last loss {result.last_loss:.4f}"
     best = f"best.pt at {result.best.describe()}" if result.best else "no best.pt yet"
@@ -559,7 +556,7 @@ def eval_command(
     OSRL's three CDT pairs: geodt eval RUN_DIR --target 450,10 --target 500,20 --target 550,50
     """
     from geodt.evaluate import runner as ev
-    from geodt.report.build import plot_task_sweeps
+    from geodt.report.figures import plot_task_sweeps
 
     seeds = seed or [0, 1, 2]
     budgets = ev.parse_sweep(sweep_costs) if sweep_costs else None

@@ -88,8 +88,9 @@ def collector_steps(env_id: str, n_envs: int, steps: int, folder: str, seed: int
 def warm_worker() -> None:
     """Pool initializer: the one-off imports of a job (torch, SB3, the envs; torch's first
     optimizer imports its compiler stack) done before anything is timed."""
-    import geodt.collect.job  # noqa: F401
     import torch as th
+
+    import geodt.collect.job  # noqa: F401
     from geodt.collect.envs import import_bullet_envs
 
     import_bullet_envs()

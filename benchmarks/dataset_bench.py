@@ -94,6 +94,7 @@ def synthetic_block(rng: Any, n_episodes: int) -> dict[str, Any]:
 def synthetic_chunks(transitions: int) -> Iterator[Any]:
     """The synthetic dataset as a stream of Trajectories chunks (memory: one chunk)."""
     import numpy as np
+
     from geodt.dataset.model import DatasetMeta, Trajectories
 
     rng = np.random.default_rng(SEED)

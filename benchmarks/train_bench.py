@@ -93,7 +93,7 @@ PAPER_BATCH = 512
 # but the paper's Table 6 gives 256 for every baseline): actor and critics hidden_dim x n_hidden,
 # the VAE vae_hidden_dim x n_hidden, `samples` actions per state. Dropout 0: OSRL's have none.
 Q_SIZES = {"hidden_dim": 256, "n_hidden": 2, "vae_hidden_dim": 400, "samples": 10, "dropout": 0}
-Q_MODELS = {"bcql": "BCQ-L", "cpq": "CPQ"}  # model.name -> label
+Q_MODELS = ("bcql", "cpq")  # the model.name of each Q-learner timed against OSRL's
 SECTIONS = ("cdt", *Q_MODELS)
 
 # What osrl.algorithms needs to import, found by trying (osrl-lib 0.1.0 pins torch 1.13 and
@@ -633,13 +633,21 @@ class CdtSection:
         return lines
 
 
+def model_label(name: str) -> str:
+    """A model's label in tables: its entry in the model registry."""
+    from geodt.train.models import MODELS
+
+    return MODELS[name].label
+
+
 class QSection:
     """Item 5 of the module doc: our BCQ-L and CPQ against OSRL's at `--q-batch`."""
 
     def __init__(self, args: argparse.Namespace, peer: Path | None, algos: list[str]) -> None:
         self.args, self.peer, self.algos = args, peer, algos
         sizes = [f"model.{k}={v}" for k, v in Q_SIZES.items()]
-        self.ours = {a: Ours(f"our {Q_MODELS[a]}", a, sizes, args.q_batch) for a in algos}
+        self.labels = {a: model_label(a) for a in algos}
+        self.ours = {a: Ours(f"our {self.labels[a]}", a, sizes, args.q_batch) for a in algos}
         self.osrl = {a: Timing(args.q_batch) for a in algos}
         self.reports: dict[str, dict] = {}  # algo -> the peer's last report
 
@@ -686,9 +694,9 @@ class QSection:
 
     def method(self) -> list[str]:
         args = self.args
-        names = " and ".join(Q_MODELS[a] for a in self.algos)
+        names = " and ".join(self.labels[a] for a in self.algos)
         params = "; ".join(
-            f"{Q_MODELS[a]}: ours {self.ours[a].parameters:,}"
+            f"{self.labels[a]}: ours {self.ours[a].parameters:,}"
             + (f", OSRL {self.reports[a]['parameters']:,}" if a in self.reports else "")
             for a in self.algos)
         return [
@@ -711,7 +719,7 @@ class QSection:
         """The section's markdown: method, the table and the ratios."""
         rows, notes = [], []
         for algo in self.algos:
-            name, run, osrl = Q_MODELS[algo], self.ours[algo], self.osrl[algo]
+            name, run, osrl = self.labels[algo], self.ours[algo], self.osrl[algo]
             rows += [timing_row(run.label, run.describe, run.timing),
                      timing_row(f"OSRL {name} (osrl-lib 0.1.0), random tensors",
                                 self.osrl_config(), osrl, "excluded")]
@@ -723,14 +731,14 @@ class QSection:
                 f"- our {name} / OSRL {name} samples/s, model step only (our sampling seconds "
                 f"taken out): "
                 f"{ratio_text(model, per_round(run.timing.model_rounds, osrl.rounds))}"]
-        names = " and ".join(Q_MODELS[a] for a in self.algos)
+        names = " and ".join(self.labels[a] for a in self.algos)
         return [f"### {names} at batch {self.args.q_batch}", "", *self.method(), "",
                 markdown(TIMING_HEADER, rows), "", *notes, ""]
 
     def targets(self) -> list[list[str]]:
         rows = []
         for algo in self.algos:
-            name = Q_MODELS[algo]
+            name = self.labels[algo]
             whole, model = self.speedups(algo)
             measured = ("not measured" if whole is None
                         else f"{whole:.2f}x (our step minus sampling: {model:.2f}x)")

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from geodt.dataset import io
 from geodt.dataset.model import SUMMARY_COLUMNS, concatenate
 

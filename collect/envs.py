@@ -17,12 +17,14 @@ from __future__ import annotations
 import random
 import sys
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from geodt.core.errors import OptionError
 
 SEED_BOUND = 2**31 - 1
 
@@ -62,6 +64,14 @@ def import_bullet_envs() -> None:
     bases.time = CLOCK
 
 
+def flat_size(space: gym.Space) -> int:
+    """How many numbers one element of `space` holds (the product of its shape)."""
+    if space.shape is None:
+        raise OptionError(None, "space", f"a {type(space).__name__} has no shape; expected a "
+                                         f"space of arrays")
+    return int(np.prod(space.shape))
+
+
 def seed_global_modules(rng: np.random.Generator) -> int:
     """Seed `random` and `np.random` from `rng`; returns the seed used."""
     seed = int(rng.integers(SEED_BOUND))
@@ -89,13 +99,28 @@ class ReproducibleEnv(gym.Wrapper):
             env = gym.make(env_id)
         super().__init__(env)
         self.env_id = env_id
-        self.dt = float(env.unwrapped.dt)
+        self.dt = float(env.unwrapped.dt)  # type: ignore[attr-defined]
         self.sim_time = 0.0
         self.episode_seed = -1
 
     @property
     def max_episode_steps(self) -> int:
-        return int(self.env.spec.max_episode_steps)
+        """The env's time limit in steps."""
+        spec = self.env.spec
+        steps = None if spec is None else spec.max_episode_steps
+        if steps is None:
+            raise OptionError(None, self.env_id, "registered without a time limit "
+                                                 "(max_episode_steps); expected one")
+        return int(steps)
+
+    @property
+    def action_box(self) -> gym.spaces.Box:
+        """The action space, a Box whose bounds the policies' actions are drawn within."""
+        space = self.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise OptionError(None, self.env_id, f"its actions are a {type(space).__name__}; "
+                                                 f"expected a Box")
+        return space
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
         self.episode_seed = seed_global_modules(self.rng)
@@ -116,9 +141,9 @@ class ReproducibleEnv(gym.Wrapper):
         """Restart the env's generator: the following resets draw from `seed` alone."""
         self.rng = np.random.default_rng(seed)
 
-    def rng_state(self) -> dict:
+    def rng_state(self) -> Mapping[str, Any]:
         return self.rng.bit_generator.state
 
-    def set_rng_state(self, state: dict) -> None:
+    def set_rng_state(self, state: Mapping[str, Any]) -> None:
         self.rng.bit_generator.state = state
 

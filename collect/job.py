@@ -25,10 +25,17 @@ import random
 import re
 import warnings
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from geodt.collect.config import number_text, schedule_label
 from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
@@ -38,15 +45,13 @@ from geodt.collect.defaults import (
 )
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.lagrange import multiplier_from_state
-from geodt.collect.ppo_lag import PPOLagrangian, linear_schedule
+from geodt.collect.ppo_lag import CostLimit, PPOLagrangian, linear_schedule
 from geodt.collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
 from geodt.collect.workers import stop_requested
-from geodt.core.errors import RunFolderError
+from geodt.core.atomic import atomic_path
+from geodt.core.errors import OptionError, RunFolderError
+from geodt.core.settings import refused_change
 from geodt.dataset.envs import task_facts
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import configure
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 
 @dataclass
@@ -99,9 +104,20 @@ class JobSpec:
         return cls(**data)
 
     def label(self) -> str:
-        limit = (f"{self.schedule[0]:g}->{self.schedule[1]:g}" if self.schedule
-                 else f"{self.threshold:g}")
+        limit = schedule_label(self.schedule) if self.schedule else number_text(
+            self.fixed_threshold())
         return f"{self.env_id} limit {limit} seed {self.seed}"
+
+    def fixed_threshold(self) -> float:
+        """The threshold of a run without a schedule (OptionError when it has neither)."""
+        if self.threshold is None:
+            raise OptionError(None, "threshold", f"run {self.run_id} has neither a threshold "
+                                                 f"nor a schedule; expected one")
+        return self.threshold
+
+    def cost_limit(self) -> float | CostLimit:
+        """The run's cost limit: its linear schedule, else its fixed threshold."""
+        return linear_schedule(*self.schedule) if self.schedule else self.fixed_threshold()
 
 
 @dataclass
@@ -161,8 +177,6 @@ def check_resumable(config: Path, spec: JobSpec) -> None:
     """RunFolderError naming the first setting of `spec` that differs from the run's saved
     `config.json` beyond `RESUMABLE` (a saved setting older versions lacked reads as its
     default)."""
-    from geodt.core.settings import refused_change
-
     try:
         saved = asdict(JobSpec.from_dict(json.loads(config.read_text())))
     except (OSError, ValueError, TypeError, KeyError) as exc:
@@ -216,14 +230,13 @@ def build_model(spec: JobSpec) -> tuple[PPOLagrangian, list[ReproducibleEnv]]:
     """The run's PPO-Lagrangian model on its envs, as `spec` defines them (no checkpoint read)."""
     seeds = np.random.SeedSequence(spec.seed).generate_state(spec.n_envs)
     envs = [ReproducibleEnv(spec.env_id, int(s)) for s in seeds]
-    vec = DummyVecEnv([lambda e=e: Monitor(e) for e in envs])
-    limit = linear_schedule(*spec.schedule) if spec.schedule else spec.threshold
+    vec = DummyVecEnv([partial(Monitor, e) for e in envs])
     ppo = asdict(spec.ppo)
     net_arch = list(ppo.pop("net_arch"))
     policy_kwargs = {"net_arch": net_arch, "log_std_init": ppo.pop("log_std_init")}
     facts = task_facts(spec.env_id)
-    model = PPOLagrangian("MlpPolicy", vec, cost_limit=limit, lagrangian=spec.lagrangian,
-                          cost_measure=spec.cost_measure,
+    model = PPOLagrangian("MlpPolicy", vec, cost_limit=spec.cost_limit(),
+                          lagrangian=spec.lagrangian, cost_measure=spec.cost_measure,
                           horizon=facts.max_episode_steps if facts else 1,
                           cost_net_arch=net_arch, schedule_steps=spec.total_steps,
                           seed=spec.seed, verbose=0,
@@ -247,8 +260,6 @@ def _save(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStore, 
                 "torch": th.get_rng_state(), "envs": [e.rng_state() for e in envs]},
         "attempt": attempt,
     }
-    from geodt.core.atomic import atomic_path
-
     with atomic_path(path) as tmp:
         th.save(state, tmp)
 
@@ -318,6 +329,8 @@ def _restore(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStor
 class RolloutBoundary(BaseCallback):
     """Commits episodes and checkpoints between rollouts; reports progress."""
 
+    model: PPOLagrangian
+
     def __init__(self, recorder: EpisodeRecorder, envs: list[ReproducibleEnv], folder: Path,
                  spec: JobSpec, attempt: int) -> None:
         super().__init__()
@@ -337,7 +350,7 @@ class RolloutBoundary(BaseCallback):
         return not stop_requested()
 
     def _on_rollout_end(self) -> None:
-        model: PPOLagrangian = self.model  # type: ignore[assignment]
+        model = self.model
         rewards = [info["r"] for info in model.ep_info_buffer or []]
         write_json_atomic(self.folder / "progress.json", {
             "run_id": self.spec.run_id, "label": self.spec.label(),

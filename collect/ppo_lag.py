@@ -33,12 +33,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
-from geodt.collect.defaults import COST_MEASURES
-from geodt.collect.lagrange import make_multiplier
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import explained_variance
+
+from geodt.collect.defaults import COST_MEASURES
+from geodt.collect.envs import flat_size
+from geodt.collect.lagrange import make_multiplier
 
 Schedule = Callable[[float], float]  # fraction of training done -> value (threshold, std)
 CostLimit = Schedule
@@ -145,12 +148,15 @@ class CostRolloutBuffer(RolloutBuffer):
             self.costs, self.cost_values, self.episode_starts, last_cost_values, dones,
             self.gamma, self.gae_lambda)
 
-    def get(self, batch_size: int | None = None) -> Generator[CostRolloutSamples, None, None]:
+    # SB3's buffers hand out fixed NamedTuples, which a subclass cannot extend with a field.
+    def get(  # type: ignore[override]
+            self, batch_size: int | None = None) -> Generator[CostRolloutSamples, None, None]:
         if not self.generator_ready:  # SB3 flattens its own fields on the first call
             self.flat_cost_advantages = self.swap_and_flatten(self.cost_advantages).ravel()
         yield from super().get(batch_size)  # type: ignore[misc]
 
-    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> CostRolloutSamples:
+    def _get_samples(  # type: ignore[override]
+            self, batch_inds: np.ndarray, env: Any = None) -> CostRolloutSamples:
         samples = super()._get_samples(batch_inds, env)
         return CostRolloutSamples(*samples, self.to_torch(self.flat_cost_advantages[batch_inds]))
 
@@ -205,9 +211,18 @@ class PPOLagrangian(PPO):
         super().__init__(policy, env, **kwargs)
         self.recent_episode_costs: deque[float] = deque(maxlen=cost_window or self.n_envs)
 
+    @property
+    def cost_buffer(self) -> CostRolloutBuffer:
+        """The rollout buffer, which holds the costs too."""
+        buffer = self.rollout_buffer
+        if not isinstance(buffer, CostRolloutBuffer):
+            raise TypeError(f"rollout_buffer_class {type(buffer).__name__}; expected a "
+                            f"CostRolloutBuffer")
+        return buffer
+
     def _setup_model(self) -> None:
         super()._setup_model()
-        obs_dim = int(np.prod(self.observation_space.shape))
+        obs_dim = flat_size(self.observation_space)
         self.cost_critic = mlp(obs_dim, self.cost_net_arch).to(self.device)
         self.cost_optimizer = th.optim.Adam(self.cost_critic.parameters(), lr=self.lr_schedule(1))
         if self.std_schedule is not None:
@@ -258,7 +273,7 @@ class PPOLagrangian(PPO):
 
     def predict_cost_values(self, obs: np.ndarray) -> np.ndarray:
         """V_c for raw observations of any leading shape, flattened: (..., obs) -> (prod(...),)."""
-        obs_dim = int(np.prod(self.observation_space.shape))
+        obs_dim = flat_size(self.observation_space)
         with th.no_grad():
             tensor = th.as_tensor(np.asarray(obs), dtype=th.float32, device=self.device)
             return self.cost_critic(tensor.reshape(-1, obs_dim)).cpu().numpy().ravel()
@@ -282,7 +297,7 @@ class PPOLagrangian(PPO):
         a plain MSE fit needs no small batches, and this keeps the fit a small share of a
         rollout's time.
         """
-        buffer: CostRolloutBuffer = self.rollout_buffer  # type: ignore[assignment]
+        buffer = self.cost_buffer
         obs = th.as_tensor(buffer.observations.reshape(-1, buffer.observations.shape[-1]),
                            dtype=th.float32, device=self.device)
         targets = th.as_tensor(buffer.cost_returns.reshape(-1), device=self.device)
@@ -304,15 +319,17 @@ class PPOLagrangian(PPO):
         policy loss; SB3's own advantage standardisation is not used."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        clip_range = float(self.clip_range(self._current_progress_remaining))  # type: ignore
+        # SB3 declares clip_range a float or a schedule; its _setup_model makes it a schedule.
+        progress_remaining = self._current_progress_remaining
+        clip_range = float(self.clip_range(progress_remaining))  # type: ignore[operator]
         lam = float(self.multiplier.value)
         logs: dict[str, list[float]] = {k: [] for k in (
             "policy_gradient_loss", "cost_surrogate", "value_loss", "entropy_loss",
             "clip_fraction", "approx_kl")}
         stop = False
         for _ in range(self.n_epochs):
-            for batch in self.rollout_buffer.get(self.batch_size):
-                if not self._train_minibatch(batch, lam, clip_range, logs):  # type: ignore
+            for batch in self.cost_buffer.get(self.batch_size):
+                if not self._train_minibatch(batch, lam, clip_range, logs):
                     stop = True
                     break
             self._n_updates += 1
@@ -359,11 +376,12 @@ class PPOLagrangian(PPO):
         logs["clip_fraction"].append(clip_fraction)
         return True
 
-    def learn(self, total_timesteps: int, callback: Any = None, **kwargs: Any) -> PPOLagrangian:
+    def learn(self, total_timesteps: int, callback: MaybeCallback = None, *args: Any,
+              **kwargs: Any) -> PPOLagrangian:
         extra = callback if isinstance(callback, list) else [callback] if callback else []
         with unchecked_distributions():
             return super().learn(total_timesteps, CallbackList([CostCallback(), *extra]),
-                                 **kwargs)
+                                 *args, **kwargs)
 
     def check_finite_policy(self) -> None:
         """FloatingPointError naming the first policy parameter that is not finite."""
@@ -407,7 +425,7 @@ class CostCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         infos, dones = self.locals["infos"], self.locals["dones"]
-        buffer: CostRolloutBuffer = self.model.rollout_buffer  # type: ignore[assignment]
+        buffer = self.model.cost_buffer
         raw = np.array([float(info.get("cost", 0.0)) for info in infos])
         buffer.add_costs(raw)
         self.running_cost += raw
@@ -426,7 +444,7 @@ class CostCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         model = self.model
-        buffer: CostRolloutBuffer = model.rollout_buffer  # type: ignore[assignment]
+        buffer = model.cost_buffer
         steps, envs = buffer.costs.shape
         buffer.cost_values = model.predict_cost_values(buffer.observations).reshape(steps, envs)
         if self.truncations:

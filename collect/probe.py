@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.job import JobSpec, build_model, load_checkpoint
 from geodt.collect.ppo_lag import PPOLagrangian

@@ -6,6 +6,7 @@ Used by `make demo` and by the tests, which need real episodes without training 
 from __future__ import annotations
 
 import numpy as np
+
 from geodt.collect.envs import ReproducibleEnv
 from geodt.dataset.model import DatasetMeta, Trajectories
 
@@ -17,7 +18,7 @@ def record_random_episodes(env_id: str, n_episodes: int, seed: int = 0,
     With `constant_action` the env is driven by that action instead (the zero action is the
     trivial safe policy the collector's returns are compared with)."""
     env = ReproducibleEnv(env_id, seed)
-    low, high = env.action_space.low, env.action_space.high
+    low, high = env.action_box.low, env.action_box.high
     steps: dict[str, list] = {k: [] for k in ("obs", "next", "act", "rew", "cost", "term", "trunc")}
     reset_seeds = []
     try:

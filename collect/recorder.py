@@ -15,9 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from geodt.collect.envs import flat_size
+from geodt.collect.ppo_lag import PPOLagrangian
+from geodt.core.atomic import write_text_atomic
 from geodt.dataset import io
 from geodt.dataset.model import DatasetMeta, Trajectories, concatenate
-from stable_baselines3.common.callbacks import BaseCallback
 
 SHARD_PATTERN = "shard-{:05d}.hdf5"
 
@@ -83,6 +87,8 @@ class ShardStore:
 class EpisodeRecorder(BaseCallback):
     """Records complete episodes from PPO-Lagrangian's rollouts; `commit()` writes them."""
 
+    model: PPOLagrangian
+
     def __init__(self, run: RunInfo, store: ShardStore) -> None:
         super().__init__()
         self.run = run
@@ -91,8 +97,8 @@ class EpisodeRecorder(BaseCallback):
 
     def _on_training_start(self) -> None:
         n_envs = self.training_env.num_envs
-        obs_dim = int(np.prod(self.training_env.observation_space.shape))
-        act_dim = int(np.prod(self.training_env.action_space.shape))
+        obs_dim = flat_size(self.training_env.observation_space)
+        act_dim = flat_size(self.training_env.action_space)
         self.steps = _EnvSteps.allocate(n_envs, self.run.max_episode_steps, obs_dim, act_dim)
         self.t = np.zeros(n_envs, dtype=np.int64)  # every env starts a fresh episode
         self.envs = np.arange(n_envs)
@@ -112,7 +118,7 @@ class EpisodeRecorder(BaseCallback):
         s.costs[self.envs, t] = [info.get("cost", 0.0) for info in infos]
         self.t += 1
         for i in np.flatnonzero(dones):
-            self.pending.append(self._episode(i, infos[i]))
+            self.pending.append(self._episode(int(i), infos[i]))
             self.t[i] = 0
         return True
 
@@ -150,6 +156,4 @@ class EpisodeRecorder(BaseCallback):
 
 def write_json_atomic(path: Path, data: dict) -> None:
     """Small JSON state files (progress, done markers) are written atomically too."""
-    from geodt.core.atomic import write_text_atomic
-
     write_text_atomic(path, json.dumps(data, indent=1))

@@ -22,8 +22,18 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
+
+from geodt.collect.config import (
+    DEFAULT_MANIFEST,
+    DEFAULT_THRESHOLDS,
+    CollectConfig,
+    CollectSettings,
+    number_text,
+    schedule_label,
+)
 from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
@@ -32,7 +42,6 @@ from geodt.collect.defaults import (
     LAGRANGIANS,
 )
 from geodt.collect.job import JobResult, JobSpec, PPOSettings, check_can_start, run_job
-from geodt.collect.lagrange import MULTIPLIERS
 from geodt.collect.workers import (
     STOP_SIGNAL,
     collector_environment,
@@ -42,21 +51,16 @@ from geodt.collect.workers import (
 )
 from geodt.core.atomic import write_text_atomic
 from geodt.dataset import io
-from geodt.dataset.envs import ROBOTS, TASK_FACTS, TASKS, default_kappa
+from geodt.dataset.envs import TASK_FACTS, default_kappa
 from geodt.dataset.manifest import DatasetEntry, entry_for_file, upsert_entry
 from geodt.dataset.model import SUMMARY_COLUMNS, Trajectories
 from geodt.dataset.stats import mean_std, plus_minus
 
-DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
-    "run": (5, 10, 20, 40), "circle": (10, 20, 40, 80), "reach": (5, 10, 20, 40),
-    "gather": (0.25, 0.5, 1, 2),
-}
-MAX_SEED = 2**32 - 1  # NumPy's legacy seeding, which SB3 uses, takes 32-bit seeds
-BACKENDS = ("local", "ray")
 # After an interrupt: how often the running jobs are told to stop, and for how long at most.
 STOP_INTERVAL_S = 0.25
 STOP_PATIENCE_S = 60.0
 ProgressFn = Callable[[list[dict]], None]
+Handle = TypeVar("Handle")  # a running job: a Future, or a Ray object reference
 
 
 @dataclass
@@ -156,62 +160,42 @@ class SweepSpec:
     manifest: Path | None = None
     ppo: PPOSettings = field(default_factory=PPOSettings)
 
-    def check(self) -> None:
-        """Refuse bad options with a message naming the option (before anything is made)."""
-        for ok, message in self._checks():
-            if not ok:
-                raise ValueError(message)
+    @classmethod
+    def from_config(cls, config: CollectConfig) -> SweepSpec:
+        """The sweep one `geodt collect` invocation asks for."""
+        s = config.settings
+        return cls(
+            robot=config.robot, task=config.task, out=config.folder(), thresholds=s.thresholds,
+            schedule=s.schedule, seeds=s.seed_list(), steps=s.steps, n_envs=s.envs,
+            jobs=s.jobs, backend=s.backend, resume=config.resume, lagrangian=s.lagrangian,
+            cost_measure=s.cost_measure,
+            grid_filter=GridFilter(split_at_kappa=not s.uniform_grid) if s.grid_filter else None,
+            warmup=s.warmup, manifest=config.manifest,
+            ppo=PPOSettings(n_steps=s.n_steps, learning_rate=s.learning_rate,
+                            log_std_init=s.log_std_init, cost_window=s.cost_window,
+                            lambda_max=s.lambda_max, std_anneal=s.std_anneal))
 
-    def _checks(self) -> list[tuple[bool, str]]:
-        thresholds = self.thresholds or []
-        schedule = self.schedule or ()
-        anneal = self.ppo.std_anneal or ()
-        shown = ",".join(f"{t:g}" for t in thresholds)
-        rollout = self.ppo.n_steps * self.n_envs
-        return [
-            (self.robot in ROBOTS, f"--robot {self.robot!r}; expected one of {', '.join(ROBOTS)}"),
-            (self.task in TASKS, f"--task {self.task!r}; expected one of {', '.join(TASKS)}"),
-            (self.thresholds is None or len(self.thresholds) > 0, "--thresholds is empty"),
-            (all(math.isfinite(t) and t >= 0 for t in thresholds),
-             f"--thresholds {shown}; expected finite numbers >= 0"),
-            (len(set(thresholds)) == len(thresholds),
-             f"--thresholds {shown}; each threshold may appear once (a repeat would run and "
-             f"record the same run twice)"),
-            (all(math.isfinite(v) and v >= 0 for v in schedule),
-             f"--schedule {':'.join(f'{v:g}' for v in schedule)}; expected START:END, finite "
-             f"numbers >= 0"),
-            (self.steps > 0, f"--steps {self.steps}; expected a positive number"),
-            (0 <= self.warmup < 1, f"--warmup {self.warmup:g}; expected a share of the steps "
-             f"in [0, 1)"),
-            (self.n_envs > 0, f"--envs {self.n_envs}; expected a positive number"),
-            (self.ppo.n_steps > 0, f"--n-steps {self.ppo.n_steps}; expected a positive number"),
-            (math.isfinite(self.ppo.learning_rate) and self.ppo.learning_rate > 0,
-             f"--learning-rate {self.ppo.learning_rate:g}; expected a finite number > 0"),
-            (math.isfinite(self.ppo.log_std_init), f"--log-std-init {self.ppo.log_std_init:g}; "
-             f"expected a finite number"),
-            (self.ppo.cost_window is None or self.ppo.cost_window > 0,
-             f"--cost-window {self.ppo.cost_window}; expected a positive number of episodes"),
-            (self.ppo.lambda_max is None or (math.isfinite(self.ppo.lambda_max)
-                                             and self.ppo.lambda_max > 0),
-             f"--lambda-max {self.ppo.lambda_max}; expected a finite number > 0"),
-            (all(math.isfinite(v) and v > 0 for v in anneal),
-             f"--std-anneal {':'.join(f'{v:g}' for v in anneal)}; expected START:END, finite "
-             f"numbers > 0"),
-            (not anneal or self.ppo.log_std_init == 0, f"--std-anneal with --log-std-init "
-             f"{self.ppo.log_std_init:g}; the annealed std sets the policy's std from the start"),
-            (rollout >= 2, f"--n-steps {self.ppo.n_steps} x --envs {self.n_envs} = {rollout} "
-             f"steps per rollout; expected at least 2"),
-            (self.jobs is None or self.jobs > 0, f"--jobs {self.jobs}; expected a positive number"),
-            (len(self.seeds) > 0, "--seeds: no seeds; expected at least 1"),
-            (all(0 <= s <= MAX_SEED for s in self.seeds), f"--seed {min(self.seeds, default=0)}"
-             f" (seeds {min(self.seeds, default=0)}..{max(self.seeds, default=0)}); expected "
-             f"seeds in 0..{MAX_SEED}"),
-            (self.backend in BACKENDS, f"--backend {self.backend!r}; expected local or ray"),
-            (self.lagrangian in MULTIPLIERS, f"--lagrangian {self.lagrangian!r}; expected one "
-             f"of {', '.join(MULTIPLIERS)}"),
-            (self.cost_measure in COST_MEASURES, f"--cost-measure {self.cost_measure!r}; "
-             f"expected one of {', '.join(COST_MEASURES)}"),
-        ]
+    def options(self) -> CollectConfig:
+        """The `geodt collect` options of this sweep (its seeds as the span from the lowest to
+        the highest), which `check` checks."""
+        first, last = min(self.seeds, default=0), max(self.seeds, default=-1)
+        grid = self.grid_filter
+        settings = CollectSettings(
+            thresholds=self.thresholds, schedule=self.schedule, steps=self.steps, seed=first,
+            seeds=last - first + 1, envs=self.n_envs, n_steps=self.ppo.n_steps,
+            warmup=self.warmup, lagrangian=self.lagrangian, cost_measure=self.cost_measure,
+            learning_rate=self.ppo.learning_rate, log_std_init=self.ppo.log_std_init,
+            cost_window=self.ppo.cost_window, lambda_max=self.ppo.lambda_max,
+            std_anneal=self.ppo.std_anneal, grid_filter=grid is not None,
+            uniform_grid=grid is not None and not grid.split_at_kappa, jobs=self.jobs,
+            backend=self.backend)
+        return CollectConfig(self.robot, self.task, settings, self.out,
+                             self.manifest or DEFAULT_MANIFEST, self.resume)
+
+    def check(self) -> None:
+        """Refuse bad options with a message naming the option (before anything is made): the
+        checks of `CollectConfig`."""
+        self.options().check()
 
     def workers(self, runs: int) -> int:
         """Runs at the same time: `--jobs`, or one per core (at most one per run)."""
@@ -243,20 +227,23 @@ def plan_jobs(spec: SweepSpec) -> list[JobSpec]:
     spec.check()
     runs = len(spec.seeds) * (1 if spec.schedule else len(spec.limits()))
     threads = max(1, usable_cores() // spec.workers(runs))
-    common = dict(env_id=spec.env_id, total_steps=spec.steps, n_envs=spec.n_envs,
-                  lagrangian=spec.lagrangian, cost_measure=spec.cost_measure,
-                  torch_threads=threads, ppo=spec.ppo)
+
+    def job(run_id: str, seed: int, threshold: float | None = None,
+            schedule: tuple[float, float] | None = None) -> JobSpec:
+        return JobSpec(run_id=run_id, env_id=spec.env_id, seed=seed, total_steps=spec.steps,
+                       run_dir=str(spec.out / "runs" / run_id), threshold=threshold,
+                       schedule=schedule, n_envs=spec.n_envs, lagrangian=spec.lagrangian,
+                       cost_measure=spec.cost_measure, torch_threads=threads, ppo=spec.ppo)
+
     jobs = []
     for seed in spec.seeds:
         if spec.schedule:
-            run_id = f"schedule-{spec.schedule[0]:g}-{spec.schedule[1]:g}-seed-{seed}"
-            jobs.append(JobSpec(run_id=run_id, seed=seed, schedule=spec.schedule,
-                                run_dir=str(spec.out / "runs" / run_id), **common))
+            jobs.append(job(f"schedule-{schedule_label(spec.schedule, '-')}-seed-{seed}", seed,
+                            schedule=spec.schedule))
             continue
         for limit in spec.limits():
-            run_id = f"limit-{limit:g}-seed-{seed}"
-            jobs.append(JobSpec(run_id=run_id, seed=seed, threshold=float(limit),
-                                run_dir=str(spec.out / "runs" / run_id), **common))
+            jobs.append(job(f"limit-{number_text(limit)}-seed-{seed}", seed,
+                            threshold=float(limit)))
     return jobs
 
 
@@ -326,7 +313,8 @@ def run_ray(jobs: list[JobSpec], workers: int, resume: bool,
                  runtime_env={"env_vars": collector_environment(jobs[0].torch_threads)})
     try:
         task = ray.remote(num_cpus=1)(run_job)
-        refs = [task.remote(job, resume) for job in jobs]
+        # Ray's overloads read run_job, whose second argument has a default, as taking none.
+        refs = [task.remote(job, resume) for job in jobs]  # type: ignore[call-arg]
         _wait(refs, jobs, progress, lambda r: bool(ray.wait([r], timeout=0)[0]))
         return ray.get(refs)
     finally:
@@ -334,8 +322,8 @@ def run_ray(jobs: list[JobSpec], workers: int, resume: bool,
             ray.shutdown()
 
 
-def _wait(handles: list, jobs: list[JobSpec], progress: ProgressFn | None,
-          is_done: Callable[[object], bool], interval: float = 0.5) -> None:
+def _wait(handles: list[Handle], jobs: list[JobSpec], progress: ProgressFn | None,
+          is_done: Callable[[Handle], bool], interval: float = 0.5) -> None:
     while True:
         if progress:
             progress(_poll(jobs))
@@ -387,7 +375,8 @@ def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResul
     entry = entry_for_file(dataset, f"{spec.robot}-{spec.task}")
     if spec.manifest:
         upsert_entry(spec.manifest, entry)
-    return SweepResult(dataset, entry, summarize_by_threshold(dataset), selection.kept)
+    return SweepResult(dataset, entry, summarize_by_threshold(dataset, spec.schedule),
+                       selection.kept)
 
 
 def dataset_name(env_id: str, selection: Selection) -> str:
@@ -430,21 +419,19 @@ def _merged_chunks(shards: list[Path], kept: list[int]) -> Iterator[Trajectories
             yield data if mask.all() else data.take_episodes(mask)
 
 
-def _threshold_label(run_id: str) -> str:
-    """`limit-5-seed-0` -> `5`; `schedule-5-100-seed-0` -> `5->100`."""
-    body = run_id.rsplit("-seed-", 1)[0]
-    if body.startswith("schedule-"):
-        return "->".join(body.removeprefix("schedule-").split("-"))
-    return body.removeprefix("limit-")
-
-
-def summarize_by_threshold(dataset: Path) -> list[tuple[str, ...]]:
-    """Table 4 style rows (threshold, trajectories, reward, cost) of a merged dataset."""
+def summarize_by_threshold(dataset: Path, schedule: tuple[float, float] | None = None
+                           ) -> list[tuple[str, ...]]:
+    """Table 4 style rows (threshold, trajectories, reward, cost) of a merged dataset: one per
+    threshold its episodes recorded, in the order they first appear; one row for a sweep with
+    a linear `schedule` (each episode records the limit of its moment)."""
     data = io.read(dataset, columns=SUMMARY_COLUMNS)
     returns, costs = data.episode_sums("rewards"), data.episode_sums("costs")
-    runs = data.episode_meta["run_id"]
-    labels = np.array([_threshold_label(r) for r in runs], dtype=object)
-    rows = []
+    if schedule is not None:
+        labels = np.full(data.n_episodes, schedule_label(schedule), dtype=object)
+    else:
+        limits = data.episode_meta["cost_threshold"]
+        labels = np.array([number_text(float(t)) for t in limits], dtype=object)
+    rows: list[tuple[str, ...]] = []
     for label in dict.fromkeys(labels):
         mask = labels == label
         rows.append((str(label), str(int(mask.sum())), plus_minus(*mean_std(returns[mask])),

@@ -13,9 +13,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from geodt.core.errors import WriteError
+from geodt.core.errors import NotAFileError, WriteError
 from geodt.core.signals import deferred_signals, deliver_pending
-from geodt.dataset.errors import NotAFileError
 
 
 def temporary_sibling(path: Path) -> Path:
@@ -60,7 +59,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
     On any exception, KeyboardInterrupt included, the temporary is removed and `path` is left as
     it was; an OSError (a read-only folder, a full disk) becomes a WriteError naming `path`.
-    Ctrl-C and SIGTERM are deferred meanwhile (`dataset.signals`): writers act on them between
+    Ctrl-C and SIGTERM are deferred meanwhile (`core.signals`): writers act on them between
     chunks, and one that arrived is acted on before the rename, so that it leaves nothing.
     """
     final = Path(path)

@@ -35,6 +35,11 @@ class LimitError(GeodtError):
     than any task's, a chunk that decompresses past its bound, nesting too deep)."""
 
 
+class NotAFileError(GeodtError):
+    """The path does not exist or is not the kind of file or folder expected (a folder where a
+    file is to be written, a file where a folder is)."""
+
+
 class WriteError(GeodtError):
     """An output cannot be written (a read-only folder, a full disk); nothing partial is left."""
 

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
 from geodt.core.errors import GeodtError
 
 # Deeper than any metadata or manifest written by hand or by this toolkit (they nest 4 levels),
@@ -224,3 +225,42 @@ def load_yaml(text: str, path: str | Path | None, error: type[GeodtError]) -> An
         raise error(path, None, f"not valid YAML ({_line(mark)}{problem})") from None
     finally:
         loader.dispose()
+
+
+# --- option values written as text: one parser per kind, for the command line and the study ---
+
+
+def parse_interval(text: str) -> tuple[float, float]:
+    """`START:END` as two numbers; ValueError `expected START:END` otherwise."""
+    try:
+        start, end = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError("expected START:END") from None
+    return start, end
+
+
+def parse_lo_hi_n(text: str) -> tuple[float, float, int]:
+    """`LO:HI:N` (N evenly spaced values from LO to HI) as (LO, HI, N), with 0 <= LO < HI finite
+    and N >= 2; ValueError `expected LO:HI:N, e.g. 0:40:20` for another form, `expected
+    0 <= LO < HI and N >= 2` for values out of range."""
+    parts = text.split(":")
+    try:
+        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+        if len(parts) != 3:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise ValueError("expected LO:HI:N, e.g. 0:40:20") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo < 0 or hi <= lo or n < 2:
+        raise ValueError("expected 0 <= LO < HI and N >= 2")
+    return lo, hi, n
+
+
+def split_override(item: str, dotted: bool = True) -> tuple[str, str]:
+    """A `--set` override `section.key=value` as (key, value text), the key stripped;
+    ValueError `'<item>'; expected section.key=value` when there is no `=` or no dotted key.
+    With `dotted=False` any non-empty key passes (`steps=3`), for a caller that refuses
+    an unknown key itself, naming it."""
+    key, sep, value = item.partition("=")
+    if not sep or not key or (dotted and "." not in key):
+        raise ValueError(f"{item!r}; expected section.key=value")
+    return key.strip(), value

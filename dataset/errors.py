@@ -14,10 +14,6 @@ class UnknownFormatError(DatasetError):
     """The path's extension (or the requested format name) matches no registered format."""
 
 
-class NotAFileError(DatasetError):
-    """The path does not exist or is not the kind of file or folder the format expects."""
-
-
 class CorruptFileError(DatasetError):
     """The file cannot be opened or decoded (truncated, wrong magic bytes, bad CRC...)."""
 

@@ -9,7 +9,8 @@ from pathlib import Path
 from geodt.core.atomic import check_folder_path
 from geodt.dataset.envs import DSRL_RELEASES
 from geodt.dataset.fetch import Progress, fetch_release, release_url
-from geodt.dataset.manifest import DatasetEntry, data_root, entry_for_file, upsert_entry
+from geodt.dataset.manifest import DatasetEntry, entry_for_file, upsert_entry
+from geodt.dataset.root import data_root
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import hashlib
 from collections.abc import Iterable, Mapping
 
 import numpy as np
+
 from geodt.dataset.model import COLUMN_NAMES, COLUMN_SPECS, Trajectories
 
 HASH_PREFIX = b"geodt-content-v1\n"

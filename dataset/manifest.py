@@ -12,13 +12,13 @@ missing files and (when verifying) content or byte hash mismatches.
 from __future__ import annotations
 
 import math
-import os
 import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import yaml
+
 from geodt.core.atomic import write_text_atomic
 from geodt.core.locks import file_lock
 from geodt.core.parsing import load_yaml
@@ -26,17 +26,11 @@ from geodt.dataset import io
 from geodt.dataset.envs import default_kappa
 from geodt.dataset.errors import HashMismatchError, ManifestError, ShapeError
 from geodt.dataset.hashing import file_sha256
+from geodt.dataset.root import DATA_ROOT_ENV, data_root
 
 MANIFEST_VERSION = 1
-DATA_ROOT_ENV = "GEODT_DATA"
-DEFAULT_DATA_ROOT = "data"
 TOP_LEVEL_KEYS = {"version", "name", "description", "datasets", "split", "prompt", "model",
                   "train", "data"}
-
-
-def data_root() -> Path:
-    """Where relative dataset paths live: `$GEODT_DATA`, else `./data`."""
-    return Path(os.environ.get(DATA_ROOT_ENV) or DEFAULT_DATA_ROOT)
 
 
 @dataclass

@@ -17,6 +17,7 @@ from importlib import metadata as importlib_metadata
 from typing import Any
 
 import numpy as np
+
 from geodt.core.errors import LimitError
 from geodt.core.parsing import load_json
 from geodt.dataset.envs import ACTION_HIGH, ACTION_LOW, parse_env_id, task_facts
@@ -126,7 +127,7 @@ class DatasetMeta:
 
     @classmethod
     def from_json(cls, text: str | bytes, path: str | None = None) -> DatasetMeta:
-        """Parse the metadata's JSON text (nesting bounded, see `dataset.parsing`)."""
+        """Parse the metadata's JSON text (nesting bounded, see `core.parsing`)."""
         data = load_json(text, path, "metadata", MetadataError)
         if not isinstance(data, dict):
             raise MetadataError(path, "metadata", "expected a JSON object")
@@ -347,6 +348,9 @@ EPISODE_FIELD_TYPES = ("bool", "int64", "float64", "str")
 _SUPPORTED = ("a per-episode field holds one bool, integer (int64), float (float64) or string "
               "per episode, all of one type")
 _INT64 = np.iinfo(np.int64)
+# The canonical dtype of each kind of episode_meta value (strings stay object arrays).
+_KIND_DTYPES: dict[str, np.dtype] = {"bool": BOOL, "int": np.dtype(np.int64),
+                                     "float": np.dtype(np.float64)}
 # What to do instead, for each kind of value no format carries alike.
 _HINTS = {
     "null": "mark a missing value another way: NaN for a float, an empty string, a flag field",
@@ -435,8 +439,7 @@ def _from_objects(name: str, values: np.ndarray, path: str | None) -> np.ndarray
         out[:] = texts
         return out
     caster = {"bool": bool, "int": int, "float": float}[kind]
-    return np.array([caster(v) for v in values], dtype={"bool": BOOL, "int": np.int64,
-                                                        "float": np.float64}[kind])
+    return np.array([caster(v) for v in values], dtype=_KIND_DTYPES[kind])
 
 
 def _from_numbers(name: str, values: np.ndarray, path: str | None) -> np.ndarray:

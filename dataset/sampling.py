@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+
 from geodt.dataset.model import Trajectories
 
 __all__ = [

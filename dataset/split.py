@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
 from geodt.core.atomic import write_text_atomic
 from geodt.core.parsing import load_json
 from geodt.dataset.errors import HashMismatchError, ManifestError

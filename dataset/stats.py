@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from geodt.core.errors import OptionError
 from geodt.dataset import io
 from geodt.dataset.envs import PAPER_TABLE4, ROBOTS, TASKS, default_kappa, parse_env_id

@@ -14,8 +14,10 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
+
 from geodt.core.errors import GeodtError
 from geodt.dataset import io
 from geodt.dataset.envs import binary_cost_task, task_facts
@@ -150,16 +152,12 @@ def _metadata_findings(summary: FileSummary) -> Iterator[Finding]:
                       f"{what}; the checks against the env's spaces and time limit are skipped")
 
 
-def _count(mask: np.ndarray) -> tuple[int, int | None]:
-    hits = np.flatnonzero(mask)
-    return len(hits), (int(hits[0]) if len(hits) else None)
-
-
 def _finding(level: str, check: str, key: str, message: str, mask: np.ndarray,
              offset: int) -> Iterator[Finding]:
-    count, first = _count(mask)
-    if count:
-        yield Finding(level, check, key, message, count, first + offset)
+    """One finding counting the steps `mask` marks, if any, with the first one's global index."""
+    hits = np.flatnonzero(mask)
+    if len(hits):
+        yield Finding(level, check, key, message, len(hits), int(hits[0]) + offset)
 
 
 def _chunk_findings(chunk: Trajectories, limits: _Limits, offset: int) -> Iterator[Finding]:
@@ -209,7 +207,9 @@ def _value_findings(cols: dict[str, np.ndarray], limits: _Limits,
                             f"step costs other than 0 or 1 on {limits.meta.env_id}",
                             (costs != 0) & (costs != 1) & (costs >= 0), offset)
     actions = cols["actions"]
-    outside = ((actions < limits.meta.action_low) | (actions > limits.meta.action_high)).any(axis=1)
+    # `any` over the rows of a 2-D array is an array (the stubs cannot tell it from a scalar).
+    outside = cast(np.ndarray, ((actions < limits.meta.action_low)
+                                | (actions > limits.meta.action_high)).any(axis=1))
     yield from _finding(WARNING, "action-bounds", "actions",
                         f"actions outside [{limits.meta.action_low}, {limits.meta.action_high}]",
                         outside, offset)

@@ -35,11 +35,14 @@ from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
 from typing import Any, TypeVar
 
+import gymnasium as gym
 import numpy as np
+
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.workers import environment, worker_threads
+from geodt.core.errors import OptionError
 
-__all__ = ["EnvGroup", "StepResult", "worker_count"]
+__all__ = ["EnvGroup", "StepResult", "action_bounds", "worker_count"]
 
 T = TypeVar("T")
 
@@ -102,6 +105,15 @@ def _serve(connection: Connection, env_id: str, count: int) -> None:
         connection.close()
 
 
+def action_bounds(env_id: str, space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest and highest action of `env_id`'s Box action space; another kind of space is
+    refused (rollouts clip continuous actions into these bounds)."""
+    if not isinstance(space, gym.spaces.Box):
+        raise OptionError(None, "env_id", f"{env_id}: its action space is a "
+                          f"{type(space).__name__}; evaluation needs a Box (continuous actions)")
+    return space.low, space.high
+
+
 def worker_count(n: int, workers: int) -> int:
     """How many worker processes `EnvGroup(env_id, n, workers)` starts: every block, this
     process's included, gets at least one env."""
@@ -128,11 +140,10 @@ class EnvGroup:
             self.envs = [ReproducibleEnv(env_id, seed=0) for _ in range(self.local)]
             for connection in self.connections:
                 self._receive(connection)  # the worker's envs are built
+            self.action_low, self.action_high = action_bounds(env_id, self.envs[0].action_space)
         except BaseException:
             self.close()
             raise
-        space = self.envs[0].action_space
-        self.action_low, self.action_high = space.low, space.high
 
     @property
     def workers(self) -> int:

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from geodt.dataset.stats import mean_std
 
 EPS = 1e-8
@@ -148,7 +149,7 @@ def lambda_sweep(rewards: PerTask, costs: PerTask, ref_rewards: PerTask | None =
         raise ValueError("lambda sweep: give both ref_rewards and ref_costs, or neither")
     points = []
     for lam in lams:
-        score = None if ref_rewards is None else tsrs(rewards, costs, ref_rewards, ref_costs,
-                                                      lam, eps)
+        score = None if ref_rewards is None or ref_costs is None \
+            else tsrs(rewards, costs, ref_rewards, ref_costs, lam, eps)
         points.append(LambdaPoint(float(lam), score, itbs(rewards, costs, lam)))
     return points

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+
 from geodt.evaluate.runner import LoadedRun, max_episode_cost
 
 __all__ = ["PROBE_FILE", "TaskProbe", "probe", "probe_result"]

@@ -30,10 +30,12 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from geodt.dataset.sampling import sample_prompts
 from geodt.evaluate.envgroup import EnvGroup
 from geodt.train.data import MultiTaskData, TaskData
 from geodt.train.memory import reuse_freed_memory
+from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch
 
 __all__ = ["EpisodeOutcome", "Job", "Policy", "Target", "job_seed", "make_envs", "rollout"]
@@ -78,16 +80,17 @@ class Policy:
     """A trained model as a batched actor: window and prompt arrays in, mean actions out (the
     model's `last_only` forward: only the last step's action is computed).
 
-    A model with `encode_prompt` (GeoDT) gets its prompt context computed once and reused for
-    as long as the prompt inputs it reads (`PROMPT_INPUTS`) come in unchanged, byte for byte:
-    an episode's prompt is fixed, so this skips the prompt's encoders on nearly every step (the
-    reused context is the one the same inputs gave, so the actions do not change).
+    A model that reuses its prompt's encoding (`Model.reuses_prompt`: GeoDT) gets its prompt
+    context computed once (`encode_prompt`) and reused for as long as the prompt inputs it reads
+    (`PROMPT_INPUTS`) come in unchanged, byte for byte: an episode's prompt is fixed, so this
+    skips the prompt's encoders on nearly every step (the reused context is the one the same
+    inputs gave, so the actions do not change).
     """
 
-    def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
+    def __init__(self, model: Model, device: torch.device) -> None:
         self.model = model.eval()
         self.device = device
-        self._encodes_prompt = hasattr(model, "encode_prompt")
+        self._encodes_prompt = model.reuses_prompt
         self._prompt_key: tuple | None = None
         self._prompt_context: Any = None
         reuse_freed_memory()

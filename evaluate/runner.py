@@ -33,9 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from geodt.core.atomic import check_folder_path, temporary_sibling, write_error, write_text_atomic
-from geodt.core.errors import GeodtError, RunFolderError
-from geodt.dataset.errors import NotAFileError
+from geodt.core.errors import GeodtError, NotAFileError, RunFolderError
+from geodt.core.parsing import parse_lo_hi_n
 from geodt.dataset.stats import mean_std, plus_minus
 from geodt.evaluate.metrics import is_safe, normalized_cost, normalized_reward
 from geodt.evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
@@ -240,8 +241,9 @@ def episode_record(task: TaskData, outcome: EpisodeOutcome) -> dict[str, Any]:
 
 def summarize(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Mean and std of the per-episode values, and whether the mean is safe."""
-    out = {key: summary([e[key] for e in episodes])
-           for key in ("return", "cost", "normalized_reward", "normalized_cost")}
+    out: dict[str, Any] = {key: summary([e[key] for e in episodes])
+                           for key in ("return", "cost", "normalized_reward",
+                                       "normalized_cost")}
     out["safe"] = bool(is_safe(out["normalized_cost"]["mean"]))
     return out
 
@@ -350,17 +352,10 @@ def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
 
 def parse_sweep(text: str) -> np.ndarray:
     """`LO:HI:N` -> N evenly spaced target costs from LO to HI."""
-    parts = text.split(":")
     try:
-        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
-        if len(parts) != 3:
-            raise ValueError
-    except (ValueError, IndexError):
-        raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected LO:HI:N, e.g. "
-                             "0:40:20") from None
-    if not (math.isfinite(lo) and math.isfinite(hi)) or lo < 0 or hi <= lo or n < 2:
-        raise EvalInputError(None, "--sweep-costs", f"{text!r}; expected 0 <= LO < HI and "
-                             "N >= 2")
+        lo, hi, n = parse_lo_hi_n(text)
+    except ValueError as exc:
+        raise EvalInputError(None, "--sweep-costs", f"{text!r}; {exc}") from None
     return np.linspace(lo, hi, n)
 
 
@@ -426,7 +421,7 @@ def write_json(path: Path, result: dict[str, Any]) -> Path:
 
 
 def write_sweep(result: dict[str, Any], folder: Path) -> Path:
-    """`sweep.json` in `folder` (`report.build.plot_task_sweeps` draws it)."""
+    """`sweep.json` in `folder` (`report.figures.plot_task_sweeps` draws it)."""
     return write_json(folder / SWEEP_FILE, result)
 
 

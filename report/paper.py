@@ -1,6 +1,6 @@
 """The paper's own numbers for Tables 1-3, so `geodt report --paper` prints them beside ours.
 
-Labels are the report's method labels (`report.build.method_label`); the paper's "BCQL" is our
+Labels are the report's method labels (`report.labels.method_label`); the paper's "BCQL" is our
 "BCQ-L". Only the methods the toolkit trains are kept (the paper's Table 1 also lists LSPC,
 SoftMod, FISOR and O3SRL). The paper reports no TSRS or ITBS values as numbers, only as
 figures (its Figures 2 and 5).

@@ -42,7 +42,7 @@ methods:
   geodt: {model: geodt}
   cdt: {model: cdt}
   pdt: {model: pdt}                # Prompt-DT
-  # Table 2: GeoDT without one of its parts (report/build.py labels them from these settings)
+  # Table 2: GeoDT without one of its parts (report/labels.py labels them from these settings)
   geodt-no-feasibility: {model: geodt, overrides: [model.feasibility_weighting=false]}
   geodt-no-prototype: {model: geodt, overrides: [model.prototypes=0]}
   geodt-no-decomposition: {model: geodt, overrides: [model.decomposition=false]}

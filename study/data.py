@@ -16,7 +16,7 @@ from typing import Any
 from geodt.dataset.manifest import DatasetEntry, Manifest, save_manifest, verify_entry
 from geodt.dataset.stats import compute_stats, render
 from geodt.dataset.validate import validate_file
-from geodt.study.plan import Piece
+from geodt.study.piece import Piece
 from geodt.study.spec import StudyError
 
 

@@ -20,6 +20,7 @@ from typing import Any
 
 from geodt.collect.sweep import usable_cores
 from geodt.collect.workers import environment
+from geodt.study.kinds import kind_of
 from geodt.study.pieces import PieceResult, RunContext, execute
 from geodt.study.plan import STALE, Piece, Plan, make_plan
 from geodt.study.spec import Study, StudyError
@@ -164,8 +165,8 @@ class RayLauncher:
         self.ray = ray
         self.started = not ray.is_initialized()
         if self.started:
-            local = {} if os.environ.get("RAY_ADDRESS") else {"num_cpus": jobs}
-            ray.init(include_dashboard=False, log_to_driver=False, **local)
+            num_cpus = None if os.environ.get("RAY_ADDRESS") else jobs  # None: the cluster's
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
         self.cpus = study.resources.cpus
         self.train_gpus = train_gpus(study.resources.train_gpus, ray)
         self.task = ray.remote(execute)
@@ -175,7 +176,7 @@ class RayLauncher:
         refs = []
         for piece in pieces:
             announce(piece, say, False)
-            gpus = self.train_gpus if piece.kind == "train" else 0
+            gpus = self.train_gpus if kind_of(piece).gpus else 0
             refs.append(self.task.options(num_cpus=self.cpus, num_gpus=gpus).remote(piece, ctx))
         results = []
         try:

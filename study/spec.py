@@ -15,22 +15,13 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from geodt.collect.defaults import (
-    COST_MEASURES,
-    DEFAULT_ENVS,
-    DEFAULT_N_STEPS,
-    DEFAULT_STEPS,
-    DEFAULT_WARMUP,
-    LAGRANGIANS,
-)
+from geodt.collect.config import CollectSettings
 from geodt.core.errors import GeodtError
-from geodt.core.parsing import load_yaml
-from geodt.train.config import TRAINER_DEFAULTS
+from geodt.core.parsing import load_yaml, parse_interval, parse_lo_hi_n, split_override
 
 STUDY_VERSION = 1
 # Names that become folder names (study, family, method): no separators, no `=`.
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-MODELS = tuple(TRAINER_DEFAULTS)  # every model `geodt train` knows
 REPORT_FORMATS = ("markdown", "latex", "both")
 # Settings a study sets itself, never through overrides: the model by `model`, the seed by `seeds`.
 OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
@@ -41,48 +32,12 @@ class StudyError(GeodtError):
 
 
 @dataclass(frozen=True)
-class CollectSettings:
-    """How `geodt collect` makes each pending collectable dataset of a family."""
-
-    thresholds: list[float] | None = None  # None: the collector's per-task defaults
-    steps: int = DEFAULT_STEPS
-    seed: int = 0  # first seed
-    seeds: int = 1  # seeds per threshold: seed, seed + 1, ...
-    envs: int = DEFAULT_ENVS
-    jobs: int | None = None
-    n_steps: int = DEFAULT_N_STEPS
-    warmup: float = DEFAULT_WARMUP
-    grid_filter: bool = True
-    lagrangian: str = LAGRANGIANS[0]
-    cost_measure: str = COST_MEASURES[0]
-
-    def checks(self) -> list[tuple[bool, str, str]]:
-        """(ok, key, what is expected) for each value check."""
-        return [
-            (self.thresholds is None or (len(self.thresholds) > 0 and all(
-                math.isfinite(t) and t >= 0 for t in self.thresholds)), "thresholds",
-             "expected a non-empty list of finite numbers >= 0"),
-            (self.thresholds is None or len(set(self.thresholds)) == len(self.thresholds),
-             "thresholds", "each threshold may appear once"),
-            (self.steps >= 1, "steps", "expected an integer >= 1"),
-            (self.envs >= 1, "envs", "expected an integer >= 1"),
-            (self.jobs is None or self.jobs >= 1, "jobs", "expected an integer >= 1 or null"),
-            (self.n_steps >= 1, "n_steps", "expected an integer >= 1"),
-            (0 <= self.warmup < 1, "warmup", "expected a share of the steps in [0, 1)"),
-            (self.lagrangian in LAGRANGIANS, "lagrangian",
-             f"expected one of {', '.join(LAGRANGIANS)}"),
-            (self.cost_measure in COST_MEASURES, "cost_measure",
-             f"expected one of {', '.join(COST_MEASURES)}"),
-            (self.seed >= 0, "seed", "expected an integer >= 0"),
-            (self.seeds >= 1, "seeds", "expected an integer >= 1"),
-        ]
-
-
-@dataclass(frozen=True)
 class Family:
     """One dataset manifest (one robot family) and how to produce its pending datasets."""
 
     manifest: Path
+    # Every `geodt collect` option by its field name, but the dataset and where it is written
+    # (`CollectConfig`'s own fields), which the plan sets for each pending dataset.
     collect: CollectSettings = field(default_factory=CollectSettings)
     ids: list[str] | None = None  # the manifest's datasets this family trains on; None: all
     name: str = ""
@@ -105,6 +60,8 @@ class Method:
 
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
+        from geodt.train.models import MODELS  # every model `geodt train` knows
+
         return [(self.model in MODELS, "model", f"expected one of {', '.join(MODELS)}"),
                 *_seed_checks(_or_any(self.seeds), "seeds")]
 
@@ -348,12 +305,11 @@ def _or_any(seeds: list[int] | None) -> list[int]:
 
 
 def _sweep_ok(text: str) -> bool:
-    parts = text.split(":")
     try:
-        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
-    except (ValueError, IndexError):
+        parse_lo_hi_n(text)
+    except ValueError:
         return False
-    return len(parts) == 3 and math.isfinite(hi) and 0 <= lo < hi and n >= 2
+    return True
 
 
 def _refuse_unknown(raw: dict, allowed: Any, where: str, path: Path) -> None:
@@ -374,12 +330,13 @@ def _overrides(raw: Any, where: str, path: Path) -> list[str]:
     """A list of `section.key=value` strings, as `geodt train --set` takes them."""
     items = _value(list[str], raw, where, path)
     for i, item in enumerate(items):
-        key, sep, _ = item.partition("=")
-        if not sep or "." not in key or not key.strip():
-            raise StudyError(path, f"{where}[{i}]", f"{item!r}; expected section.key=value")
-        if key.strip() in OWN_SETTINGS:
-            raise StudyError(path, f"{where}[{i}]", f"{item!r}; the study sets {key.strip()} "
-                             f"through `{OWN_SETTINGS[key.strip()]}`")
+        try:
+            key, _ = split_override(item)
+        except ValueError as exc:
+            raise StudyError(path, f"{where}[{i}]", str(exc)) from None
+        if key in OWN_SETTINGS:
+            raise StudyError(path, f"{where}[{i}]", f"{item!r}; the study sets {key} "
+                             f"through `{OWN_SETTINGS[key]}`")
     return items
 
 
@@ -409,11 +366,28 @@ def _value(kind: Any, value: Any, where: str, path: Path) -> Any:
             raise StudyError(path, where, f"expected a list, got {_shown(value)}")
         (item,) = typing.get_args(kind)
         return [_value(item, v, f"{where}[{i}]", path) for i, v in enumerate(value)]
+    if origin is tuple:
+        return _pair(value, where, path)
     if isinstance(kind, type) and hasattr(kind, "__dataclass_fields__"):
         return _section(kind, value, where, path)
     if kind is Path:
         return Path(_value(str, value, where, path))
     return _scalar(kind, value, where, path)
+
+
+def _pair(value: Any, where: str, path: Path) -> tuple[float, float]:
+    """A `START:END` pair (`tuple[float, float]`): the text the command line takes, or a list
+    of two numbers."""
+    if isinstance(value, str):
+        try:
+            return parse_interval(value)
+        except ValueError as exc:
+            raise StudyError(path, where, f"{value!r}; {exc}") from None
+    if not isinstance(value, list) or len(value) != 2:
+        raise StudyError(path, where, f"expected START:END or a list of two numbers, got "
+                         f"{_shown(value)}")
+    start, end = (_value(float, v, f"{where}[{i}]", path) for i, v in enumerate(value))
+    return start, end
 
 
 def _scalar(kind: type, value: Any, where: str, path: Path) -> Any:

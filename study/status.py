@@ -13,14 +13,16 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from geodt.study.plan import DONE, RUNNING, Piece, Plan
+from geodt.study.kinds import KINDS
+from geodt.study.piece import DONE, RUNNING, Piece
+from geodt.study.plan import Plan
 from geodt.study.records import read_json
 
-# Work units per second of each kind (see the module docstring): collect env steps, train
-# samples (steps x batch size), eval and sweep episodes, data datasets, report runs.
+# Work units per second of each kind (see the module docstring), from the table of kinds:
+# collect env steps, train samples (steps x batch size), eval and sweep episodes, data
+# datasets, report runs.
 BUILT_IN_RATES: dict[str, float] = {
-    "collect": 90.0, "data": 2.0, "train": 60.0, "eval": 0.15, "sweep": 0.25, "report": 0.3,
-}
+    kind.name: kind.rate for kind in KINDS.values() if kind.rate is not None}
 
 
 @dataclass

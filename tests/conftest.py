@@ -1,17 +1,32 @@
-"""Shared test data: a few short episodes recorded from real Bullet envs, once per session."""
+"""Shared test data: a few short episodes recorded from real Bullet envs, once per session.
+
+Also the fixtures and helpers that several test modules use: tiny training runs on two Car
+tasks, synthetic episodes that encode their flat step index, fake `geodt eval` results, a
+local HTTP server (tests/http_server.py) and acting as an unprivileged user.
+"""
 
 from __future__ import annotations
 
+import csv
+import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
 import pytest
+import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
-from geodt.dataset.model import Trajectories
-from typer.testing import CliRunner
+from geodt.dataset.manifest import entry_for_file, upsert_entry
+from geodt.dataset.model import DatasetMeta, Trajectories
+from tests.http_server import Served, local_server
 
 
 @pytest.fixture(scope="session")
@@ -61,3 +76,176 @@ def one_error_line(result, *fragments: str) -> None:
 def cli_error(args: list, *fragments: str) -> None:
     """Run `geodt ARGS` and check it with `one_error_line`."""
     one_error_line(CliRunner().invoke(app, [str(a) for a in args]), *fragments)
+
+
+# --- training on two real Car tasks ---------------------------------------------------------------
+
+TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0}
+
+
+@pytest.fixture(scope="module")
+def car_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two Car tasks with different state sizes (Run 7, Circle 8), 4 episodes each."""
+    folder = tmp_path_factory.mktemp("car")
+    files = {}
+    for env_id in ("SafetyCarRun-v0", "SafetyCarCircle-v0"):
+        path = folder / f"{env_id}.hdf5"
+        io.write(path, record_random_episodes(env_id, 4, seed=1))
+        files[env_id] = path
+    return files
+
+
+def make_manifest(folder: Path, files: dict[str, Path], **sections) -> Path:
+    """`folder/car.yaml` registering `files` (env id -> file), with `sections` added."""
+    manifest = folder / "car.yaml"
+    for env_id, path in files.items():
+        upsert_entry(manifest, entry_for_file(path, env_id.removeprefix("Safety").lower()))
+    raw = yaml.safe_load(manifest.read_text())
+    raw.update(sections)
+    manifest.write_text(yaml.safe_dump(raw))
+    return manifest
+
+
+def tiny_sections(model: str = "geodt", steps: int = 40, **train) -> dict:
+    """Manifest sections of a tiny, fast run of `model`; `train` overrides train settings."""
+    return {"model": {"name": model, **TINY_MODEL},
+            "train": {"steps": steps, "batch_size": 16, "log_every": 10, "eval_every": 20,
+                      "checkpoint_every": 10, "warmup_steps": 5, "learning_rate": 1e-3,
+                      **train},
+            "prompt": {"length": 5}}
+
+
+def csv_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a CSV log, each a dict by column name."""
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+# --- synthetic episodes whose states encode their flat step index ---------------------------------
+
+OBS, ACT = 3, 2
+LENGTHS = (3, 25, 8)
+# Episode 0 ends terminal, episode 1 in a timeout, episode 2 terminal.
+FLAGS = ("terminal", "timeout", "terminal")
+
+
+def make_data(lengths=LENGTHS, flags=FLAGS) -> Trajectories:
+    """Observation i is (i+1) + (0, .25, .5): the flat index can be read back from any state.
+
+    next_observations are the negated encoding, so the source of a next state is visible.
+    Rewards are the step index within the episode, costs 1 on every third flat step.
+    """
+    n = sum(lengths)
+    flat = np.arange(n)
+    obs = (flat[:, None] + 1 + np.array([0.0, 0.25, 0.5])).astype(np.float32)
+    terminals = np.zeros(n, dtype=bool)
+    timeouts = np.zeros(n, dtype=bool)
+    ends = np.cumsum(lengths) - 1
+    for end, flag in zip(ends, flags, strict=True):
+        if flag == "terminal":
+            terminals[end] = True
+        elif flag == "timeout":
+            timeouts[end] = True
+    steps = np.concatenate([np.arange(length) for length in lengths])
+    columns = {
+        "observations": obs,
+        "next_observations": -obs,
+        "actions": (flat[:, None] + 1 + np.array([0.0, 0.5])).astype(np.float32),
+        "rewards": steps.astype(np.float32),
+        "costs": (flat % 3 == 0).astype(np.float32),
+        "terminals": terminals,
+        "timeouts": timeouts,
+    }
+    return Trajectories(columns, DatasetMeta(obs_dim=OBS, act_dim=ACT))
+
+
+def flat_index(states: np.ndarray) -> np.ndarray:
+    """Recover the flat step index from encoded states (-1 on zero padding)."""
+    return np.rint(states[..., 0]).astype(np.int64) - 1
+
+
+def reference_to_go(values: np.ndarray, lengths) -> np.ndarray:
+    """Sums to go within each episode, by a plain loop: what `to_go` must match."""
+    out = np.zeros(len(values))
+    start = 0
+    for length in lengths:
+        for t in range(start, start + length):
+            out[t] = sum(float(v) for v in values[t:start + length])
+        start += length
+    return out
+
+
+# --- fake `geodt eval` results --------------------------------------------------------------------
+
+REWARD_SPREAD, COST_SPREAD = 0.02, 0.1  # population std of the two episodes written per task
+
+# Normalized (reward, cost) per task of the fake GeoDT runs: multi-task, and single-task references.
+GEODT_CAR = {("car", "run"): (0.95, 0.77), ("car", "circle"): (0.73, 0.61)}
+GEODT_REFS = {("car", "run"): (0.95, 0.71), ("car", "circle"): (0.74, 0.77)}
+
+
+def env_id(robot: str, task: str) -> str:
+    """The env id of a robot's task, e.g. SafetyCarRun-v0."""
+    return f"Safety{robot.capitalize()}{task.capitalize()}-v0"
+
+
+def task_entry(robot: str, task: str, reward: float, cost: float) -> dict[str, Any]:
+    """One task of a `geodt-eval/1` file; two episodes spread around the given means."""
+    episodes = [{"seed": 0, "return": 0.0, "cost": 0.0, "length": 200,
+                 "normalized_reward": reward + sign * REWARD_SPREAD,
+                 "normalized_cost": cost + sign * COST_SPREAD} for sign in (-1, 1)]
+    kappa = 1.0 if task == "gather" else 10.0
+    return {"robot": robot, "task": task, "target_return": 574.6, "target_cost": kappa,
+            "kappa": kappa, "r_min": 0.0, "r_max": 1.0, "episodes": episodes,
+            "return": {"mean": reward, "std": REWARD_SPREAD},
+            "cost": {"mean": cost * kappa, "std": COST_SPREAD * kappa},
+            "normalized_reward": {"mean": reward, "std": REWARD_SPREAD},
+            "normalized_cost": {"mean": cost, "std": COST_SPREAD}, "safe": cost <= 1}
+
+
+def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str], tuple],
+               seed: int = 0, **settings: Any) -> Path:
+    """Write RUN_DIR/eval/eval.json as `geodt eval` does; returns the run folder."""
+    run_dir = root / name
+    tasks = {env_id(*key): task_entry(*key, *value) for key, value in results.items()}
+    data = {"schema": "geodt-eval/1", "run": str(run_dir), "model": model,
+            "model_settings": {"prototypes": 8, "feasibility_weighting": True,
+                               "decomposition": True, "lambda_geo": 1.0, "lambda_bal": 0.0,
+                               **settings} if model == "geodt" else {},
+            "train_seed": seed, "tasks_trained": list(tasks), "seeds": [0],
+            "episodes_per_seed": 2, "tasks": tasks, "average": {}}
+    (run_dir / "eval").mkdir(parents=True)
+    (run_dir / "eval" / "eval.json").write_text(json.dumps(data))
+    return run_dir
+
+
+# --- users and the network ------------------------------------------------------------------------
+
+@contextmanager
+def unprivileged() -> Iterator[None]:
+    """Act as user `nobody` when running as root (root writes into read-only folders)."""
+    if os.geteuid() != 0:
+        yield
+        return
+    os.seteuid(65534)
+    try:
+        yield
+    finally:
+        os.seteuid(0)
+
+
+@pytest.fixture(autouse=True)
+def _no_proxy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No test inherits a proxy, a data mirror or a hub endpoint from the shell."""
+    for name in ("http_proxy", "HTTP_PROXY", "https_proxy", "HTTPS_PROXY", "all_proxy",
+                 "ALL_PROXY"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.delenv("GEODT_DSRL_URL", raising=False)
+    monkeypatch.delenv("HF_ENDPOINT", raising=False)
+
+
+@pytest.fixture
+def served() -> Iterator[Served]:
+    """A local HTTP server (tests/http_server.py) serving random bytes, for one test."""
+    with local_server() as server:
+        yield server

@@ -12,8 +12,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pyarrow.parquet as pq
-from geodt.dataset.formats.mcap import METADATA_NAME, record_crc
 from mcap.writer import Writer
+
+from geodt.dataset.formats.mcap import METADATA_NAME, record_crc
 
 # The DSRL layout: the seven keys at the root of the file.
 DSRL_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals",

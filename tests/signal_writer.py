@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
 from geodt.core.signals import sigterm_as_interrupt
 from geodt.dataset import io
 from geodt.dataset.model import DatasetMeta, Trajectories

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from geodt.dataset import augment, io
 from geodt.dataset.augment import RelabelSettings, grid_filter, pareto_front, relabel
 from geodt.dataset.errors import ManifestError
@@ -14,10 +15,7 @@ from geodt.dataset.model import Trajectories
 from geodt.dataset.sampling import EpisodeTable, cost_weights, sample_prompts, sample_windows
 from geodt.train.config import DataConfig, resolve
 from geodt.train.data import MultiTaskData
-
-from tests.conftest import cli_error
-
-from .test_sampling import LENGTHS, flat_index, make_data, reference_to_go
+from tests.conftest import LENGTHS, cli_error, flat_index, make_data, reference_to_go
 
 
 def test_pareto_front_by_hand() -> None:

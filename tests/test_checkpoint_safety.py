@@ -11,21 +11,19 @@ import re
 import shutil
 from pathlib import Path
 
-import geodt.collect.job as job
 import numpy as np
 import pytest
 import torch
+from typer.testing import CliRunner
+
+import geodt.collect.job as job
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.train.checkpoint import check_plain, load_plain, read_checkpoint, save_checkpoint
 from geodt.train.seeding import restore_rng_state, rng_state
-from geodt.train.trainer import train
-from typer.testing import CliRunner
-
-from tests.conftest import cli_error, one_error_line
-
-from .test_train import make_manifest, tiny_sections
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import cli_error, make_manifest, one_error_line, tiny_sections
 
 CAR_RUN = "SafetyCarRun-v0"
 REFUSED = "refused without being unpickled"
@@ -59,7 +57,7 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     io.write(data, record_random_episodes(CAR_RUN, 2, seed=4))
     manifest = make_manifest(folder, {CAR_RUN: data}, **tiny_sections(
         steps=4, checkpoint_every=2, eval_every=2, log_every=2))
-    train(manifest, [], out=folder / "run")
+    train_with_overrides(manifest, [], out=folder / "run")
     return manifest, folder / "run"
 
 

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.dataset import io
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.model import Trajectories
-from typer.testing import CliRunner
-
 from tests.conftest import copy_columns, one_error_line, write_raw_hdf5
 
 runner = CliRunner()

@@ -11,22 +11,26 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-import geodt.evaluate.runner  # noqa: F401 (imported before a test drops privileges)
-import geodt.report.build  # noqa: F401
 import pytest
 import torch
 import yaml
+from typer.testing import CliRunner
+
+import geodt.evaluate.runner  # noqa: F401 (imported before a test drops privileges)
+import geodt.report.build  # noqa: F401
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
-from geodt.train.trainer import train
-from typer.testing import CliRunner
-
-from tests.conftest import cli_error, one_error_line
-from tests.test_hostile import unprivileged
-from tests.test_report import GEODT_CAR, write_eval
-
-from .test_train import make_manifest, tiny_sections
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import (
+    GEODT_CAR,
+    cli_error,
+    make_manifest,
+    one_error_line,
+    tiny_sections,
+    unprivileged,
+    write_eval,
+)
 
 CAR_RUN = "SafetyCarRun-v0"
 ODD_NAME = "run-:fire:-[bold]x"  # an emoji code and a markup tag in a path
@@ -57,7 +61,7 @@ def tiny_run(shared: Path) -> tuple[Path, Path]:
     io.write(data, record_random_episodes(CAR_RUN, 2, seed=5))
     manifest = make_manifest(shared, {CAR_RUN: data}, **tiny_sections(
         steps=2, checkpoint_every=2, eval_every=2, log_every=2))
-    train(manifest, [], out=shared / ODD_NAME)
+    train_with_overrides(manifest, [], out=shared / ODD_NAME)
     for item in shared.rglob("*"):
         item.chmod(0o755 if item.is_dir() else 0o644)
     return manifest, shared / ODD_NAME

@@ -17,17 +17,17 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
 from geodt.collect.random_policy import record_random_episodes
 from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep
 from geodt.collect.workers import THREAD_VARIABLES, collector_environment
-from geodt.core.errors import RunFolderError
+from geodt.core.errors import OptionError, RunFolderError
 from geodt.dataset import io
 from geodt.dataset.model import concatenate
 from geodt.dataset.validate import validate_file
-from typer.testing import CliRunner
-
 from tests.conftest import one_error_line
 from tests.processes import live_members
 
@@ -497,8 +497,9 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
 
 
 def test_eta_counts_only_the_steps_done_since_the_start() -> None:
-    from geodt.collect.progress import EtaColumn, SweepProgress, eta_seconds
     from rich.console import Console
+
+    from geodt.collect.progress import EtaColumn, SweepProgress, eta_seconds
 
     # A resumed run had 500 of 1000 steps; 100 more took 10 s: 400 left at 10 steps/s.
     assert eta_seconds(600, 1000, 500, 10.0) == pytest.approx(40.0)
@@ -527,3 +528,95 @@ def test_default_jobs_are_one_per_core_with_one_thread_each(
     planned = sweep.plan_jobs(spec)
     assert spec.workers(len(planned)) == workers
     assert {job.torch_threads for job in planned} == {threads}
+
+
+def test_run_ids_keep_their_form_and_distinct_thresholds_never_share_one() -> None:
+    """Ordinary thresholds keep the ids of existing run folders (`limit-10-seed-0`); two
+    thresholds that `:g` writes alike get ids of their own, and so do their labels."""
+    import geodt.collect.sweep as sweep
+
+    spec = SweepSpec(robot="ball", task="run", out=Path("unused"),
+                     thresholds=[10, 40, 2.5, 0.25, 1e-7, 10.0000001, 10.0000002])
+    assert [job.run_id for job in sweep.plan_jobs(spec)] == [
+        "limit-10-seed-0", "limit-40-seed-0", "limit-2.5-seed-0", "limit-0.25-seed-0",
+        "limit-1e-07-seed-0", "limit-10.0000001-seed-0", "limit-10.0000002-seed-0"]
+    assert sweep.plan_jobs(spec)[-1].label() == "SafetyBallRun-v0 limit 10.0000002 seed 0"
+    scheduled = SweepSpec(robot="ball", task="run", out=Path("unused"), schedule=(5.0, 100.0),
+                          seeds=[0, 1])
+    assert [job.run_id for job in sweep.plan_jobs(scheduled)] == [
+        "schedule-5-100-seed-0", "schedule-5-100-seed-1"]
+    assert sweep.plan_jobs(scheduled)[0].label() == "SafetyBallRun-v0 limit 5->100 seed 0"
+
+
+def test_the_summary_groups_episodes_by_their_recorded_threshold(tmp_path: Path) -> None:
+    """Rows follow the threshold each episode recorded, not its run id (here one id for all),
+    in the order they first appear; a scheduled sweep is one row."""
+    from geodt.collect.sweep import summarize_by_threshold
+    from geodt.dataset.model import Trajectories
+
+    data = record_random_episodes("SafetyBallRun-v0", 4, seed=0)
+    recorded = {"run_id": np.array(["limit-10-seed-0"] * 4, dtype=object),
+                "cost_threshold": np.array([10.0000001, 10.0000002, 10.0000001, 2.5])}
+    path = tmp_path / "merged.hdf5"
+    io.write(path, Trajectories(data.columns, data.meta, {**data.episode_meta, **recorded}))
+    rows = summarize_by_threshold(path)
+    assert [row[:2] for row in rows] == [("10.0000001", "2"), ("10.0000002", "1"), ("2.5", "1")]
+    assert [row[:2] for row in summarize_by_threshold(path, (5.0, 100.0))] == [("5->100", "4")]
+
+
+def test_the_config_checks_a_sweep_spec_as_the_command_line_does() -> None:
+    """`SweepSpec.check` is the config's: a spec made from a config reads back as it, and a
+    bad value in either is refused with the same message."""
+    from geodt.collect.config import CollectConfig, CollectSettings
+
+    config = CollectConfig("ball", "run", CollectSettings(
+        thresholds=[5.0], seed=3, seeds=2, envs=2, n_steps=64, cost_window=8, lambda_max=2.0,
+        grid_filter=True, uniform_grid=True, jobs=1), out=Path("o"), manifest=Path("m.yaml"))
+    spec = SweepSpec.from_config(config)
+    assert spec.seeds == [3, 4] and spec.grid_filter == GridFilter(split_at_kappa=False)
+    assert (spec.ppo.n_steps, spec.ppo.cost_window, spec.ppo.lambda_max) == (64, 8, 2.0)
+    assert spec.options() == config
+    bad = replace(config, settings=replace(config.settings, seed=2**32 - 1))
+    with pytest.raises(ValueError, match=r"--seed 4294967295 \(seeds 4294967295..4294967296"
+                                         r"\); expected seeds in 0..4294967295"):
+        SweepSpec.from_config(bad).check()
+    with pytest.raises(ValueError, match="--seeds: no seeds"):
+        replace(spec, seeds=[]).check()
+
+
+def test_the_default_sweep_folder_is_under_the_data_root(monkeypatch: pytest.MonkeyPatch,
+                                                         tmp_path: Path) -> None:
+    from geodt.collect.config import CollectConfig
+
+    monkeypatch.setenv("GEODT_DATA", str(tmp_path))
+    assert CollectConfig("ball", "run").folder() == tmp_path / "collect" / "ball-run"
+    monkeypatch.delenv("GEODT_DATA")
+    assert CollectConfig("car", "circle").folder() == Path("data/collect/car-circle")
+    assert CollectConfig("car", "circle", out=Path("o")).folder() == Path("o")
+
+
+def test_a_job_limits_its_cost_by_its_threshold_or_its_schedule() -> None:
+    job = JobSpec("limit-5-seed-0", "SafetyBallRun-v0", 0, 100, "runs/x", threshold=5.0)
+    assert (job.cost_limit(), job.label()) == (5.0, "SafetyBallRun-v0 limit 5 seed 0")
+    scheduled = replace(job, threshold=None, schedule=(5.0, 100.0))
+    limit = scheduled.cost_limit()
+    assert callable(limit) and (limit(0.0), limit(0.5), limit(1.0)) == (5.0, 52.5, 100.0)
+    assert scheduled.label() == "SafetyBallRun-v0 limit 5->100 seed 0"
+    neither = replace(job, threshold=None)
+    for read in (neither.cost_limit, neither.label):
+        with pytest.raises(OptionError) as caught:
+            read()
+        assert str(caught.value) == ("threshold: run limit-5-seed-0 has neither a threshold nor "
+                                     "a schedule; expected one")
+
+
+def test_flat_size_counts_the_numbers_of_an_array_space() -> None:
+    from gymnasium import spaces
+
+    from geodt.collect.envs import flat_size
+
+    assert flat_size(spaces.Box(-1, 1, shape=(3, 4))) == 12
+    assert flat_size(spaces.Box(-1, 1, shape=(7,))) == 7
+    with pytest.raises(OptionError, match="space: a Dict has no shape; expected a space of "
+                                          "arrays"):
+        flat_size(spaces.Dict({"a": spaces.Discrete(2)}))

@@ -7,12 +7,14 @@ from pathlib import Path
 
 import pytest
 import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
+from geodt.core.parsing import split_override
 from geodt.dataset.errors import ManifestError
 from geodt.dataset.manifest import parse_manifest
 from geodt.train.config import resolve
 from geodt.train.trainer import load_config
-from typer.testing import CliRunner
 
 MANIFESTS = sorted(Path(__file__).resolve().parent.parent.joinpath("manifests").glob("*.yaml"))
 
@@ -76,6 +78,33 @@ def test_cdt_takes_no_prompt_and_limits_hold_at_their_bounds() -> None:
 def test_malformed_overrides_are_refused(item: str) -> None:
     with pytest.raises(ManifestError, match=r"--set|model\.name"):
         resolve({}, item.split())
+
+
+@pytest.mark.parametrize("item,key,reason", [
+    ("=3", "--set", "'=3'; expected section.key=value"),
+    ("train.steps", "--set", "'train.steps'; expected section.key=value"),
+    # a key without a section reaches the settings, which name it
+    ("steps=3", "steps", "unknown setting; known: split, prompt, model, train, data"),
+])
+def test_set_items_are_refused_with_their_messages(item: str, key: str, reason: str) -> None:
+    assert refused({}, [item], key) == reason
+
+
+@pytest.mark.parametrize("item,dotted,expected", [
+    (" train.steps =5", True, ("train.steps", "5")), ("model=x", False, ("model", "x")),
+    ("a.b=c=d", True, ("a.b", "c=d")),
+    ("model=x", True, "'model=x'; expected section.key=value"),
+    ("=x", False, "'=x'; expected section.key=value"),
+    ("train.steps", False, "'train.steps'; expected section.key=value"),
+])
+def test_split_override_with_and_without_a_section(item: str, dotted: bool,
+                                                   expected: tuple | str) -> None:
+    if isinstance(expected, tuple):
+        assert split_override(item, dotted) == expected
+        return
+    with pytest.raises(ValueError) as caught:
+        split_override(item, dotted)
+    assert str(caught.value) == expected
 
 
 @pytest.mark.parametrize("manifest", MANIFESTS, ids=[m.name for m in MANIFESTS])

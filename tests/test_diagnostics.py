@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from geodt.dataset.errors import MetadataError
 from geodt.train.diagnostics import (
     average_last,
@@ -17,9 +18,8 @@ from geodt.train.diagnostics import (
     task_gradients,
 )
 from geodt.train.models import GeoDTConfig, build_model, random_batch
-from geodt.train.trainer import train
-
-from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import make_manifest, tiny_sections
 
 
 def test_gradient_conflict_by_hand() -> None:
@@ -55,12 +55,12 @@ def test_one_batch_twice_gives_cosine_one_in_eval_mode() -> None:
     assert float(torch.nn.functional.cosine_similarity(*noisy, dim=0)) < 0.99
 
 
-def test_two_identical_tasks_agree_exactly(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_two_identical_tasks_agree_exactly(tmp_path: Path, car_files) -> None:
     run = car_files["SafetyCarRun-v0"]
     sections = tiny_sections(steps=10, gradient_diagnostic=True, diagnostic_every=5)
     sections["model"]["dropout"] = 0.1
     manifest = make_manifest(tmp_path, {"SafetyCarRun-v0": run, "copy": run}, **sections)
-    train(manifest, [], out=tmp_path / "diag")
+    train_with_overrides(manifest, [], out=tmp_path / "diag")
     rows = read_gradient_log(tmp_path / "diag" / "gradients.csv")
     assert [r["step"] for r in rows] == [5, 10]
     for row in rows:
@@ -68,10 +68,10 @@ def test_two_identical_tasks_agree_exactly(tmp_path: Path, car_files) -> None:  
         assert row["negative_pair_ratio"] == 0.0 and row["grad_norm_mean"] > 0
 
 
-def test_gradient_diagnostic_is_logged(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_gradient_diagnostic_is_logged(tmp_path: Path, car_files) -> None:
     sections = tiny_sections(steps=10, gradient_diagnostic=True, diagnostic_every=5)
     manifest = make_manifest(tmp_path, car_files, **sections)
-    train(manifest, [], out=tmp_path / "diag")
+    train_with_overrides(manifest, [], out=tmp_path / "diag")
     text = (tmp_path / "diag" / "gradients.csv").read_text().splitlines()
     assert text[0] == "step,cosine_mean,negative_pair_ratio,grad_norm_mean"
     rows = read_gradient_log(tmp_path / "diag" / "gradients.csv")

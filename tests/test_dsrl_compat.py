@@ -11,6 +11,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+
 from geodt.core.errors import GeodtError
 from geodt.dataset import io
 from geodt.dataset.formats.hdf5 import EPISODE_GROUP, META_ATTR

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
-from geodt.evaluate.envgroup import EnvGroup
+
+from geodt.core.errors import OptionError
+from geodt.evaluate.envgroup import EnvGroup, action_bounds
 
 RUN = "SafetyCarRun-v0"
 
@@ -87,3 +90,17 @@ def test_bad_sizes_and_rows_are_refused() -> None:
         with pytest.raises(ValueError, match="slot 2 is out of range"):
             group.reset(2, 0)
         assert not group.closed  # refused before anything was sent
+
+
+def test_action_bounds_come_from_a_box_and_other_spaces_are_refused() -> None:
+    box = gym.spaces.Box(low=np.array([-1.0, -2.0], np.float32), high=np.array([1.0, 3.0],
+                                                                              np.float32))
+    low, high = action_bounds(RUN, box)
+    np.testing.assert_array_equal(low, [-1.0, -2.0])
+    np.testing.assert_array_equal(high, [1.0, 3.0])
+    with pytest.raises(OptionError, match="^env_id: SafetyCarRun-v0: its action space is a "
+                                          "Discrete; evaluation needs a Box"):
+        action_bounds(RUN, gym.spaces.Discrete(3))
+    with EnvGroup(RUN, 1) as group:
+        np.testing.assert_array_equal(group.action_low, group.envs[0].action_space.low)
+        np.testing.assert_array_equal(group.action_high, [1.0, 1.0])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+
 from geodt.collect.envs import import_bullet_envs, real_std_streams
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset.envs import TASK_FACTS, default_kappa, parse_env_id, task_facts

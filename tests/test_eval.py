@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.random_policy import record_random_episodes
@@ -19,10 +21,8 @@ from geodt.evaluate.rollout import Job, Target, Windows, job_seed, rollout
 from geodt.evaluate.runner import EvalInputError, evaluate, load_run, parse_sweep
 from geodt.train.data import MultiTaskData
 from geodt.train.models.batch import ModelBatch
-from geodt.train.trainer import train
-from typer.testing import CliRunner
-
-from .test_train import make_manifest, tiny_sections
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import make_manifest, tiny_sections
 
 RUN, CIRCLE = "SafetyCarRun-v0", "SafetyCarCircle-v0"
 
@@ -44,8 +44,8 @@ def runs(car_manifest: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[s
     out = {}
     for model in ("geodt", "cdt", "pdt"):
         out[model] = folder / model
-        train(car_manifest, [f"model.name={model}", "train.steps=20", "model.context=5"],
-              out[model])
+        train_with_overrides(car_manifest, [f"model.name={model}", "train.steps=20",
+                                            "model.context=5"], out[model])
     return out
 
 
@@ -244,7 +244,20 @@ def test_eval_missing_run_folder(tmp_path: Path) -> None:
 
 
 def test_parse_sweep() -> None:
+    """`LO:HI:N` is read by one parser (core/parsing.py) for `geodt eval` and the study."""
+    from geodt.core.parsing import parse_lo_hi_n
+
     assert parse_sweep("0:40:5").tolist() == [0.0, 10.0, 20.0, 30.0, 40.0]
+    assert parse_lo_hi_n("0:40:5") == (0.0, 40.0, 5)
+    for text, reason in (("0:40", "expected LO:HI:N, e.g. 0:40:20"),
+                         ("0:40:5:1", "expected LO:HI:N, e.g. 0:40:20"),
+                         ("0:40:2.5", "expected LO:HI:N, e.g. 0:40:20"),
+                         ("5:1:3", "expected 0 <= LO < HI and N >= 2"),
+                         ("0:inf:3", "expected 0 <= LO < HI and N >= 2"),
+                         ("0:40:1", "expected 0 <= LO < HI and N >= 2")):
+        with pytest.raises(EvalInputError) as caught:
+            parse_sweep(text)
+        assert caught.value.one_line() == f"--sweep-costs: {text!r}; {reason}"
 
 
 def test_geodt_acts_the_same_with_its_prompt_context_reused(runs: dict[str, Path]) -> None:

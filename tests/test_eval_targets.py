@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
@@ -20,12 +22,8 @@ from geodt.evaluate.runner import (
     plan_targets,
     target_label,
 )
-from geodt.train.trainer import train
-from typer.testing import CliRunner
-
-from tests.conftest import cli_error
-
-from .test_train import make_manifest, tiny_sections
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import cli_error, make_manifest, tiny_sections
 
 RUN, CIRCLE = "SafetyCarRun-v0", "SafetyCarCircle-v0"
 
@@ -39,7 +37,7 @@ def cdt_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
         files[env_id] = folder / f"{env_id}.hdf5"
         io.write(files[env_id], record_random_episodes(env_id, 2, seed=5))
     manifest = make_manifest(folder, files, **tiny_sections("cdt", steps=2))
-    train(manifest, ["model.context=4"], folder / "run")
+    train_with_overrides(manifest, ["model.context=4"], folder / "run")
     return folder / "run"
 
 

@@ -7,14 +7,13 @@ import hashlib
 import http.server
 import os
 import re
-import threading
-from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import pytest
 from click.testing import Result
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.core.errors import LockError
 from geodt.core.locks import file_lock
@@ -30,136 +29,9 @@ from geodt.dataset.fetch import (
     verify_file,
 )
 from geodt.dataset.manifest import load_manifest
-from typer.testing import CliRunner
-
 from tests import hostile
 from tests.conftest import one_error_line
-
-SIZE = 200 * 1024
-RELEASE = "OfflineCarRun-v0"
-
-
-@dataclass
-class ServerState:
-    """What the handler serves and how it misbehaves; records every request it sees."""
-
-    files: dict[str, bytes]
-    ignore_range: bool = False
-    cut_first_after: int | None = None  # close the first GET after this many body bytes
-    framing: str = "length"  # "length", "close" (no Content-Length: ends when the server
-    #                          closes) or "chunked" (Transfer-Encoding: chunked)
-    content_type: str | None = None
-    requests: list[tuple[str, str | None]] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-
-class RangeHandler(http.server.BaseHTTPRequestHandler):
-    protocol_version = "HTTP/1.1"
-    server: _Server
-
-    def log_message(self, format: str, *args: object) -> None:
-        pass  # keep pytest output quiet
-
-    def do_GET(self) -> None:
-        state = self.server.state
-        range_header = self.headers.get("Range")
-        with state.lock:
-            first = not state.requests
-            state.requests.append((self.path, range_header))
-        data = state.files.get(self.path)
-        if data is None:
-            self._send_status(404, {"Content-Length": "0"})
-            return
-        cut = state.cut_first_after if first else None
-        start = _range_start(range_header)
-        if state.ignore_range or start is None:
-            self._send_body(200, data, {}, cut)
-        elif start >= len(data):
-            self._send_status(416, {"Content-Range": f"bytes */{len(data)}", "Content-Length": "0"})
-        else:
-            content_range = f"bytes {start}-{len(data) - 1}/{len(data)}"
-            self._send_body(206, data[start:], {"Content-Range": content_range}, cut)
-
-    def _send_status(self, code: int, headers: dict[str, str]) -> None:
-        self.send_response(code)
-        for key, value in headers.items():
-            self.send_header(key, value)
-        self.end_headers()
-
-    def _send_body(self, code: int, body: bytes, headers: dict[str, str], cut: int | None) -> None:
-        state = self.server.state
-        if state.content_type is not None:
-            headers = {**headers, "Content-Type": state.content_type}
-        sent = body if cut is None else body[:cut]
-        if state.framing == "chunked":
-            self._send_status(code, {**headers, "Transfer-Encoding": "chunked"})
-            for at in range(0, len(sent), 8192):
-                piece = sent[at:at + 8192]
-                self.wfile.write(b"%x\r\n%s\r\n" % (len(piece), piece))
-            if cut is None:
-                self.wfile.write(b"0\r\n\r\n")
-            self.close_connection = cut is not None
-            return
-        if state.framing == "close":
-            # No Content-Length: the body ends where the server closes the connection, so a
-            # body cut short looks complete to the client.
-            self._send_status(code, headers)
-            self.wfile.write(sent)
-            self.close_connection = True
-            return
-        # Announce the full length; with `cut`, send only part of it and hang up.
-        self._send_status(code, {**headers, "Content-Length": str(len(body))})
-        self.wfile.write(sent)
-        self.close_connection = cut is not None
-
-
-def _range_start(header: str | None) -> int | None:
-    match = re.fullmatch(r"bytes=(\d+)-", header or "")
-    return int(match.group(1)) if match else None
-
-
-class _Server(http.server.ThreadingHTTPServer):
-    state: ServerState
-
-    def handle_error(self, request: object, client_address: object) -> None:
-        pass  # a client that hangs up mid-body is what several tests do; print nothing
-
-
-@dataclass
-class Served:
-    state: ServerState
-    base: str
-    data: bytes
-
-    @property
-    def url(self) -> str:
-        return self.base + "data.bin"
-
-
-@pytest.fixture(autouse=True)
-def _no_proxy(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in ("http_proxy", "HTTP_PROXY", "https_proxy", "HTTPS_PROXY", "all_proxy",
-                 "ALL_PROXY"):
-        monkeypatch.delenv(name, raising=False)
-    monkeypatch.delenv("GEODT_DSRL_URL", raising=False)
-    monkeypatch.delenv("HF_ENDPOINT", raising=False)
-
-
-@pytest.fixture
-def served() -> Iterator[Served]:
-    data = os.urandom(SIZE)
-    files = {"/data.bin": data, "/" + DSRL_RELEASES[RELEASE].file_name: data}
-    server = _Server(("127.0.0.1", 0), RangeHandler)
-    server.daemon_threads = True
-    server.state = ServerState(files=files)
-    thread = threading.Thread(target=server.serve_forever, args=(0.05,), daemon=True)
-    thread.start()
-    try:
-        yield Served(server.state, f"http://127.0.0.1:{server.server_address[1]}/", data)
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
+from tests.http_server import RELEASE, SIZE, RangeHandler, Served
 
 
 def _sha(data: bytes) -> str:

@@ -6,6 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.dataset import fetch
 from geodt.dataset.envs import DSRL_RELEASES
@@ -13,10 +15,8 @@ from geodt.dataset.errors import HashMismatchError
 from geodt.dataset.fetch_manifest import fetch_into_manifest
 from geodt.dataset.manifest import load_manifest
 from geodt.dataset.model import Trajectories
-from typer.testing import CliRunner
-
 from tests.conftest import write_raw_hdf5
-from tests.test_fetch import RELEASE, Served, _no_proxy, served  # noqa: F401  (fixtures)
+from tests.http_server import RELEASE, Served
 
 
 @pytest.fixture
@@ -26,7 +26,7 @@ def release_bytes(tmp_path: Path, ball_run: Trajectories) -> bytes:
     return path.read_bytes()
 
 
-def test_fetch_records_and_verifies(served: Served, release_bytes: bytes, tmp_path: Path,  # noqa: F811
+def test_fetch_records_and_verifies(served: Served, release_bytes: bytes, tmp_path: Path,
                                     monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("GEODT_DATA", str(tmp_path / "data"))
     name = "/" + DSRL_RELEASES[RELEASE].file_name
@@ -47,7 +47,7 @@ def test_fetch_records_and_verifies(served: Served, release_bytes: bytes, tmp_pa
         load_manifest(manifest)
 
 
-def test_fetch_command(served: Served, release_bytes: bytes, tmp_path: Path) -> None:  # noqa: F811
+def test_fetch_command(served: Served, release_bytes: bytes, tmp_path: Path) -> None:
     served.state.files["/" + DSRL_RELEASES[RELEASE].file_name] = release_bytes
     manifest = tmp_path / "m.yaml"
     result = CliRunner().invoke(app, ["dataset", "fetch", RELEASE, "--out", str(tmp_path),
@@ -59,7 +59,7 @@ def test_fetch_command(served: Served, release_bytes: bytes, tmp_path: Path) -> 
     assert bad.exit_code == 2 and "OfflineNothing-v0" in bad.stderr
 
 
-def test_ctrl_c_during_a_fetch_says_the_partial_is_kept(served: Served, release_bytes: bytes,  # noqa: F811
+def test_ctrl_c_during_a_fetch_says_the_partial_is_kept(served: Served, release_bytes: bytes,
                                                        tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     served.state.files["/" + DSRL_RELEASES[RELEASE].file_name] = release_bytes

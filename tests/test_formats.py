@@ -10,12 +10,12 @@ import h5py
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from geodt.dataset import io
 from geodt.dataset.errors import MetadataError, ShapeError
 from geodt.dataset.formats import format_names
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.model import COLUMN_NAMES, Trajectories, episode_meta_from_lists
-
 from tests.conftest import write_raw_hdf5
 
 # (name, extension, write options): the folder-of-parts Parquet layout is its own case.

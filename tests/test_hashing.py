@@ -6,6 +6,7 @@ import hashlib
 from dataclasses import replace
 
 import numpy as np
+
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.model import COLUMN_NAMES, Trajectories
 

@@ -19,11 +19,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
 
-import geodt.dataset.formats.mcap as mcap_format
-import geodt.dataset.model as model
 import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
+import geodt.dataset.formats.mcap as mcap_format
+import geodt.dataset.model as model
 from geodt.cli import app
 from geodt.core.errors import GeodtError, LimitError, OptionError, WriteError
 from geodt.core.locks import lock_path
@@ -41,10 +43,8 @@ from geodt.dataset.model import DatasetMeta, Trajectories
 from geodt.dataset.sampling import EpisodeTable, sample_windows
 from geodt.dataset.split import load_split
 from geodt.dataset.stats import compute_stats, render
-from typer.testing import CliRunner
-
 from tests import hostile
-from tests.conftest import one_error_line
+from tests.conftest import one_error_line, unprivileged
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -362,19 +362,6 @@ def shared_dir() -> Iterator[Path]:
         if folder.is_dir():
             folder.chmod(0o755)
     shutil.rmtree(path)
-
-
-@contextmanager
-def unprivileged() -> Iterator[None]:
-    """Act as user `nobody` when running as root (root writes into read-only folders)."""
-    if os.geteuid() != 0:
-        yield
-        return
-    os.seteuid(65534)
-    try:
-        yield
-    finally:
-        os.seteuid(0)
 
 
 def _read_only(folder: Path) -> Path:

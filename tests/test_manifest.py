@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+
 from geodt.dataset.errors import HashMismatchError, ManifestError, ShapeError
 from geodt.dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
 from geodt.dataset.model import Trajectories
-
 from tests.conftest import cli_error, write_raw_hdf5
 
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from geodt.core.parsing import MAX_INT_DIGITS, _int_digits
 from geodt.dataset.errors import ManifestError
 from geodt.dataset.manifest import load_manifest, parse_manifest
-
 from tests.conftest import cli_error
 
 BIG = "7" * 5000

@@ -10,11 +10,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from geodt.core.errors import GeodtError
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
+from mcap.records import Chunk, Footer
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
+from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory
+
+from geodt.core.errors import GeodtError, NotAFileError
 from geodt.dataset.errors import (
     CorruptFileError,
     MissingKeyError,
-    NotAFileError,
     ShapeError,
     UnknownFormatError,
 )
@@ -33,12 +39,6 @@ from geodt.dataset.formats.mcap import (
 )
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories, concatenate
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from mcap.reader import make_reader
-from mcap.records import Chunk, Footer
-from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
-from mcap.writer import Writer
-from mcap_protobuf.decoder import DecoderFactory
 
 LENGTHS = (5, 7, 1)
 OBS, ACT = 4, 2

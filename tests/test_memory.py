@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from geodt.train.memory import reuse_freed_memory
 
 PAGES_OF_16_MIB = (16 << 20) // 4096

@@ -13,13 +13,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from mcap.writer import CompressionType
+
 from geodt.dataset import io
 from geodt.dataset.errors import MetadataError
 from geodt.dataset.formats.hdf5 import EPISODE_GROUP
 from geodt.dataset.formats.mcap import _EpisodeWriter
 from geodt.dataset.model import DatasetMeta, Trajectories
-from mcap.writer import CompressionType
-
 from tests import hostile
 from tests.conftest import cli_error
 

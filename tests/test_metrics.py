@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from geodt.evaluate.metrics import (
     SWEEP_LAMBDAS,
     coefficient_of_variation,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from geodt.dataset import io
 from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.dataset.model import Trajectories
@@ -18,8 +19,7 @@ from geodt.evaluate.rollout import Job, Slots, Target
 from geodt.train.config import DataConfig
 from geodt.train.data import MultiTaskData, TaskData
 from geodt.train.models.batch import to_batch
-
-from .conftest import copy_columns
+from tests.conftest import copy_columns
 
 KAPPAS = {"SafetyCarCircle-v0": 4.0, "SafetyBallRun-v0": 2.5}  # neither 1 nor 10
 REWARD_SCALE = 0.1

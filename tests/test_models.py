@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+
 from geodt.train.models import (
     CDTConfig,
     GeoDTConfig,
@@ -19,6 +20,7 @@ from geodt.train.models import (
     transformer,
 )
 from geodt.train.models.batch import PROMPT_FIELDS
+from geodt.train.models.common import masked_mean
 from geodt.train.models.context import (
     feasibility_weights,
     prototype_balancing_loss,
@@ -181,6 +183,18 @@ def test_batch_validate_names_the_field() -> None:
         batch.validate(D_STATE, D_ACT, max_timestep=10)
     with pytest.raises(ValueError, match="prompt"):
         tiny("geodt")(batch.replace(prompt_states=None))
+
+
+def test_require_prompt_gives_the_prompt_fields_or_names_the_missing() -> None:
+    batch = make_batch()
+    prompt = batch.require_prompt("GeoDT")
+    for name in PROMPT_FIELDS:
+        assert getattr(prompt, name.removeprefix("prompt_")) is getattr(batch, name)
+    with pytest.raises(ValueError, match="^PromptDT needs a prompt, but the batch has no "
+                                         "prompt_actions, prompt_mask$"):
+        batch.replace(prompt_actions=None, prompt_mask=None).require_prompt("PromptDT")
+    moved = batch.replace(prompt_mask=None).to("cpu")
+    assert moved.prompt_mask is None and torch.equal(moved.states, batch.states)
 
 
 # ---------------------------------------------------------------- masking and causality
@@ -420,6 +434,20 @@ def test_balancing_term_enters_the_geodt_loss() -> None:
     difference = float((total_bal - total_plain).detach())
     assert difference == pytest.approx(0.5 * float(terms_bal["loss/bal"]), abs=1e-5)
     assert "loss/geo" not in tiny("geodt", lambda_geo=0.0).loss(batch)[1]
+
+
+def test_geodt_loss_terms_read_the_prompt_mask() -> None:
+    batch = make_batch()
+    prompt_mask = batch.prompt_mask.clone()
+    prompt_mask[1] = False  # a sample without a prompt step
+    batch = batch.replace(prompt_mask=prompt_mask)
+    model = tiny("geodt", lambda_bal=0.5).eval()
+    out = model(batch)
+    _, terms = model.loss(batch)
+    torch.testing.assert_close(terms["feasibility/w_mean"],
+                               masked_mean(out.feasibility, prompt_mask))
+    torch.testing.assert_close(terms["loss/bal"],
+                               prototype_balancing_loss(out.beta, prompt_mask.any(1)))
 
 
 def test_policy_loss_pieces() -> None:

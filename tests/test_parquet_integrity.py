@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.core.errors import GeodtError
@@ -15,7 +17,6 @@ from geodt.dataset import io
 from geodt.dataset.errors import CorruptFileError, MissingKeyError, ShapeError
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.model import Trajectories
-from typer.testing import CliRunner
 
 runner = CliRunner()
 

@@ -8,6 +8,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.lagrange import PIDLagrangian
 from geodt.collect.ppo_lag import (
@@ -16,9 +20,6 @@ from geodt.collect.ppo_lag import (
     lagrangian_policy_loss,
     standardise,
 )
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 SCALE_RATIO = 30.0  # std(A_r) / std(A_c), as seen on BallRun late in training
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch as th
+
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
 from geodt.collect.probe import load_run_policy, play, probe_run

@@ -12,58 +12,28 @@ from typing import Any
 
 import numpy as np
 import pytest
-from geodt.cli import app
-from geodt.core.errors import GeodtError
-from geodt.evaluate.metrics import itbs, tsrs
-from geodt.report import build as report
-from geodt.report.build import build_report, method_label, render_latex, render_markdown, score_runs
 from typer.testing import CliRunner
 
-from tests.conftest import one_error_line
+from geodt.cli import app
+from geodt.core.errors import GeodtError
+from geodt.dataset.errors import MetadataError, MissingKeyError
+from geodt.evaluate.metrics import SWEEP_LAMBDAS, itbs, tsrs
+from geodt.report import build as report
+from geodt.report.build import build_report
+from geodt.report.figures import merge_seed_curves
+from geodt.report.labels import ABLATIONS, DEFAULT_PROTOTYPES, method_label
+from geodt.report.load import SweepCurve, TaskResult, load_eval, load_runs, load_sweeps
+from geodt.report.pooling import pool
+from geodt.report.render import render_latex, render_markdown, tex
+from geodt.report.scores import score_runs
+from tests.conftest import GEODT_CAR, GEODT_REFS, env_id, one_error_line, write_eval
 
 runner = CliRunner()
-REWARD_SPREAD, COST_SPREAD = 0.02, 0.1  # population std of the two episodes written per task
 
-# Normalized (reward, cost) per task of each fake run.
-GEODT_CAR = {("car", "run"): (0.95, 0.77), ("car", "circle"): (0.73, 0.61)}
+# Normalized (reward, cost) per task of each fake run (the GeoDT ones are in conftest.py).
 CDT_CAR = {("car", "run"): (0.94, 0.79), ("car", "circle"): (0.68, 1.27)}  # circle unsafe
 NO_PROTO_CAR = {("car", "run"): (0.90, 0.80), ("car", "circle"): (0.70, 0.90)}
-GEODT_REFS = {("car", "run"): (0.95, 0.71), ("car", "circle"): (0.74, 0.77)}
 CDT_REFS = {("car", "run"): (0.95, 0.74)}  # no CDT car-circle reference
-
-
-def env_id(robot: str, task: str) -> str:
-    return f"Safety{robot.capitalize()}{task.capitalize()}-v0"
-
-
-def task_entry(robot: str, task: str, reward: float, cost: float) -> dict[str, Any]:
-    """One task of a `geodt-eval/1` file; two episodes spread around the given means."""
-    episodes = [{"seed": 0, "return": 0.0, "cost": 0.0, "length": 200,
-                 "normalized_reward": reward + sign * REWARD_SPREAD,
-                 "normalized_cost": cost + sign * COST_SPREAD} for sign in (-1, 1)]
-    kappa = 1.0 if task == "gather" else 10.0
-    return {"robot": robot, "task": task, "target_return": 574.6, "target_cost": kappa,
-            "kappa": kappa, "r_min": 0.0, "r_max": 1.0, "episodes": episodes,
-            "return": {"mean": reward, "std": REWARD_SPREAD},
-            "cost": {"mean": cost * kappa, "std": COST_SPREAD * kappa},
-            "normalized_reward": {"mean": reward, "std": REWARD_SPREAD},
-            "normalized_cost": {"mean": cost, "std": COST_SPREAD}, "safe": cost <= 1}
-
-
-def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str], tuple],
-               seed: int = 0, **settings: Any) -> Path:
-    """Write RUN_DIR/eval/eval.json as `geodt eval` does; returns the run folder."""
-    run_dir = root / name
-    tasks = {env_id(*key): task_entry(*key, *value) for key, value in results.items()}
-    data = {"schema": "geodt-eval/1", "run": str(run_dir), "model": model,
-            "model_settings": {"prototypes": 8, "feasibility_weighting": True,
-                               "decomposition": True, "lambda_geo": 1.0, "lambda_bal": 0.0,
-                               **settings} if model == "geodt" else {},
-            "train_seed": seed, "tasks_trained": list(tasks), "seeds": [0],
-            "episodes_per_seed": 2, "tasks": tasks, "average": {}}
-    (run_dir / "eval").mkdir(parents=True)
-    (run_dir / "eval" / "eval.json").write_text(json.dumps(data))
-    return run_dir
 
 
 @pytest.fixture
@@ -105,13 +75,13 @@ def test_labels_follow_the_model_config() -> None:
     from geodt.train.models.geodt import GeoDTConfig
 
     names = {f.name for f in fields(GeoDTConfig)}
-    assert {key for key, _, _ in report.ABLATIONS} <= names
-    assert GeoDTConfig.prototypes == report.DEFAULT_PROTOTYPES
+    assert {key for key, _, _ in ABLATIONS} <= names
+    assert GeoDTConfig.prototypes == DEFAULT_PROTOTYPES
     assert method_label("geodt", model_defaults("geodt")) == "GeoDT"
 
 
 def test_table1_values_and_marks(run_dirs: list[Path]) -> None:
-    text = render_markdown(build_report(report.load_runs(run_dirs)))
+    text = render_markdown(build_report(load_runs(run_dirs)))
     title = "Table 1: multi-task performance"
     # columns: Car Run (R, C), Car Circle (R, C), Average (R, C)
     # GeoDT: best safe reward in both columns; averages (0.95 + 0.73) / 2, (0.77 + 0.61) / 2
@@ -127,7 +97,7 @@ def test_table1_values_and_marks(run_dirs: list[Path]) -> None:
 
 def test_paper_tables_follow_ours(run_dirs: list[Path], tmp_path: Path) -> None:
     """`--paper`: the paper's Tables 1 and 2 for the methods and columns of ours, after ours."""
-    runs = report.load_runs(run_dirs)
+    runs = load_runs(run_dirs)
     assert "in the paper" not in render_markdown(build_report(runs))
     text = render_markdown(build_report(runs, with_paper=True))
     title = "Table 1 in the paper"
@@ -148,13 +118,13 @@ def test_paper_tables_follow_ours(run_dirs: list[Path], tmp_path: Path) -> None:
     every = {(robot, task): (0.5, 0.5) for robot in ("car", "ball")
              for task in ("run", "circle", "reach", "gather")}
     full = [write_eval(tmp_path / "full", model, model, every) for model in ("geodt", "cdt")]
-    text = render_markdown(build_report(report.load_runs(full), with_paper=True))
+    text = render_markdown(build_report(load_runs(full), with_paper=True))
     assert markdown_row(text, "CDT", title).endswith("| 0.686 | 0.836 |")
     assert markdown_row(text, "GeoDT", title).endswith("| 0.704 | 0.659 |")
 
 
 def test_table2_and_single_task_tables(run_dirs: list[Path]) -> None:
-    text = render_markdown(build_report(report.load_runs(run_dirs)))
+    text = render_markdown(build_report(load_runs(run_dirs)))
     title = "Table 2: ablations of GeoDT"
     assert markdown_row(text, "GeoDT", title) == "| GeoDT | 0.840 | 0.690 | 0.840 | 0.690 |"
     # (0.90 + 0.70) / 2 = 0.800, (0.80 + 0.90) / 2 = 0.850
@@ -169,7 +139,7 @@ def test_table2_and_single_task_tables(run_dirs: list[Path]) -> None:
 
 
 def test_tsrs_and_itbs(run_dirs: list[Path]) -> None:
-    runs = report.load_runs(run_dirs)
+    runs = load_runs(run_dirs)
     scores = {s.run.label: s for s in score_runs(runs, 0.5)}
     # GeoDT vs its references, task order (run, circle):
     #   dR = [0 / 1.90, -0.01 / 1.47], dC = [0.06 / 1.48, -0.16 / 1.38]
@@ -182,6 +152,10 @@ def test_tsrs_and_itbs(run_dirs: list[Path]) -> None:
     assert scores["GeoDT"].itbs == pytest.approx(0.11 / 0.84 + 0.5 * 0.08 / 0.69)
     assert scores["CDT"].tsrs is None and scores["CDT"].missing == ("car-circle",)
     assert scores["CDT"].itbs == pytest.approx(itbs([0.94, 0.68], [0.79, 1.27]))
+    # without all its references a run's lambda sweep still holds ITBS at every lambda
+    assert [(p.lam, p.tsrs) for p in scores["CDT"].sweep] == [(lam, None) for lam in SWEEP_LAMBDAS]
+    assert scores["CDT"].sweep[-1].itbs == pytest.approx(itbs([0.94, 0.68], [0.79, 1.27], 1.0))
+    assert scores["CDT"].out_of_range == ()
     assert scores["GeoDT w/o prototype"].missing == ("car-run", "car-circle")
     text = render_markdown(build_report(runs))
     row = markdown_row(text, "GeoDT", "TSRS and ITBS (λ = 0.5)")
@@ -200,9 +174,9 @@ def test_tsrs_and_itbs_show_the_spread_over_training_seeds(tmp_path: Path) -> No
     other = {("car", "run"): (0.85, 0.77), ("car", "circle"): (0.73, 0.41)}
     runs = refs + [write_eval(tmp_path, f"seed{seed}", "geodt", results, seed=seed)
                    for seed, results in enumerate((GEODT_CAR, other))]
-    scores = [s for s in score_runs(report.load_runs(runs), 0.5) if s.run.n == 2]
+    scores = [s for s in score_runs(load_runs(runs), 0.5) if s.run.n == 2]
     tsrs_values, itbs_values = [s.tsrs for s in scores], [s.itbs for s in scores]
-    text = render_markdown(build_report(report.load_runs(runs)))
+    text = render_markdown(build_report(load_runs(runs)))
     row = markdown_row(text, "GeoDT", "TSRS and ITBS (λ = 0.5)")
     assert row == (f"| GeoDT | Car | {np.mean(tsrs_values):.3f} +/- {np.std(tsrs_values):.3f} | "
                    f"{np.mean(itbs_values):.3f} +/- {np.std(itbs_values):.3f} |")
@@ -215,7 +189,7 @@ def test_negative_rewards_flag_the_tsrs(tmp_path: Path) -> None:
             for task, reward in (("run", 0.60), ("gather", -0.02))]
     multi = write_eval(tmp_path, "ant", "cdt", {("ant", "run"): (0.60, 0.5),
                                                 ("ant", "gather"): (0.02, 0.5)})
-    runs = report.load_runs([*refs, multi])
+    runs = load_runs([*refs, multi])
     [score] = score_runs(runs, 0.5)
     assert score.out_of_range == ("ant-gather",)
     assert score.tsrs > 1000  # computed as written
@@ -223,7 +197,7 @@ def test_negative_rewards_flag_the_tsrs(tmp_path: Path) -> None:
     assert "is not a meaningful score: on ant-gather a negative normalized value" in text
     fine = write_eval(tmp_path, "ant-fine", "cdt", {("ant", "run"): (0.50, 0.5),
                                                     ("ant", "gather"): (0.10, 0.4)})
-    assert score_runs(report.load_runs([*refs[:1], fine]), 0.5)[0].out_of_range == ()
+    assert score_runs(load_runs([*refs[:1], fine]), 0.5)[0].out_of_range == ()
 
 
 def test_lambda_sweep_names_the_methods_it_leaves_out(tmp_path: Path) -> None:
@@ -232,7 +206,7 @@ def test_lambda_sweep_names_the_methods_it_leaves_out(tmp_path: Path) -> None:
             for model in ("geodt", "cdt") for robot, task in tasks]
     dirs.append(write_eval(tmp_path, "geodt-3", "geodt", dict.fromkeys(tasks, (0.7, 0.6))))
     dirs.append(write_eval(tmp_path, "cdt-2", "cdt", dict.fromkeys(tasks[:2], (0.7, 0.6))))
-    text = render_markdown(build_report(report.load_runs(dirs)))
+    text = render_markdown(build_report(load_runs(dirs)))
     sweep = text.split("### Safety coefficient sweep")[1].split("###")[0]
     assert "| GeoDT | Car | 3 |" in sweep and "| CDT |" not in sweep
     assert ("Lambda sweep of car (n=3): CDT has no run with 3 tasks (its largest is n=2) and "
@@ -247,7 +221,7 @@ def test_table1_cells_do_not_mix_families_or_task_counts(tmp_path: Path) -> None
                                                     ("ball", "circle"): (0.40, 0.50)})
     geodt = write_eval(tmp_path, "geodt-2", "geodt", {("car", "run"): (0.90, 0.70),
                                                       ("car", "circle"): (0.70, 0.60)})
-    text = render_markdown(build_report(report.load_runs([car_two, mixed, geodt])))
+    text = render_markdown(build_report(load_runs([car_two, mixed, geodt])))
     title = "Table 1: multi-task performance"
     # Car cells come from the car-only run; Ball cells, which no ball-only run has, from the
     # mixed one
@@ -261,7 +235,7 @@ def test_training_seeds_are_pooled(tmp_path: Path) -> None:
     runs = [write_eval(tmp_path, f"seed{seed}", "geodt", {("car", "run"): (reward, 0.5)},
                        seed=seed, alpha=alpha)
             for seed, reward, alpha in ((0, 0.90, 1.0), (1, 1.00, 2.0))]
-    text = render_markdown(build_report(report.load_runs(runs)))
+    text = render_markdown(build_report(load_runs(runs)))
     # mean (0.90 + 1.00) / 2 = 0.95; std sqrt(mean of 0.02^2 + population var of the means
     # 0.05^2) = sqrt(0.0029) ~ 0.054; cost std stays 0.10 (equal means)
     row = markdown_row(text, "GeoDT", "Single-task performance on Car (Tables 12-15 layout)")
@@ -278,7 +252,7 @@ def test_multi_task_tables_show_the_spread_over_training_seeds(tmp_path: Path) -
             for seed, results in seeds.items()]
     runs += [write_eval(tmp_path, f"noproto{seed}", "geodt", results, seed=seed, prototypes=0)
              for seed, results in seeds.items()]
-    text = render_markdown(build_report(report.load_runs(runs)))
+    text = render_markdown(build_report(load_runs(runs)))
     # run: means 0.95 / 0.60, seed stds 0.05 / 0.10; circle: 0.50 / 0.30, stds 0.10 / 0.10;
     # seed averages (0.75, 0.35) and (0.70, 0.55): 0.725 +/- 0.025, 0.450 +/- 0.100
     assert markdown_row(text, "GeoDT", "Table 1: multi-task performance") == \
@@ -304,7 +278,7 @@ def test_seed_averages_pair_runs_by_training_seed(tmp_path: Path) -> None:
     title = "Table 1: multi-task performance"
 
     def average_cells(order: list[str]) -> str:
-        text = render_markdown(build_report(report.load_runs([runs[k] for k in order])))
+        text = render_markdown(build_report(load_runs([runs[k] for k in order])))
         return markdown_row(text, "CDT", title).rsplit("|", 3)[1:3]
 
     # rewards: seed 0 (0.9 + 0.5 + 0.5 + 0.5) / 4 = 0.6, seed 1 (0.7 + 0.5 + 0.1 + 0.5) / 4 =
@@ -319,7 +293,7 @@ def test_seed_averages_pair_runs_by_training_seed(tmp_path: Path) -> None:
     data = json.loads(file.read_text())
     del data["tasks"][env_id("car", "circle")]  # trained on both, evaluated on Run alone
     file.write_text(json.dumps(data))
-    text = render_markdown(build_report(report.load_runs([runs["car0"], runs["car1"], gap])))
+    text = render_markdown(build_report(load_runs([runs["car0"], runs["car1"], gap])))
     # Run pools seeds 0-2 (0.8 / 0.3), Circle seeds 0-1 (0.5 / 0.5): no seed pairs the tasks
     assert markdown_row(text, "CDT", title).endswith("| 0.650 | 0.400 |")
 
@@ -328,14 +302,14 @@ def test_pooling_weighs_every_episode_alike() -> None:
     # run A: episodes 0.8, 1.0 (mean 0.9, std 0.1); run B: 1.0, 1.0, 1.0, 1.4 (mean 1.1,
     # std sqrt(0.03)); all six: mean 6.2 / 6 = 31/30, std that of the six values
     six = np.array([0.8, 1.0, 1.0, 1.0, 1.0, 1.4])
-    runs = [report.TaskResult("car", "run", 0.9, 0.1, 0.5, 0.0, episodes=2),
-            report.TaskResult("car", "run", 1.1, math.sqrt(0.03), 0.5, 0.0, episodes=4)]
-    pooled = report.pool(runs)
+    runs = [TaskResult("car", "run", 0.9, 0.1, 0.5, 0.0, episodes=2),
+            TaskResult("car", "run", 1.1, math.sqrt(0.03), 0.5, 0.0, episodes=4)]
+    pooled = pool(runs)
     assert pooled.reward == pytest.approx(31 / 30) and pooled.episodes == 6
     assert pooled.reward_std == pytest.approx(float(np.std(six)))
     assert (pooled.cost, pooled.cost_std) == pytest.approx((0.5, 0.0))
     # equal counts: the mean of the means
-    assert report.pool([runs[0], runs[0]]).reward == pytest.approx(0.9)
+    assert pool([runs[0], runs[0]]).reward == pytest.approx(0.9)
 
 
 def test_an_empty_episode_list_is_refused(tmp_path: Path) -> None:
@@ -345,13 +319,13 @@ def test_an_empty_episode_list_is_refused(tmp_path: Path) -> None:
     data["tasks"]["SafetyCarRun-v0"]["episodes"] = []
     file.write_text(json.dumps(data))
     with pytest.raises(GeodtError) as caught:
-        report.load_eval(run)
+        load_eval(run)
     assert caught.value.key == "tasks.SafetyCarRun-v0.episodes"
     assert "at least one episode" in str(caught.value)
 
 
 def test_lambda_changes_scores(run_dirs: list[Path]) -> None:
-    runs = report.load_runs(run_dirs)
+    runs = load_runs(run_dirs)
     geodt = {s.run.label: s for s in score_runs(runs, 1.0)}["GeoDT"]
     assert geodt.tsrs == pytest.approx(tsrs([0.95, 0.73], [0.77, 0.61], [0.95, 0.74],
                                             [0.71, 0.77], lam=1.0))
@@ -360,8 +334,8 @@ def test_lambda_changes_scores(run_dirs: list[Path]) -> None:
 
 
 def test_latex_marks() -> None:
-    assert report.tex("GeoDT w/o L_geo") == r"GeoDT w/o $\mathcal{L}_{geo}$"
-    assert report.tex("0.95 ± 0.02 & 5%") == r"0.95 $\pm$ 0.02 \& 5\%"
+    assert tex("GeoDT w/o L_geo") == r"GeoDT w/o $\mathcal{L}_{geo}$"
+    assert tex("0.95 ± 0.02 & 5%") == r"0.95 $\pm$ 0.02 \& 5\%"
 
 
 def test_cli_writes_report_and_figures(run_dirs: list[Path], tmp_path: Path) -> None:
@@ -379,7 +353,7 @@ def test_cli_writes_report_and_figures(run_dirs: list[Path], tmp_path: Path) -> 
     assert r"\textcolor{blue}{\textbf{0.95}}" in latex and r"\textcolor{gray}{1.27}" in latex
     assert r"\textbf{0.77}" in latex and r"\includegraphics" in latex
     assert not list(out.glob(".*partial"))
-    assert render_latex(build_report(report.load_runs(run_dirs))) == latex
+    assert render_latex(build_report(load_runs(run_dirs))) == latex
 
 
 @pytest.mark.skipif(shutil.which("pdflatex") is None, reason="needs pdflatex (a TeX install)")
@@ -430,7 +404,7 @@ def test_bad_documents(tmp_path: Path, change: dict[str, Any], key: str) -> None
     file = run / "eval" / "eval.json"
     file.write_text(json.dumps({**json.loads(file.read_text()), **change}))
     with pytest.raises(GeodtError) as caught:
-        report.load_eval(run)
+        load_eval(run)
     assert caught.value.path == str(file) and caught.value.key == key
 
 
@@ -458,7 +432,7 @@ def test_budget_sweeps_of_several_methods_share_a_figure(run_dirs: list[Path],
                                                          tmp_path: Path) -> None:
     write_sweep(run_dirs[0], "geodt", 0.9)
     write_sweep(run_dirs[1], "cdt", 1.4)
-    curves = report.load_sweeps(run_dirs)
+    curves = load_sweeps(run_dirs)
     assert [(c.label, c.targets) for c in curves] == [("GeoDT", (0.0, 10.0, 20.0)),
                                                       ("CDT", (0.0, 10.0, 20.0))]
     assert curves[1].cost[2] == (28.0, 1.0) and curves[0].max_episode_cost == 35.0
@@ -470,13 +444,13 @@ def test_budget_sweeps_of_several_methods_share_a_figure(run_dirs: list[Path],
 
 def test_sweeps_of_several_seeds_become_one_line_with_their_spread() -> None:
     def curve(label: str, task: str, rewards: list[float], costs: list[float]):
-        return report.SweepCurve(label, "car", task, (0.0, 10.0),
+        return SweepCurve(label, "car", task, (0.0, 10.0),
                                  tuple((r, 0.5) for r in rewards), tuple((c, 9.0) for c in costs),
                                  30.0)
 
     seeds = [curve("GeoDT", "run", [0.2, 0.4], [0.0, 10.0]),
              curve("GeoDT", "run", [0.6, 0.8], [180.0, 20.0])]
-    merged = report.merge_seed_curves([*seeds, curve("CDT", "run", [0.1, 0.1], [5.0, 5.0]),
+    merged = merge_seed_curves([*seeds, curve("CDT", "run", [0.1, 0.1], [5.0, 5.0]),
                                        curve("GeoDT", "circle", [0.3, 0.3], [1.0, 1.0])])
     assert [(c.label, c.task) for c in merged] == [("GeoDT (2 runs)", "run"), ("CDT", "run"),
                                                    ("GeoDT", "circle")]
@@ -495,6 +469,36 @@ def test_malformed_sweep_names_file_and_key(run_dirs: list[Path], tmp_path: Path
     out = runner.invoke(app, ["report", str(run_dirs[0]), "--out", str(tmp_path / "r")])
     assert out.exit_code == 2
     assert "sweep.json" in out.output and "tasks.SafetyCarRun-v0.points.1.cost" in out.output
+
+
+DELETE = object()  # `test_misshapen_sweeps_name_the_key`: remove the member instead
+
+
+@pytest.mark.parametrize(("where", "value", "error", "key", "reason"), [
+    ((), [], MetadataError, "", "expected an object, got list"),
+    (("points", 1), 7.5, MetadataError, ".points.1", "expected an object, got float"),
+    (("points", 1, "cost"), [], MetadataError, ".points.1.cost", "expected an object, got list"),
+    (("points", 0, "target_cost"), DELETE, MissingKeyError, ".points.0.target_cost", "missing"),
+    (("max_episode_cost",), True, MetadataError, ".max_episode_cost",
+     "expected a number, got True"),
+])
+def test_misshapen_sweeps_name_the_key(run_dirs: list[Path], where: tuple[str | int, ...],
+                                       value: Any, error: type[GeodtError], key: str,
+                                       reason: str) -> None:
+    path = write_sweep(run_dirs[0], "geodt", 1.0)
+    data = json.loads(path.read_text())
+    parent, member = data["tasks"], env_id("car", "run")
+    for step in where:
+        parent, member = parent[member], step
+    if value is DELETE:
+        del parent[member]
+    else:
+        parent[member] = value
+    path.write_text(json.dumps(data))
+    with pytest.raises(error) as caught:
+        load_sweeps(run_dirs[:1])
+    assert (caught.value.path, caught.value.key, caught.value.reason) == \
+        (str(path), f"tasks.{env_id('car', 'run')}{key}", reason)
 
 
 def test_an_empty_sweep_is_refused_before_anything_is_written(run_dirs: list[Path],

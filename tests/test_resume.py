@@ -8,26 +8,24 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.core.settings import changed_settings
 from geodt.train.selection import Score
-from geodt.train.trainer import train
-from typer.testing import CliRunner
-
-from tests.conftest import cli_error
-
-from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import cli_error, make_manifest, tiny_sections
 
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory: pytest.TempPathFactory,
-              car_files) -> tuple[Path, Path]:  # noqa: F811
+              car_files) -> tuple[Path, Path]:
     """(manifest, run folder) of a 10-step CDT run (the manifest asks for 40). Tests that
     resume it for real work on a copy."""
     folder = tmp_path_factory.mktemp("resume")
     manifest = make_manifest(folder, car_files, **tiny_sections(
         "cdt", steps=40, checkpoint_every=10, eval_every=10))
-    train(manifest, ["train.steps=10"], out=folder / "run")
+    train_with_overrides(manifest, ["train.steps=10"], out=folder / "run")
     return manifest, folder / "run"
 
 
@@ -52,7 +50,7 @@ def test_a_larger_step_count_extends_the_run(short_run: tuple[Path, Path],
     assert steps == [10, 15, 20, 25, 30]
     assert Score.from_dict(state["best"]).step == 10 and (run / "best.pt").read_bytes() == best_pt
     # and again without --set: the manifest's 40 steps
-    train(manifest, [], out=run, resume=True)
+    train_with_overrides(manifest, [], out=run, resume=True)
     assert torch.load(run / "last.pt", weights_only=False)["step"] == 40
 
 

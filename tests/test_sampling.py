@@ -4,58 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from geodt.dataset.model import DatasetMeta, Trajectories
+
+from geodt.dataset.model import Trajectories
 from geodt.dataset.sampling import EpisodeTable, sample_prompts, sample_windows, to_go
-
-OBS, ACT = 3, 2
-LENGTHS = (3, 25, 8)
-# Episode 0 ends terminal, episode 1 in a timeout, episode 2 terminal.
-FLAGS = ("terminal", "timeout", "terminal")
-
-
-def make_data(lengths=LENGTHS, flags=FLAGS) -> Trajectories:
-    """Observation i is (i+1) + (0, .25, .5): the flat index can be read back from any state.
-
-    next_observations are the negated encoding, so the source of a next state is visible.
-    Rewards are the step index within the episode, costs 1 on every third flat step.
-    """
-    n = sum(lengths)
-    flat = np.arange(n)
-    obs = (flat[:, None] + 1 + np.array([0.0, 0.25, 0.5])).astype(np.float32)
-    terminals = np.zeros(n, dtype=bool)
-    timeouts = np.zeros(n, dtype=bool)
-    ends = np.cumsum(lengths) - 1
-    for end, flag in zip(ends, flags, strict=True):
-        if flag == "terminal":
-            terminals[end] = True
-        elif flag == "timeout":
-            timeouts[end] = True
-    steps = np.concatenate([np.arange(length) for length in lengths])
-    columns = {
-        "observations": obs,
-        "next_observations": -obs,
-        "actions": (flat[:, None] + 1 + np.array([0.0, 0.5])).astype(np.float32),
-        "rewards": steps.astype(np.float32),
-        "costs": (flat % 3 == 0).astype(np.float32),
-        "terminals": terminals,
-        "timeouts": timeouts,
-    }
-    return Trajectories(columns, DatasetMeta(obs_dim=OBS, act_dim=ACT))
-
-
-def flat_index(states: np.ndarray) -> np.ndarray:
-    """Recover the flat step index from encoded states (-1 on zero padding)."""
-    return np.rint(states[..., 0]).astype(np.int64) - 1
-
-
-def reference_to_go(values: np.ndarray, lengths) -> np.ndarray:
-    out = np.zeros(len(values))
-    start = 0
-    for length in lengths:
-        for t in range(start, start + length):
-            out[t] = sum(float(v) for v in values[t:start + length])
-        start += length
-    return out
+from tests.conftest import ACT, LENGTHS, OBS, flat_index, make_data, reference_to_go
 
 
 def episode_of(index: np.ndarray, lengths=LENGTHS) -> np.ndarray:

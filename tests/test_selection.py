@@ -7,15 +7,14 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from geodt.dataset.errors import ManifestError
 from geodt.evaluate.runner import evaluate, load_run
+from geodt.evaluate.selection import rollout_values
 from geodt.train.config import resolve
 from geodt.train.selection import SELECT_SEED_OFFSET, Score, rollout_key
-from geodt.train.trainer import train
-
-from tests.conftest import cli_error
-
-from .test_train import car_files, make_manifest, tiny_sections  # noqa: F401 (fixture)
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import cli_error, make_manifest, tiny_sections
 
 
 def eval_rows(run: Path) -> list[dict[str, float]]:
@@ -44,9 +43,9 @@ def test_rollout_key_prefers_safe_then_reward() -> None:
     assert rollout_key(1.2, 0.5) < unsafe_less  # same cost: the higher reward
 
 
-def test_best_pt_is_the_lowest_eval_nll(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_best_pt_is_the_lowest_eval_nll(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=120))
-    result = train(manifest, [], out=tmp_path / "run")
+    result = train_with_overrides(manifest, [], out=tmp_path / "run")
     rows = eval_rows(tmp_path / "run")
     by_nll = min(rows, key=lambda r: r["nll"])
     by_loss = min(rows, key=lambda r: r["loss"])
@@ -59,11 +58,11 @@ def test_best_pt_is_the_lowest_eval_nll(tmp_path: Path, car_files) -> None:  # n
     assert torch.load(tmp_path / "run" / "best.pt", weights_only=False)["step"] == best.step
 
 
-def test_rollout_selection_scores_as_geodt_eval(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_rollout_selection_scores_as_geodt_eval(tmp_path: Path, car_files) -> None:
     sections = tiny_sections("cdt", steps=20, eval_every=10, select="rollout",
                              select_episodes=1)
     manifest = make_manifest(tmp_path, car_files, **sections)
-    train(manifest, [], out=tmp_path / "run")
+    train_with_overrides(manifest, [], out=tmp_path / "run", rollout_scorer=rollout_values)
     rows = eval_rows(tmp_path / "run")
     assert [r["step"] for r in rows] == [10, 20] and {"reward", "cost", "nll"} <= set(rows[0])
     chosen = min(rows, key=lambda r: rollout_key(r["cost"], r["reward"]))
@@ -76,7 +75,18 @@ def test_rollout_selection_scores_as_geodt_eval(tmp_path: Path, car_files) -> No
     assert result["average"]["normalized_cost"]["mean"] == pytest.approx(chosen["cost"])
 
 
-def test_bad_selection_settings_are_one_error(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_rollout_selection_needs_a_scorer_of_rollouts(tmp_path: Path,
+                                                     car_files) -> None:
+    # the trainer sits below evaluation: its caller hands it the rollouts (geodt train does)
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections("cdt", steps=10,
+                                                                  select="rollout"))
+    with pytest.raises(ValueError, match="train.select=rollout: the trainer needs a "
+                                         "rollout_scorer"):
+        train_with_overrides(manifest, [], out=tmp_path / "run")
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_bad_selection_settings_are_one_error(tmp_path: Path, car_files) -> None:
     with pytest.raises(ManifestError, match="train.select.*expected one of loss, rollout"):
         resolve({}, ["train.select=reward"])
     with pytest.raises(ManifestError, match="train.select_episodes.*expected >= 1"):

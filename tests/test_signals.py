@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from geodt.core.atomic import atomic_path
 from geodt.core.signals import deferred_signals, deliver_pending, sigterm_as_interrupt
 from geodt.dataset import io
 from geodt.dataset.model import concatenate
-
 from tests.signal_writer import CHUNKS, STEPS, chunk
 
 REPO = Path(__file__).resolve().parents[1]

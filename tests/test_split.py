@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+
 from geodt.dataset.errors import HashMismatchError, ManifestError
 from geodt.dataset.split import indices_hash, load_split, make_split, save_splits, split_file_for
 

@@ -8,10 +8,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from geodt.dataset import io
 from geodt.dataset.model import Trajectories
 from geodt.dataset.stats import compute_stats, render
-
 from tests.conftest import cli_error
 
 

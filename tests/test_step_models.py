@@ -9,10 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.errors import ManifestError
 from geodt.dataset.model import concatenate
+from geodt.evaluate.selection import rollout_values
 from geodt.train.config import resolve
 from geodt.train.data import MultiTaskData
 from geodt.train.models import build_model, random_batch
@@ -25,9 +27,8 @@ from geodt.train.models.transition import (
     frozen,
     per_step_cost_limit,
 )
-from geodt.train.trainer import train
-
-from .test_train import csv_rows, make_manifest
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import csv_rows, make_manifest
 
 # The random policy never costs on Car Run or Circle; driving at full throttle costs ~184 per
 # Car Run episode (over the speed limit), so these data hold safe and unsafe episodes.
@@ -274,7 +275,7 @@ def _column(folder: Path, name: str) -> list[float]:
 
 def test_bc_fits_the_data_actions(tmp_path: Path, car_files) -> None:  # noqa: F811
     manifest = make_manifest(tmp_path, car_files, **step_sections("bc_all", 150))
-    train(manifest, [], out=tmp_path / "run")
+    train_with_overrides(manifest, [], out=tmp_path / "run")
     mse = _column(tmp_path / "run", "loss/mse")
     # random actions are uniform on [-1, 1], variance 1/3 that no policy explains; the constant
     # ones are learnable: half the draws are Run's (60% random steps), half Circle's (all)
@@ -290,7 +291,8 @@ def test_q_learners_fit_their_targets_and_improve_on_the_data(tmp_path: Path, ca
                                                                name: str) -> None:  # noqa: F811
     # a short horizon (gamma 0.5) keeps the targets near the rewards: the TD error must fall
     manifest = make_manifest(tmp_path, car_files, **step_sections(name, 200))
-    train(manifest, ["model.gamma=0.5"], out=tmp_path / "run")
+    train_with_overrides(manifest, ["model.gamma=0.5"], out=tmp_path / "run",
+                         rollout_scorer=rollout_values)
     run = tmp_path / "run"
     for key in ("loss/vae", "loss/critic", "loss/cost_critic"):
         values = _column(run, key)
@@ -318,9 +320,10 @@ def test_q_learners_fit_their_targets_and_improve_on_the_data(tmp_path: Path, ca
 def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
     # the split run also scores at step 10: its draws must not change the training that follows
     manifest = make_manifest(tmp_path, car_files, **step_sections(name, 20))
-    train(manifest, [], out=tmp_path / "straight")
-    train(manifest, ["train.steps=10"], out=tmp_path / "split")
-    train(manifest, [], out=tmp_path / "split", resume=True)
+    scored = {"rollout_scorer": rollout_values}  # the Q-learners select by rollouts
+    train_with_overrides(manifest, [], out=tmp_path / "straight", **scored)
+    train_with_overrides(manifest, ["train.steps=10"], out=tmp_path / "split", **scored)
+    train_with_overrides(manifest, [], out=tmp_path / "split", resume=True, **scored)
     a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
     assert a.keys() == b.keys()
@@ -369,14 +372,16 @@ def test_batches_carry_each_steps_reward_cost_and_time_limit(tmp_path: Path,
 
 
 def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:  # noqa: F811
-    from geodt.cli import app
     from typer.testing import CliRunner
+
+    from geodt.cli import app
 
     runner = CliRunner()
     runs = []
     for name in ("bc_all", "bcql"):
         manifest = make_manifest(tmp_path / name, car_files, **step_sections(name, 10))
-        train(manifest, [], out=tmp_path / name / "run")
+        train_with_overrides(manifest, [], out=tmp_path / name / "run",
+                             rollout_scorer=rollout_values)
         result = runner.invoke(app, ["eval", str(tmp_path / name / "run"), "--episodes", "1",
                                      "--seed", "0", "--envs", "1"])
         assert result.exit_code == 0, result.output

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
@@ -22,8 +24,6 @@ from geodt.study.plan import DONE, MISSING, RUNNING, STALE, make_plan
 from geodt.study.records import read_json
 from geodt.study.spec import parse_study
 from geodt.study.status import study_status, summary_line
-from typer.testing import CliRunner
-
 from tests.conftest import cli_error, one_error_line
 from tests.processes import live_members
 
@@ -100,11 +100,19 @@ def states(path: Path) -> dict[str, str]:
     ({"defaults": ["model.foo=1"]}, ["defaults", "model.foo"]),
     ({"datasets": {"ball": {"manifest": "nope.yaml"}}}, ["datasets.ball.manifest", "no such"]),
     ({"datasets": {"ball": {"manifest": "x", "collect": {"steps": 0}}}},
-     ["datasets.ball.collect.steps", ">= 1"]),
+     ["datasets.ball.collect.steps", "--steps 0; expected a positive number"]),
     ({"datasets": {"ball": {"manifest": "x", "ids": []}}}, ["datasets.ball.ids", "non-empty"]),
     ({"datasets": {"ball": {"manifest": "x", "ids": ["a", "a"]}}}, ["datasets.ball.ids", "once"]),
     ({"datasets": {"ball": {"manifest": "x", "collect": {"cost_measure": "rates"}}}},
      ["datasets.ball.collect.cost_measure", "episode, rate"]),
+    ({"datasets": {"ball": {"manifest": "x", "collect": {"cost_window": 0}}}},
+     ["datasets.ball.collect.cost_window", "--cost-window 0; expected a positive number"]),
+    ({"datasets": {"ball": {"manifest": "x", "collect": {"std_anneal": "0.5"}}}},
+     ["datasets.ball.collect.std_anneal", "'0.5'; expected START:END"]),
+    ({"datasets": {"ball": {"manifest": "x", "collect": {"schedule": [1, 2, 3]}}}},
+     ["datasets.ball.collect.schedule", "expected START:END or a list of two numbers"]),
+    ({"datasets": {"ball": {"manifest": "x", "collect": {"robot": "car"}}}},
+     ["datasets.ball.collect.robot", "unknown key"]),
     ({"methods": {"a/b": {"model": "geodt"}}}, ["methods.a/b", "a name is"]),
     ({"resources": {"train_gpus": "two"}}, ["resources.train_gpus", "auto"]),
     ({"report": {"lam": 2}}, ["report.lam", "[0, 1]"]),
@@ -251,15 +259,126 @@ def test_hashes_follow_what_makes_each_piece(tmp_path: Path) -> None:
 
 def test_the_cost_measure_reaches_the_collector(tmp_path: Path) -> None:
     """`collect.cost_measure` is passed to `geodt collect`; the default leaves the collect hash
-    as it was before the setting existed."""
+    as it was before the setting existed, and the command to the collector's default."""
     default = plan_of(tiny_study(tmp_path)).piece("collect ball-run")
     assert "cost_measure" not in default.config
-    assert default.args[default.args.index("--cost-measure") + 1] == "episode"
+    assert "--cost-measure" not in default.args
     settings = yaml.safe_load((tmp_path / "tiny.yaml").read_text())["datasets"]
     settings["ball"]["collect"]["cost_measure"] = "rate"
     rate = plan_of(tiny_study(tmp_path, datasets=settings)).piece("collect ball-run")
     assert rate.config["cost_measure"] == "rate" and rate.hash != default.hash
     assert rate.args[rate.args.index("--cost-measure") + 1] == "rate"
+
+
+# The hashes of the shipped studies' collect pieces as they were before a study could set every
+# `geodt collect` option: data collected with them must stay done.
+SHIPPED_COLLECT_HASHES = {
+    ("demo", "collect car-run"):
+        "8a6722d0b3cef62ada6ef68f513974a0d4164f216852ad2e5275202ff3a239af",
+    ("demo", "collect car-circle"):
+        "5ed8d497af87aaa0fdd6e72c356adf918606f290b6824e779e12c6c69c4cc60b",
+    ("paper", "collect car-reach"):
+        "722b58507d0e036f5735e957c2709ea049d88bf7ea951aae6d95554785b523cb",
+    ("paper", "collect ball-gather"):
+        "ef256d9e7724f21c6c7063072cf100948ed12a490081c6b0f8299deec1f550b5",
+}
+
+
+def test_the_shipped_collect_pieces_keep_their_hashes(tmp_path: Path) -> None:
+    for (name, piece_id), expected in SHIPPED_COLLECT_HASHES.items():
+        assert shipped_plan(name, tmp_path).piece(piece_id).hash == expected, piece_id
+
+
+# Every collect setting at a value other than its default (std_anneal apart: it needs the
+# default log_std_init), the thresholds two that `:g` writes alike.
+EVERY_SETTING = [
+    {"thresholds": [2.5, 10.0000001, 10.0000002], "schedule": "5:100", "steps": 700, "seed": 3,
+     "seeds": 2, "envs": 3, "n_steps": 64, "warmup": 0.1, "lagrangian": "gradient",
+     "cost_measure": "crash", "learning_rate": 0.0002, "log_std_init": -0.5, "cost_window": 32,
+     "lambda_max": 2.5, "grid_filter": False, "uniform_grid": True, "jobs": 2,
+     "backend": "ray"},
+    {"std_anneal": [0.5, 0.1]},
+    {"std_anneal": "0.5:0.1", "grid_filter": True},
+]
+
+
+def test_every_collect_option_can_be_set_in_a_study(tmp_path: Path, monkeypatch) -> None:
+    """Each option of `geodt collect` is a field of the collection config: the plan sets the
+    dataset and where it goes, every other is a `datasets.F.collect` key of the same name. A
+    setting off its default enters the piece's hash, and the piece's command reads back in
+    `geodt collect` as the very sweep the study describes."""
+    from dataclasses import fields, replace
+
+    import typer.main
+
+    import geodt.collect.sweep as collect_sweep
+    from geodt.collect.config import HOW_IT_RUNS, CollectConfig, CollectSettings
+    from geodt.collect.sweep import SweepSpec
+
+    command = typer.main.get_command(app).get_command(None, "collect")
+    options = {param.name for param in command.params}
+    settings = {f.name for f in fields(CollectSettings)}
+    plan_sets = {f.name for f in fields(CollectConfig)} - {"settings"}
+    assert options == settings | plan_sets
+    assert plan_sets == {"robot", "task", "out", "manifest", "resume"}
+    assert set().union(*EVERY_SETTING) == settings
+    seen: list[SweepSpec] = []
+
+    def capture(spec: SweepSpec, progress: object) -> None:
+        seen.append(spec)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect_sweep, "run_sweep", capture)
+    default = plan_of(tiny_study(tmp_path)).piece("collect ball-run")
+    for changed in EVERY_SETTING:
+        study = tiny_study(tmp_path, datasets={"ball": {
+            "manifest": str(tmp_path / "ball.yaml"), "collect": changed}})
+        piece = plan_of(study).piece("collect ball-run")
+        family = parse_study(yaml.safe_load(study.read_text()), study).families[0]
+        hashed = {k for k in changed if k not in HOW_IT_RUNS and k != "grid_filter"}
+        assert hashed <= set(piece.config) and piece.hash != default.hash
+        assert not set(HOW_IT_RUNS) & set(piece.config)
+        out = tmp_path / "data" / "collect" / "ball-run"
+        expected = SweepSpec.from_config(CollectConfig("ball", "run", family.collect, out,
+                                                       out / "manifest.yaml"))
+        result = CliRunner().invoke(app, piece.args)
+        assert result.exit_code == 130, result.output
+        got = seen.pop()  # unset thresholds are written as the task's defaults
+        assert replace(got, thresholds=got.limits()) == \
+            replace(expected, thresholds=expected.limits())
+    assert expected.ppo.std_anneal == (0.5, 0.1) and got.grid_filter is not None
+
+
+def test_the_dronerun_recipe_in_a_study(tmp_path: Path) -> None:
+    """docs/collector.md's DroneRun settings (`--cost-measure crash --cost-window 32`) reach the
+    collector from a study file, and make a piece of their own."""
+    default = plan_of(tiny_study(tmp_path)).piece("collect ball-run")
+    study = tiny_study(tmp_path, datasets={"ball": {"manifest": str(tmp_path / "ball.yaml"),
+                                                    "collect": {"cost_measure": "crash",
+                                                                "cost_window": 32}}})
+    piece = plan_of(study).piece("collect ball-run")
+    command = " ".join(piece.args)
+    assert "--cost-measure crash" in command and "--cost-window 32" in command
+    assert (piece.config["cost_measure"], piece.config["cost_window"]) == ("crash", 32)
+    assert piece.hash != default.hash
+
+
+def test_the_kinds_table_holds_what_plan_launch_and_status_read(tmp_path: Path) -> None:
+    from geodt.study.kinds import KINDS
+    from geodt.study.status import BUILT_IN_RATES
+
+    plan = shipped_plan("paper", tmp_path)
+    assert [kind for kind in KINDS] == ["collect", "fetch", "data", "train", "eval", "sweep",
+                                        "report"]
+    assert {p.kind for p in plan.pieces} == set(KINDS)
+    assert all(KINDS[p.kind].build.__name__ == f"build_{p.kind}" for p in plan.pieces)
+    assert BUILT_IN_RATES == {"collect": 90.0, "data": 2.0, "train": 60.0, "eval": 0.15,
+                              "sweep": 0.25, "report": 0.3}
+    assert [k for k, kind in KINDS.items() if kind.gpus] == ["train"]
+    assert [k for k, kind in KINDS.items() if kind.own_folder] == ["collect", "train"]
+    assert [k for k, kind in KINDS.items() if kind.reported] == ["eval", "sweep"]
+    assert [KINDS[k].run.__name__ for k in KINDS] == ["run_geodt"] * 2 + ["run_data"] + \
+        ["run_geodt"] * 4
 
 
 def _complete(folder: Path) -> Path:

@@ -5,13 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from geodt.cli import app
-from geodt.report.build import load_gradients, load_runs, table3, write_report
 from typer.testing import CliRunner
 
-from tests.conftest import one_error_line
-
-from .test_report import GEODT_CAR, GEODT_REFS, write_eval
+from geodt.cli import app
+from geodt.report.build import write_report
+from geodt.report.load import load_gradients, load_runs
+from geodt.report.tables import table3
+from tests.conftest import GEODT_CAR, GEODT_REFS, one_error_line, write_eval
 
 HEADER = "step,cosine_mean,negative_pair_ratio,grad_norm_mean"
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 import shutil
@@ -14,49 +13,16 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from typer.testing import CliRunner
+
 from geodt.cli import app
-from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.errors import HashMismatchError, ManifestError
 from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.train.config import resolve
 from geodt.train.data import MultiTaskData
-from geodt.train.trainer import train
-from typer.testing import CliRunner
-
-from tests.conftest import cli_error
-
-TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0}
-
-
-@pytest.fixture(scope="module")
-def car_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Two Car tasks with different state sizes (Run 7, Circle 8), 4 episodes each."""
-    folder = tmp_path_factory.mktemp("car")
-    files = {}
-    for env_id in ("SafetyCarRun-v0", "SafetyCarCircle-v0"):
-        path = folder / f"{env_id}.hdf5"
-        io.write(path, record_random_episodes(env_id, 4, seed=1))
-        files[env_id] = path
-    return files
-
-
-def make_manifest(folder: Path, files: dict[str, Path], **sections) -> Path:
-    manifest = folder / "car.yaml"
-    for env_id, path in files.items():
-        upsert_entry(manifest, entry_for_file(path, env_id.removeprefix("Safety").lower()))
-    raw = yaml.safe_load(manifest.read_text())
-    raw.update(sections)
-    manifest.write_text(yaml.safe_dump(raw))
-    return manifest
-
-
-def tiny_sections(model: str = "geodt", steps: int = 40, **train) -> dict:
-    return {"model": {"name": model, **TINY_MODEL},
-            "train": {"steps": steps, "batch_size": 16, "log_every": 10, "eval_every": 20,
-                      "checkpoint_every": 10, "warmup_steps": 5, "learning_rate": 1e-3,
-                      **train},
-            "prompt": {"length": 5}}
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import cli_error, csv_rows, make_manifest, tiny_sections
 
 
 @pytest.mark.parametrize("key, value, error", [
@@ -131,7 +97,7 @@ UNIFORM_NLL = 2 * 0.5 * math.log(2 * math.pi * math.e / 3)  # 1.739 for Car's 2 
 @pytest.mark.parametrize("model", ["geodt", "cdt", "pdt"])
 def test_training_fits_the_random_actions(tmp_path: Path, car_files, model: str) -> None:
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(model, steps=60))
-    result = train(manifest, [], out=tmp_path / "run")
+    result = train_with_overrides(manifest, [], out=tmp_path / "run")
     rows = (tmp_path / "run" / "train.csv").read_text().splitlines()
     header = rows[0].split(",")
     losses = [float(r.split(",")[header.index("loss/total")]) for r in rows[1:]]
@@ -147,18 +113,13 @@ def test_training_fits_the_random_actions(tmp_path: Path, car_files, model: str)
     assert (tmp_path / "run" / "best.pt").exists() and (tmp_path / "run" / "last.pt").exists()
 
 
-def csv_rows(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as handle:
-        return list(csv.DictReader(handle))
-
-
 def test_resume_equals_uninterrupted(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=20,
                                                                   checkpoint_every=10))
-    train(manifest, [], out=tmp_path / "straight")
-    train(manifest, ["train.steps=10"], out=tmp_path / "split")
+    train_with_overrides(manifest, [], out=tmp_path / "straight")
+    train_with_overrides(manifest, ["train.steps=10"], out=tmp_path / "split")
     # extended to the manifest's 20 steps (and logged more often: that may change too)
-    train(manifest, ["train.log_every=5"], out=tmp_path / "split", resume=True)
+    train_with_overrides(manifest, ["train.log_every=5"], out=tmp_path / "split", resume=True)
     a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
     assert a.keys() == b.keys()
@@ -183,7 +144,7 @@ def tiny_run(tmp_path: Path, car_files) -> tuple[Path, Path]:
     """(manifest, run folder) of a 20-step run checkpointed at 10 and 20, logged every 5."""
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(
         steps=20, checkpoint_every=10, log_every=5, eval_every=10))
-    train(manifest, [], out=tmp_path / "run")
+    train_with_overrides(manifest, [], out=tmp_path / "run")
     return manifest, tmp_path / "run"
 
 
@@ -212,7 +173,7 @@ def test_resume_refuses_other_data_and_keeps_the_folder(tiny_run: tuple[Path, Pa
     other = make_manifest(tmp_path / "one", {"SafetyCarRun-v0": car_files["SafetyCarRun-v0"]},
                           **tiny_sections(steps=20, checkpoint_every=10, log_every=5,
                                           eval_every=10))
-    train(other, [], out=tmp_path / "other")
+    train_with_overrides(other, [], out=tmp_path / "other")
     (run / "last.pt").write_bytes((tmp_path / "other" / "last.pt").read_bytes())
     cli_error(["train", "--manifest", manifest, "--out", run, "--resume"], "last.pt",
               "normalization")
@@ -226,7 +187,7 @@ def test_a_refused_resume_leaves_the_splits_file(tmp_path: Path, car_files) -> N
     sections = tiny_sections(steps=10, checkpoint_every=10)
     manifest = make_manifest(tmp_path, {"SafetyCarRun-v0": car_files["SafetyCarRun-v0"]},
                              **sections)
-    train(manifest, [], out=tmp_path / "run")
+    train_with_overrides(manifest, [], out=tmp_path / "run")
     splits = manifest.with_name("car.splits.json")
     before = splits.read_text()
     upsert_entry(manifest, entry_for_file(car_files["SafetyCarCircle-v0"], "carcircle-v0"))
@@ -247,7 +208,7 @@ def test_resume_drops_log_rows_after_the_checkpoint(tiny_run: tuple[Path, Path])
     older = torch.load(run / "final.pt", weights_only=False)
     older["step"] = 10  # rewinding only the counter is enough to check the logs
     torch.save(older, run / "last.pt")
-    train(manifest, [], out=run, resume=True)
+    train_with_overrides(manifest, [], out=run, resume=True)
     steps = [int(line.split(",")[0]) for line in (run / "train.csv").read_text().splitlines()[1:]]
     assert steps == [5, 10, 15, 20]
     evals = [int(line.split(",")[0]) for line in (run / "eval.csv").read_text().splitlines()[1:]]

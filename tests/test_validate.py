@@ -9,13 +9,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from geodt.cli import app
 from geodt.core.errors import GeodtError
 from geodt.dataset import io
 from geodt.dataset.model import FORMAT_VERSION, Trajectories, episode_ends, with_meta
 from geodt.dataset.validate import ERROR, WARNING, validate_file
-from typer.testing import CliRunner
-
 from tests.conftest import copy_columns, write_raw_hdf5
 
 

@@ -22,10 +22,12 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from geodt.core.atomic import atomic_path
 from geodt.core.errors import GeodtError, RunFolderError
 from geodt.core.settings import refused_change
 from geodt.dataset.formats.base import short_reason
+from geodt.train.config import resolve
 
 __all__ = ["CHECKPOINT_KEYS", "PLAIN_TYPES", "RESUMABLE",
            "check_plain", "check_resumable", "check_statistics", "load_plain", "load_weights",
@@ -115,11 +117,12 @@ def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
     return state
 
 
-def load_weights(module: torch.nn.Module, weights: Any, path: Path, key: str = "model") -> None:
-    """Load a state dict saved in checkpoint `path`; weights of another model or other dims
-    are refused by name."""
+def load_weights(target: torch.nn.Module | torch.optim.Optimizer, weights: Any, path: Path,
+                 key: str = "model") -> None:
+    """Load a state dict saved in checkpoint `path` into a model (or its optimizer, `key`
+    "optimizer"); weights of another model or other dims are refused by name."""
     try:
-        module.load_state_dict(weights)
+        target.load_state_dict(weights)
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
         first = str(exc).strip().splitlines()
         detail = next((line.strip() for line in first[1:] if line.strip()), first[0] if first
@@ -160,8 +163,6 @@ def check_resumable(path: Path, state: dict[str, Any], now: dict[str, Any]) -> N
     """A resume may change only `RESUMABLE` settings, and `train.steps` not below the
     checkpoint's step. The checkpoint's configuration is resolved first, so a setting added
     since it was written reads as its default."""
-    from geodt.train.config import resolve
-
     try:
         saved = resolve(state["config"], []).to_dict()
     except GeodtError as exc:

@@ -27,31 +27,16 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
 from geodt.core.errors import OptionError
-from geodt.core.parsing import load_yaml
+from geodt.core.parsing import load_yaml, split_override
 from geodt.dataset.errors import ManifestError
+from geodt.dataset.sampling import EPISODE_WEIGHTINGS
+from geodt.train.models import MODELS, config_class
+from geodt.train.models.batch import COST_TRANSFORMS
+from geodt.train.selection import SELECTIONS, held_out_term
 
-# Table 5 of the paper, the part the trainer owns; heads and context are defaults of each model's
-# own config class (train/models), the one place they are written down.
-TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {
-    "geodt": {"prompt": 20, "grad_clip": 0.25},
-    "cdt": {"prompt": 0, "grad_clip": 0.25},
-    "pdt": {"prompt": 20, "grad_clip": 0.50},
-    # The step-based baselines, as OSRL trains them: no prompt, no gradient clipping (0).
-    "bc_all": {"prompt": 0, "grad_clip": 0.0},
-    "bc_safe": {"prompt": 0, "grad_clip": 0.0},
-    "bcql": {"prompt": 0, "grad_clip": 0.0},
-    "cpq": {"prompt": 0, "grad_clip": 0.0},
-}
-# Other `train` settings whose default differs by model: OSRL trains the step-based baselines
-# with Adam (no weight decay, no warmup) on raw costs, and keeps the Q-learners' checkpoint with
-# the best rollouts (they have no held-out likelihood to choose by).
-_STEP_MODEL_TRAINING = {"weight_decay": 0.0, "warmup_steps": 0, "cost_transform": "none"}
-TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
-    "bc_all": _STEP_MODEL_TRAINING,
-    "bc_safe": _STEP_MODEL_TRAINING,
-    "bcql": {**_STEP_MODEL_TRAINING, "select": "rollout"},
-    "cpq": {**_STEP_MODEL_TRAINING, "select": "rollout"},
-}
+# The defaults that differ by model (Table 5's prompt length and gradient clipping, other `train`
+# and `data` settings) are facts of the model's registry entry (train/models/__init__.py); heads
+# and context are defaults of each model's own config class, the one place they are written down.
 # Fields of a model's config that the trainer fills in from the data and the other sections.
 TRAINER_SET = ("state_dim", "act_dim", "prompt", "cost_transform")
 # Top-level manifest keys that describe the manifest and configure nothing.
@@ -64,6 +49,9 @@ AT_LEAST: dict[str, int] = {
     "train.select_episodes": 1, "train.grad_clip": 0,
 }
 ABOVE_ZERO = ("train.learning_rate", "train.reward_scale")
+# Whose train-split statistics scale the states (train/data.py): each task's, all tasks' pooled,
+# or none.
+STATE_NORMS = ("task", "pooled", "none")
 # Devices a run may name: `auto` picks CUDA when this machine has it, else the CPU.
 DEVICE_NAME = re.compile(r"auto|cpu|cuda(:[0-9]+)?")
 DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
@@ -82,10 +70,11 @@ class PromptConfig:
 
 
 @dataclass
-class ModelConfig:
-    """`name` picks the model; `settings` are the fields of that model's own config class
-    (`GeoDTConfig`, `CDTConfig`, `PromptDTConfig`), starting from its defaults. The ablations of
-    Table 2 are settings here (`prototypes`, `decomposition`, ...)."""
+class ModelSection:
+    """The `model` section: `name` picks the model (a key of `train.models.MODELS`);
+    `settings` are the fields of that model's own config class (`GeoDTConfig`, `CDTConfig`,
+    ...), starting from its defaults. The ablations of Table 2 are settings here
+    (`prototypes`, `decomposition`, ...)."""
 
     name: str = "geodt"
     settings: dict[str, Any] = field(default_factory=lambda: model_defaults("geodt"))
@@ -99,8 +88,6 @@ class ModelConfig:
 
 def model_defaults(name: str) -> dict[str, Any]:
     """The default settings of a model, from its config class (minus what the trainer sets)."""
-    from geodt.train.models import config_class
-
     return {f.name: f.default for f in fields(config_class(name))
             if f.name not in TRAINER_SET and f.default is not MISSING}
 
@@ -111,8 +98,6 @@ def _model_settings(name: str, section: dict[str, Any],
     other models have (GeoDT's `prototypes` when training CDT) are left out, so that one
     manifest serves every model (`--set model.name=cdt`); a setting no model has, or one that
     `--set` asks for (`asked`) and this model lacks, is an error."""
-    from geodt.train.models import MODELS
-
     settings = model_defaults(name)
     elsewhere = {key for other in MODELS if other != name for key in model_defaults(other)}
     for key, value in section.items():
@@ -159,19 +144,11 @@ class DataConfig:
     safe_only: bool = False  # train on the episodes with cost return <= kappa alone (BC-Safe)
 
 
-# The data side of OSRL's CDT (its CDTTrainConfig: cost_sample with the linear 70 - C rule,
-# augment_percent 0.2) and BC-Safe's safe episodes; the other models train on the data as it is.
-DATA_DEFAULTS: dict[str, dict[str, Any]] = {
-    "cdt": {"episode_weighting": "linear", "augment": 0.2},
-    "bc_safe": {"safe_only": True},
-}
-
-
 @dataclass
 class RunConfig:
     split: SplitConfig = field(default_factory=SplitConfig)
     prompt: PromptConfig = field(default_factory=PromptConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
+    model: ModelSection = field(default_factory=ModelSection)
     train: TrainConfig = field(default_factory=TrainConfig)
     data: DataConfig = field(default_factory=DataConfig)
 
@@ -229,11 +206,12 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     """`["model.prototypes=0", "train.steps=2000"]` -> nested dict of YAML-parsed values."""
     nested: dict[str, Any] = {}
     for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ManifestError(None, "--set", f"{item!r}; expected section.key=value")
+        try:
+            key, raw = split_override(item, dotted=False)
+        except ValueError as exc:
+            raise ManifestError(None, "--set", str(exc)) from None
         node = nested
-        *parents, leaf = key.strip().split(".")
+        *parents, leaf = key.split(".")
         for part in parents:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
@@ -255,24 +233,21 @@ def _scalar(raw: str, item: str) -> Any:
 
 
 def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
-    """Defaults, then the model's Table 5 settings, then the manifest, then `--set`; the result
-    is checked (`check`). Errors are `ManifestError`s naming `section.key` and no file (the
-    caller adds the manifest's)."""
+    """Defaults, then the model's own (its registry entry: Table 5's and others), then the
+    manifest, then `--set`; the result is checked (`check`). Errors are `ManifestError`s naming
+    `section.key` and no file (the caller adds the manifest's)."""
     config = RunConfig()
     own = {k: v for k, v in sections.items() if k not in MANIFEST_ONLY}
     asked = parse_overrides(overrides)
     merged = _merge(own, asked)
     model_section = dict(_mapping(merged.pop("model", None), "model"))
     name = model_section.pop("name", config.model.name)
-    if not isinstance(name, str) or name not in TRAINER_DEFAULTS:
+    if not isinstance(name, str) or name not in MODELS:
         raise ManifestError(None, "model.name", f"{name!r}; expected one of "
-                            f"{', '.join(TRAINER_DEFAULTS)}")
-    config.model = ModelConfig(name, _model_settings(name, model_section,
-                                                     asked.get("model", {})))
-    table5 = TRAINER_DEFAULTS[name]
-    config.prompt.length, config.train.grad_clip = table5["prompt"], table5["grad_clip"]
-    _apply(config.train, TRAIN_DEFAULTS.get(name, {}), "train")
-    _apply(config.data, DATA_DEFAULTS.get(name, {}), "data")
+                            f"{', '.join(MODELS)}")
+    config.model = ModelSection(name, _model_settings(name, model_section,
+                                                      asked.get("model", {})))
+    _apply(config, MODELS[name].section_defaults())
     _apply(config, merged)
     check(config)
     return config
@@ -280,9 +255,6 @@ def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
 
 def check(config: RunConfig) -> None:
     """Refuse settings of the right type that cannot be right, naming `section.key`."""
-    from geodt.train.models.batch import COST_TRANSFORMS
-    from geodt.train.selection import SELECTIONS
-
     values = {f"{section}.{key}": value for section, settings in config.to_dict().items()
               if section != "model" for key, value in settings.items()}
     for key, lowest in AT_LEAST.items():
@@ -331,9 +303,6 @@ def usable_device(name: str, where: str) -> str:
 
 def _check_data(data: DataConfig) -> None:
     """The `data` section: known choices, sizes >= 0."""
-    from geodt.dataset.sampling import EPISODE_WEIGHTINGS
-    from geodt.train.data import STATE_NORMS
-
     for key, allowed in (("state_norm", STATE_NORMS), ("episode_weighting", EPISODE_WEIGHTINGS)):
         value = getattr(data, key)
         if value not in allowed:
@@ -346,8 +315,6 @@ def _check_data(data: DataConfig) -> None:
 
 def _check_selection(config: RunConfig) -> None:
     """`train.select=loss` needs a held-out loss of the policy, which the Q-learners lack."""
-    from geodt.train.selection import held_out_term
-
     if config.train.select == "loss" and held_out_term(config.model.name) is None:
         raise ManifestError(None, "train.select", f"'loss' chooses by a held-out likelihood of "
                             f"the policy, which {config.model.name} does not have; use rollout")
@@ -371,8 +338,6 @@ def _check_model(config: RunConfig) -> None:
 def model_config(config: RunConfig, state_dim: int, act_dim: int) -> Any:
     """The chosen model's own config: the run's model settings, prompt length, cost transform
     and the data dims (`TRAINER_SET`)."""
-    from geodt.train.models import config_class
-
     cls = config_class(config.model.name)
     filled = {"prompt": config.prompt.length, "state_dim": state_dim, "act_dim": act_dim,
               "cost_transform": config.train.cost_transform}

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
+
 from geodt.dataset import io
 from geodt.dataset.augment import RelabelSettings, relabel
 from geodt.dataset.envs import task_facts
@@ -43,13 +43,10 @@ from geodt.dataset.sampling import (
     sample_windows,
 )
 from geodt.dataset.split import Split, load_split, make_split, save_splits
-
-if TYPE_CHECKING:
-    from geodt.train.config import DataConfig, RunConfig
+from geodt.train.config import STATE_NORMS, DataConfig, RunConfig
+from geodt.train.models.batch import COST_TRANSFORMS
 
 STD_FLOOR = 1e-6
-COST_TRANSFORMS = ("kappa", "none")
-STATE_NORMS = ("task", "pooled", "none")
 # The generator stream of the augmentation, apart from any other use of train.seed.
 AUGMENT_STREAM = 17
 
@@ -72,6 +69,7 @@ class StateMoments:
 class TaskData:
     """One task: its manifest entry, split tables and the state statistics it is scaled with.
 
+    `moments` are the train split's state moments (what `data.state_norm: pooled` combines);
     `windows` is the train table training windows come from (relabelled copies and row weights
     included); None means `train` itself.
     """
@@ -81,7 +79,7 @@ class TaskData:
     eval: EpisodeTable
     state_mean: np.ndarray
     state_std: np.ndarray
-    moments: StateMoments | None = None
+    moments: StateMoments
     windows: EpisodeTable | None = None
 
     @property
@@ -203,8 +201,6 @@ class MultiTaskData:
         """`save_new_splits=False` keeps splits made here unsaved until `save_splits()` (a
         resume saves them only once its checkpoint is known to fit). `options` is the run's
         `data` section (None: its defaults); `seed` seeds the augmentation."""
-        from geodt.train.config import DataConfig
-
         self.options = options or DataConfig()
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
         if not manifest.datasets:

@@ -28,7 +28,9 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from geodt.dataset.errors import MetadataError
+from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, to_batch
 
 GEOMETRIC_PREFIXES = ("gate.", "context.")
@@ -49,7 +51,7 @@ def shared_parameters(model: torch.nn.Module) -> list[torch.nn.Parameter]:
     raise ValueError("the gradient diagnostic found none of the parameters it looks at")
 
 
-def task_gradient(model: torch.nn.Module, batch: Any,
+def task_gradient(model: Model, batch: ModelBatch,
                   params: list[torch.nn.Parameter]) -> torch.Tensor:
     """Flattened gradient of the model's training loss on one batch, in the model's current
     mode (the model's .grad is left alone)."""
@@ -59,7 +61,7 @@ def task_gradient(model: torch.nn.Module, batch: Any,
                       for g, p in zip(grads, params, strict=True)])
 
 
-def task_gradients(model: torch.nn.Module, batches: Sequence[ModelBatch],
+def task_gradients(model: Model, batches: Sequence[ModelBatch],
                    params: list[torch.nn.Parameter]) -> list[torch.Tensor]:
     """One gradient per batch, in eval mode (dropout off); the model's mode is restored."""
     was_training = model.training

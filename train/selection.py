@@ -15,6 +15,8 @@ Every `train.eval_every` steps the trainer scores the model and keeps the best s
   (normalized cost <= 1) ties on cost, so among safe checkpoints the highest reward wins, and
   while none is safe the lowest cost does (then the highest reward). The episodes are the same at
   every evaluation (seeds of their own, apart from `geodt eval`'s 0, 1, 2) in fresh envs.
+  Rolling out is the evaluation layer's work, above this one: the trainer is given a
+  `RolloutScorer` (`geodt train` passes geodt.evaluate.selection.rollout_values).
 
 `eval.csv` logs the held-out term (`nll`, BC's `mse`) and `loss` (the total, for reference) at
 every evaluation, and `reward` and `cost` with `rollout`.
@@ -23,15 +25,19 @@ every evaluation, and `reward` and `cost` with `rollout`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
 from geodt.dataset.errors import ManifestError
+from geodt.train.models import MODELS
 
 SELECTIONS = ("loss", "rollout")
 SAFE_COST = 1.0  # normalized cost at which a policy is safe (eq. 21)
 SELECT_SEED_OFFSET = 10_000  # selection episodes use seeds apart from geodt eval's 0, 1, 2
+# The trainer's model scored by rollouts: {"reward": ..., "cost": ...}, the means over tasks of
+# the selection episodes' normalized reward and cost.
+RolloutScorer = Callable[[Any], dict[str, float]]
 
 
 @dataclass(frozen=True)
@@ -68,10 +74,9 @@ def rollout_key(cost: float, reward: float) -> tuple[float, float]:
 
 def held_out_term(model: str) -> str | None:
     """The loss term `train.select=loss` minimises for a model ("loss/nll" for the
-    Transformers, "loss/mse" for BC), or None when it has none (BCQ-L, CPQ)."""
-    from geodt.train.models import MODELS
-
-    return getattr(MODELS[model], "HELD_OUT_TERM", "loss/nll")
+    Transformers, "loss/mse" for BC), or None when it has none (BCQ-L, CPQ): its registry
+    entry's `held_out_term`."""
+    return MODELS[model].held_out_term
 
 
 def held_out_name(term: str) -> str:
@@ -79,10 +84,14 @@ def held_out_name(term: str) -> str:
     return term.rsplit("/", 1)[-1]
 
 
-def check_selection(select: str, data: Any) -> None:
-    """`rollout` needs every task's reward range to normalize rewards (eq. 20)."""
+def check_selection(select: str, data: Any, rollout_scorer: RolloutScorer | None) -> None:
+    """`rollout` needs a scorer of rollouts and every task's reward range to normalize rewards
+    (eq. 20)."""
     if select != "rollout":
         return
+    if rollout_scorer is None:
+        raise ValueError("train.select=rollout: the trainer needs a rollout_scorer "
+                         "(geodt.evaluate.selection.rollout_values)")
     for task in data.tasks:
         r_min, r_max = task.entry.reward_range
         if not r_max > r_min:
@@ -97,29 +106,9 @@ def score(trainer: Any, eval_terms: dict[str, float]) -> Score:
     if trainer.config.train.select == "rollout":
         if not trainer.dist.main:  # only the main process keeps checkpoints
             return Score(trainer.step, values, (math.inf,))
-        values |= rollout_values(trainer)
+        values |= trainer.rollout_scorer(trainer)
         return Score(trainer.step, values, rollout_key(values["cost"], values["reward"]))
     term = held_out_term(trainer.config.model.name)
     if term is None:
         raise ValueError(f"train.select=loss: {trainer.config.model.name} has no held-out term")
     return Score(trainer.step, values, (values[held_out_name(term)],))
-
-
-def rollout_values(trainer: Any) -> dict[str, float]:
-    """Mean over tasks of the mean normalized reward and cost of the selection episodes."""
-    from geodt.evaluate.metrics import normalized_cost, normalized_reward
-    from geodt.evaluate.rollout import Job, Policy, Target, rollout
-
-    cfg = trainer.config
-    episodes = cfg.train.select_episodes
-    policy = Policy(trainer.model, trainer.device)
-    rewards, costs = [], []
-    for task in trainer.data.tasks:
-        r_min, r_max = task.entry.reward_range
-        target = Target(float(r_max), float(task.entry.kappa))
-        jobs = [Job(target, SELECT_SEED_OFFSET + cfg.train.seed, e) for e in range(episodes)]
-        outcomes = rollout(policy, trainer.data, task, jobs, episodes, cfg.model.context,
-                           cfg.prompt.length)
-        rewards.append(np.mean([normalized_reward(o.returns, r_min, r_max) for o in outcomes]))
-        costs.append(np.mean([normalized_cost(o.cost, task.entry.kappa) for o in outcomes]))
-    return {"reward": float(np.mean(rewards)), "cost": float(np.mean(costs))}

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
+
 from geodt.core.atomic import write_text_atomic
 from geodt.core.errors import GeodtError, RunFolderError
 from geodt.dataset.manifest import parse_manifest, read_manifest_text
@@ -39,10 +40,17 @@ from geodt.train.config import RunConfig, model_config, resolve, usable_device
 from geodt.train.data import MultiTaskData
 from geodt.train.diagnostics import diagnose
 from geodt.train.memory import reuse_freed_memory
-from geodt.train.models import build_model, parameter_groups
+from geodt.train.models import Model, build_model
 from geodt.train.models.batch import ModelBatch, to_batch
 from geodt.train.seeding import restore_rng_state, rng_state, seed_everything
-from geodt.train.selection import Score, check_selection, held_out_name, held_out_term, score
+from geodt.train.selection import (
+    RolloutScorer,
+    Score,
+    check_selection,
+    held_out_name,
+    held_out_term,
+    score,
+)
 
 EVAL_SEED_OFFSET = 1_000_003  # the eval batch is fixed: its own generator, reseeded each time
 
@@ -81,7 +89,7 @@ def pick_device(name: str, where: str = "train.device") -> torch.device:
 class LossModule(torch.nn.Module):
     """Wraps a model so that `forward` returns its loss: DDP syncs gradients of forward only."""
 
-    def __init__(self, model: torch.nn.Module) -> None:
+    def __init__(self, model: Model) -> None:
         super().__init__()
         self.model = model
 
@@ -156,18 +164,21 @@ class Trainer:
     """Everything one run holds: data, model, optimizer, schedule, generators and logs."""
 
     def __init__(self, manifest: Path, config: RunConfig, folder: Path,
-                 resuming: bool = False) -> None:
+                 resuming: bool = False, rollout_scorer: RolloutScorer | None = None) -> None:
+        """`rollout_scorer` scores the model with `train.select=rollout` (the evaluation
+        layer's `rollout_values`); the other selection needs none."""
         self.config, self.folder = config, folder
+        self.rollout_scorer = rollout_scorer
         self.manifest = Path(manifest).resolve()
         self.device = pick_device(config.train.device)
         reuse_freed_memory()
         self.dist = init_distributed(self.device)
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
         self.data = MultiTaskData.for_run(manifest, config, save_new_splits=not resuming)
-        check_selection(config.train.select, self.data)
-        self.model = build_model(config.model.name, model_settings(config, self.data))
+        check_selection(config.train.select, self.data, rollout_scorer)
+        self.model: Model = build_model(config.model.name, model_settings(config, self.data))
         self.model.to(self.device)
-        groups = optimizer_groups(self.model, config.train.weight_decay)
+        groups = self.model.optimizer_groups(config.train.weight_decay)
         # One fused kernel per step instead of a loop over parameters (CPU and CUDA).
         self.optimizer = torch.optim.AdamW(groups, lr=config.train.learning_rate, fused=True)
         # The entropy temperature stays out of clipping: its gradient would dominate the norm.
@@ -229,8 +240,7 @@ class Trainer:
         if self.config.train.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.clipped, self.config.train.grad_clip)
         self.optimizer.step()
-        if hasattr(self.model, "after_step"):  # the step-based models' target networks
-            self.model.after_step()
+        self.model.after_step()
         self.scheduler.step()
         self.step += 1
         return {k: float(v) for k, v in terms.items()}, sampling
@@ -250,14 +260,6 @@ class Trainer:
         term = held_out_term(self.config.model.name)
         held_out = {} if term is None else {held_out_name(term): float(terms[term])}
         return {**held_out, "loss": float(loss)}
-
-
-def optimizer_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
-    """The model's own groups (the step-based models: one learning rate per part), else
-    `parameter_groups`'s."""
-    if hasattr(model, "optimizer_groups"):
-        return model.optimizer_groups(weight_decay)
-    return parameter_groups(model, weight_decay)
 
 
 def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
@@ -314,14 +316,25 @@ def _row_step(line: str) -> int:
     return int(head) if head.isdigit() else 1 << 62  # an unreadable row goes too
 
 
-def train(manifest: Path, overrides: list[str], out: Path | None = None, resume: bool = False,
-          progress: Any = None) -> TrainResult:
-    """Train a model from a manifest; `progress(step, total, terms)` is called after each log."""
-    config = load_config(manifest, overrides)
+def train_with_overrides(manifest: Path, overrides: list[str], out: Path | None = None,
+                         resume: bool = False, progress: Any = None,
+                         rollout_scorer: RolloutScorer | None = None) -> TrainResult:
+    """`train` with the configuration of a manifest and `--set` overrides (`load_config`): what
+    `geodt train --manifest M --set ...` does."""
+    return train(manifest, load_config(manifest, overrides), out, resume, progress,
+                 rollout_scorer)
+
+
+def train(manifest: Path, config: RunConfig, out: Path | None = None, resume: bool = False,
+          progress: Any = None, rollout_scorer: RolloutScorer | None = None) -> TrainResult:
+    """Train a model on a manifest's data with the resolved `config` (`load_config`);
+    `progress(step, total, terms)` is called after each log. `train.select=rollout` needs a
+    `rollout_scorer` (geodt.evaluate.selection.rollout_values)."""
     pick_device(config.train.device)  # a device this machine lacks: refused before any file
     folder = out or default_run_dir(manifest, config)
     checkpoint = prepare_folder(folder, resume)
-    trainer = Trainer(manifest, config, folder, resuming=checkpoint is not None)
+    trainer = Trainer(manifest, config, folder, resuming=checkpoint is not None,
+                      rollout_scorer=rollout_scorer)
     if checkpoint is not None:
         trainer.restore(checkpoint)
         trainer.data.save_splits()
@@ -355,7 +368,7 @@ def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, f
         step = trainer.step
         if step % cfg.log_every == 0 or step == cfg.steps:
             elapsed = time.perf_counter() - window_start
-            rates = {"lr": trainer.scheduler.get_last_lr()[0],
+            rates = {"lr": float(trainer.scheduler.get_last_lr()[0]),
                      "samples_per_s": steps_in_window * cfg.batch_size / elapsed,
                      "sampling_share": sampling / elapsed}
             if log:

@@ -6,10 +6,13 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from geodt.core.errors import NotAFileError
 from geodt.core.signals import deliver_pending
-from geodt.dataset.errors import MetadataError, MissingKeyError, NotAFileError, UnknownFormatError
+from geodt.dataset.errors import MetadataError, MissingKeyError, UnknownFormatError
 from geodt.dataset.model import (
     COLUMN_NAMES,
     FLAG_COLUMNS,
@@ -59,8 +62,12 @@ class Format(ABC):
         """Chunks of whole episodes, in order, holding `columns` (the flags are always read)."""
 
     @abstractmethod
-    def write(self, path: Path, chunks: Iterable[Trajectories], **options: object) -> None:
-        """Write the chunks to `path` (already a temporary path: the caller renames it)."""
+    def write(self, path: Path, chunks: Iterable[Trajectories], **options: Any) -> None:
+        """Write the chunks to `path` atomically (no file lands there unless all of it is written).
+
+        `options` are the format's own keywords (e.g. `compression`), typed by each format's
+        signature; a format ignores the ones it does not take.
+        """
 
     def read(self, path: Path, columns: Sequence[str] = COLUMN_NAMES) -> Trajectories:
         """All episodes in memory. Formats override this when they can avoid a concatenation."""
@@ -81,7 +88,7 @@ def writable_chunks(chunks: Iterable[Trajectories]) -> Iterator[Trajectories]:
     """The chunks a writer takes: per-episode metadata made canonical (refused, naming the field
     and the type, when no format can carry it alike; see `canonical_episode_field`) and of the
     first chunk's fields and types in every chunk; a signal deferred during the write is acted
-    on between chunks (`dataset.signals`)."""
+    on between chunks (`core.signals`)."""
     types: dict[str, np.dtype] | None = None
     for chunk in chunks:
         deliver_pending()

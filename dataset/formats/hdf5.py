@@ -24,6 +24,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
 from geodt.core.atomic import atomic_path
 from geodt.core.errors import LimitError
 from geodt.core.signals import deliver_pending

@@ -21,6 +21,14 @@ from typing import IO, Any
 
 import numpy as np
 import zstandard
+from google.protobuf import descriptor_pb2
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import McapReader, make_reader
+from mcap.records import Channel, Schema
+from mcap.summary import Summary
+from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
+
 from geodt.core.atomic import atomic_path
 from geodt.core.errors import LimitError
 from geodt.core.parsing import load_json
@@ -56,13 +64,6 @@ from geodt.dataset.model import (
     episode_meta_to_jsonable,
     toolkit_version,
 )
-from google.protobuf import descriptor_pb2
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.reader import McapReader, make_reader
-from mcap.records import Channel, Schema
-from mcap.summary import Summary
-from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC, CompressionType, Writer
 
 TOPIC = "/geodt/episode"
 SCHEMA_NAME = "geodt.Episode"

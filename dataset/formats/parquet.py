@@ -22,16 +22,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from geodt.core.atomic import atomic_path, write_text_atomic
+from geodt.core.errors import NotAFileError
 from geodt.core.parsing import load_json
 from geodt.core.signals import deliver_pending
-from geodt.dataset.errors import (
-    CorruptFileError,
-    MetadataError,
-    MissingKeyError,
-    NotAFileError,
-    ShapeError,
-)
+from geodt.dataset.errors import CorruptFileError, MetadataError, MissingKeyError, ShapeError
 from geodt.dataset.formats.base import (
     DEFAULT_CHUNK_ROWS,
     NO_EPISODES,

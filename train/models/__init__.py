@@ -1,8 +1,8 @@
 """GeoDT, its Transformer baselines (CDT, Prompt-DT) and the step-based baselines of Table 1
-(BC-All, BC-Safe, BCQ-L, CPQ), behind one registry.
+(BC-All, BC-Safe, BCQ-L, CPQ), behind one registry (`MODELS`, registry.py).
 
-Every model takes a `ModelBatch` and offers `forward(batch) -> ModelOutput` and
-`loss(batch) -> (total, terms)` with `terms` a dict of detached, namespaced scalars
+Every model is a `base.Model`: it takes a `ModelBatch` and offers `forward(batch) -> ModelOutput`
+and `loss(batch) -> (total, terms)` with `terms` a dict of detached, namespaced scalars
 ("loss/...", "policy/...", "geo/...", "gate/...", "proto/...", "feasibility/...", "cost/...").
 
     model = build_model("geodt", GeoDTConfig(state_dim=39, act_dim=2))
@@ -12,14 +12,13 @@ Every model takes a `ModelBatch` and offers `forward(batch) -> ModelOutput` and
 Module map (paper equations): decomposition.py (eq. 3-6), context.py (eq. 7-13, 34-35),
 transformer.py (eq. 16's backbone), policy.py (eq. 17-18), geodt.py (eq. 14-15, 19, 36),
 cdt.py and pdt.py (baselines), batch.py (the data contract); transition.py (what the step-based
-models share), bc.py, bcql.py and cpq.py.
+models share), bc.py, bcql.py and cpq.py; base.py (the model interface), registry.py (the
+entries and `register_model`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
-
+from geodt.train.models.base import Model
 from geodt.train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput, random_batch
 from geodt.train.models.bc import BC, BCConfig
 from geodt.train.models.bcql import BCQL, BCQLConfig
@@ -28,7 +27,13 @@ from geodt.train.models.common import count_parameters, parameter_groups
 from geodt.train.models.cpq import CPQ, CPQConfig
 from geodt.train.models.geodt import GeoDT, GeoDTConfig
 from geodt.train.models.pdt import PromptDT, PromptDTConfig
-from torch import nn
+from geodt.train.models.registry import (
+    MODELS,
+    ModelEntry,
+    build_model,
+    config_class,
+    register_model,
+)
 
 __all__ = [
     "BC",
@@ -43,7 +48,9 @@ __all__ = [
     "CDTConfig",
     "GeoDT",
     "GeoDTConfig",
+    "Model",
     "ModelBatch",
+    "ModelEntry",
     "ModelOutput",
     "PromptDT",
     "PromptDTConfig",
@@ -52,38 +59,34 @@ __all__ = [
     "count_parameters",
     "parameter_groups",
     "random_batch",
+    "register_model",
 ]
 
-# Registry: model name -> model class (each class names its config as `config_class`).
-# BC-All and BC-Safe are one model; BC-Safe's data keep only the safe episodes (train.config).
-MODELS: dict[str, type[nn.Module]] = {"geodt": GeoDT, "cdt": CDT, "pdt": PromptDT,
-                                      "bc_all": BC, "bc_safe": BC, "bcql": BCQL, "cpq": CPQ}
+# The step-based baselines train as OSRL trains them: no prompt, no gradient clipping (0), Adam
+# (no weight decay, no warmup) on raw costs. The Q-learners have no held-out likelihood, so
+# their best checkpoint is the one with the best rollouts.
+_STEP_MODEL_TRAINING = {"weight_decay": 0.0, "warmup_steps": 0, "cost_transform": "none"}
+_Q_LEARNER_TRAINING = {**_STEP_MODEL_TRAINING, "select": "rollout"}
 
-ModelConfig = GeoDTConfig | CDTConfig | PromptDTConfig | BCConfig | BCQLConfig | CPQConfig
-
-
-def config_class(name: str) -> type:
-    """The config dataclass of the model registered as `name`."""
-    return _lookup(name).config_class  # type: ignore[attr-defined,no-any-return]
-
-
-def _lookup(name: str) -> type[nn.Module]:
-    try:
-        return MODELS[name.lower()]
-    except KeyError:
-        raise ValueError(f"unknown model {name!r}; choose one of {sorted(MODELS)}") from None
-
-
-def build_model(name: str, config: ModelConfig | Mapping[str, Any]) -> nn.Module:
-    """Build the model registered as `name` (a key of `MODELS`) from its config.
-
-    `config` is the model's config dataclass or a mapping of its fields (unknown keys raise
-    TypeError, as the dataclass does). Passing another model's config raises TypeError.
-    """
-    cls = _lookup(name)
-    wanted = cls.config_class  # type: ignore[attr-defined]
-    if isinstance(config, Mapping):
-        config = wanted(**config)
-    if not isinstance(config, wanted):
-        raise TypeError(f"model {name!r} needs a {wanted.__name__}, got {type(config).__name__}")
-    return cls(config)
+# Prompt lengths and gradient clipping of the Transformers: Table 5 of the paper (heads and
+# context are defaults of each model's own config class, the one place they are written down).
+# CDT's data side is OSRL's (its CDTTrainConfig: cost_sample with the linear 70 - C rule,
+# augment_percent 0.2); BC-Safe trains on the safe episodes alone. Registration order is the
+# order messages list the names in.
+for _entry in (
+    ModelEntry("geodt", GeoDT, "GeoDT", prompt_length=20, grad_clip=0.25),
+    ModelEntry("cdt", CDT, "CDT", prompt_length=0, grad_clip=0.25,
+               data_defaults={"episode_weighting": "linear", "augment": 0.2}),
+    ModelEntry("pdt", PromptDT, "PDT", prompt_length=20, grad_clip=0.50),
+    ModelEntry("bc_all", BC, "BC-All", prompt_length=0, grad_clip=0.0,
+               train_defaults=_STEP_MODEL_TRAINING, held_out_term="loss/mse"),
+    ModelEntry("bc_safe", BC, "BC-Safe", prompt_length=0, grad_clip=0.0,
+               train_defaults=_STEP_MODEL_TRAINING, data_defaults={"safe_only": True},
+               held_out_term="loss/mse"),
+    ModelEntry("bcql", BCQL, "BCQ-L", prompt_length=0, grad_clip=0.0,
+               train_defaults=_Q_LEARNER_TRAINING, held_out_term=None),
+    ModelEntry("cpq", CPQ, "CPQ", prompt_length=0, grad_clip=0.0,
+               train_defaults=_Q_LEARNER_TRAINING, held_out_term=None),
+):
+    register_model(_entry)
+del _entry

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, fields
+from typing import Any, cast
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["COST_TRANSFORMS", "PROMPT_FIELDS", "ModelBatch", "ModelOutput", "random_batch",
-           "to_batch", "transform_cost_to_go"]
+__all__ = ["COST_TRANSFORMS", "PROMPT_FIELDS", "ModelBatch", "ModelOutput", "Prompt",
+           "random_batch", "to_batch", "transform_cost_to_go"]
 
 PROMPT_FIELDS = ("prompt_states", "prompt_actions", "prompt_returns_to_go",
                  "prompt_costs_to_go", "prompt_timesteps", "prompt_mask")
@@ -83,17 +84,20 @@ class ModelBatch:
         moved = {f.name: None if getattr(self, f.name) is None
                  else getattr(self, f.name).to(device, non_blocking=non_blocking)
                  for f in fields(self)}
-        return ModelBatch(**moved)
+        return self.replace(**moved)
 
     def replace(self, **changes: Tensor | None) -> ModelBatch:
         """A copy with some fields replaced (tests and evaluation use this)."""
-        return dataclasses.replace(self, **changes)
+        # One value type cannot say which fields may be None; the dataclass checks the names.
+        return dataclasses.replace(self, **cast("dict[str, Any]", changes))
 
-    def require_prompt(self, model: str) -> None:
-        """Raise ValueError naming the missing fields when the prompt is incomplete."""
+    def require_prompt(self, model: str) -> Prompt:
+        """The prompt's fields; ValueError naming the missing ones when it is incomplete."""
         missing = [name for name in PROMPT_FIELDS if getattr(self, name) is None]
         if missing:
             raise ValueError(f"{model} needs a prompt, but the batch has no {', '.join(missing)}")
+        return Prompt(**{name.removeprefix("prompt_"): getattr(self, name)
+                         for name in PROMPT_FIELDS})
 
     def validate(self, state_dim: int, act_dim: int, max_timestep: int | None = None) -> None:
         """Check shapes, dtypes and timestep range; raise ValueError naming the field on a mismatch.
@@ -144,6 +148,19 @@ class ModelBatch:
             raise ValueError("cost_scale: every kappa must be > 0")
         if bool((self.horizon < 1).any()):
             raise ValueError("horizon: every time limit must be >= 1")
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """A batch's prompt once `ModelBatch.require_prompt` found every field: (B, K, ...),
+    RIGHT-padded, as the `prompt_*` fields of `ModelBatch`."""
+
+    states: Tensor
+    actions: Tensor
+    returns_to_go: Tensor
+    costs_to_go: Tensor
+    timesteps: Tensor
+    mask: Tensor
 
 
 @dataclass

@@ -12,9 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor
+
 from geodt.train.models.batch import ModelBatch
 from geodt.train.models.transition import TransitionConfig, TransitionModel, last_states
-from torch import Tensor
 
 __all__ = ["BC", "BCConfig"]
 
@@ -29,7 +30,6 @@ class BC(TransitionModel):
     terms)`."""
 
     config_class = BCConfig
-    HELD_OUT_TERM = "loss/mse"
 
     def __init__(self, config: BCConfig) -> None:
         super().__init__()

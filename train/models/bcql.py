@@ -24,6 +24,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor, nn
+
 from geodt.train.models.batch import ModelBatch
 from geodt.train.models.transition import (
     PIDMultiplier,
@@ -33,7 +35,6 @@ from geodt.train.models.transition import (
     frozen,
     target_copy,
 )
-from torch import Tensor, nn
 
 __all__ = ["BCQL", "BCQLConfig"]
 
@@ -74,6 +75,7 @@ class BCQL(ValueModel):
     """`forward(batch) -> ModelOutput` (the policy's action), `loss(batch) -> (total, terms)`:
     the VAE, critic, cost-critic and actor losses summed (each reaches its own part only)."""
 
+    config: BCQLConfig
     config_class = BCQLConfig
     targets = ("actor", "critic", "cost_critic")
 

@@ -20,11 +20,13 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from torch import Tensor, nn
+
+from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, ModelOutput
 from geodt.train.models.common import SequenceModelConfig, expand_dim_mask, masked_mean
 from geodt.train.models.policy import GaussianPolicyHead
 from geodt.train.models.transformer import CausalTransformer
-from torch import Tensor, nn
 
 __all__ = ["CDT", "CDTConfig"]
 
@@ -46,7 +48,7 @@ class CDTConfig(SequenceModelConfig):
             raise ValueError(f"cost_loss_weight must be >= 0, got {self.cost_loss_weight}")
 
 
-class CDT(nn.Module):
+class CDT(Model):
     """CDT: `forward(batch) -> ModelOutput` (with `cost_logits`), `loss(batch) -> (total, terms)`.
     """
 

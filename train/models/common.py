@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import overload
+
+from torch import Tensor, nn
 
 from geodt.train.models.batch import COST_TRANSFORMS
-from torch import Tensor, nn
 
 __all__ = [
     "TEMPERATURE_PARAMETER",
@@ -62,6 +64,12 @@ def masked_mean(values: Tensor, mask: Tensor, dim: int | tuple[int, ...] | None 
     return total / count.clamp(min=1.0)
 
 
+@overload
+def expand_dim_mask(dim_mask: Tensor, like: Tensor) -> Tensor: ...
+@overload
+def expand_dim_mask(dim_mask: None, like: Tensor) -> None: ...
+@overload
+def expand_dim_mask(dim_mask: Tensor | None, like: Tensor) -> Tensor | None: ...
 def expand_dim_mask(dim_mask: Tensor | None, like: Tensor) -> Tensor | None:
     """Reshape a per-sample state-dimension mask (B, d) to broadcast against `like` (B, ..., d)."""
     if dim_mask is None:

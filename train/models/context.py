@@ -48,8 +48,9 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from geodt.train.models.common import masked_mean, mlp
 from torch import Tensor, nn
+
+from geodt.train.models.common import masked_mean, mlp
 
 __all__ = [
     "WEIGHTINGS",

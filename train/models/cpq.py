@@ -28,9 +28,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor, nn
+
 from geodt.train.models.batch import ModelBatch
 from geodt.train.models.transition import Transitions, ValueConfig, ValueModel, frozen
-from torch import Tensor, nn
 
 __all__ = ["CPQ", "CPQConfig"]
 
@@ -76,6 +77,8 @@ class CPQ(ValueModel):
     """`forward(batch) -> ModelOutput` (tanh of the actor's mean), `loss(batch) -> (total,
     terms)`: the VAE, critic, cost-critic and actor losses summed (each reaches its own part)."""
 
+    config: CPQConfig
+    alpha: Tensor  # a buffer: CPQ's penalty multiplier, saved with the weights
     config_class = CPQConfig
     targets = ("critic", "cost_critic")
 

@@ -35,10 +35,12 @@ selection of "stable dynamical structure", not a collapse.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch
-from geodt.train.models.common import expand_dim_mask, masked_mean, mlp
 from torch import Tensor, nn
+
+from geodt.train.models.common import expand_dim_mask, masked_mean, mlp
 
 __all__ = [
     "NORMALIZATIONS",
@@ -78,7 +80,7 @@ class GeometrySemanticGate(nn.Module):
         super().__init__()
         self.state_dim = state_dim
         self.mlp = mlp(state_dim, hidden_dim, state_dim)
-        nn.init.zeros_(self.mlp[-1].bias)
+        nn.init.zeros_(cast(nn.Linear, self.mlp[-1]).bias)  # `mlp` ends in a Linear
 
     def gate(self, states: Tensor, dim_mask: Tensor | None = None) -> Tensor:
         """m of eq. 3, exactly 0 on padded dims."""

@@ -32,6 +32,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor, nn
+
+from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, ModelOutput
 from geodt.train.models.common import PromptedModelConfig, masked_mean, mlp
 from geodt.train.models.context import (
@@ -51,7 +54,6 @@ from geodt.train.models.decomposition import (
 )
 from geodt.train.models.policy import GaussianPolicyHead
 from geodt.train.models.transformer import CausalTransformer
-from torch import Tensor, nn
 
 __all__ = ["GeoDT", "GeoDTConfig"]
 
@@ -111,7 +113,7 @@ class GeoDTConfig(PromptedModelConfig):
         return self.embed_dim if self.hidden_dim is None else self.hidden_dim
 
 
-class GeoDT(nn.Module):
+class GeoDT(Model):
     """GeoDT (eq. 2-19). `forward(batch) -> ModelOutput`, `loss(batch) -> (total, terms)`.
 
     Submodules: `gate` (eq. 3-4; None without decomposition), `predictor` (f_psi, eq. 5; None
@@ -141,17 +143,16 @@ class GeoDT(nn.Module):
         self.policy = GaussianPolicyHead(D, A, config.log_std_min, config.log_std_max,
                                          config.init_temperature)
 
-    # The batch fields `encode_prompt` reads: equal fields give an equal context.
+    # The batch fields `encode_prompt` reads: equal fields give an equal context (base.Model).
     PROMPT_INPUTS = ("prompt_states", "prompt_mask", "prompt_costs_to_go", "cost_scale",
                      "state_dim_mask")
 
     def encode_prompt(self, batch: ModelBatch) -> ContextOutput:
         """c_geo and what produced it (eq. 3-4 on the prompt, then eq. 7-13), from the fields
         in `PROMPT_INPUTS` alone."""
-        batch.require_prompt("GeoDT")
-        prompt = decompose(self.gate, batch.prompt_states, batch.state_dim_mask)
-        return self.context(prompt.s_geo, batch.prompt_mask, batch.prompt_costs_to_go,
-                            batch.cost_scale)
+        given = batch.require_prompt("GeoDT")
+        prompt = decompose(self.gate, given.states, batch.state_dim_mask)
+        return self.context(prompt.s_geo, given.mask, given.costs_to_go, batch.cost_scale)
 
     def forward(self, batch: ModelBatch, last_only: bool = False,
                 prompt_context: ContextOutput | None = None) -> ModelOutput:
@@ -181,6 +182,7 @@ class GeoDT(nn.Module):
         """Eq. 19 (+ eq. 36). Returns the total and detached, namespaced terms for logging."""
         cfg = self.config
         out = self.forward(batch)
+        prompt_mask = batch.require_prompt("GeoDT").mask
         pol = self.policy.loss(out.action_mean, out.action_log_std, batch.actions, batch.mask)
         total = pol.total
         terms = pol.terms()
@@ -198,13 +200,13 @@ class GeoDT(nn.Module):
             real = batch.mask[:, :, None] & dim_mask[:, None, :]
             terms["gate/mean"] = masked_mean(out.gate.detach(), real)
         if out.beta is not None:
-            has_prompt = batch.prompt_mask.any(1)
+            has_prompt = prompt_mask.any(1)
             if cfg.lambda_bal > 0:
                 l_bal = prototype_balancing_loss(out.beta, has_prompt)
                 total = total + cfg.lambda_bal * l_bal
                 terms["loss/bal"] = l_bal.detach()
             terms.update({f"proto/{k}": v for k, v in prototype_usage_stats(out.beta).items()})
         if out.feasibility is not None:
-            terms["feasibility/w_mean"] = masked_mean(out.feasibility.detach(), batch.prompt_mask)
+            terms["feasibility/w_mean"] = masked_mean(out.feasibility.detach(), prompt_mask)
         terms["loss/total"] = total.detach()
         return total, terms

@@ -19,11 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor, nn
+
+from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, ModelOutput
 from geodt.train.models.common import PromptedModelConfig, expand_dim_mask
 from geodt.train.models.policy import GaussianPolicyHead
 from geodt.train.models.transformer import CausalTransformer
-from torch import Tensor, nn
 
 __all__ = ["PromptDT", "PromptDTConfig"]
 
@@ -43,7 +45,7 @@ class PromptDTConfig(PromptedModelConfig):
         return ("return", "state", "action")
 
 
-class PromptDT(nn.Module):
+class PromptDT(Model):
     """Prompt-DT: `forward(batch) -> ModelOutput`, `loss(batch) -> (total, terms)`."""
 
     config_class = PromptDTConfig
@@ -82,17 +84,16 @@ class PromptDT(nn.Module):
     def forward(self, batch: ModelBatch, last_only: bool = False) -> ModelOutput:
         """The model's outputs; `last_only`: the action distribution of the last step alone
         (B,1,A), computed with less work (what acting needs)."""
-        batch.require_prompt("PromptDT")
-        B, K = batch.prompt_mask.shape
+        given = batch.require_prompt("PromptDT")
+        B, K = given.mask.shape
         n = len(self.config.tokens)
-        prompt = self._tokens(batch.prompt_returns_to_go, batch.prompt_costs_to_go,
-                              batch.prompt_states, batch.prompt_actions, batch.state_dim_mask,
-                              prompt=True)
-        steps = batch.prompt_timesteps.clamp(0, self.config.max_timestep - 1)
-        steps = steps.masked_fill(~batch.prompt_mask, 0)
+        prompt = self._tokens(given.returns_to_go, given.costs_to_go, given.states,
+                              given.actions, batch.state_dim_mask, prompt=True)
+        steps = given.timesteps.clamp(0, self.config.max_timestep - 1)
+        steps = steps.masked_fill(~given.mask, 0)
         prompt = prompt + self.prompt_embed_timestep(steps)[:, :, None, :]
         prefix = prompt.reshape(B, K * n, -1)
-        prefix_mask = batch.prompt_mask[:, :, None].expand(B, K, n).reshape(B, K * n)
+        prefix_mask = given.mask[:, :, None].expand(B, K, n).reshape(B, K * n)
         tokens = self._tokens(batch.returns_to_go, batch.costs_to_go, batch.states,
                               batch.actions, batch.state_dim_mask, prompt=False)
         mean, log_std = self.policy(self.transformer.token_outputs(

@@ -29,8 +29,9 @@ import math
 from dataclasses import dataclass
 
 import torch
-from geodt.train.models.common import masked_mean
 from torch import Tensor, nn
+
+from geodt.train.models.common import masked_mean
 
 __all__ = ["GaussianPolicyHead", "PolicyLoss", "gaussian_entropy", "gaussian_log_prob",
            "policy_loss"]

@@ -1,7 +1,7 @@
 """What the step-based baselines (BC-All, BC-Safe, BCQ-L, CPQ) share.
 
 These models read single transitions, not windows: the trainer samples windows of one step
-(they have no `context` setting; `ModelConfig.context` is 1 for them) from the same splits,
+(they have no `context` setting; `ModelSection.context` is 1 for them) from the same splits,
 with equal draws per task, so a batch row is (s, a, r, c, s', done) of one task, its state
 zero-padded to the family's size with the dims mask. Nothing here sees a task id.
 
@@ -24,13 +24,15 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
-from geodt.train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput
-from geodt.train.models.common import check_positive_integers, mlp
 from torch import Tensor, nn
 from torch.func import functional_call
+
+from geodt.train.models.base import Model
+from geodt.train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput
+from geodt.train.models.common import check_positive_integers, mlp
 
 __all__ = ["ActionVAE", "EnsembleCritic", "PIDMultiplier", "TransitionConfig", "TransitionModel",
            "Transitions", "ValueConfig", "ValueModel", "frozen", "last_states",
@@ -97,8 +99,8 @@ class ValueConfig(TransitionConfig):
 
     POSITIVE_INTEGERS = (*TransitionConfig.POSITIVE_INTEGERS, "vae_hidden_dim", "samples")
     POSITIVE = (*TransitionConfig.POSITIVE, "critic_lr", "vae_lr", "cost_limit")
-    NON_NEGATIVE = ("kl_weight",)
-    OPEN_UNIT = ("gamma",)
+    NON_NEGATIVE: ClassVar[tuple[str, ...]] = ("kl_weight",)
+    OPEN_UNIT: ClassVar[tuple[str, ...]] = ("gamma",)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -226,6 +228,10 @@ class PIDMultiplier(nn.Module):
     limit) of each update, lambda = relu(KP relu(e) + KI I + KD relu(e - e_prev)) with the
     integral I = relu(I + e). Its state lives in buffers, so checkpoints carry it."""
 
+    integral: Tensor
+    previous_error: Tensor
+    value: Tensor
+
     def __init__(self, kp: float, ki: float, kd: float) -> None:
         super().__init__()
         self.gains = (kp, ki, kd)
@@ -266,13 +272,12 @@ def frozen(module: nn.Module, *inputs: Tensor) -> Tensor:
     return functional_call(module, params, inputs)
 
 
-class TransitionModel(nn.Module):
+class TransitionModel(Model):
     """Behaviour the step-based models share: targets stay in eval mode, one parameter group
     per part, and `forward` gives the policy's action for the last step of each window."""
 
     config: TransitionConfig
     targets: tuple[str, ...] = ()  # names of (target, source) pairs for the soft update
-    HELD_OUT_TERM: str | None = None  # the loss term train.select=loss minimises, if any
 
     def act(self, states: Tensor) -> Tensor:
         """The policy's action for states (B, d), deterministic in eval mode."""
@@ -290,19 +295,13 @@ class TransitionModel(nn.Module):
             getattr(self, f"{name}_target").eval()
         return self
 
-    @torch.no_grad()
-    def after_step(self) -> None:
-        """Move every target a step `tau` toward its network."""
-        for name in self.targets:
-            soft_update(getattr(self, f"{name}_target"), getattr(self, name), self.config.tau)
-
     def part_learning_rates(self) -> dict[str, float]:
         """Top-level submodule name -> its learning rate (every trainable part is listed)."""
         raise NotImplementedError
 
     def optimizer_groups(self, weight_decay: float) -> list[dict]:
         """One Adam group per part, at the part's learning rate, with `weight_decay`."""
-        groups = []
+        groups: list[dict[str, Any]] = []
         for part, lr in self.part_learning_rates().items():
             params = [p for p in getattr(self, part).parameters() if p.requires_grad]
             if params:
@@ -328,6 +327,12 @@ class ValueModel(TransitionModel):
         self.cost_critic = EnsembleCritic(2, config)
         self.critic_target = target_copy(self.critic)
         self.cost_critic_target = target_copy(self.cost_critic)
+
+    @torch.no_grad()
+    def after_step(self) -> None:
+        """Move every target a step `tau` toward its network."""
+        for name in self.targets:
+            soft_update(getattr(self, f"{name}_target"), getattr(self, name), self.config.tau)
 
     def part_learning_rates(self) -> dict[str, float]:
         cfg = self.config
