@@ -34,13 +34,15 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 # The package's modules for the type checker. The folders install as `geodt` (pyproject.toml's
-# package-dir), so mypy reads them through .typecheck/geodt, a link to this folder.
+# package-dir), so mypy reads them through .typecheck/geodt, a link to this folder that lives
+# only while mypy runs (tools that follow links would loop in it).
 TYPED := cli.py __main__.py core collect dataset train evaluate report study
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	@mkdir -p .typecheck && ln -sfn .. .typecheck/geodt
-	cd .typecheck && MYPYPATH=. ../$(BIN)/mypy $(addprefix geodt/,$(TYPED))
+	@cd .typecheck && MYPYPATH=. ../$(BIN)/mypy --cache-dir ../.mypy_cache \
+	  $(addprefix geodt/,$(TYPED)); status=$$?; cd .. && rm -rf .typecheck; exit $$status
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/dataset_bench.py

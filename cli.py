@@ -9,7 +9,6 @@ from __future__ import annotations
 import functools
 import json
 import math
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, TypeVar
@@ -29,7 +28,6 @@ from geodt.core.errors import GeodtError
 from geodt.core.parsing import parse_interval
 from geodt.core.signals import sigterm_as_interrupt
 from geodt.dataset.envs import DSRL_RELEASES
-from geodt.dataset.formats import format_names
 from geodt.dataset.model import toolkit_version
 from geodt.dataset.split import make_split, save_splits
 
@@ -99,10 +97,6 @@ def interrupted(what_is_kept: str) -> typer.Exit:
     err_console.print(f"interrupted: {what_is_kept}", markup=False, highlight=False,
                       soft_wrap=True)
     return typer.Exit(130)
-
-
-def _format_names() -> str:
-    return ", ".join(format_names())
 
 
 @dataset_app.command("info")
@@ -745,7 +739,3 @@ def study_status_command(
                       escape(row.piece.note))
     (console if console.is_terminal else Console(width=STATUS_WIDTH, emoji=False)).print(table)
     plain(summary_line(status))
-
-
-if __name__ == "__main__":
-    sys.exit(app())

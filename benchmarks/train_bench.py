@@ -205,11 +205,14 @@ class Ours:
 
     def build(self, folder: Path) -> None:
         """Our trainer for this configuration, on the benchmark's manifest."""
+        from geodt.evaluate.selection import rollout_values
         from geodt.train.trainer import Trainer, load_config
 
         config = load_config(MANIFEST, [f"model.name={self.model}", *self.overrides,
                                         f"train.batch_size={self.batch}"])
-        self.trainer = Trainer(MANIFEST, config, folder / self.label.replace(" ", "-"))
+        # The Q-learners choose best.pt by rollouts (as `geodt train` does, it hands them over).
+        self.trainer = Trainer(MANIFEST, config, folder / self.label.replace(" ", "-"),
+                               rollout_scorer=rollout_values)
         self.context = config.model.context
         self.describe = describe_model(config.model.settings, config.prompt.length)
 

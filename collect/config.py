@@ -46,6 +46,8 @@ ALWAYS_RECORDED = ("thresholds", "steps", "seed", "seeds", "envs", "n_steps", "w
                    "grid_filter", "lagrangian")
 # Settings of how the runs are spread over processes, not of what they collect: never hashed.
 HOW_IT_RUNS = ("jobs", "backend")
+# Written on a collect piece's command line even at its default (its hash holds it only off it).
+ALWAYS_SHOWN = ("cost_measure",)
 Check = tuple[bool, str, str]  # (ok, the field it checks, the message when it fails)
 
 
@@ -211,14 +213,24 @@ def recorded_settings(config: CollectConfig) -> dict[str, Any]:
 
 
 def command_args(config: CollectConfig) -> list[str]:
-    """The `geodt collect` arguments that make `config`: its recorded settings, then how it
-    runs (when not the default) and where it is written."""
+    """The `geodt collect` arguments that make `config`: its recorded settings (a flag only
+    when it is off its default; `cost_measure` always, as study commands have written it since
+    the option existed), then how it runs (when not the default) and where it is written."""
     settings = config.settings
+    recorded = recorded_settings(config)
+    shown = {name: recorded[name] if name in recorded else getattr(settings, name) for name in
+             ("robot", "task", *(f.name for f in fields(settings)))
+             if (name in recorded or name in ALWAYS_SHOWN)
+             and not _flag_at_default(name, recorded.get(name))}
     running = {name: getattr(settings, name) for name in HOW_IT_RUNS
                if getattr(settings, name) != getattr(DEFAULTS, name)}
     where = {"out": config.folder(), "manifest": config.manifest}
-    return [a for name, value in {**recorded_settings(config), **running, **where}.items()
+    return [a for name, value in {**shown, **running, **where}.items()
             for a in option_args(name, value)]
+
+
+def _flag_at_default(name: str, value: Any) -> bool:
+    return isinstance(value, bool) and value == getattr(DEFAULTS, name)
 
 
 def option_args(name: str, value: Any) -> list[str]:

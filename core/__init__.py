@@ -1,1 +1,2 @@
-"""What every stage of the pipeline shares: errors, atomic writes, locks, signals and parsing."""
+"""What every stage of the pipeline shares: errors, atomic writes, locks, signals, parsing and
+settings differences."""

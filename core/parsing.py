@@ -8,7 +8,7 @@ alias counted as the nodes it stands for, an alias may not refer to a node that 
 YAML key given twice in one mapping is refused naming the key and both lines (YAML's own loaders
 keep the last value silently), and an integer of more than MAX_INT_DIGITS digits is refused naming
 its key and line (Python refuses to convert one to or from text, with an error that names neither).
-Each refusal is the caller's DatasetError subclass naming the file.
+Each refusal is the caller's GeodtError subclass naming the file.
 """
 
 from __future__ import annotations

@@ -45,7 +45,7 @@ def naming(path: str | Path) -> Iterator[None]:
 
 @contextmanager
 def reading(path: str | Path) -> Iterator[None]:
-    """Make every error of reading `path` a DatasetError that names it: a reader's own errors
+    """Make every error of reading `path` a GeodtError that names it: a reader's own errors
     get the path when they lack one, anything unforeseen becomes a CorruptFileError."""
     try:
         with naming(path):

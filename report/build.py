@@ -35,7 +35,7 @@ from geodt.evaluate import metrics
 from geodt.evaluate.runner import check_destination
 from geodt.report.document import Report, Section
 from geodt.report.figures import plot_budget_sweep, plot_scaling, plot_sweep
-from geodt.report.labels import _label_order
+from geodt.report.labels import label_order
 from geodt.report.load import (
     EvalRun,
     GradientRun,
@@ -79,7 +79,7 @@ def _setting_notes(runs: Sequence[EvalRun]) -> list[str]:
     by_label: dict[str, list[EvalRun]] = defaultdict(list)
     for run in runs:
         by_label[run.label].append(run)
-    for label in sorted(by_label, key=_label_order):
+    for label in sorted(by_label, key=label_order):
         group = by_label[label]
         keys = sorted({k for r in group for k in r.settings})
         for key in keys:

@@ -14,7 +14,7 @@ import numpy as np
 from geodt.core.atomic import atomic_path
 from geodt.dataset.envs import ROBOTS
 from geodt.evaluate import metrics
-from geodt.report.labels import _family_order, _label_order
+from geodt.report.labels import family_order, label_order
 from geodt.report.load import TABLE_TASKS, SweepCurve, parse_sweep
 from geodt.report.pooling import mean_and_std
 from geodt.report.scores import ScoreKey
@@ -36,12 +36,12 @@ def _save(figure: Any, path: Path) -> Path:
 
 
 def _families(keys: Iterable[ScoreKey]) -> list[str]:
-    return sorted({family for _, family in keys}, key=_family_order)
+    return sorted({family for _, family in keys}, key=family_order)
 
 
 def _colors(keys: Iterable[ScoreKey]) -> dict[str, str]:
     """One color per method label, the same in every panel."""
-    labels = sorted({label for label, _ in keys}, key=_label_order)
+    labels = sorted({label for label, _ in keys}, key=label_order)
     return {label: f"C{i % 10}" for i, label in enumerate(labels)}
 
 

@@ -59,12 +59,14 @@ def method_label(model: str, model_settings: dict[str, Any] | None = None) -> st
     return f"{label} {', '.join(parts)}" if parts else label
 
 
-def _label_order(label: str) -> tuple:
+def label_order(label: str) -> tuple:
+    """Sort key of a method label: the model's row, then its Table 2 ablations in order."""
     base = label.split(" ", 1)[0]
     names = list(method_labels().values())
     parts = tuple(i for i, (_, _, text) in enumerate(ABLATIONS) if text in label)
     return (names.index(base) if base in names else len(names), len(parts), parts, label)
 
 
-def _family_order(family: str) -> tuple[int, ...]:
+def family_order(family: str) -> tuple[int, ...]:
+    """Sort key of a family ("car", "ball+car"): its robots in the order of dataset.envs."""
     return tuple(ROBOTS.index(r) if r in ROBOTS else len(ROBOTS) for r in family.split("+"))

@@ -9,7 +9,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from geodt.report.labels import _family_order
+from geodt.report.labels import family_order
 from geodt.report.load import EvalRun, TaskResult
 
 CellKey = tuple[str, str, str]  # (method label, robot, task)
@@ -60,7 +60,7 @@ def multi_task_cells(runs: Iterable[EvalRun]) -> tuple[dict[CellKey, TaskResult]
     used: dict[int, EvalRun] = {}
     for (label, robot), pairs in candidates.items():
         families = {run.family for run, _ in pairs}
-        family = robot if robot in families else min(families, key=_family_order)
+        family = robot if robot in families else min(families, key=family_order)
         n = max(run.n for run, _ in pairs if run.family == family)
         for run, result in pairs:
             if (run.family, run.n) == (family, n):

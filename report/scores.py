@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from geodt.evaluate import metrics
-from geodt.report.labels import _family_order, _label_order
+from geodt.report.labels import family_order, label_order
 from geodt.report.load import EvalRun, TaskResult
 from geodt.report.pooling import CellKey, cells, mean_and_spread
 
@@ -95,7 +95,7 @@ def scaling_spread(scores: Sequence[RunScore]) -> dict[ScoreKey, dict[int, tuple
 
 def _score_order(item: tuple[ScoreKey, Any]) -> tuple:
     (label, family), _ = item
-    return (_family_order(family), _label_order(label))
+    return (family_order(family), label_order(label))
 
 
 def lambda_sweeps(scores: Sequence[RunScore]) -> dict[ScoreKey, tuple[int, list[
@@ -124,9 +124,9 @@ def sweep_gaps(scores: Sequence[RunScore]) -> list[str]:
     family at the family's largest n, and they have no run with that many tasks."""
     notes = []
     for family, labels in sorted(_largest_n(scores).items(),
-                                 key=lambda item: _family_order(item[0])):
+                                 key=lambda item: family_order(item[0])):
         top = max(labels.values())
-        for label in sorted((k for k, n in labels.items() if n < top), key=_label_order):
+        for label in sorted((k for k, n in labels.items() if n < top), key=label_order):
             notes.append(f"Lambda sweep of {family} (n={top}): {label} has no run with {top} "
                          f"tasks (its largest is n={labels[label]}) and is left out.")
     return notes

@@ -14,7 +14,7 @@ from geodt.dataset.envs import ROBOTS
 from geodt.dataset.stats import plus_minus
 from geodt.evaluate import metrics
 from geodt.report import paper
-from geodt.report.labels import _family_order, _label_order, method_labels
+from geodt.report.labels import family_order, label_order, method_labels
 from geodt.report.load import TABLE_TASKS, EvalRun, GradientRun, TaskResult, seed_spread
 from geodt.report.pooling import CellKey, cells, mean_and_spread, multi_task_cells
 from geodt.report.scores import ScoreKey
@@ -116,7 +116,7 @@ def seed_spread_shown(table_cells: dict[CellKey, TaskResult]) -> str | None:
 def task_table(title: str, table_cells: dict[CellKey, TaskResult], spread: str | None,
                note: str = "") -> Table:
     """Rows = methods; columns = robot, task (Reward, Cost), then the average of the row."""
-    labels = sorted({k[0] for k in table_cells}, key=_label_order)
+    labels = sorted({k[0] for k in table_cells}, key=label_order)
     columns = _columns(table_cells)
     best = _best_rewards(table_cells)
     rows, gaps = [], False
@@ -144,12 +144,12 @@ def _n_note(runs: Sequence[EvalRun]) -> str:
     for run in runs:
         by_family[run.family][run.n].add(run.label)
     parts = []
-    for family, by_n in sorted(by_family.items(), key=lambda item: _family_order(item[0])):
+    for family, by_n in sorted(by_family.items(), key=lambda item: family_order(item[0])):
         if len(by_n) == 1:
             parts.append(f"{family}: n = {next(iter(by_n))}")
             continue
         parts.append(f"{family}: " + ", ".join(
-            f"n = {n} ({', '.join(sorted(labels, key=_label_order))})"
+            f"n = {n} ({', '.join(sorted(labels, key=label_order))})"
             for n, labels in sorted(by_n.items(), reverse=True)))
     return "; ".join(parts)
 
@@ -183,7 +183,7 @@ def _average_layout(robots: Sequence[str]) -> tuple[list[list[tuple[str, int]]],
 def table2(runs: Sequence[EvalRun]) -> Table | None:
     """Table 2: GeoDT and its variants, per-robot and overall averages (only with variants)."""
     table_cells, chosen = multi_task_cells(r for r in runs if r.n >= 2 and r.model == "geodt")
-    labels = sorted({k[0] for k in table_cells}, key=_label_order)
+    labels = sorted({k[0] for k in table_cells}, key=label_order)
     if len(labels) < 2:
         return None
     robots = sorted({k[1] for k in table_cells}, key=ROBOTS.index)
@@ -236,7 +236,7 @@ def paper_table2(runs: Sequence[EvalRun]) -> Table | None:
     over the robots shown (the paper's own covers Car and Ball)."""
     ours, _ = multi_task_cells(r for r in runs if r.n >= 2 and r.model == "geodt")
     robots = sorted({k[1] for k in ours}, key=ROBOTS.index)
-    labels = sorted({k[0] for k in ours} & set(paper.TABLE2), key=_label_order)
+    labels = sorted({k[0] for k in ours} & set(paper.TABLE2), key=label_order)
     if len({k[0] for k in ours}) < 2 or not labels:
         return None
     every_robot = set(robots) >= set(PAPER_ROBOTS)
@@ -287,9 +287,9 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
     groups = _gradient_groups(runs)
     if not groups:
         return None
-    families = sorted({family for _, family in groups}, key=_family_order)
+    families = sorted({family for _, family in groups}, key=family_order)
     rows = []
-    for label in sorted({label for label, _ in groups}, key=_label_order):
+    for label in sorted({label for label, _ in groups}, key=label_order):
         row = [Cell(label)]
         for family in families:
             group = groups.get((label, family), [])
@@ -298,8 +298,8 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
         rows.append(row)
     counts = "; ".join(f"{label} {family}: {len(group)} run(s), n = {group[0].n}"
                        for (label, family), group in sorted(
-                           groups.items(), key=lambda kv: (_label_order(kv[0][0]),
-                                                           _family_order(kv[0][1]))))
+                           groups.items(), key=lambda kv: (label_order(kv[0][0]),
+                                                           family_order(kv[0][1]))))
     short = [r for group in groups.values() for r in group if r.points < LAST_POINTS]
     note = ("Task-wise gradients of the training loss (eq. 19) on the shared geometric parameters "
             "(gate and context; a model without them: its state embedding and transformer), "
@@ -315,8 +315,8 @@ def table3(runs: Sequence[GradientRun]) -> Table | None:
 def paper_table3(runs: Sequence[GradientRun]) -> Table | None:
     """The paper's Table 3 rows for the methods and families of our Table 3."""
     groups = _gradient_groups(runs)
-    families = sorted({family for _, family in groups}, key=_family_order)
-    labels = sorted({label for label, _ in groups} & set(paper.TABLE3), key=_label_order)
+    families = sorted({family for _, family in groups}, key=family_order)
+    labels = sorted({label for label, _ in groups} & set(paper.TABLE3), key=label_order)
     if not labels:
         return None
     rows = [[Cell(label), *(Cell(_fmt(values[i] if values else None, digits=digits))
@@ -387,8 +387,8 @@ def runs_table(runs: Sequence[EvalRun]) -> Table:
     """The runs the report read."""
     rows = [[Cell(r.run), Cell(r.label), Cell(str(r.n)), Cell(DASH if r.train_seed is None
                                                               else str(r.train_seed)),
-             Cell(str(r.file))] for r in sorted(runs, key=lambda r: (_family_order(r.family),
-                                                                      r.n, _label_order(r.label),
+             Cell(str(r.file))] for r in sorted(runs, key=lambda r: (family_order(r.family),
+                                                                      r.n, label_order(r.label),
                                                                       r.run))]
     return Table("Eval files", ["Run", "Method", "n", "Train seed", "File"], rows,
                  text_columns=5)

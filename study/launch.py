@@ -18,14 +18,16 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+from geodt.collect.config import BACKENDS
 from geodt.collect.sweep import usable_cores
 from geodt.collect.workers import environment
+from geodt.study.commands import RunContext
 from geodt.study.kinds import kind_of
-from geodt.study.pieces import PieceResult, RunContext, execute
-from geodt.study.plan import STALE, Piece, Plan, make_plan
+from geodt.study.piece import STALE, Piece
+from geodt.study.pieces import PieceResult, execute
+from geodt.study.plan import Plan, make_plan
 from geodt.study.spec import Study, StudyError
 
-BACKENDS = ("local", "ray")
 RAY_MISSING = "--backend ray needs Ray, which is not installed: pip install 'geodt[ray]'"
 Say = Callable[[str], None]
 

@@ -36,7 +36,7 @@ from geodt.study.records import (
     write_json,
 )
 
-__all__ = ["PieceResult", "RunContext", "clear", "execute"]
+__all__ = ["PieceResult", "clear", "execute"]
 
 
 @dataclass

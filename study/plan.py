@@ -34,7 +34,7 @@ from geodt.study.piece import DONE, MISSING, RUNNING, STALE, Piece
 from geodt.study.records import is_running, outputs_intact, read_json
 from geodt.study.spec import Family, Study, StudyError
 
-__all__ = ["DONE", "MISSING", "RUNNING", "STALE", "Piece", "Plan", "make_plan"]
+__all__ = ["Plan", "make_plan"]
 
 
 @dataclass

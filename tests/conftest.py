@@ -37,7 +37,7 @@ def ball_run() -> Trajectories:
 
 @pytest.fixture(scope="session")
 def car_circle() -> Trajectories:
-    """Two complete CarCircle episodes (300 steps each): this task has non-zero costs."""
+    """Two complete CarCircle episodes (300 steps each) from a seeded random policy."""
     return record_random_episodes("SafetyCarCircle-v0", 2, seed=3)
 
 

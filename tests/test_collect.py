@@ -22,7 +22,7 @@ from typer.testing import CliRunner
 from geodt.cli import app
 from geodt.collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
 from geodt.collect.random_policy import record_random_episodes
-from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep
+from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep, select_episodes
 from geodt.collect.workers import THREAD_VARIABLES, collector_environment
 from geodt.core.errors import OptionError, RunFolderError
 from geodt.dataset import io
@@ -211,6 +211,30 @@ def test_warmup_episodes_are_left_out(tmp_path: Path) -> None:
     record = json.loads(result.dataset.with_name(result.dataset.name + ".filter.json").read_text())
     assert (record["source_episodes"], record["after_warmup"], record["warmup_steps"]) == \
         (10, 8, 256)
+
+
+def test_the_sweep_keeps_no_more_than_its_grid_holds(tmp_path: Path) -> None:
+    """Two runs' shards of 4 real BallRun episodes each, in a grid of 2 reward cells of at most
+    2 episodes: the merged selection keeps min(episodes in the cell, 2) of each cell."""
+    shards = []
+    for seed in (0, 1):
+        data = record_random_episodes("SafetyBallRun-v0", 4, seed=seed)
+        ended_at = np.cumsum(data.lengths)  # the run's step count at each episode's end
+        shards.append(tmp_path / f"shard-{seed}.hdf5")
+        io.write(shards[-1], replace(data, episode_meta={**data.episode_meta,
+                                                         "timestep": ended_at}))
+    grid = GridFilter(reward_bins=2, cost_bins=1, max_per_cell=2, split_at_kappa=False,
+                      min_kept=0)
+    spec = SweepSpec(robot="ball", task="run", out=tmp_path, warmup=0.0, grid_filter=grid)
+    returns = np.concatenate([io.read(p).episode_sums("rewards") for p in shards])
+    cells = np.minimum(((returns - returns.min()) / np.ptp(returns) * 2).astype(int), 1)
+    in_cell = np.bincount(cells, minlength=2)
+    assert in_cell.max() > 2  # a cell holds more than the cap: without the filter it shows
+    selection = select_episodes(shards, spec)
+    assert selection.after_warmup == 8 and selection.grid_filter == grid
+    kept = np.array(selection.kept)
+    assert np.array_equal(np.bincount(cells[kept], minlength=2), np.minimum(in_cell, 2))
+    assert np.array_equal(kept, np.unique(kept)) and len(kept) < 8
 
 
 def test_grid_filter_caps_each_cell() -> None:

@@ -14,6 +14,8 @@ from geodt.core.parsing import split_override
 from geodt.dataset.errors import ManifestError
 from geodt.dataset.manifest import parse_manifest
 from geodt.train.config import resolve
+from geodt.train.models import CDTConfig
+from geodt.train.models.batch import cost_transform_problem
 from geodt.train.trainer import load_config
 
 MANIFESTS = sorted(Path(__file__).resolve().parent.parent.joinpath("manifests").glob("*.yaml"))
@@ -153,3 +155,11 @@ def test_train_prints_one_line_naming_manifest_and_key(tmp_path: Path, sections:
     assert len(lines) == 1 and lines[0].startswith("error: "), lines
     assert str(path) in lines[0] and key in lines[0], lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_every_reader_of_the_cost_transform_gives_one_reason() -> None:
+    """The run's configuration and a model's config refuse a cost transform with one reason."""
+    assert cost_transform_problem("kappa") is None and cost_transform_problem("none") is None
+    assert cost_transform_problem("log") == "'log'; expected one of kappa, none"
+    with pytest.raises(ValueError, match="cost_transform: 'log'; expected one of kappa, none"):
+        CDTConfig(state_dim=3, act_dim=2, cost_transform="log")

@@ -18,10 +18,10 @@ from geodt.collect.random_policy import record_random_episodes
 from geodt.core.errors import GeodtError
 from geodt.dataset import io
 from geodt.evaluate.rollout import Job, Target, Windows, job_seed, rollout
-from geodt.evaluate.runner import EvalInputError, evaluate, load_run, parse_sweep
+from geodt.evaluate.runner import EvalInputError, LoadedRun, evaluate, load_run, parse_sweep
 from geodt.train.data import MultiTaskData
 from geodt.train.models.batch import ModelBatch
-from geodt.train.trainer import train_with_overrides
+from geodt.train.trainer import load_config, train_with_overrides
 from tests.conftest import make_manifest, tiny_sections
 
 RUN, CIRCLE = "SafetyCarRun-v0", "SafetyCarCircle-v0"
@@ -58,6 +58,29 @@ class Recorder:
     def __call__(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
         self.batches.append({k: v.copy() for k, v in arrays.items()})
         return np.tile([0.5, 2.0], (len(arrays["states"]), 1))  # 2.0 must be clipped to 1
+
+
+RECORDER_ACTION = (0.5, 1.0)  # the Recorder's action as the env takes it (clipped)
+
+
+def replay(env_id: str, job: Job, steps: int) -> tuple[list[float], list[float]]:
+    """The rewards and costs of `steps` steps of `job`'s episode replayed in a fresh env with
+    the same seed and the Recorder's (clipped) action."""
+    env = ReproducibleEnv(env_id, seed=0)
+    env.reseed(job_seed(job.seed, job.episode))
+    env.reset()
+    rewards, costs = [], []
+    for _ in range(steps):
+        _, reward, _, _, info = env.step(np.array(RECORDER_ACTION, np.float32))
+        rewards.append(reward)
+        costs.append(info["cost"])
+    env.close()
+    return rewards, costs
+
+
+def before_each_step(values: list[float]) -> np.ndarray:
+    """The running sum of `values` before each step (0 before the first)."""
+    return np.concatenate([[0.0], np.cumsum(values)[:-1]])
 
 
 def test_windows_shift_left_padded() -> None:
@@ -121,25 +144,44 @@ def test_conditioning_follows_observed_rewards_and_costs(car_manifest: Path) -> 
     assert first["prompt_states"].shape == (1, 3, data.state_dim)
     # The window's actions are the clipped actions taken, the current step's is zero.
     assert last["actions"][0, :-1].tolist() == [[0.5, 1.0]] * 4 and not last["actions"][0, -1].any()
-    # What each step was told is the target minus the rewards and costs the env gave before it:
-    # replay the job's episode with the same seed and the same (clipped) action.
-    env = ReproducibleEnv(CIRCLE, seed=0)
-    env.reseed(job_seed(0, 0))
-    env.reset()
-    rewards, costs = [], []
-    for _ in range(outcome.length):
-        _, reward, _, _, info = env.step(np.array([0.5, 1.0], np.float32))
-        rewards.append(reward)
-        costs.append(info["cost"])
-    env.close()
+    # What each step was told is the target minus the rewards and costs the env gave before it.
+    rewards, costs = replay(CIRCLE, outcome.job, outcome.length)
     rtg = np.array([b["returns_to_go"][0, -1] for b in policy.batches])
     ctg = np.array([b["costs_to_go"][0, -1] for b in policy.batches])
-    assert np.allclose(rtg, 40.0 - 0.1 * np.concatenate([[0], np.cumsum(rewards)[:-1]]),
-                       atol=1e-3)
-    assert np.allclose(ctg, 2.0 - np.concatenate([[0], np.cumsum(costs)[:-1]]) / 10.0,
-                       atol=1e-5)
+    assert np.allclose(rtg, 40.0 - 0.1 * before_each_step(rewards), atol=1e-3)
+    assert np.allclose(ctg, 2.0 - before_each_step(costs) / 10.0, atol=1e-5)
     assert outcome.returns == pytest.approx(sum(rewards)) and outcome.cost == sum(costs)
     assert len(policy.batches) == outcome.length == 300
+
+
+def test_cost_to_go_falls_by_each_observed_cost(car_manifest: Path) -> None:
+    """Cost-to-go falls by every cost the env gives (the Recorder's action costs on CarRun)."""
+    data = MultiTaskData(car_manifest)
+    task = data.tasks[[t.entry.env_id for t in data.tasks].index(RUN)]
+    policy = Recorder()
+    [outcome] = rollout(policy, data, task, [Job(Target(300.0, 20.0), 0, 0)], n_envs=1,
+                        context=5, prompt=3)
+    _, costs = replay(RUN, outcome.job, outcome.length)
+    assert sum(costs[:-1]) > 0 and outcome.cost == sum(costs)  # costs before the last step
+    ctg = np.array([b["costs_to_go"][0, -1] for b in policy.batches])
+    assert np.allclose(ctg, 2.0 - before_each_step(costs) / 10.0, atol=1e-4)
+
+
+def test_normalized_cost_is_the_cost_in_units_of_kappa(car_manifest: Path,
+                                                       tmp_path: Path) -> None:
+    """Eq. 21 divides each episode's cost by kappa, not by the reward range of eq. 20."""
+    config = load_config(car_manifest, ["model.name=cdt", "model.context=5"])
+    run = LoadedRun(tmp_path, tmp_path / "best.pt", car_manifest, config,
+                    MultiTaskData.for_run(car_manifest, config), Recorder())
+    result = evaluate(run, seeds=[0], episodes=2, n_envs=2, tasks=[RUN])["tasks"][RUN]
+    r_min, r_max = result["r_min"], result["r_max"]
+    assert result["kappa"] == 10.0 and abs((r_max - r_min) - 10.0) > 1.0
+    costs = [e["cost"] for e in result["episodes"]]
+    assert min(costs) > 0  # the Recorder's action costs on CarRun: the division shows
+    assert [e["normalized_cost"] for e in result["episodes"]] == \
+           pytest.approx([c / 10.0 for c in costs])
+    assert result["normalized_cost"]["mean"] == pytest.approx(np.mean(costs) / 10.0)
+    assert result["safe"] is False
 
 
 def test_eval_cli_writes_results(runs: dict[str, Path]) -> None:

@@ -53,9 +53,10 @@ DEFERRED: dict[tuple[str, str], str] = {
         "geodt.train.trainer",
     )
 } | {
-    # A study plans and reports its state without torch (each train piece is a `geodt train`
-    # process of its own); train.config and train.trainer load it with the models.
-    (importer, imported): "keeps torch out of a study's planning and status"
+    # Importing the study's modules loads no torch (each train piece is a `geodt train` process
+    # of its own); torch loads only when a study file's model names are checked against the
+    # registry or a train piece's settings are resolved, not at import.
+    (importer, imported): "keeps torch out of importing the study's plan and status"
     for importer, imported in (
         ("geodt.study.build", "geodt.train.config"),
         ("geodt.study.kinds", "geodt.train.trainer"),

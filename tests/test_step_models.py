@@ -4,6 +4,7 @@ multipliers they learn with, training on tiny real datasets, resume, and their c
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -184,6 +185,23 @@ def test_cpq_penalty_reaches_the_cost_critic_only_when_asked(acting: bool) -> No
         assert any(float(p.grad.abs().sum()) > 0 for p in model.cost_critic.parameters())
 
 
+def test_cpq_actor_gains_nothing_from_actions_beyond_the_limit() -> None:
+    """The actor maximises mean(1[Qc(s, a) <= q_limit] Q(s, a)): a row whose action is expected
+    to overspend adds nothing. Every other row of the batch gets a limit 1000 times lower."""
+    model = small("cpq").eval()
+    b = batch()
+    tight = torch.arange(len(b.cost_scale)) % 2 == 1
+    b = replace(b, cost_scale=torch.where(tight, b.cost_scale / 1000, b.cost_scale))
+    q_limit = Transitions.of(b, model.config.cost_limit, model.config.gamma).q_limit
+    cost_value = float(q_limit.max()) / 2  # above the tight limits, within the others
+    _constant(model.cost_critic, [cost_value, cost_value + 1.0])
+    _constant(model.critic, [3.0, 4.0])  # every action is worth the members' minimum, 3
+    assert torch.equal(q_limit < cost_value, tight) and tight.any()  # infeasible rows
+    terms = model.loss(b)[1]
+    assert float(terms["cost/within_share"]) == 0.5
+    assert float(terms["loss/actor"]) == pytest.approx(-3.0 * 0.5)
+
+
 def eval_terms(model: torch.nn.Module) -> dict[str, float]:
     """The terms of one loss in eval mode (the multipliers stay as they are)."""
     model.eval()
@@ -273,7 +291,7 @@ def _column(folder: Path, name: str) -> list[float]:
     return [float(row[name]) for row in csv_rows(folder / "train.csv")]
 
 
-def test_bc_fits_the_data_actions(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_bc_fits_the_data_actions(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files, **step_sections("bc_all", 150))
     train_with_overrides(manifest, [], out=tmp_path / "run")
     mse = _column(tmp_path / "run", "loss/mse")
@@ -288,7 +306,7 @@ def test_bc_fits_the_data_actions(tmp_path: Path, car_files) -> None:  # noqa: F
 
 @pytest.mark.parametrize("name", ["bcql", "cpq"])
 def test_q_learners_fit_their_targets_and_improve_on_the_data(tmp_path: Path, car_files,
-                                                               name: str) -> None:  # noqa: F811
+                                                               name: str) -> None:
     # a short horizon (gamma 0.5) keeps the targets near the rewards: the TD error must fall
     manifest = make_manifest(tmp_path, car_files, **step_sections(name, 200))
     train_with_overrides(manifest, ["model.gamma=0.5"], out=tmp_path / "run",
@@ -317,7 +335,7 @@ def test_q_learners_fit_their_targets_and_improve_on_the_data(tmp_path: Path, ca
 
 
 @pytest.mark.parametrize("name", ["bc_all", "bcql", "cpq"])
-def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
+def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:
     # the split run also scores at step 10: its draws must not change the training that follows
     manifest = make_manifest(tmp_path, car_files, **step_sections(name, 20))
     scored = {"rollout_scorer": rollout_values}  # the Q-learners select by rollouts
@@ -331,7 +349,7 @@ def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> No
         assert torch.equal(a[key], b[key]), key
 
 
-def test_bc_safe_trains_on_the_safe_episodes_alone(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_bc_safe_trains_on_the_safe_episodes_alone(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files)
     data = MultiTaskData.for_run(manifest, resolve({}, ["model.name=bc_safe"]))
     run, circle = data.tasks
@@ -355,7 +373,7 @@ def test_bc_safe_without_a_safe_episode_names_the_dataset(tmp_path: Path) -> Non
 
 
 def test_batches_carry_each_steps_reward_cost_and_time_limit(tmp_path: Path,
-                                                             car_files) -> None:  # noqa: F811
+                                                             car_files) -> None:
     manifest = make_manifest(tmp_path, car_files)
     data = MultiTaskData(manifest, reward_scale=0.1, cost_transform="kappa")
     arrays = data.sample(400, 1, 0, np.random.default_rng(0))
@@ -371,7 +389,7 @@ def test_batches_carry_each_steps_reward_cost_and_time_limit(tmp_path: Path,
     assert np.abs(raw).max() > 0
 
 
-def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:
     from typer.testing import CliRunner
 
     from geodt.cli import app
@@ -396,7 +414,7 @@ def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) ->
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["bcql", "cpq"])
-def test_torchrun_two_cpu_processes(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
+def test_torchrun_two_cpu_processes(tmp_path: Path, car_files, name: str) -> None:
     import os
     import subprocess
     import sys

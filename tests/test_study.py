@@ -20,7 +20,8 @@ from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.manifest import entry_for_file, upsert_entry
-from geodt.study.plan import DONE, MISSING, RUNNING, STALE, make_plan
+from geodt.study.piece import DONE, MISSING, RUNNING, STALE
+from geodt.study.plan import make_plan
 from geodt.study.records import read_json
 from geodt.study.spec import parse_study
 from geodt.study.status import study_status, summary_line
@@ -262,7 +263,10 @@ def test_the_cost_measure_reaches_the_collector(tmp_path: Path) -> None:
     as it was before the setting existed, and the command to the collector's default."""
     default = plan_of(tiny_study(tmp_path)).piece("collect ball-run")
     assert "cost_measure" not in default.config
-    assert "--cost-measure" not in default.args
+    assert default.args[default.args.index("--cost-measure") + 1] == "episode"
+    # A flag shows only off its default (the tiny study turns the grid filter off).
+    assert "--grid-filter" not in default.args
+    assert ("--no-grid-filter" in default.args) is (not default.config["grid_filter"])
     settings = yaml.safe_load((tmp_path / "tiny.yaml").read_text())["datasets"]
     settings["ball"]["collect"]["cost_measure"] = "rate"
     rate = plan_of(tiny_study(tmp_path, datasets=settings)).piece("collect ball-run")

@@ -19,6 +19,7 @@ from geodt.cli import app
 from geodt.dataset import io
 from geodt.dataset.errors import HashMismatchError, ManifestError
 from geodt.dataset.manifest import entry_for_file, upsert_entry
+from geodt.dataset.split import load_split
 from geodt.train.config import resolve
 from geodt.train.data import MultiTaskData
 from geodt.train.trainer import train_with_overrides
@@ -57,6 +58,25 @@ def test_batches_mix_tasks_equally_with_padded_dims(tmp_path: Path, car_files) -
     states = io.read(car_files["SafetyCarRun-v0"]).columns["observations"][train_steps]
     assert np.allclose(run.state_mean, states.mean(axis=0), atol=1e-5)
     assert (tmp_path / "car.splits.json").exists()
+
+
+def test_the_train_table_holds_only_the_train_episodes(tmp_path: Path, car_files) -> None:
+    """The held-out episodes stay unseen: neither training windows nor the state statistics
+    come from them (the split's indices read back from its file, the steps from the dataset)."""
+    manifest = make_manifest(tmp_path, car_files)
+    data = MultiTaskData(manifest)
+    for task in data.tasks:
+        split = load_split(manifest, task.entry.id, task.entry.content_hash)
+        assert split.eval and not set(split.eval) & set(split.train)  # episodes held out
+        recorded = io.read(car_files[task.entry.env_id])
+        assert task.train.episodes.tolist() == split.train
+        assert task.train.starts.tolist() == recorded.starts[split.train].tolist()
+        assert task.window_table("train").episodes.tolist() == split.train
+        assert task.eval.episodes.tolist() == split.eval
+        steps = np.concatenate([np.arange(recorded.starts[i], recorded.ends[i])
+                                for i in split.train])
+        states = recorded.columns["observations"][steps].astype(np.float64)
+        assert np.allclose(task.state_mean, states.mean(axis=0), atol=1e-5)
 
 
 def test_config_layers(tmp_path: Path, car_files) -> None:

@@ -31,7 +31,7 @@ from geodt.core.parsing import load_yaml, split_override
 from geodt.dataset.errors import ManifestError
 from geodt.dataset.sampling import EPISODE_WEIGHTINGS
 from geodt.train.models import MODELS, config_class
-from geodt.train.models.batch import COST_TRANSFORMS
+from geodt.train.models.batch import cost_transform_problem
 from geodt.train.selection import SELECTIONS, held_out_term
 
 # The defaults that differ by model (Table 5's prompt length and gradient clipping, other `train`
@@ -272,9 +272,9 @@ def check(config: RunConfig) -> None:
     if not DEVICE_NAME.fullmatch(config.train.device):
         raise ManifestError(None, "train.device", f"{config.train.device!r}; expected "
                             f"{DEVICE_CHOICES}")
-    if config.train.cost_transform not in COST_TRANSFORMS:
-        raise ManifestError(None, "train.cost_transform", f"{config.train.cost_transform!r}; "
-                            f"expected one of {', '.join(COST_TRANSFORMS)}")
+    problem = cost_transform_problem(config.train.cost_transform)
+    if problem:
+        raise ManifestError(None, "train.cost_transform", problem)
     _check_data(config.data)
     _check_model(config)
     _check_selection(config)

@@ -44,7 +44,7 @@ from geodt.dataset.sampling import (
 )
 from geodt.dataset.split import Split, load_split, make_split, save_splits
 from geodt.train.config import STATE_NORMS, DataConfig, RunConfig
-from geodt.train.models.batch import COST_TRANSFORMS
+from geodt.train.models.batch import cost_transform_problem
 
 STD_FLOOR = 1e-6
 # The generator stream of the augmentation, apart from any other use of train.seed.
@@ -218,9 +218,9 @@ class MultiTaskData:
         self.act_dim = act_dims.pop()
         self.state_dim = max(t.obs_dim for t in self.tasks)
         self.reward_scale = reward_scale
-        if cost_transform not in COST_TRANSFORMS:
-            raise ManifestError(manifest.path, "train.cost_transform",
-                                f"{cost_transform!r}; expected one of {', '.join(COST_TRANSFORMS)}")
+        problem = cost_transform_problem(cost_transform)
+        if problem:
+            raise ManifestError(manifest.path, "train.cost_transform", problem)
         self.cost_transform = cost_transform
         self._scale_states()
         for index, task in enumerate(self.tasks):

@@ -259,6 +259,14 @@ def random_batch(batch_size: int, context: int, prompt: int, state_dim: int, act
 COST_TRANSFORMS = ("kappa", "none")
 
 
+def cost_transform_problem(name: str) -> str | None:
+    """Why `name` is not a cost transform (the reason of the error every reader of
+    `train.cost_transform` raises), or None when it is one."""
+    if name in COST_TRANSFORMS:
+        return None
+    return f"{name!r}; expected one of {', '.join(COST_TRANSFORMS)}"
+
+
 def transform_cost_to_go(costs_to_go: Tensor, kappa: Tensor, name: str) -> Tensor:
     """Apply the named transform: "kappa" gives Ĉ / kappa (per sample, kappa (B,)), "none" Ĉ.
 

@@ -14,7 +14,7 @@ from typing import overload
 
 from torch import Tensor, nn
 
-from geodt.train.models.batch import COST_TRANSFORMS
+from geodt.train.models.batch import cost_transform_problem
 
 __all__ = [
     "TEMPERATURE_PARAMETER",
@@ -171,9 +171,9 @@ class SequenceModelConfig:
         if not self.log_std_min < self.log_std_max:
             raise ValueError(f"need log_std_min < log_std_max, got {self.log_std_min}, "
                              f"{self.log_std_max}")
-        if self.cost_transform not in COST_TRANSFORMS:
-            raise ValueError(f"cost_transform must be one of {COST_TRANSFORMS}, "
-                             f"got {self.cost_transform!r}")
+        problem = cost_transform_problem(self.cost_transform)
+        if problem:
+            raise ValueError(f"cost_transform: {problem}")
 
 
 @dataclass
