@@ -21,6 +21,7 @@ import yaml
 
 from geodt.core.atomic import write_text_atomic
 from geodt.core.locks import file_lock
+from geodt.core.names import NAME_RULE, is_name
 from geodt.core.parsing import load_yaml
 from geodt.dataset import io
 from geodt.dataset.envs import default_kappa
@@ -149,7 +150,7 @@ def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry | Pending
     where = f"datasets[{index}]"
     if not isinstance(raw, dict):
         raise ManifestError(path, where, f"expected a mapping, got {type(raw).__name__}")
-    where = f"datasets[{index}] ({raw.get('id', '?')})"
+    where = _entry_where(raw, index)
     if "path" not in raw and set(raw) <= _PENDING_KEYS:
         return _pending_from_dict(raw, path, where)
     unknown = sorted(set(raw) - set(_TYPES))
@@ -174,8 +175,10 @@ _MINIMUM = {"episodes": 1, "transitions": 1, "obs_dim": 1, "act_dim": 1, "file_s
 
 def check_entry_values(raw: dict[str, Any], path: Path | None, where: str) -> None:
     """Refuse values of the right type that cannot be right: an empty id, a count below its
-    minimum, a negative or non-finite kappa, a malformed reward range or hash."""
+    minimum, an id, robot or task that breaks the name rule (`geodt.core.names`), a negative or
+    non-finite kappa, a malformed reward range or hash."""
     _check_id(raw["id"], path, where)
+    _check_names(raw, path, where)
     for key, minimum in _MINIMUM.items():
         if key in raw and raw[key] < minimum:
             raise ManifestError(path, f"{where}.{key}",
@@ -190,9 +193,26 @@ def check_entry_values(raw: dict[str, Any], path: Path | None, where: str) -> No
             raise ManifestError(path, f"{where}.{key}", "expected 64 lowercase hex digits")
 
 
+def _entry_where(raw: dict[str, Any], index: int) -> str:
+    """How messages name an entry: its index, then its id unless that id breaks the name rule
+    (such an id is refused, and shown only in the reason; an empty one is refused as empty)."""
+    dataset_id = raw.get("id", "?")
+    if isinstance(dataset_id, str) and dataset_id.strip() and dataset_id != "?" \
+            and not is_name(dataset_id):
+        return f"datasets[{index}]"
+    return f"datasets[{index}] ({dataset_id})"
+
+
 def _check_id(value: str, path: Path | None, where: str) -> None:
     if not value.strip():
         raise ManifestError(path, f"{where}.id", "expected a non-empty id")
+
+
+def _check_names(raw: dict[str, Any], path: Path | None, where: str) -> None:
+    """Refuse an id, robot or task that breaks the name rule: each becomes part of a path."""
+    for key in ("id", "robot", "task"):
+        if key in raw and not is_name(raw[key]):
+            raise ManifestError(path, f"{where}.{key}", f"{raw[key]!r}; {NAME_RULE}")
 
 
 def _check_kappa(value: Any, path: Path | None, where: str) -> None:
@@ -218,6 +238,7 @@ def _pending_from_dict(raw: dict, path: Path, where: str) -> PendingEntry:
             raise ManifestError(path, f"{where}.{key}", "a pending dataset needs id, env_id, "
                                 "robot and task as strings")
     _check_id(raw["id"], path, where)
+    _check_names(raw, path, where)
     kappa, rng = raw.get("kappa"), raw.get("reward_range")
     if kappa is not None:
         if isinstance(kappa, bool) or not isinstance(kappa, int | float):

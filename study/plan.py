@@ -34,7 +34,7 @@ from geodt.study.piece import DONE, MISSING, RUNNING, STALE, Piece
 from geodt.study.records import is_running, outputs_intact, read_json
 from geodt.study.spec import Family, Study, StudyError
 
-__all__ = ["Plan", "make_plan"]
+__all__ = ["Plan", "make_plan", "refuse_outside"]
 
 
 @dataclass
@@ -80,6 +80,7 @@ def make_plan(study: Study) -> Plan:
             pieces += kind.build(study, run)
     evaluations = [p for p in pieces if kind_of(p).reported]
     pieces.append(KINDS["report"].build(study, runs, evaluations))
+    refuse_outside(pieces, [study.out, root])
     plan = Plan(study, pieces, env)
     _assess(plan)
     return plan
@@ -109,6 +110,18 @@ def _family_pieces(study: Study, family: Family, root: Path) -> list[Piece]:
             one = None if datasets is None else [datasets[i]]
             pieces += train(study, family, study.method(name), sections, data, one, entry.id)
     return pieces
+
+
+def refuse_outside(pieces: list[Piece], homes: list[Path]) -> None:
+    """Refuse a plan whose pieces keep records (and so clear, lock and write) in a folder that
+    is not inside one of `homes` (the study's out folder, its data root) once symlinks are
+    resolved; checked before anything is cleared or written."""
+    resolved = [home.resolve() for home in homes]
+    for piece in pieces:
+        folder = piece.records.folder.resolve()
+        if not any(folder.is_relative_to(home) for home in resolved):
+            raise StudyError(piece.records.folder, piece.id, f"resolves to {folder}, outside "
+                             f"the study's folders {', '.join(map(str, resolved))}")
 
 
 # --- where each piece stands ---------------------------------------------------------------------

@@ -8,20 +8,18 @@ values out of range with a `StudyError` that names the file and the key (`evalua
 from __future__ import annotations
 
 import math
-import re
 import types
 import typing
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from geodt.collect.config import CollectSettings
 from geodt.core.errors import GeodtError
+from geodt.core.names import NAME_RULE, is_name
 from geodt.core.parsing import load_yaml, parse_interval, parse_lo_hi_n, split_override
 
 STUDY_VERSION = 1
-# Names that become folder names (study, family, method): no separators, no `=`.
-NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 REPORT_FORMATS = ("markdown", "latex", "both")
 # Settings a study sets itself, never through overrides: the model by `model`, the seed by `seeds`.
 OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
@@ -29,6 +27,13 @@ OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
 
 class StudyError(GeodtError):
     """A study file is malformed: unknown key, wrong type, a value out of range."""
+
+
+@runtime_checkable
+class Checked(Protocol):
+    """A section that checks its own values: (ok, key, message) per check, in report order."""
+
+    def checks(self) -> list[tuple[bool, str, str]]: ...
 
 
 @dataclass(frozen=True)
@@ -282,7 +287,7 @@ def _section(cls: type, raw: Any, where: str, path: Path) -> Any:
         elif f.default is MISSING and f.default_factory is MISSING:
             raise StudyError(path, key, "required key missing")
     section = cls(**values)
-    if hasattr(section, "checks"):
+    if isinstance(section, Checked):
         _check(section.checks(), where, path)
     return section
 
@@ -320,9 +325,8 @@ def _refuse_unknown(raw: dict, allowed: Any, where: str, path: Path) -> None:
 
 
 def _name(value: Any, where: str, path: Path) -> str:
-    if not isinstance(value, str) or not NAME.fullmatch(value):
-        raise StudyError(path, where, f"{value!r}; a name is letters, digits, '.', '_' and "
-                         "'-', starting with a letter or digit")
+    if not is_name(value):
+        raise StudyError(path, where, f"{value!r}; {NAME_RULE}")
     return value
 
 
@@ -368,7 +372,7 @@ def _value(kind: Any, value: Any, where: str, path: Path) -> Any:
         return [_value(item, v, f"{where}[{i}]", path) for i, v in enumerate(value)]
     if origin is tuple:
         return _pair(value, where, path)
-    if isinstance(kind, type) and hasattr(kind, "__dataclass_fields__"):
+    if isinstance(kind, type) and is_dataclass(kind):
         return _section(kind, value, where, path)
     if kind is Path:
         return Path(_value(str, value, where, path))
@@ -405,7 +409,7 @@ def _type_name(kind: Any) -> str:
         return "null"
     if typing.get_origin(kind) is list:
         return "a list"
-    if hasattr(kind, "__dataclass_fields__"):
+    if is_dataclass(kind):
         return "a mapping"
     return TYPE_NAMES.get(kind, getattr(kind, "__name__", str(kind)))
 

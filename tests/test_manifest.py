@@ -273,3 +273,59 @@ def test_upsert_keeps_comments_outside_the_datasets_block(tmp_path: Path, ball_f
     upsert_entry(path, entry_for_file(ball_file, "ball-run"))
     assert "# gone" not in path.read_text()
     assert [e.id for e in load_manifest(path).datasets] == ["ball-run"]
+
+
+# --- names that become paths ----------------------------------------------------------------------
+
+PENDING = {"id": "ball-run", "env_id": "SafetyBallRun-v0", "robot": "ball", "task": "run"}
+HOSTILE_NAMES = ["/abs/dir/important", "../../x", "..", ".hidden", "a/b", "a\\b", "a b", "",
+                 "x" * 129, "-x", "é"]
+
+
+def pending_manifest(folder: Path, **changes: str) -> Path:
+    path = folder / "m.yaml"
+    path.write_text(yaml.safe_dump({"datasets": [{**PENDING, **changes}]}))
+    return path
+
+
+@pytest.mark.parametrize("key", ["id", "robot", "task"])
+@pytest.mark.parametrize("name", [n for n in HOSTILE_NAMES if n])
+def test_an_id_robot_or_task_that_is_not_a_name_is_refused(tmp_path: Path, key: str,
+                                                            name: str) -> None:
+    path = pending_manifest(tmp_path, **{key: name})
+    with pytest.raises(ManifestError) as caught:
+        parse_manifest(path.read_text(), path)
+    where = "datasets[0]" if key == "id" else "datasets[0] (ball-run)"
+    assert caught.value.key == f"{where}.{key}"
+    assert repr(name) in caught.value.reason and "at most 128 characters" in caught.value.reason
+
+
+def test_a_full_entry_with_a_path_as_id_is_refused_on_the_command_line(
+        manifest_path: Path, tmp_path: Path) -> None:
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    edit(manifest_path, lambda raw: raw["datasets"][0].update(id=str(outside / "important")))
+    cli_error(["dataset", "stats", "--manifest", manifest_path], str(manifest_path),
+              "datasets[0].id", "a name is letters")
+    assert list(outside.iterdir()) == []
+
+
+@pytest.mark.parametrize("name", ["OfflineCarCircle-v0", "OfflineAntRun-v0", "ball-run",
+                                  "car_2.b", "x" * 128])
+def test_dsrl_and_collected_ids_are_names(tmp_path: Path, name: str) -> None:
+    path = pending_manifest(tmp_path, id=name)
+    assert parse_manifest(path.read_text(), path).pending[0].id == name
+
+
+def test_every_shipped_manifest_follows_the_name_rule() -> None:
+    repo = Path(__file__).resolve().parent.parent
+    paths = sorted([*repo.glob("manifests/*.yaml"), *repo.glob("studies/manifests/*.yaml")])
+    assert paths
+    for path in paths:
+        manifest = parse_manifest(path.read_text(), path)
+        assert manifest.order, path
+
+
+def test_entry_for_file_refuses_an_id_that_is_not_a_name(ball_file: Path) -> None:
+    with pytest.raises(ManifestError, match="a name is letters"):
+        entry_for_file(ball_file, "../escape")

@@ -23,7 +23,7 @@ from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.study.piece import DONE, MISSING, RUNNING, STALE
 from geodt.study.plan import make_plan
 from geodt.study.records import read_json
-from geodt.study.spec import parse_study
+from geodt.study.spec import StudyError, parse_study
 from geodt.study.status import study_status, summary_line
 from tests.conftest import cli_error, one_error_line
 from tests.processes import live_members
@@ -176,6 +176,64 @@ def test_ids_pick_the_family_datasets(tmp_path: Path) -> None:
                                             "ids": ["ball-circle", "ball-gather"]}})
     cli_error(["study", "run", path, "--dry-run"], "tiny.yaml", "datasets.ball.ids[1]",
               "'ball-gather' is not in", "ball-run, ball-circle")
+
+
+def _outside(folder: Path) -> Path:
+    """A folder outside the study with a sentinel file that must stay as it is, alone."""
+    folder.mkdir()
+    (folder / "important.yaml").write_text("keep me\n")
+    return folder
+
+
+def _rename_dataset(study_folder: Path, index: int, new_id: str) -> Path:
+    manifest = study_folder / "ball.yaml"
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"][index]["id"] = new_id
+    manifest.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return manifest
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_a_pending_id_that_climbs_out_touches_nothing_outside(tmp_path: Path,
+                                                              force: bool) -> None:
+    """A pending id `../../my-project` would put the collect records (and a --force clear)
+    in a folder beside the study's data root: refused before anything is written."""
+    outside = _outside(tmp_path / "my-project")
+    path = tiny_study(tmp_path)
+    manifest = _rename_dataset(tmp_path, 0, "../../my-project")
+    cli_error(["study", "run", path, *(["--force"] if force else [])], str(manifest),
+              "datasets[0].id", "'../../my-project'", "a name is letters")
+    assert sorted(p.name for p in outside.iterdir()) == ["important.yaml"]
+    assert (outside / "important.yaml").read_text() == "keep me\n"
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "data" / "collect").exists()
+
+
+def test_an_absolute_id_overwrites_no_file(tmp_path: Path) -> None:
+    """An id `/abs/dir/important` would make the single-dataset manifest
+    `/abs/dir/important.yaml`: refused, and that file keeps its bytes."""
+    outside = _outside(tmp_path / "outside")
+    path = tiny_study(tmp_path)
+    manifest = _rename_dataset(tmp_path, 1, str(outside / "important"))
+    cli_error(["study", "run", path], str(manifest), "datasets[1].id", "a name is letters")
+    assert sorted(p.name for p in outside.iterdir()) == ["important.yaml"]
+    assert (outside / "important.yaml").read_text() == "keep me\n"
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_symlink_out_of_the_study_folder_is_refused_before_any_write(tmp_path: Path) -> None:
+    """A family folder that is a symlink to a folder elsewhere would take the runs' records and
+    a --force clear there: the plan is refused first, naming the piece."""
+    outside = _outside(tmp_path / "outside")
+    path = tiny_study(tmp_path)
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "ball").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(StudyError, match="outside the study's folders"):
+        plan_of(path)
+    cli_error(["study", "run", path, "--force"], "train ball/geodt/seed=0",
+              f"outside the study's folders {(tmp_path / 'runs').resolve()}")
+    assert sorted(p.name for p in outside.iterdir()) == ["important.yaml"]
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["ball"]
+    assert not (tmp_path / "data" / "collect").exists()
 
 
 # --- the plan ------------------------------------------------------------------------------------
