@@ -9,9 +9,6 @@ from geodt.dataset.envs import ROBOTS
 from geodt.train.models import MODELS as REGISTRY
 from geodt.train.models.geodt import GeoDTConfig
 
-# The order of the report's rows (names of `train.models.MODELS`); a model registered beyond
-# these follows them in registration order.
-ROW_ORDER = ("geodt", "cdt", "pdt", "bcql", "cpq", "bc_all", "bc_safe")
 # M of the paper, as GeoDTConfig sets it (the one place it is written down).
 DEFAULT_PROTOTYPES = {f.name: f.default for f in fields(GeoDTConfig)}["prototypes"]
 # (GeoDTConfig field, ablated when, label part), in the paper's Table 2 order. A missing field
@@ -32,10 +29,10 @@ def ablations(model_settings: dict[str, Any]) -> list[str]:
 
 
 def method_labels() -> dict[str, str]:
-    """Model name -> its label (the registry entry's `label`), in the report's row order."""
-    names = [name for name in ROW_ORDER if name in REGISTRY]
-    names += [name for name in REGISTRY if name not in ROW_ORDER]
-    return {name: REGISTRY[name].label for name in names}
+    """Model name -> its label (the registry entry's `label`), in the report's row order (the
+    entries' `table_row`, then the others in registration order)."""
+    rows = sorted(REGISTRY.values(), key=lambda e: (e.table_row is None, e.table_row or 0))
+    return {entry.name: entry.label for entry in rows}
 
 
 def method_label(model: str, model_settings: dict[str, Any] | None = None) -> str:

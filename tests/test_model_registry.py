@@ -18,6 +18,7 @@ from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.errors import ManifestError
+from geodt.report.labels import method_labels
 from geodt.train.config import resolve
 from geodt.train.models import MODELS, Model, ModelEntry, register_model
 from geodt.train.models.batch import ModelBatch, ModelOutput
@@ -140,6 +141,14 @@ def linear_model() -> Iterator[ModelEntry]:
         yield entry
     finally:
         del MODELS[entry.name]
+
+
+def test_the_report_lists_models_in_table_1s_order(linear_model: ModelEntry) -> None:
+    """Rows follow the entries' `table_row` (Table 1's order, not registration order); a model
+    registered without one comes last."""
+    assert list(MODELS)[3:5] == ["bc_all", "bc_safe"]  # registered before the Q-learners
+    assert list(method_labels()) == ["geodt", "cdt", "pdt", "bcql", "cpq", "bc_all", "bc_safe",
+                                     "linear"]
 
 
 def test_register_model_refuses_what_cannot_work(linear_model: ModelEntry) -> None:

@@ -72,21 +72,21 @@ _Q_LEARNER_TRAINING = {**_STEP_MODEL_TRAINING, "select": "rollout"}
 # context are defaults of each model's own config class, the one place they are written down).
 # CDT's data side is OSRL's (its CDTTrainConfig: cost_sample with the linear 70 - C rule,
 # augment_percent 0.2); BC-Safe trains on the safe episodes alone. Registration order is the
-# order messages list the names in.
+# order messages list the names in; `table_row` the order of the report's rows (Table 1's).
 for _entry in (
-    ModelEntry("geodt", GeoDT, "GeoDT", prompt_length=20, grad_clip=0.25),
-    ModelEntry("cdt", CDT, "CDT", prompt_length=0, grad_clip=0.25,
+    ModelEntry("geodt", GeoDT, "GeoDT", prompt_length=20, grad_clip=0.25, table_row=0),
+    ModelEntry("cdt", CDT, "CDT", prompt_length=0, grad_clip=0.25, table_row=1,
                data_defaults={"episode_weighting": "linear", "augment": 0.2}),
-    ModelEntry("pdt", PromptDT, "PDT", prompt_length=20, grad_clip=0.50),
+    ModelEntry("pdt", PromptDT, "PDT", prompt_length=20, grad_clip=0.50, table_row=2),
     ModelEntry("bc_all", BC, "BC-All", prompt_length=0, grad_clip=0.0,
-               train_defaults=_STEP_MODEL_TRAINING, held_out_term="loss/mse"),
+               train_defaults=_STEP_MODEL_TRAINING, held_out_term="loss/mse", table_row=5),
     ModelEntry("bc_safe", BC, "BC-Safe", prompt_length=0, grad_clip=0.0,
                train_defaults=_STEP_MODEL_TRAINING, data_defaults={"safe_only": True},
-               held_out_term="loss/mse"),
+               held_out_term="loss/mse", table_row=6),
     ModelEntry("bcql", BCQL, "BCQ-L", prompt_length=0, grad_clip=0.0,
-               train_defaults=_Q_LEARNER_TRAINING, held_out_term=None),
+               train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=3),
     ModelEntry("cpq", CPQ, "CPQ", prompt_length=0, grad_clip=0.0,
-               train_defaults=_Q_LEARNER_TRAINING, held_out_term=None),
+               train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=4),
 ):
     register_model(_entry)
 del _entry

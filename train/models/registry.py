@@ -27,7 +27,8 @@ class ModelEntry:
     `prompt_length` and `grad_clip` are the model's `prompt.length` and `train.grad_clip`
     defaults; `train_defaults` and `data_defaults` set other `train` and `data` settings
     before the manifest's; `held_out_term` is the loss term `train.select=loss` minimises on
-    the eval split (None: the model has none and is chosen by rollouts).
+    the eval split (None: the model has none and is chosen by rollouts); `table_row` orders the
+    report's rows (models without one follow, in registration order).
     """
 
     name: str
@@ -38,6 +39,7 @@ class ModelEntry:
     train_defaults: Mapping[str, Any] = field(default_factory=dict)
     data_defaults: Mapping[str, Any] = field(default_factory=dict)
     held_out_term: str | None = "loss/nll"
+    table_row: int | None = None  # where the report's tables list it (None: after those with one)
 
     def __post_init__(self) -> None:
         # Read-only copies: entries that share a mapping cannot change each other's defaults.
