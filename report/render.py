@@ -56,14 +56,19 @@ def render_markdown(report: Report) -> str:
 # Shrinks a table to the line width when it is wider, leaves it alone otherwise (graphicx).
 _FIT_TO_LINE = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
 _TEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
-                "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
+                "_": r"\_\allowbreak{}", "/": r"/\allowbreak{}", "{": r"\{", "}": r"\}",
+                "~": r"\textasciitilde{}",
                 "^": r"\textasciicircum{}", "±": r"$\pm$", "≤": r"$\leq$", "λ": r"$\lambda$",
                 "↑": r"$\uparrow$", "↓": r"$\downarrow$", DASH: "--", "<": r"$<$", ">": r"$>$",
                 "|": r"$|$"}
 
 
 def tex(text: str) -> str:
-    """Text escaped for LaTeX; "L_geo" becomes the paper's script L."""
+    """Text escaped for LaTeX; "L_geo" becomes the paper's script L.
+
+    A line may break after "/" and "_", so a run folder's path in a note fits the line however
+    deep it lies.
+    """
     text = text.replace("<=", "≤")
     pieces = ["".join(_TEX_SPECIAL.get(ch, ch) for ch in part) for part in text.split("L_geo")]
     return r"$\mathcal{L}_{geo}$".join(pieces)
@@ -110,7 +115,9 @@ def latex_table(table: Table) -> str:
 def render_latex(report: Report) -> str:
     """The report as a standalone LaTeX document; figures are the PNGs next to it."""
     parts = [r"\documentclass{article}", r"\usepackage[margin=2cm]{geometry}",
-             r"\usepackage{booktabs,graphicx,xcolor,caption,float}", r"\begin{document}",
+             r"\usepackage{booktabs,graphicx,xcolor,caption,float}",
+             # lets a note naming a long run folder break at a "/" without overfilling a line
+             r"\emergencystretch=3em", r"\begin{document}",
              rf"\section*{{GeoDT report}} Normalized scores from \texttt{{geodt eval}}; TSRS and "
              rf"ITBS with $\lambda = {report.lam:g}$."]
     for section in report.sections:

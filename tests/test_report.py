@@ -334,7 +334,8 @@ def test_lambda_changes_scores(run_dirs: list[Path]) -> None:
 
 
 def test_latex_marks() -> None:
-    assert tex("GeoDT w/o L_geo") == r"GeoDT w/o $\mathcal{L}_{geo}$"
+    assert tex("GeoDT w/o L_geo") == r"GeoDT w/\allowbreak{}o $\mathcal{L}_{geo}$"
+    assert tex("/a_b") == r"/\allowbreak{}a\_\allowbreak{}b"
     assert tex("0.95 ± 0.02 & 5%") == r"0.95 $\pm$ 0.02 \& 5\%"
 
 
