@@ -20,10 +20,10 @@ from rich.markup import escape
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from geodt.collect.config import DEFAULT_MANIFEST, CollectConfig, CollectSettings
+from geodt.collect.config import DEFAULT_MANIFEST, TASK_CAP, CollectConfig, CollectSettings
 from geodt.collect.config import DEFAULTS as COLLECT_DEFAULTS
 from geodt.collect.progress import SweepProgress
-from geodt.core.atomic import check_folder_path
+from geodt.core.atomic import check_folder_path, check_name_lengths
 from geodt.core.errors import GeodtError
 from geodt.core.parsing import parse_interval
 from geodt.core.signals import sigterm_as_interrupt
@@ -170,6 +170,9 @@ def convert_command(
     """
     from geodt.dataset import io
 
+    # Parquet writes a `<DST>.json` sidecar beside the file (dataset/formats/parquet.py).
+    sidecar = ".json" if io.detect(dst, to).name == "parquet" else ""
+    check_name_lengths(dst, "DST", suffix=sidecar)
     if part_rows is not None:
         if part_rows < 1:
             raise bad_input(f"--part-rows: {part_rows}; expected >= 1")
@@ -379,6 +382,16 @@ def _interval(text: str | None, option: str) -> tuple[float, float] | None:
         raise ValueError(f"{option}: {text!r}; {exc}") from None
 
 
+def _cost_max(text: str | None) -> float | str | None:
+    """`--cost-max`: a number, or `task` (the task's cap), as CollectSettings holds it."""
+    if text is None or text == TASK_CAP:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"--cost-max: {text!r}; expected a number or {TASK_CAP}") from None
+
+
 @app.command("collect")
 @reports_errors
 def collect_command(
@@ -432,11 +445,26 @@ def collect_command(
     uniform_grid: Annotated[bool, typer.Option(
         "--uniform-grid", help="DSRL's uniform cost cells instead of cells cut at kappa (half "
                                "below, half above).")] = COLLECT_DEFAULTS.uniform_grid,
+    filter: Annotated[str, typer.Option(
+        help="grid (the grid filter above) or dsrl-release (the streaming buffer and final "
+             "grid DSRL's released files went through; docs/collector.md).")
+    ] = COLLECT_DEFAULTS.filter,
+    cost_max: Annotated[str | None, typer.Option(
+        help="Leave out episodes whose cost is above C (a number, or task: the task's cap, "
+             "docs/collector.md); the file name then gives C (default: no cap; the release "
+             "filter cuts at 100).")] = None,
+    plateau: Annotated[float | None, typer.Option(
+        help="Share in (0, 1]: keep each run's episodes from where its moving return (20 "
+             "episodes) first reaches this share of its final level (default: the warm-up "
+             "alone).")] = COLLECT_DEFAULTS.plateau,
     warmup: Annotated[float, typer.Option(
         help="Share of each run's steps whose episodes the dataset leaves out (near-random "
              "early policies).")] = COLLECT_DEFAULTS.warmup,
     manifest: Annotated[Path, typer.Option(help="Manifest that records the merged dataset.")
                         ] = DEFAULT_MANIFEST,
+    force: Annotated[bool, typer.Option(
+        "--force", help="Replace the manifest's entry of this dataset even where it pins "
+                        "another content hash (refused without it).")] = False,
 ) -> None:
     """Collect a dataset: PPO-Lagrangian runs sweeping cost thresholds, every episode recorded.
 
@@ -451,8 +479,9 @@ def collect_command(
         cost_measure=cost_measure, learning_rate=learning_rate, log_std_init=log_std_init,
         cost_window=cost_window, lambda_max=lambda_max,
         std_anneal=_interval(std_anneal, "--std-anneal"), grid_filter=grid_filter,
-        uniform_grid=uniform_grid, jobs=jobs, backend=backend)
-    config = CollectConfig(robot, task, settings, out, manifest, resume)
+        uniform_grid=uniform_grid, filter=filter, cost_max=_cost_max(cost_max),
+        plateau=plateau, jobs=jobs, backend=backend)
+    config = CollectConfig(robot, task, settings, out, manifest, resume, force)
     config.check()
     spec = SweepSpec.from_config(config)
     check_folder_path(spec.out)
@@ -561,6 +590,7 @@ def eval_command(
     per_seed = episodes if episodes is not None else (5 if budgets is not None else 20)
     ev.check_run_options(seeds, per_seed, envs, env_workers)
     folder = out or run_dir / ev.EVAL_FOLDER
+    check_name_lengths(folder, "--out", written=False)
     ev.check_destination(folder, ev.SWEEP_FILE if budgets is not None else ev.EVAL_FILE)
     run = ev.load_run(run_dir, checkpoint, manifest, device)
     selected = ev.select_tasks(run.data, task)
@@ -613,11 +643,13 @@ def probe_command(
     Example: geodt probe runs/car/car/cdt/seed=0
     """
     from geodt.evaluate import runner as ev
-    from geodt.evaluate.probe import PROBE_FILE, probe, probe_result
+    from geodt.evaluate.probe import PROBE_FILE, check_probe_options, probe, probe_result
 
     if split not in ("eval", "train"):
         raise ev.EvalInputError(None, "--split", f"{split!r}; expected eval or train")
+    check_probe_options(windows, seed)  # before the run is loaded; probe() checks the rest
     folder = out or run_dir / ev.EVAL_FOLDER
+    check_name_lengths(folder, "--out", written=False)
     ev.check_destination(folder, PROBE_FILE)
     run = ev.load_run(run_dir, checkpoint, manifest, "cpu")
     probes = probe(run, windows, seed, split)
@@ -658,6 +690,7 @@ def report_command(
     """
     from geodt.report.build import write_report
 
+    check_name_lengths(out, "--out", written=False)
     written = write_report(run_dirs, out, fmt, lam, with_paper)
     print(written.markdown)
     for path in written.files:

@@ -28,7 +28,7 @@ from geodt.collect.defaults import (
     DEFAULT_WARMUP,
     LAGRANGIANS,
 )
-from geodt.dataset.envs import ROBOTS, TASKS
+from geodt.dataset.envs import DSRL_RELEASES, PAPER_TABLE4, ROBOTS, TASK_FACTS, TASKS
 from geodt.dataset.root import data_root
 
 # Per task, from the random-policy costs (the table in collect/sweep.py's docstring).
@@ -37,7 +37,47 @@ DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
     "gather": (0.25, 0.5, 1, 2),
 }
 MAX_SEED = 2**32 - 1  # NumPy's legacy seeding, which SB3 uses, takes 32-bit seeds
+# The most runs (seeds x sweep points) one collect accepts. Each run is a whole PPO-Lagrangian
+# training (about 1.7 core-hours at the default 1M steps, docs/collector.md), with its own
+# folder, progress file and progress bar that the collector polls and draws, and the merge reads
+# every run's episode returns at once. The paper's sweeps are 4-8 runs per task; 1,000 runs are
+# some 1,700 core-hours, so a request past it (`--seeds 100000`) is a slip rather than a plan,
+# and is refused before any folder is made. A larger study splits it over several `--out`s.
+MAX_RUNS = 1000
 BACKENDS = ("local", "ray")
+# Which filter thins the episodes after the cuts (docs/collector.md, "Recording"): `grid`, the
+# grid filter (`--uniform-grid`, `--no-grid-filter`), or `dsrl-release`, the selection DSRL's
+# released files went through (collect/sweep.py's ReleaseFilter).
+FILTERS = ("grid", "dsrl-release")
+TASK_CAP = "task"  # `--cost-max task`: the task's cap in TASK_COST_CAPS
+
+
+def _task_cost_caps() -> dict[tuple[str, str], float]:
+    """Each task's cap on episodic cost for `--cost-max task`, by (robot, task):
+
+    | task | car | ball | drone | ant | from |
+    |---|---|---|---|---|---|
+    | run | 40 | 80 | 140 | 150 | DSRL's released file (the number in its name) |
+    | circle | 100 | 80 | 100 | 200 | DSRL's released file |
+    | reach | 30 | 40 | - | - | round(sqrt(12) x Table 4's cost std): 8.7, 11.6 |
+    | gather | 4 | 3 | - | - | round(sqrt(12) x Table 4's cost std): 1.2, 1.0 |
+
+    DSRL cut each file at its cap, and its costs spread near-uniformly over [0, cap], whose std
+    is cap / sqrt(12): the rule gives CarRun 40, CarCircle 106, BallRun 80 and BallCircle 77
+    against DSRL's 40, 100, 80 and 80, so it stands in where DSRL released no file. Drone and
+    Ant Reach and Gather have neither a file nor a Table 4 row: no cap."""
+    caps: dict[tuple[str, str], float] = {}
+    for key, facts in TASK_FACTS.items():
+        release = DSRL_RELEASES.get("Offline" + facts.env_id.removeprefix("Safety"))
+        paper = PAPER_TABLE4.get(key)
+        if release is not None:
+            caps[key] = float(release.max_cost)
+        elif paper is not None:
+            caps[key] = float(round(math.sqrt(12) * paper.cost_std))
+    return caps
+
+
+TASK_COST_CAPS = _task_cost_caps()
 DEFAULT_MANIFEST = Path("manifests/collected.yaml")
 # The settings every collect piece's hash has held, at whatever value. Any other setting enters
 # the hash only at a value other than its default, so that pieces made before it existed (all
@@ -86,6 +126,9 @@ class CollectSettings:
     std_anneal: tuple[float, float] | None = None  # None: a learned std
     grid_filter: bool = True
     uniform_grid: bool = False
+    filter: str = FILTERS[0]
+    cost_max: float | str | None = None  # None: no cap; TASK_CAP: the task's (TASK_COST_CAPS)
+    plateau: float | None = None  # None: the warm-up alone cuts each run's start
     jobs: int | None = None  # None: one per core, at most one per run
     backend: str = BACKENDS[0]
 
@@ -112,6 +155,10 @@ class CollectSettings:
         shown = ",".join(f"{t:g}" for t in thresholds)
         rollout = self.n_steps * self.envs
         last_seed = self.seed + self.seeds - 1
+        # Without --thresholds, the task's defaults: four for every task.
+        points = 1 if self.schedule else len(self.thresholds) if self.thresholds is not None \
+            else max(len(t) for t in DEFAULT_THRESHOLDS.values())
+        runs = points * max(self.seeds, 0)
         return [
             (self.thresholds is None or len(self.thresholds) > 0, "thresholds",
              "--thresholds is empty"),
@@ -148,6 +195,9 @@ class CollectSettings:
             (self.jobs is None or self.jobs > 0, "jobs",
              f"--jobs {self.jobs}; expected a positive number"),
             (self.seeds > 0, "seeds", "--seeds: no seeds; expected at least 1"),
+            (runs <= MAX_RUNS, "seeds" if self.seeds > 1 else "thresholds",
+             f"--seeds {self.seeds} x {points} sweep points = {runs} runs; expected at most "
+             f"{MAX_RUNS} in one collect (split a larger sweep over several --out folders)"),
             (self.seeds <= 0 or (self.seed >= 0 and last_seed <= MAX_SEED), "seed",
              f"--seed {self.seed} (seeds {self.seed}..{last_seed}); expected seeds in "
              f"0..{MAX_SEED}"),
@@ -157,7 +207,32 @@ class CollectSettings:
              f"expected one of {', '.join(LAGRANGIANS)}"),
             (self.cost_measure in COST_MEASURES, "cost_measure",
              f"--cost-measure {self.cost_measure!r}; expected one of {', '.join(COST_MEASURES)}"),
+            *self.recipe_checks(),
         ]
+
+    def recipe_checks(self) -> list[Check]:
+        """The checks of the options that choose the merged dataset's episodes."""
+        cap = self.cost_max
+        release = self.filter == "dsrl-release"
+        return [
+            (_cap_ok(cap), "cost_max", f"--cost-max {cap!r}; expected a finite number >= 0 "
+             f"or {TASK_CAP} (the task's cap)"),
+            (self.plateau is None or (math.isfinite(self.plateau) and 0 < self.plateau <= 1),
+             "plateau", f"--plateau {self.plateau}; expected a share of the final return in "
+             f"(0, 1]"),
+            (self.filter in FILTERS, "filter",
+             f"--filter {self.filter!r}; expected one of {', '.join(FILTERS)}"),
+            (not release or (self.grid_filter and not self.uniform_grid), "filter",
+             "--filter dsrl-release with --no-grid-filter or --uniform-grid; those two are the "
+             "grid filter's (--filter grid)"),
+        ]
+
+
+def _cap_ok(cap: float | str | None) -> bool:
+    if cap is None or cap == TASK_CAP:
+        return True
+    return isinstance(cap, float | int) and not isinstance(cap, bool) and math.isfinite(cap) \
+        and cap >= 0
 
 
 DEFAULTS = CollectSettings()
@@ -173,6 +248,7 @@ class CollectConfig:
     out: Path | None = None  # None: <data root>/collect/<robot>-<task>
     manifest: Path = DEFAULT_MANIFEST
     resume: bool = False
+    force: bool = False  # replace a manifest entry of the same id that pins another hash
 
     def checks(self) -> list[Check]:
         """Robot and task, then the settings' checks."""
@@ -180,7 +256,19 @@ class CollectConfig:
                  f"--robot {self.robot!r}; expected one of {', '.join(ROBOTS)}"),
                 (self.task in TASKS, "task",
                  f"--task {self.task!r}; expected one of {', '.join(TASKS)}"),
-                *self.settings.checks()]
+                *self.settings.checks(),
+                (self.settings.cost_max != TASK_CAP or self.cost_cap() is not None, "cost_max",
+                 f"--cost-max {TASK_CAP}: {self.robot} {self.task} has no per-task cap (no "
+                 f"DSRL file nor a row of the paper's Table 4); give the cap as a number, "
+                 f"--cost-max C")]
+
+    def cost_cap(self) -> float | None:
+        """The cap on episodic cost `--cost-max` asks for: its number, the task's
+        (TASK_COST_CAPS) for `task` (None where the task has none), or None."""
+        cap = self.settings.cost_max
+        if cap == TASK_CAP:
+            return TASK_COST_CAPS.get((self.robot, self.task))
+        return None if cap is None else float(cap)
 
     def check(self) -> None:
         """ValueError with the message of the first failed check (before anything is made)."""

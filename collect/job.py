@@ -3,8 +3,10 @@
 A job's folder holds `config.json`, `checkpoint.pt` (written at every rollout boundary, after
 the policy update, and at the end), `shards/` (episodes committed atomically before each
 checkpoint), `logs/attempt-N/` (SB3's CSV and TensorBoard output), `progress.json` and, when
-finished, `done.json`. A resume must keep the run's settings (`check_resumable`); one with more
-steps extends a finished run from its final checkpoint.
+finished, `done.json` (its shards as paths inside the folder, each with the sha256 it had when
+written, which a merge checks: `read_done`, `verify_shards`). A resume must keep the run's
+settings (`check_resumable`); one with more steps extends a finished run from its final
+checkpoint.
 
 Resuming after Ctrl-C or `kill -9` loads the checkpoint (policy, cost critic, both optimizers,
 Lagrange state, timestep count, RNG states, committed shards), removes any shard written after it,
@@ -46,22 +48,32 @@ from geodt.collect.defaults import (
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.lagrange import multiplier_from_state
 from geodt.collect.ppo_lag import CostLimit, PPOLagrangian, linear_schedule
-from geodt.collect.recorder import EpisodeRecorder, RunInfo, ShardStore, write_json_atomic
+from geodt.collect.recorder import (
+    EpisodeRecorder,
+    RunInfo,
+    ShardStore,
+    shard_sha256,
+    write_json_atomic,
+)
 from geodt.collect.workers import stop_requested
 from geodt.core.atomic import atomic_path
 from geodt.core.errors import OptionError, RunFolderError
+from geodt.core.parsing import load_json
 from geodt.core.settings import refused_change
 from geodt.dataset.envs import task_facts
+from geodt.dataset.errors import HashMismatchError
 
 
 @dataclass
 class PPOSettings:
-    """PPO-Lagrangian hyperparameters (FSRL's PPO-Lag defaults where it has them)."""
+    """PPO-Lagrangian hyperparameters. FSRL's PPO-Lag values but for the initial log std (FSRL
+    -0.5), the epochs (FSRL 4), the update interval (FSRL: every 20 episodes; here every
+    rollout of n_steps x envs steps) and the minibatch (docs/collector.md, "PPO settings")."""
 
     learning_rate: float = DEFAULT_LEARNING_RATE
     n_steps: int = DEFAULT_N_STEPS  # per env and rollout
     batch_size: int = 512  # FSRL uses 256; 512 halves the optimizer steps per rollout
-    n_epochs: int = 10
+    n_epochs: int = 10  # FSRL: 4
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2
@@ -122,12 +134,19 @@ class JobSpec:
 
 @dataclass
 class JobResult:
-    """A finished run: where its shards are and how much it collected."""
+    """A finished run: where its shards are, their sha256 (taken as each was written) and how
+    much it collected. Its `done.json` (`record`) lists the shards relative to the run folder."""
 
     run_id: str
     shards: list[str]
     episodes: int
     timesteps: int
+    shard_sha256: list[str] = field(default_factory=list)
+
+    def record(self, folder: Path) -> dict:
+        """What `done.json` holds: the shards as paths inside `folder`, the run folder."""
+        inside = [Path(s).relative_to(folder).as_posix() for s in self.shards]
+        return {**asdict(self), "shards": inside}
 
 
 # Settings a resumed run may change: where its folder is, its thread count (bits can then
@@ -163,9 +182,77 @@ def check_extendable(checkpoint: Path, result: JobResult) -> None:
 
 
 def finished_result(spec: JobSpec) -> JobResult | None:
-    """The run's result if it has finished (its `done.json`), else None."""
+    """The run's result if it has finished (its `done.json`), else None; RunFolderError naming
+    `done.json` and the key when the record is not one this run wrote (`read_done`)."""
     done = Path(spec.run_dir) / "done.json"
-    return JobResult(**json.loads(done.read_text())) if done.exists() else None
+    return read_done(done, spec) if done.exists() else None
+
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_COUNTS = ("episodes", "timesteps")
+
+
+def read_done(done: Path, spec: JobSpec) -> JobResult:
+    """The result recorded in a run's `done.json`: its shards, each resolved against the run
+    folder (symlinks followed) and refused when it leaves the folder's `shards/`, with the
+    sha256 each had when written. A record without hashes (written before runs kept them) is
+    refused: its shards cannot be checked."""
+    try:
+        raw = load_json(done.read_bytes(), done, None, RunFolderError)
+    except OSError as exc:
+        raise RunFolderError(done, None, f"cannot be read ({exc.strerror or exc})") from None
+    if not isinstance(raw, dict):
+        raise RunFolderError(done, None, "not a run's done record; expected a JSON object")
+    if raw.get("run_id") != spec.run_id:
+        raise RunFolderError(done, "run_id", f"not this folder's run; expected {spec.run_id}")
+    for key in _COUNTS:
+        if type(raw.get(key)) is not int or raw[key] < 0:
+            raise RunFolderError(done, key, "expected a whole number >= 0")
+    shards, hashes = raw.get("shards"), raw.get("shard_sha256")
+    if not isinstance(shards, list) or not all(isinstance(s, str) for s in shards):
+        raise RunFolderError(done, "shards", "expected a list of paths")
+    if hashes is None:
+        raise RunFolderError(done, "shard_sha256", "missing: the run finished before runs "
+                             "recorded their shards' hashes, so its shards cannot be checked; "
+                             "remove this done.json and run the same command with --resume "
+                             "(the run continues from its checkpoint and records them)")
+    if not isinstance(hashes, list) or len(hashes) != len(shards) or \
+            not all(isinstance(h, str) and _SHA256.fullmatch(h) for h in hashes):
+        raise RunFolderError(done, "shard_sha256", f"expected one sha256 (64 hex digits) "
+                             f"per shard ({len(shards)})")
+    folder = Path(spec.run_dir)
+    paths = [inside_shards(folder, entry, done, f"shards[{i}]") for i, entry in enumerate(shards)]
+    return JobResult(spec.run_id, [str(p) for p in paths], raw["episodes"], raw["timesteps"],
+                     list(hashes))
+
+
+def inside_shards(folder: Path, entry: str, done: Path, key: str) -> Path:
+    """`entry` resolved against the run folder; RunFolderError naming `done` and `key` when it,
+    or a symlink on its way, leads out of the folder's `shards/`."""
+    shards = (folder / "shards").resolve()
+    path = folder / entry
+    try:
+        target = path.resolve()
+    except (OSError, RuntimeError):  # a symlink loop (RuntimeError before Python 3.13)
+        target = None
+    if target is None or target == shards or not target.is_relative_to(shards):
+        raise RunFolderError(done, key, f"leads outside the run folder's shards ({shards}); "
+                             "expected a shard the run wrote there")
+    return path
+
+
+def verify_shards(result: JobResult) -> list[Path]:
+    """The result's shards, each checked against the sha256 recorded when it was written;
+    HashMismatchError naming the shard that differs (changed or replaced since)."""
+    for shard, expected in zip(result.shards, result.shard_sha256, strict=True):
+        found = shard_sha256(Path(shard))
+        if found != expected:
+            raise HashMismatchError(shard, "sha256", f"is {found[:16]}..., not the "
+                                    f"{expected[:16]}... that the run's done.json recorded "
+                                    "when the shard was written: the shard was changed or "
+                                    "replaced since; remove the run's folder to collect it "
+                                    "again")
+    return [Path(s) for s in result.shards]
 
 
 def extends(spec: JobSpec, finished: JobResult | None) -> bool:
@@ -221,8 +308,8 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     recorder.commit()
     _save(model, envs, store, checkpoint, attempt)  # so that `--resume --steps` can extend it
     result = JobResult(spec.run_id, [str(p) for p in store.paths()], store.episodes,
-                       model.num_timesteps)
-    write_json_atomic(done, asdict(result))
+                       model.num_timesteps, list(store.sha256))
+    write_json_atomic(done, result.record(folder))
     return result
 
 
@@ -317,7 +404,8 @@ def _restore(model: PPOLagrangian, envs: list[ReproducibleEnv], store: ShardStor
     counters = state["counters"]
     model.num_timesteps, model._n_updates = counters["num_timesteps"], counters["n_updates"]
     model.policy_updates, model._episode_num = counters["policy_updates"], counters["episode_num"]
-    store.restore(state["store"]["committed"], state["store"]["episodes"])
+    store.restore(state["store"]["committed"], state["store"]["episodes"],
+                  state["store"].get("sha256"))
     random.setstate(state["rng"]["python"])
     _set_numpy_state(state["rng"]["numpy"])
     th.set_rng_state(state["rng"]["torch"])

@@ -58,8 +58,19 @@ def _steps_done(state: dict) -> int:
     return min(state["timesteps"], state["total"])
 
 
+# Sweeps of more runs show a bar only for each run in progress: rich draws every visible bar ten
+# times a second while holding the lock `update` needs, so a thousand bars (0.6 s a frame) held
+# the collector's loop, and with it its response to Ctrl-C, for minutes at a time.
+MAX_BARS = 20
+
+
+def _in_progress(state: dict) -> bool:
+    return 0 < state["timesteps"] < state["total"]
+
+
 class SweepProgress:
-    """Context manager whose `update(states)` takes the runs' progress records."""
+    """Context manager whose `update(states)` takes the runs' progress records: a bar for the
+    sweep and one per run (past `MAX_BARS` runs, one per run in progress)."""
 
     def __init__(self, console: Console) -> None:
         self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
@@ -79,13 +90,17 @@ class SweepProgress:
         done = sum(_steps_done(s) for s in states)
         if self.total is None:
             self.total = self._add("sweep", sum(s["total"] for s in states), done)
+        every_run = len(states) <= MAX_BARS
         for state in states:
+            shown = every_run or _in_progress(state)
             task = self.tasks.get(state["run_id"])
             if task is None:
+                if not shown:
+                    continue
                 task = self.tasks[state["run_id"]] = self._add("", state["total"],
                                                                _steps_done(state))
             self.progress.update(task, completed=_steps_done(state),
-                                 description=_describe(state))
+                                 description=_describe(state), visible=shown)
         self.progress.update(self.total, completed=done)
 
     def _add(self, description: str, total: int, done: int) -> TaskID:

@@ -20,7 +20,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from geodt.collect.envs import flat_size
 from geodt.collect.ppo_lag import PPOLagrangian
 from geodt.core.atomic import write_text_atomic
+from geodt.core.errors import RunFolderError
 from geodt.dataset import io
+from geodt.dataset.hashing import file_sha256
 from geodt.dataset.model import DatasetMeta, Trajectories, concatenate
 
 SHARD_PATTERN = "shard-{:05d}.hdf5"
@@ -54,12 +56,14 @@ class RunInfo:
 
 
 class ShardStore:
-    """A run's folder of episode shards; only shards listed as committed count."""
+    """A run's folder of episode shards; only shards listed as committed count. Each shard's
+    sha256 is taken as it is written, so that a merge can tell a shard changed since."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
         self.folder.mkdir(parents=True, exist_ok=True)
         self.committed: list[str] = []
+        self.sha256: list[str] = []
         self.episodes = 0
 
     def commit(self, data: Trajectories) -> str:
@@ -67,21 +71,36 @@ class ShardStore:
         name = SHARD_PATTERN.format(len(self.committed))
         io.write(self.folder / name, data, compression=None)
         self.committed.append(name)
+        self.sha256.append(shard_sha256(self.folder / name))
         self.episodes += data.n_episodes
         return name
 
-    def restore(self, committed: list[str], episodes: int) -> None:
-        """Return to a checkpoint's state: shards written after it are removed."""
+    def restore(self, committed: list[str], episodes: int,
+                sha256: list[str] | None = None) -> None:
+        """Return to a checkpoint's state: shards written after it are removed. A checkpoint
+        written before shards carried hashes has none (`sha256` None): they are taken now."""
         self.committed, self.episodes = list(committed), episodes
         for path in self.folder.glob("shard-*.hdf5"):
             if path.name not in self.committed:
                 path.unlink()
+        self.sha256 = list(sha256) if sha256 is not None else \
+            [shard_sha256(p) for p in self.paths()]
 
     def paths(self) -> list[Path]:
         return [self.folder / name for name in self.committed]
 
     def state(self) -> dict:
-        return {"committed": list(self.committed), "episodes": self.episodes}
+        return {"committed": list(self.committed), "episodes": self.episodes,
+                "sha256": list(self.sha256)}
+
+
+def shard_sha256(path: Path) -> str:
+    """sha256 of a shard file's bytes; RunFolderError naming it when it cannot be read."""
+    try:
+        return file_sha256(str(path))
+    except OSError as exc:
+        raise RunFolderError(path, None, f"cannot read the shard ({exc.strerror or exc}); "
+                             "expected the file its run committed") from None
 
 
 class EpisodeRecorder(BaseCallback):

@@ -54,7 +54,9 @@ def environment(values: dict[str, str]) -> Iterator[None]:
 # How a pool's owner stops the job a worker is running: Ctrl-C goes to the whole process group,
 # so workers ignore SIGINT and leave the stopping to their owner, who sends this signal. The
 # handler only raises a flag that the job checks between env steps: an exception raised from a
-# signal handler can land anywhere (a garbage-collection callback swallows it, for one).
+# signal handler can land anywhere (a garbage-collection callback swallows it, for one). SIGTERM
+# (`timeout` and service managers send it to the whole group) raises the same flag, so a worker
+# stops its job at the next step instead of dying in the middle of a write.
 STOP_SIGNAL = signal.SIGUSR1
 _stop = False
 T = TypeVar("T")
@@ -71,9 +73,14 @@ def stop_requested() -> bool:
 
 
 def init_stoppable_worker() -> None:
-    """Pool initializer: ignore Ctrl-C; `STOP_SIGNAL` asks the running job to stop."""
+    """Pool initializer: ignore Ctrl-C; `STOP_SIGNAL` and SIGTERM ask the running job to
+    stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(STOP_SIGNAL, _request_stop)
+    signal.signal(signal.SIGTERM, _request_stop)
+    # The fork server may have been started with both blocked (collect/sweep.py), a mask that
+    # its children inherit.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
 
 
 def run_stoppable(function: Callable[..., T], *args: Any) -> T:

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from geodt.core.errors import NotAFileError, WriteError
+from geodt.core.errors import GeodtError, NotAFileError, WriteError
 from geodt.core.signals import deferred_signals, deliver_pending
 
 
@@ -95,6 +95,63 @@ def write_text_atomic(path: str | os.PathLike, text: str, newline: str | None = 
     """Write a small text file atomically; `newline` as in `open` (None: the platform's)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, newline=newline)
+
+
+# What the file system allows where it does not say (os.pathconf is POSIX only): Linux's and
+# most file systems' limits, in bytes.
+NAME_MAX, PATH_MAX = 255, 4096
+SHOWN_NAME = 40  # characters of a refused name an error line repeats
+# Bytes a temporary sibling's name adds to the name it stands for (`temporary_sibling`).
+TEMPORARY_EXTRA = len(temporary_sibling(Path("x")).name) - 1
+
+
+def _byte_length(text: str) -> int:
+    try:
+        return len(os.fsencode(text))
+    except UnicodeError:  # a lone surrogate: counted as the file system would have to store it
+        return len(text.encode("utf-8", "surrogatepass"))
+
+
+def _system_limit(path: Path, name: str, default: int) -> int:
+    """`os.pathconf(name)` of the nearest existing folder at or above `path`, else `default`."""
+    for candidate in (path, *path.parents):
+        try:
+            if candidate.exists():
+                return int(os.pathconf(candidate, name))
+        except (OSError, ValueError, AttributeError):
+            continue
+    return default
+
+
+def _shown(name: str) -> str:
+    return repr(name if len(name) <= SHOWN_NAME else f"{name[:SHOWN_NAME]}...")
+
+
+def check_name_lengths(path: str | os.PathLike, option: str | None = None,
+                       written: bool = True, suffix: str = "",
+                       error: type[GeodtError] = WriteError) -> None:
+    """Refuse, before any work, an output path the file system cannot hold: a name (one
+    component) longer than its NAME_MAX bytes, or the whole as long as PATH_MAX. `written`: the
+    last name is written atomically, so its temporary sibling (`TEMPORARY_EXTRA` bytes longer)
+    must fit too; `suffix`: the writer also writes `<last name><suffix>` beside it (a sidecar).
+    The error (`error`, WriteError by default) names `option`."""
+    path = Path(path)
+    extra = (TEMPORARY_EXTRA if written else 0) + _byte_length(suffix)
+    name_max = _system_limit(path, "PC_NAME_MAX", NAME_MAX)
+    parts = path.parts
+    for index, part in enumerate(parts):
+        limit = name_max - (extra if index == len(parts) - 1 else 0)
+        size = _byte_length(part)
+        if part != path.anchor and size > limit:
+            why = f" ({name_max} less the {extra} that its temporary or sidecar names add)" \
+                if limit < name_max else ""
+            raise error(None, option, f"the name {_shown(part)} is {size} bytes; at most "
+                        f"{limit}{why} fit in a name here")
+    path_max = _system_limit(path, "PC_PATH_MAX", PATH_MAX)
+    size = _byte_length(str(path))
+    if size + extra >= path_max:
+        raise error(None, option, f"the path is {size} bytes; it must be shorter than "
+                    f"{path_max - extra} bytes here")
 
 
 def check_folder_path(path: str | os.PathLike) -> None:

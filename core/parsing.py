@@ -8,13 +8,17 @@ alias counted as the nodes it stands for, an alias may not refer to a node that 
 YAML key given twice in one mapping is refused naming the key and both lines (YAML's own loaders
 keep the last value silently), and an integer of more than MAX_INT_DIGITS digits is refused naming
 its key and line (Python refuses to convert one to or from text, with an error that names neither).
-Each refusal is the caller's GeodtError subclass naming the file.
+Each refusal is the caller's GeodtError subclass naming the file. A syntax error names its line
+and column and quotes at most one character of the text (not an alias or a tag it names), and a
+character YAML does not allow (NUL, BEL, U+FFFE) is named by its code point: a file that is not
+ours is never repeated in a message.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -205,10 +209,37 @@ def _check_integers(root: yaml.Node) -> None:
             stack.extend(reversed(children))
 
 
+# What PyYAML quotes in its problems: a token's kind ('<scalar>') or one character, kept; or
+# text of the document (an alias, a tag, an escape), left out: the line and column locate it.
+_QUOTED = re.compile(r"""\s*('(?:[^'\\]|\\.)*'|"(?:[^"\\]|\\.)*")""")
+_ONE_CHARACTER = r"'(?:[^'\\]|\\(?:x[0-9a-f]{2}|u[0-9a-f]{4}|U[0-9a-f]{8}|.))'|\"'\""
+_KEPT = re.compile(rf"'<[a-z ]+>'|{_ONE_CHARACTER}")
+
+
+def _syntax_problem(exc: yaml.YAMLError) -> str:
+    """PyYAML's problem as `line L, column C: problem`, quoting at most one character."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    problem = _QUOTED.sub(lambda m: m.group(0) if _KEPT.fullmatch(m.group(1)) else "", problem)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"not valid YAML ({where}{problem.strip()})"
+
+
+def _refused_character(text: str, exc: yaml.reader.ReaderError) -> str:
+    """A character YAML does not allow in a document (NUL, BEL, U+FFFE, ...), by code point."""
+    line = text.count("\n", 0, exc.position) + 1
+    return (f"not valid YAML (line {line}: character U+{exc.character:04X} is not allowed in "
+            "YAML; save it as plain text without control characters)")
+
+
 def load_yaml(text: str, path: str | Path | None, error: type[GeodtError]) -> Any:
     """Parse one YAML document safely (see the module docstring); `error(path, key, reason)`
-    for a refusal or a syntax error, the reason starting with the line."""
-    loader = _BoundedLoader(text)
+    for a refusal or a syntax error, the reason starting with the line and quoting no text of
+    the document beyond one character."""
+    try:
+        loader = _BoundedLoader(text)  # reads the whole text: refuses a character YAML does not
+    except yaml.reader.ReaderError as exc:
+        raise error(path, None, _refused_character(text, exc)) from None
     try:
         node = loader.get_single_node()
         if node is None:
@@ -219,10 +250,10 @@ def load_yaml(text: str, path: str | Path | None, error: type[GeodtError]) -> An
         raise error(path, refusal.key, refusal.reason) from None
     except RecursionError:  # a parser stage that recursed before the composer counted
         raise error(path, None, _too_deep("")) from None
+    except yaml.reader.ReaderError as exc:
+        raise error(path, None, _refused_character(text, exc)) from None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise error(path, None, f"not valid YAML ({_line(mark)}{problem})") from None
+        raise error(path, None, _syntax_problem(exc)) from None
     finally:
         loader.dispose()
 

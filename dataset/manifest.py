@@ -2,7 +2,9 @@
 
 A manifest has a `version`, a list `datasets`, and optional sections that later stages read
 (`split`, `prompt`, `model`, `train`). Relative dataset paths resolve against the data root:
-`./data` unless the environment variable `GEODT_DATA` names another folder.
+`./data` unless the environment variable `GEODT_DATA` names another folder. Every dataset path,
+absolute or relative, must stay inside the data root once resolved (symlinks followed), so a
+manifest cannot make the toolkit read, hash or describe a file elsewhere.
 
 Loading refuses, naming the manifest, the entry and the field: bytes that are not UTF-8, unknown
 keys, wrong types, missing fields, values out of range (`check_entry_values`), duplicate ids,
@@ -23,15 +25,18 @@ from geodt.core.atomic import write_text_atomic
 from geodt.core.locks import file_lock
 from geodt.core.names import NAME_RULE, is_name
 from geodt.core.parsing import load_yaml
+from geodt.core.paths import inside_root, is_inside
 from geodt.dataset import io
 from geodt.dataset.envs import default_kappa
 from geodt.dataset.errors import HashMismatchError, ManifestError, ShapeError
 from geodt.dataset.hashing import file_sha256
-from geodt.dataset.root import DATA_ROOT_ENV, data_root
+from geodt.dataset.root import DATA_ROOT_ENV, DEFAULT_DATA_ROOT, data_root
 
 MANIFEST_VERSION = 1
 TOP_LEVEL_KEYS = {"version", "name", "description", "datasets", "split", "prompt", "model",
                   "train", "data"}
+# Appended to a refusal of a dataset path outside the data root.
+ROOT_HINT = f" (the data root is ${DATA_ROOT_ENV}, else ./{DEFAULT_DATA_ROOT})"
 
 
 @dataclass
@@ -55,10 +60,12 @@ class DatasetEntry:
     file_sha256: str | None = None
     source: str | None = None
 
-    def resolved_path(self) -> Path:
-        """The file's location: absolute paths as given, relative ones under the data root."""
-        path = Path(self.path)
-        return path if path.is_absolute() else data_root() / path
+    def resolved_path(self, manifest: Path | None = None) -> Path:
+        """The file's location: a relative path under the data root, an absolute one as given.
+        Either must stay inside the data root, symlinks followed (`core.paths.inside_root`);
+        ManifestError naming `manifest` and `<id>.path` otherwise."""
+        return inside_root(self.path, data_root(), manifest, f"{self.id}.path",
+                           "the data root", ROOT_HINT, ManifestError)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -153,10 +160,8 @@ def _entry_from_dict(raw: Any, path: Path, index: int) -> DatasetEntry | Pending
     where = _entry_where(raw, index)
     if "path" not in raw and set(raw) <= _PENDING_KEYS:
         return _pending_from_dict(raw, path, where)
-    unknown = sorted(set(raw) - set(_TYPES))
-    if unknown:
-        raise ManifestError(path, f"{where}.{unknown[0]}",
-                            f"unknown key; allowed: {', '.join(_TYPES)}")
+    if set(raw) - set(_TYPES):
+        raise _unknown_key(path, where, set(raw) - set(_TYPES), ", ".join(_TYPES))
     missing = [k for k in _REQUIRED if k not in raw]
     if missing:
         raise ManifestError(path, f"{where}.{missing[0]}", "required key missing")
@@ -191,6 +196,18 @@ def check_entry_values(raw: dict[str, Any], path: Path | None, where: str) -> No
     for key in ("content_hash", "file_sha256"):
         if key in raw and not re.fullmatch(r"[0-9a-f]{64}", raw[key]):
             raise ManifestError(path, f"{where}.{key}", "expected 64 lowercase hex digits")
+
+
+def _unknown_key(path: Path | None, where: str | None, keys: set[Any],
+                allowed: str) -> ManifestError:
+    """The refusal of unknown `keys` at `where`: the first by name when one follows the name
+    rule; a key that does not (a line of a file that is no manifest, say) is not repeated."""
+    names = sorted(k for k in keys if is_name(k))
+    if names:
+        return ManifestError(path, f"{where}.{names[0]}" if where else names[0],
+                             f"unknown key; allowed: {allowed}")
+    return ManifestError(path, where, f"a key that is not a name ({NAME_RULE}); not a "
+                         f"manifest? allowed: {allowed}")
 
 
 def _entry_where(raw: dict[str, Any], index: int) -> str:
@@ -254,9 +271,8 @@ def parse_manifest(text: str, path: Path) -> Manifest:
     raw = load_yaml(text, path, ManifestError)
     if not isinstance(raw, dict):
         raise ManifestError(path, None, "expected a mapping at the top level")
-    unknown = sorted(set(raw) - TOP_LEVEL_KEYS)
-    if unknown:
-        raise ManifestError(path, unknown[0], f"unknown key; allowed: {sorted(TOP_LEVEL_KEYS)}")
+    if set(raw) - TOP_LEVEL_KEYS:
+        raise _unknown_key(path, None, set(raw) - TOP_LEVEL_KEYS, str(sorted(TOP_LEVEL_KEYS)))
     version = raw.get("version", MANIFEST_VERSION)
     if isinstance(version, bool) or not isinstance(version, int):
         raise ManifestError(path, "version", f"expected an integer, got {version!r}")
@@ -285,9 +301,10 @@ def load_manifest(path: str | Path, verify: bool = True) -> Manifest:
     manifest = parse_manifest(read_manifest_text(path), path)
     manifest.require_complete()
     for entry in manifest.datasets:
-        if not entry.resolved_path().exists():
+        file = entry.resolved_path(path)
+        if not file.exists():
             raise ManifestError(path, f"{entry.id}.path",
-                                f"file {entry.resolved_path()} does not exist (data root "
+                                f"file {file} does not exist (data root "
                                 f"{data_root()}; set {DATA_ROOT_ENV} or fetch/collect it)")
         if verify:
             verify_entry(entry, path)
@@ -312,8 +329,10 @@ def read_manifest_text(path: Path) -> str:
 
 
 def verify_entry(entry: DatasetEntry, manifest_path: Path | None = None) -> None:
-    """Check the file's recorded size and byte hash (if any), then its content hash."""
-    file = entry.resolved_path()
+    """Check the file's recorded size and byte hash (if any), then its content hash. The file
+    is inside the data root (`DatasetEntry.resolved_path`): one outside it is refused before it
+    is read, so no size or hash of a file elsewhere is ever printed."""
+    file = entry.resolved_path(manifest_path)
     if entry.file_size is not None and file.is_file() and file.stat().st_size != entry.file_size:
         raise HashMismatchError(file, f"{entry.id}.file_size",
                                 f"{file.stat().st_size} bytes; manifest {manifest_path} "
@@ -331,9 +350,14 @@ def verify_entry(entry: DatasetEntry, manifest_path: Path | None = None) -> None
 
 
 def stored_path(path: str | Path) -> str:
-    """How a manifest records a file: relative to the data root when under it, else absolute."""
-    resolved, root = Path(path).resolve(), data_root().resolve()
-    return str(resolved.relative_to(root)) if resolved.is_relative_to(root) else str(resolved)
+    """How a manifest records a file: relative to the data root. A file whose real location
+    (symlinks followed) is elsewhere is refused: no manifest load would accept its entry."""
+    root = data_root()
+    if not is_inside(path, root):
+        raise ManifestError(path, None, f"outside the data root {root} (symlinks followed); a "
+                            "manifest records only files under it: move the file there, or set "
+                            f"{DATA_ROOT_ENV} to a folder that holds it")
+    return str(Path(path).resolve().relative_to(root.resolve()))
 
 
 def entry_for_file(path: str | Path, dataset_id: str | None = None, kappa: float | None = None,

@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from geodt.evaluate.runner import LoadedRun, max_episode_cost
+from geodt.evaluate.runner import EvalInputError, LoadedRun, max_episode_cost
+from geodt.train.config import MAX_BATCH, MAX_BATCH_STEPS, check_seed
 
-__all__ = ["PROBE_FILE", "TaskProbe", "probe", "probe_result"]
+__all__ = ["PROBE_FILE", "TaskProbe", "check_probe_options", "probe", "probe_result"]
 
 PROBE_SCHEMA = "geodt-probe/1"
 PROBE_FILE = "probe.json"
@@ -70,10 +71,26 @@ def _to_go_change(act: Callable[[Arrays], np.ndarray], batch: Arrays, key: str,
     return _change(act, batch, at_zero, **{key: np.full_like(batch[key], high)})
 
 
+def check_probe_options(n: int, seed: int, run: LoadedRun | None = None) -> None:
+    """`--windows` in [2, MAX_BATCH] (with `run`: at most MAX_BATCH_STEPS steps of its windows
+    and prompts, drawn at once as a training batch is) and `--seed` in [0, 2**32)."""
+    if not 2 <= n <= MAX_BATCH:
+        raise EvalInputError(None, "--windows", f"expected 2 to {MAX_BATCH} windows per task, "
+                             f"got {n}")
+    check_seed(seed, "--seed", EvalInputError)
+    if run is None:
+        return
+    steps = n * (run.context + run.prompt)
+    if steps > MAX_BATCH_STEPS:
+        raise EvalInputError(None, "--windows", f"{n} windows of {run.context} steps and a "
+                             f"{run.prompt}-step prompt are {steps} steps; expected <= "
+                             f"{MAX_BATCH_STEPS}")
+
+
 def probe(run: LoadedRun, n: int = 512, seed: int = 0, split: str = "eval") -> list[TaskProbe]:
-    """One `TaskProbe` per task of the run, from `n` windows of `split` drawn with `seed`."""
-    if n < 2:
-        raise ValueError(f"probe needs at least 2 windows per task, got {n}")
+    """One `TaskProbe` per task of the run, from `n` windows of `split` drawn with `seed`
+    (`check_probe_options`)."""
+    check_probe_options(n, seed, run)
     data, act = run.data, run.policy
     rng = np.random.default_rng(seed)
     batches = {task.entry.id: data.task_batch(task, n, run.context, run.prompt, rng, split)

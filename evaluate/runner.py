@@ -38,9 +38,22 @@ from geodt.core.atomic import check_folder_path, temporary_sibling, write_error,
 from geodt.core.errors import GeodtError, NotAFileError, RunFolderError
 from geodt.core.parsing import parse_lo_hi_n
 from geodt.dataset.stats import mean_std, plus_minus
+from geodt.evaluate.limits import (
+    MAX_ENV_WORKERS,
+    MAX_ENVS,
+    MAX_EPISODES,
+    MAX_EVAL_SEED,
+    MAX_EVAL_SEEDS,
+    MAX_SWEEP_POINTS,
+)
 from geodt.evaluate.metrics import is_safe, normalized_cost, normalized_reward
 from geodt.evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
-from geodt.train.checkpoint import check_statistics, load_weights, read_checkpoint
+from geodt.train.checkpoint import (
+    check_statistics,
+    load_weights,
+    read_checkpoint,
+    recorded_manifest,
+)
 from geodt.train.config import RunConfig, resolve
 from geodt.train.data import MultiTaskData, TaskData
 from geodt.train.models import build_model
@@ -100,12 +113,10 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
         config = resolve(state["config"], [])
     except GeodtError as exc:
         raise RunFolderError(path, f"config.{exc.key}", exc.reason) from None
-    manifest = manifest or (Path(state["manifest"]) if state.get("manifest") else None)
     if manifest is None:
-        raise RunFolderError(path, "manifest", "the checkpoint does not name its manifest; "
-                             "pass --manifest")
-    if not manifest.is_file():
-        raise RunFolderError(manifest, None, "the run's manifest is missing; pass --manifest")
+        manifest = recorded_manifest(path, state)  # one the run trained on, or refused
+    elif not manifest.is_file():
+        raise RunFolderError(manifest, None, "no such manifest file")
     data = MultiTaskData.for_run(manifest, config)
     check_statistics(path, state, data)
     model = build_model(config.model.name, model_settings(config, data))
@@ -316,15 +327,21 @@ def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
     """Refuse run options out of range, naming the command-line option."""
     if not seeds:
         raise EvalInputError(None, "--seed", "at least one seed is needed")
-    if min(seeds) < 0:
-        raise EvalInputError(None, "--seed", f"{min(seeds)}; expected seeds >= 0")
+    if len(seeds) > MAX_EVAL_SEEDS:
+        raise EvalInputError(None, "--seed", f"{len(seeds)} seeds; expected at most "
+                             f"{MAX_EVAL_SEEDS}")
+    if min(seeds) < 0 or max(seeds) > MAX_EVAL_SEED:
+        raise EvalInputError(None, "--seed", f"{min(seeds) if min(seeds) < 0 else max(seeds)}; "
+                             f"expected seeds from 0 to {MAX_EVAL_SEED}")
     _refuse_repeats("--seed", seeds)
-    if episodes < 1:
-        raise EvalInputError(None, "--episodes", f"{episodes}; expected >= 1")
-    if n_envs < 1:
-        raise EvalInputError(None, "--envs", f"{n_envs}; expected >= 1")
-    if env_workers < 0:
-        raise EvalInputError(None, "--env-workers", f"{env_workers}; expected >= 0")
+    _check_between("--episodes", episodes, 1, MAX_EPISODES)
+    _check_between("--envs", n_envs, 1, MAX_ENVS)
+    _check_between("--env-workers", env_workers, 0, MAX_ENV_WORKERS)
+
+
+def _check_between(option: str, value: int, lo: int, hi: int) -> None:
+    if not lo <= value <= hi:
+        raise EvalInputError(None, option, f"{value}; expected {lo} to {hi}")
 
 
 def _refuse_repeats(option: str, values: Sequence[float]) -> None:
@@ -356,6 +373,9 @@ def parse_sweep(text: str) -> np.ndarray:
         lo, hi, n = parse_lo_hi_n(text)
     except ValueError as exc:
         raise EvalInputError(None, "--sweep-costs", f"{text!r}; {exc}") from None
+    if n > MAX_SWEEP_POINTS:
+        raise EvalInputError(None, "--sweep-costs", f"{n} target costs; expected at most "
+                             f"{MAX_SWEEP_POINTS}")
     return np.linspace(lo, hi, n)
 
 

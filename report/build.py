@@ -18,7 +18,9 @@ Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
   `geodt eval --sweep-costs`), all methods on the same axes per task.
 
 Runs with the same method label on the same task (several training seeds) are pooled into the
-mean and population std of all their episodes (each run weighted by its episode count).
+mean and population std of all their episodes (each run weighted by its episode count). Reading
+refuses a second eval file of one run and seed, a task normalized with two reward ranges or
+kappas, and a summary its episodes contradict (`load.load_runs`).
 Tasks a run was evaluated on but not trained on are left out.
 """
 

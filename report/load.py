@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +16,7 @@ from geodt.core.errors import NotAFileError
 from geodt.core.parsing import load_json
 from geodt.dataset.envs import ROBOTS
 from geodt.dataset.errors import CorruptFileError, MetadataError, MissingKeyError
+from geodt.dataset.stats import mean_std
 from geodt.evaluate import metrics
 from geodt.evaluate.runner import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
 from geodt.report.labels import method_label, method_labels
@@ -23,6 +25,22 @@ from geodt.train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, rea
 # Tables 1 and 12-15 order tasks Run, Circle, Reach, Gather; dataset.envs.TASKS keeps Table 4's
 # order (Circle first).
 TABLE_TASKS = ("run", "circle", "reach", "gather")
+# How close an eval file's summary must be to the mean and std of its episodes' values: both come
+# from the same float64 numbers, so only rounding may part them.
+SUMMARY_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """The constants a task's normalized values were computed with: the reward range of eq. 20
+    and the cost threshold kappa of eq. 21."""
+
+    r_min: float
+    r_max: float
+    kappa: float
+
+    def describe(self) -> str:
+        return f"reward range [{self.r_min:g}, {self.r_max:g}], kappa {self.kappa:g}"
 
 
 @dataclass(frozen=True)
@@ -39,6 +57,7 @@ class TaskResult:
     # (run key, reward mean, cost mean) of each run pooled here; the key is the run's training
     # seed ("seed=N"), or its eval file when it names none
     run_means: tuple[tuple[str, float, float], ...] = ()
+    normalization: Normalization | None = None
 
     @property
     def safe(self) -> bool:
@@ -145,14 +164,32 @@ def _task_result(file: Path, data: dict[str, Any], name: str, run_key: str) -> T
     if robot not in ROBOTS or task not in TABLE_TASKS:
         raise MetadataError(file, f"tasks.{name}", f"robot {robot!r} / task {task!r}; expected "
                             f"one of {', '.join(ROBOTS)} / {', '.join(TABLE_TASKS)}")
-    reward, reward_std, cost, cost_std = (
-        _number(file, data, ("tasks", name, key, part), finite=part == "mean")
-        for key in ("normalized_reward", "normalized_cost") for part in ("mean", "std"))
+    normalization = Normalization(*(_number(file, data, ("tasks", name, key))
+                                    for key in ("r_min", "r_max", "kappa")))
     episodes = _field(file, data, ("tasks", name, "episodes"), list)
     if not episodes:
         raise MetadataError(file, f"tasks.{name}.episodes", "expected at least one episode")
+    reward, reward_std = _episode_summary(file, data, name, "normalized_reward", len(episodes))
+    cost, cost_std = _episode_summary(file, data, name, "normalized_cost", len(episodes))
     return TaskResult(robot, task, reward, reward_std, cost, cost_std, episodes=len(episodes),
-                      run_means=((run_key, reward, cost),))
+                      run_means=((run_key, reward, cost),), normalization=normalization)
+
+
+def _episode_summary(file: Path, data: dict[str, Any], name: str, key: str,
+                     count: int) -> tuple[float, float]:
+    """Mean and population std of the episodes' `key`, which the task's summary must match:
+    the report pools the episodes, never a summary that they contradict."""
+    values = np.array([_number(file, data, ("tasks", name, "episodes", i, key))
+                       for i in range(count)])
+    recomputed = mean_std(values)
+    for part, found in zip(("mean", "std"), recomputed, strict=True):
+        given = _number(file, data, ("tasks", name, key, part), finite=part == "mean")
+        if not math.isclose(given, found, rel_tol=SUMMARY_TOLERANCE,
+                            abs_tol=SUMMARY_TOLERANCE):
+            raise MetadataError(file, f"tasks.{name}.{key}.{part}", f"{given:g}, but its "
+                                f"{count} episodes give {found:g}; the summary does not match "
+                                "the episodes it summarizes")
+    return recomputed
 
 
 def _checked_header(file: Path, data: Any, schema: str) -> str:
@@ -251,14 +288,54 @@ def load_sweeps(paths: Iterable[str | Path]) -> list[SweepCurve]:
 
 
 def load_runs(paths: Iterable[str | Path]) -> list[EvalRun]:
-    """Every run's eval results, each file once."""
+    """Every run's eval results, each file once; refused when two files evaluate one run and
+    training seed (`check_one_file_per_seed`) or when a task's runs were normalized with
+    different constants (`check_normalizations`)."""
     files: dict[Path, Path] = {}
     for path in paths:
         file = eval_file(path)
         files.setdefault(file.resolve(), file)
     if not files:
         raise ValueError("give at least one run folder")
-    return [load_eval(f) for f in files.values()]
+    runs = [load_eval(f) for f in files.values()]
+    check_one_file_per_seed(runs)
+    check_normalizations(runs)
+    return runs
+
+
+def _seed_identity(run: EvalRun) -> tuple[str, int | None]:
+    """The run folder an eval file names (made absolute) and its training seed."""
+    return os.path.normpath(os.path.abspath(run.run)), run.train_seed
+
+
+def check_one_file_per_seed(runs: Sequence[EvalRun]) -> None:
+    """One run folder and training seed is one seed of its method: a second eval file of it
+    (another checkpoint, other targets, a re-evaluation) would be pooled as another seed, so it
+    is refused, naming both files."""
+    seen: dict[tuple[str, int | None], EvalRun] = {}
+    for run in runs:
+        first = seen.setdefault(_seed_identity(run), run)
+        if first is not run:
+            seed = "no training seed" if run.train_seed is None else f"seed={run.train_seed}"
+            raise MetadataError(run.file, "run", f"{run.run} ({seed}) is also evaluated in "
+                                f"{first.file}; one run and seed counts as one seed: give "
+                                "one eval file per run")
+
+
+def check_normalizations(runs: Sequence[EvalRun]) -> None:
+    """Every result on one task must be normalized with the same reward range and kappa: the
+    report pools them and compares them in one column (and TSRS divides by them)."""
+    first: dict[tuple[str, str], tuple[EvalRun, Normalization | None]] = {}
+    for run in runs:
+        for result in run.results:
+            ref_run, ref = first.setdefault((result.robot, result.task),
+                                            (run, result.normalization))
+            here = result.normalization
+            if here != ref and here is not None and ref is not None:
+                raise MetadataError(run.file, None, f"{result.robot} {result.task} is "
+                                    f"normalized with {here.describe()}, but {ref_run.file} "
+                                    f"with {ref.describe()}; runs of one task are pooled and "
+                                    "compared only with the same reward range and kappa")
 
 
 # --- gradient diagnostics (App. B.2) ------------------------------------------------------------

@@ -34,7 +34,8 @@ def pool(results: Sequence[TaskResult]) -> TaskResult:
     reward = pool_groups([r.reward for r in results], [r.reward_std for r in results], counts)
     cost = pool_groups([r.cost for r in results], [r.cost_std for r in results], counts)
     return TaskResult(results[0].robot, results[0].task, *reward, *cost, episodes=sum(counts),
-                      run_means=tuple(m for r in results for m in r.run_means))
+                      run_means=tuple(m for r in results for m in r.run_means),
+                      normalization=results[0].normalization)  # one per task (load_runs)
 
 
 def cells(runs: Iterable[EvalRun]) -> dict[CellKey, TaskResult]:

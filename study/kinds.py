@@ -73,10 +73,15 @@ def _train_outputs(piece: Piece) -> Outputs:
 
 
 def _files(*names: str) -> Callable[[Piece], Outputs]:
-    """The outputs of a piece that writes some of `names` into its folder."""
+    """The outputs of a piece that writes some of `names` into its folder; a command that
+    exited 0 and wrote none of them fails the piece (it is not done without its results)."""
     def outputs(piece: Piece) -> Outputs:
         folder = piece.records.folder
-        return [folder / n for n in names if (folder / n).exists()], {}
+        found = [folder / n for n in names if (folder / n).exists()]
+        if not found:
+            raise StudyError(folder, piece.id, f"the command exited 0 but wrote no "
+                             f"{' or '.join(names)} here")
+        return found, {}
     return outputs
 
 

@@ -6,9 +6,11 @@ import hashlib
 import json
 import shlex
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from geodt.study.records import RecordPaths
+from geodt.study.records import RecordPaths, outputs_intact
+from geodt.study.spec import StudyError
 
 DONE, RUNNING, MISSING, STALE = "done", "running", "missing", "stale"
 
@@ -29,6 +31,12 @@ class Piece:
     extra: dict[str, Any] = field(default_factory=dict)  # what running it needs besides args
     state: str = MISSING
     note: str = ""
+    # Each dependency's `made_digest` as the plan found it (None: not done); the done marker
+    # keeps it, and a later plan that finds another makes the piece stale.
+    made_from: dict[str, str | None] = field(default_factory=dict)
+    # The folders its records must stay in (the study's out folder and data root), symlinks
+    # resolved when it was planned (`real_folder`).
+    homes: tuple[Path, ...] = ()
 
     @property
     def id(self) -> str:
@@ -53,6 +61,43 @@ def digest(data: Any) -> str:
     """sha256 of data as canonical JSON (sorted keys, no spaces)."""
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def made_digest(marker: dict[str, Any]) -> str:
+    """What a done marker says was made, as one hash: the piece's hash, its outputs' content
+    hashes and when it finished (so a piece made again is another input, whatever its bytes)."""
+    return digest({k: marker.get(k) for k in ("hash", "sha256", "finished")})
+
+
+def marker_problem(piece: Piece, marker: dict[str, Any]) -> str | None:
+    """Why a done marker does not make the piece done now (the note of a stale piece), or None:
+    the plan's hash, every output with its recorded size and content hash, and every
+    dependency as it was when the piece was made."""
+    if marker.get("hash") != piece.hash:
+        return f"made from other settings or inputs (hash {str(marker.get('hash'))[:8]})"
+    if "sha256" not in marker:
+        return "recorded without its outputs' content hashes (an earlier version)"
+    if not outputs_intact(marker):
+        return "its outputs changed since it was made"
+    recorded = marker.get("made_from") or {}
+    for dep in piece.deps:
+        now = piece.made_from.get(dep)
+        if now is None:
+            return f"made from {dep}, which is not done now"
+        if recorded.get(dep) != now:
+            return f"made from {dep} as it was before it was made again or changed"
+    return None
+
+
+def real_folder(piece: Piece) -> Path:
+    """The piece's folder with symlinks resolved now, or a StudyError naming the piece when
+    that is outside its homes (a symlink that leads out of the study, swapped in at any time:
+    checked when planned, before it runs and before a forced redo clears it)."""
+    folder = piece.records.folder.resolve()
+    if not any(folder.is_relative_to(home) for home in piece.homes):
+        raise StudyError(piece.records.folder, piece.id, f"resolves to {folder}, outside the "
+                         f"study's folders {', '.join(map(str, piece.homes))}")
+    return folder
 
 
 def record_names(piece: Piece) -> set[str]:

@@ -2,15 +2,18 @@
 
 `execute` is what every launcher runs, in this process, in a pool thread or in a Ray worker:
 
-1. take the piece's lock (waiting while another process runs it; if that one finished it with
-   the plan's hash, there is nothing left to do);
-2. for a stale piece (only under `--force`), remove what it made before;
+1. check that its folder, symlinks resolved, is still inside the study's folders, then take
+   the piece's lock (waiting while another process runs it; if that one finished it as the plan
+   has it, the same hash, outputs and dependencies, there is nothing left to do);
+2. for a stale piece (only under `--force`), remove what it made before (its folder resolved
+   and checked again);
 3. add the run-time flags of its kind (`--resume` for an interrupted collection or training run)
    and write the attempt record;
 4. run it as its kind runs (study/kinds.py): `python -m geodt ARGS` with its output appended to
    the piece's log (and echoed when asked), or in this process (study/commands.py); a command
    inherits the lock, so a piece whose launcher was killed stays locked until it ends too;
-5. on exit status 0, record the outputs its kind names and write the done marker, last.
+5. on exit status 0, record the outputs its kind names (sizes and sha256 content hashes) and
+   what each dependency was (`Piece.made_from`), and write the done marker, last.
 """
 
 from __future__ import annotations
@@ -26,12 +29,12 @@ from typing import IO, Any
 from geodt.core.errors import GeodtError
 from geodt.study.commands import RunContext
 from geodt.study.kinds import kind_of
-from geodt.study.piece import STALE, Piece
+from geodt.study.piece import STALE, Piece, marker_problem, real_folder
 from geodt.study.records import (
     attempt_record,
     describe_outputs,
+    hash_outputs,
     held_lock,
-    outputs_intact,
     read_json,
     write_json,
 )
@@ -58,9 +61,10 @@ def execute(piece: Piece, ctx: RunContext) -> PieceResult:
     _enter(ctx)
     log = str(piece.records.log)
     try:
+        real_folder(piece)  # before its lock is made there
         with held_lock(piece.records) as lock:
             marker = read_json(piece.records.done)
-            if marker and marker.get("hash") == piece.hash and outputs_intact(marker):
+            if marker and marker_problem(piece, marker) is None:
                 return PieceResult(piece.id, True, skipped=True, log=log)
             return _attempt(piece, ctx, lock)
     except GeodtError as exc:
@@ -104,7 +108,8 @@ def _attempt(piece: Piece, ctx: RunContext, lock: IO[bytes]) -> PieceResult:
         "kind": piece.kind, "key": piece.key, "hash": piece.hash, "config": piece.config,
         "inputs": piece.inputs, "command": record["command"], "attempts": number,
         "seconds": seconds, "units": piece.units, "finished": time.time(),
-        "outputs": describe_outputs(outputs), "info": info})
+        "outputs": describe_outputs(outputs), "sha256": hash_outputs(outputs),
+        "made_from": piece.made_from, "info": info})
     return PieceResult(piece.id, True, seconds, log=str(piece.records.log))
 
 
@@ -113,8 +118,10 @@ def _command(args: list[str], piece: Piece) -> str:
 
 
 def clear(piece: Piece) -> None:
-    """Remove what a stale piece made (`--force`), keeping its lock and log."""
-    folder = piece.records.folder
+    """Remove what a stale piece made (`--force`), keeping its lock and log. The folder is
+    resolved again now and must still be inside the study's folders (`real_folder`); what is
+    removed is found in that resolved folder, so a symlink swapped in later leads nowhere."""
+    folder = real_folder(piece)
     keep = {piece.records.lock.name, piece.records.log.name}
     kind = kind_of(piece)
     if kind.own_folder and folder.is_dir():
@@ -125,5 +132,5 @@ def clear(piece: Piece) -> None:
     for pattern in kind.made:
         for path in folder.glob(pattern):
             path.unlink()
-    for path in (piece.records.done, piece.records.attempt):
-        path.unlink(missing_ok=True)
+    for name in (piece.records.done.name, piece.records.attempt.name):
+        (folder / name).unlink(missing_ok=True)

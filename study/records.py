@@ -3,7 +3,8 @@
 For a piece named NAME in folder F:
 
 - `F/NAME.done.json`: written last, atomically, once the piece succeeded: the hash of what made
-  it (configuration and inputs), the command, the time taken and its outputs (with sizes);
+  it (configuration and inputs), the command, the time taken, its outputs (with sizes and
+  sha256 content hashes) and what each piece it needs was when it ran (`made_from`);
 - `F/NAME.attempt.json`: the attempt under way or the last one: its hash, process, start and,
   once over, its exit status;
 - `F/.NAME.lock`: held (`flock`) by the process that runs the piece and by the command it
@@ -14,6 +15,7 @@ For a piece named NAME in folder F:
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import socket
@@ -105,15 +107,42 @@ def held_lock(paths: RecordPaths) -> Any:
         handle.close()
 
 
+HASH_CHUNK = 1 << 20  # bytes read at a time while hashing an output
+
+
 def outputs_intact(record: dict[str, Any]) -> bool:
-    """Whether every output a done marker lists is still there with its recorded size."""
+    """Whether every output a done marker lists is still there with its recorded size and
+    content hash (a folder: there). A marker without content hashes is never intact."""
+    hashes = record.get("sha256")
+    if not isinstance(hashes, dict):
+        return False
     for name, size in (record.get("outputs") or {}).items():
         path = Path(name)
-        if not path.exists() or (size is not None and path.stat().st_size != size):
+        try:
+            if size is None:
+                if not path.is_dir():
+                    return False
+            elif path.stat().st_size != size or content_hash(path) != hashes.get(name):
+                return False
+        except OSError:
             return False
     return True
+
+
+def content_hash(path: Path) -> str:
+    """sha256 of a file's bytes."""
+    sha = hashlib.sha256()
+    with path.open("rb") as handle:
+        while chunk := handle.read(HASH_CHUNK):
+            sha.update(chunk)
+    return sha.hexdigest()
 
 
 def describe_outputs(paths: list[Path]) -> dict[str, int | None]:
     """Output path -> size in bytes (None for a folder), for the done marker."""
     return {str(p): (None if p.is_dir() else p.stat().st_size) for p in paths}
+
+
+def hash_outputs(paths: list[Path]) -> dict[str, str | None]:
+    """Output path -> sha256 of its bytes (None for a folder), for the done marker."""
+    return {str(p): (None if p.is_dir() else content_hash(p)) for p in paths}

@@ -7,22 +7,52 @@ values out of range with a `StudyError` that names the file and the key (`evalua
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import stat
 import types
 import typing
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from geodt.collect.config import CollectSettings
+from geodt.collect.config import MAX_SEED, CollectSettings
+from geodt.core.atomic import SHOWN_NAME, check_folder_path, check_name_lengths
 from geodt.core.errors import GeodtError
 from geodt.core.names import NAME_RULE, is_name
 from geodt.core.parsing import load_yaml, parse_interval, parse_lo_hi_n, split_override
+from geodt.evaluate.limits import MAX_EPISODES, MAX_SWEEP_POINTS
 
 STUDY_VERSION = 1
 REPORT_FORMATS = ("markdown", "latex", "both")
 # Settings a study sets itself, never through overrides: the model by `model`, the seed by `seeds`.
 OWN_SETTINGS = {"model.name": "model", "train.seed": "seeds"}
+
+# Bounds of what a study file may ask for, checked when it is read (docs/study.md, "Bounds").
+# Each is far past any useful study; a larger value is a typo that would plan for minutes and
+# estimate years. Training's own bounds (`train.steps`, seeds) are train/config.py's, checked
+# when the plan resolves each run; a collection's runs (seeds x thresholds) are bounded by
+# collect/config.py's MAX_RUNS and its seeds by MAX_SEED, through `datasets.F.collect`'s checks.
+# Episodes and sweep points are the evaluation's own bounds (evaluate/limits.py).
+MAX_SEEDS = 1_000  # seeds in one of the study's seed lists: 300x the paper's 3
+MAX_COLLECT_STEPS = 10**9  # env steps of each collect run: 1000x the collector's default 10^6
+# Pieces of one plan: 30x the paper's 305; planning and `study status` read every piece's
+# records and hash its outputs, and 305 pieces plan in a fraction of a second.
+MAX_PIECES = 10_000
+
+# The `geodt eval` options a study's `evaluation.args` may add -> the type of their value
+# (tests/test_hostile_study.py checks it against the command's options); a sweep takes all but
+# `--target`, which excludes a sweep.
+EVAL_ARGS: dict[str, type] = {"--target": str, "--env-workers": int, "--task": str,
+                              "--manifest": str, "--device": str}
+# The `geodt eval` options the study sets itself -> how (the error of an `args` that holds one).
+EVAL_SET = {"--episodes": "from `episodes`", "--seed": "from `seeds`", "--envs": "from `envs`",
+            "--checkpoint": "from `evaluation.checkpoint`",
+            "--target-cost": "from `evaluation.target_costs`",
+            "--target-return": "from `evaluation.target_return`",
+            "--sweep-costs": "from `evaluation.sweep.costs`",
+            "--out": "to the piece's own folder, where its records look for the results"}
 
 
 class StudyError(GeodtError):
@@ -50,8 +80,10 @@ class Family:
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
         ids = self.ids or []
+        collect = self.collect
         return [(self.ids is None or len(ids) > 0, "ids", "expected a non-empty list or null"),
-                (len(set(ids)) == len(ids), "ids", "each dataset id may appear once")]
+                (len(set(ids)) == len(ids), "ids", "each dataset id may appear once"),
+                _at_most(collect.steps, MAX_COLLECT_STEPS, "collect.steps", "env steps a run")]
 
 
 @dataclass(frozen=True)
@@ -96,10 +128,15 @@ class Sweep:
 
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
+        points = parse_lo_hi_n(self.costs)[2] if _sweep_ok(self.costs) else 0
         return [(_sweep_ok(self.costs), "costs", "expected LO:HI:N with 0 <= LO < HI, N >= 2"),
+                _at_most(points, MAX_SWEEP_POINTS, "costs", "budgets (N)"),
                 (self.episodes >= 1, "episodes", "expected an integer >= 1"),
+                _at_most(self.episodes, MAX_EPISODES, "episodes", "episodes"),
                 (self.envs >= 1, "envs", "expected an integer >= 1"),
-                *_seed_checks(_or_any(self.seeds), "seeds")]
+                *_seed_checks(_or_any(self.seeds), "seeds"),
+                *_args_checks(self.args, {k: v for k, v in EVAL_ARGS.items() if k != "--target"},
+                              "a sweep")]
 
 
 @dataclass(frozen=True)
@@ -118,7 +155,9 @@ class Evaluation:
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
         costs = self.target_costs
+        targets = bool(costs) or self.target_return is not None
         return [(self.episodes >= 1, "episodes", "expected an integer >= 1"),
+                _at_most(self.episodes, MAX_EPISODES, "episodes", "episodes"),
                 (self.envs >= 1, "envs", "expected an integer >= 1"),
                 (bool(self.checkpoint.strip()), "checkpoint", "expected best, last or a file"),
                 (all(math.isfinite(c) and c >= 0 for c in costs), "target_costs",
@@ -126,7 +165,10 @@ class Evaluation:
                 (len(set(costs)) == len(costs), "target_costs", "each target may appear once"),
                 (self.target_return is None or math.isfinite(self.target_return),
                  "target_return", "expected a finite number"),
-                *_seed_checks(self.seeds, "seeds")]
+                *_seed_checks(self.seeds, "seeds"),
+                *_args_checks(self.args, EVAL_ARGS if not targets else
+                              {k: v for k, v in EVAL_ARGS.items() if k != "--target"},
+                              "target_costs or target_return")]
 
 
 @dataclass(frozen=True)
@@ -191,14 +233,50 @@ REQUIRED = ("datasets", "methods")
 def load_study(path: str | Path) -> Study:
     """Read and check a study file; errors are `StudyError`s naming the file and the key."""
     path = Path(path)
-    if not path.is_file():
-        raise StudyError(path, None, "no such study file")
+    _check_study_file(path)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise StudyError(path, None, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    except OSError as exc:
+        raise StudyError(path, None, f"cannot be read ({os.strerror(exc.errno or 0)})") from None
     # Bounded like the manifests: duplicate keys, alias bombs and deep nesting are refused.
     return parse_study(load_yaml(text, path, StudyError), path)
+
+
+# Why a study file cannot be opened, by the error of `stat`.
+FILE_ERRORS = {errno.ENOENT: "no such study file",
+               errno.ENOTDIR: "no such study file (a part of its path is a file)",
+               errno.ELOOP: "a symlink loop; expected a study file",
+               errno.ENAMETOOLONG: "a name in this path is longer than the file system allows"}
+
+
+def _check_study_file(path: Path) -> None:
+    """A regular file (symlinks followed), or a StudyError saying what the path is instead; a
+    FIFO or a device is refused before it is opened (reading one could wait forever)."""
+    try:
+        mode = path.stat().st_mode
+    except OSError as exc:
+        reason = FILE_ERRORS.get(exc.errno or 0, f"cannot be read ({os.strerror(exc.errno or 0)})")
+        raise StudyError(path, None, reason) from None
+    if stat.S_ISDIR(mode):
+        raise StudyError(path, None, "a folder; expected a study file (YAML)")
+    if not stat.S_ISREG(mode):
+        raise StudyError(path, None, "not a regular file (a FIFO, socket or device); expected a "
+                         "study file (YAML)")
+
+
+def _folder(value: Any, key: str, path: Path) -> Path:
+    """A folder the study writes under (`out`, `data_root`): every name short enough for the
+    file system, and no file where it or a parent of it would be."""
+    folder = Path(_value(str, value, key, path))
+    try:
+        check_name_lengths(folder, key, written=False, error=StudyError)
+        check_folder_path(folder)
+    except GeodtError as exc:
+        where = f"{exc.path} " if exc.path and exc.path != str(folder) else ""
+        raise StudyError(path, key, f"{_clipped(str(folder))}: {where}{exc.reason}") from None
+    return folder
 
 
 def parse_study(raw: Any, path: Path) -> Study:
@@ -218,8 +296,8 @@ def parse_study(raw: Any, path: Path) -> Study:
     data_root = raw.get("data_root")
     study = Study(
         path=path, name=name,
-        out=Path(_value(str, raw.get("out", f"runs/{name}"), "out", path)),
-        data_root=None if data_root is None else Path(_value(str, data_root, "data_root", path)),
+        out=_folder(raw.get("out", f"runs/{name}"), "out", path),
+        data_root=None if data_root is None else _folder(data_root, "data_root", path),
         families=_named(raw["datasets"], Family, "datasets", path),
         methods=_named(raw["methods"], Method, "methods", path),
         seeds=seeds,
@@ -300,8 +378,60 @@ def _check(checks: list[tuple[bool, str, str]], where: str, path: Path) -> None:
 
 def _seed_checks(seeds: list[int], key: str) -> list[tuple[bool, str, str]]:
     return [(len(seeds) > 0, key, "expected at least one seed"),
-            (all(s >= 0 for s in seeds), key, "expected seeds >= 0"),
+            _at_most(len(seeds), MAX_SEEDS, key, "seeds"),
+            (all(0 <= s <= MAX_SEED for s in seeds), key, f"expected seeds in 0..{MAX_SEED}"),
             (len(set(seeds)) == len(seeds), key, "each seed may appear once")]
+
+
+def _at_most(value: int, most: int, key: str, what: str) -> tuple[bool, str, str]:
+    """The check of a bound (see MAX_EPISODES and the others)."""
+    shown = str(value) if value < 10**12 else f"about 10^{len(str(value)) - 1}"
+    return value <= most, key, f"{shown} {what}; expected at most {most}"
+
+
+def _args_checks(args: list[str], allowed: dict[str, type],
+                 without_target: str) -> list[tuple[bool, str, str]]:
+    """`geodt eval` options as typed (`--opt value` or `--opt=value`): each one of `allowed`
+    with a value of its type; one failed check naming the first problem, else none."""
+    problem = _args_problem(args, allowed, without_target)
+    return [] if problem is None else [(False, f"args[{problem[0]}]", problem[1])]
+
+
+def _args_problem(args: list[str], allowed: dict[str, type],
+                  without_target: str) -> tuple[int, str] | None:
+    i = 0
+    while i < len(args):
+        option, given, value = args[i].partition("=")
+        shown = _clipped(option)
+        if option in EVAL_SET:
+            return i, f"{shown}: the study sets it itself, {EVAL_SET[option]}"
+        if option == "--target" and option not in allowed:
+            return i, f"--target: a (return, cost) pair excludes {without_target}"
+        if option not in allowed:
+            what = "an option" if option.startswith("-") else "a value without its option"
+            return i, f"{shown}: {what}; expected `geodt eval` options a study may add: " \
+                f"{', '.join(allowed)}"
+        if not given:
+            if i + 1 == len(args):
+                return i, f"{option}: expected a value after it"
+            i, value = i + 1, args[i + 1]
+        if allowed[option] is int and not _is_int(value):
+            return i, f"{option} {_clipped(value)}: expected an integer"
+        i += 1
+    return None
+
+
+def _is_int(text: str) -> bool:
+    try:
+        int(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _clipped(text: str) -> str:
+    """A value of the file as an error repeats it: quoted, at most SHOWN_NAME characters."""
+    return repr(text if len(text) <= SHOWN_NAME else f"{text[:SHOWN_NAME]}...")
 
 
 def _or_any(seeds: list[int] | None) -> list[int]:
@@ -325,8 +455,10 @@ def _refuse_unknown(raw: dict, allowed: Any, where: str, path: Path) -> None:
 
 
 def _name(value: Any, where: str, path: Path) -> str:
+    """A study, family or method name: each becomes a part of the study's paths."""
     if not is_name(value):
-        raise StudyError(path, where, f"{value!r}; {NAME_RULE}")
+        shown = _clipped(value) if isinstance(value, str) else repr(value)
+        raise StudyError(path, where, f"{shown}; {NAME_RULE}")
     return value
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -26,6 +27,7 @@ from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.dataset.model import DatasetMeta, Trajectories
+from geodt.dataset.root import data_root
 from tests.http_server import Served, local_server
 
 
@@ -96,11 +98,14 @@ def car_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def make_manifest(folder: Path, files: dict[str, Path], **sections) -> Path:
-    """`folder/car.yaml` registering `files` (env id -> file), with `sections` added."""
+    """`folder/car.yaml` registering `files` (env id -> file), with `sections` added; each path
+    absolute (inside the tests' data root), so that a copy of the manifest elsewhere reads."""
     manifest = folder / "car.yaml"
     for env_id, path in files.items():
         upsert_entry(manifest, entry_for_file(path, env_id.removeprefix("Safety").lower()))
     raw = yaml.safe_load(manifest.read_text())
+    for entry in raw["datasets"]:
+        entry["path"] = str(data_root().resolve() / entry["path"])
     raw.update(sections)
     manifest.write_text(yaml.safe_dump(raw))
     return manifest
@@ -242,6 +247,24 @@ def _no_proxy(monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.delenv(name, raising=False)
     monkeypatch.delenv("GEODT_DSRL_URL", raising=False)
     monkeypatch.delenv("HF_ENDPOINT", raising=False)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def tests_data_root(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The data root of the tests (set for module fixtures too): it holds their temporary
+    folders (pytest's and `tempfile`'s), as a manifest's datasets must lie inside the data
+    root. A test of the root sets its own."""
+    folders = [Path(tempfile.gettempdir()).resolve(), tmp_path_factory.getbasetemp().resolve()]
+    root = os.path.commonpath(folders)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("GEODT_DATA", root)
+        yield root
+
+
+@pytest.fixture(autouse=True)
+def _data_root(monkeypatch: pytest.MonkeyPatch, tests_data_root: str) -> None:
+    """`tests_data_root` again for each test, restored after it even when the test removed it."""
+    monkeypatch.setenv("GEODT_DATA", tests_data_root)
 
 
 @pytest.fixture

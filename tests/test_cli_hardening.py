@@ -174,7 +174,7 @@ def test_train_refuses_cuda_before_making_the_run_folder(tmp_path: Path) -> None
 
 def test_negative_seeds_name_the_option(tiny_run: tuple[Path, Path], tmp_path: Path) -> None:
     cli_error(["eval", tiny_run[1], "--seed", "-1", "--out", tmp_path / "e"],
-              "--seed: -1; expected seeds >= 0")
+              "--seed: -1; expected seeds from 0 to 4294967295")
     cli_error(["dataset", "split", tiny_run[0], "--seed", "-1"], "--seed: -1; expected >= 0")
 
 

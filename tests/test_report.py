@@ -512,3 +512,87 @@ def test_an_empty_sweep_is_refused_before_anything_is_written(run_dirs: list[Pat
     assert out.exit_code == 2
     assert "sweep.json" in out.output and "tasks.SafetyCarRun-v0.points: empty" in out.output
     assert not (tmp_path / "r").exists()
+
+
+# --- what the report trusts in its inputs ---------------------------------------------------------
+
+
+def edit_eval(run: Path, change: Any) -> Path:
+    """Apply `change(data)` to the run's eval.json; returns the file."""
+    file = run / "eval" / "eval.json"
+    data = json.loads(file.read_text())
+    change(data)
+    file.write_text(json.dumps(data))
+    return file
+
+
+def test_two_eval_files_of_one_run_and_seed_are_refused(tmp_path: Path) -> None:
+    """A second evaluation of one run and seed (here the same file copied to another --out, as
+    a re-evaluation writes it) is not a second seed."""
+    run = write_eval(tmp_path, "car-cdt", "cdt", CDT_REFS, seed=3)
+    again = tmp_path / "again" / "eval.json"
+    again.parent.mkdir()
+    shutil.copy(run / "eval" / "eval.json", again)
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["report", str(run), str(again), "--out", str(out)])
+    one_error_line(result, f"{again}: run: {run} (seed=3) is also evaluated in "
+                   f"{run / 'eval' / 'eval.json'}", "one eval file per run")
+    assert not out.exists()
+    # another run with the same training seed is another seed of the method
+    other = write_eval(tmp_path, "car-cdt-2", "cdt", {("car", "run"): (0.85, 0.64)}, seed=3)
+    pooled = pool([result for r in load_runs([run, other]) for result in r.results])
+    assert [key for key, _, _ in pooled.run_means] == ["seed=3", "seed=3"]
+    assert pooled.reward == pytest.approx(0.90) and pooled.episodes == 4
+
+
+@pytest.mark.parametrize(("key", "value", "shown"), [
+    ("kappa", 20.0, "reward range [0, 1], kappa 20"),
+    ("r_min", -1.0, "reward range [-1, 1], kappa 10"),
+    ("r_max", 2.0, "reward range [0, 2], kappa 10"),
+])
+def test_a_task_normalized_two_ways_is_refused(tmp_path: Path, key: str, value: float,
+                                               shown: str) -> None:
+    first = write_eval(tmp_path, "seed0", "geodt", {("car", "run"): (0.9, 0.5)}, seed=0)
+    second = write_eval(tmp_path, "seed1", "geodt", {("car", "run"): (0.8, 0.5)}, seed=1)
+    file = edit_eval(second, lambda d: d["tasks"][env_id("car", "run")].update({key: value}))
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["report", str(first), str(second), "--out", str(out)])
+    one_error_line(result, f"{file}: car run is normalized with {shown}, but "
+                   f"{first / 'eval' / 'eval.json'} with reward range [0, 1], kappa 10",
+                   "the same reward range and kappa")
+    assert not out.exists()
+    # another method on the task, compared in the same column, is held to it too
+    cdt = write_eval(tmp_path, "cdt", "cdt", {("car", "run"): (0.8, 0.5)})
+    with pytest.raises(MetadataError, match="car run is normalized with"):
+        load_runs([first, cdt, second])
+    assert len(load_runs([first, cdt])) == 2  # the same normalization: read
+
+
+def test_the_episodes_decide_and_a_summary_that_contradicts_them_is_refused(
+        tmp_path: Path) -> None:
+    run = write_eval(tmp_path, "cdt", "cdt", {("car", "run"): (0.8, 0.5)})
+    task = env_id("car", "run")
+
+    def episodes(data: dict) -> None:  # episodes 0.2 and 0.6: mean 0.4, std 0.2, as summarized
+        entry = data["tasks"][task]
+        for episode, cost in zip(entry["episodes"], (0.2, 0.6), strict=True):
+            episode["normalized_cost"] = cost
+        entry["normalized_cost"] = {"mean": 0.4, "std": 0.2}
+
+    edit_eval(run, episodes)
+    result = load_eval(run).results[0]
+    assert (result.cost, result.cost_std) == pytest.approx((0.4, 0.2))
+    assert result.normalization is not None and result.normalization.kappa == 10.0
+    for part, value, found in (("mean", 0.1, "0.4"), ("std", 0.0, "0.2")):
+        file = edit_eval(run, lambda d, p=part, v=value: d["tasks"][task]["normalized_cost"]
+                         .update({p: v}))
+        out = tmp_path / "out"
+        one_error_line(runner.invoke(app, ["report", str(run), "--out", str(out)]),
+                       f"{file}: tasks.{task}.normalized_cost.{part}: {value:g}, but its 2 "
+                       f"episodes give {found}", "does not match the episodes")
+        assert not out.exists()
+        edit_eval(run, episodes)
+    edit_eval(run, lambda d: d["tasks"][task]["episodes"][1].pop("normalized_reward"))
+    with pytest.raises(MissingKeyError) as caught:
+        load_eval(run)
+    assert caught.value.key == f"tasks.{task}.episodes.1.normalized_reward"

@@ -358,8 +358,8 @@ EVERY_SETTING = [
      "seeds": 2, "envs": 3, "n_steps": 64, "warmup": 0.1, "lagrangian": "gradient",
      "cost_measure": "crash", "learning_rate": 0.0002, "log_std_init": -0.5, "cost_window": 32,
      "lambda_max": 2.5, "grid_filter": False, "uniform_grid": True, "jobs": 2,
-     "backend": "ray"},
-    {"std_anneal": [0.5, 0.1]},
+     "backend": "ray", "cost_max": 40.5, "plateau": 0.5},
+    {"std_anneal": [0.5, 0.1], "filter": "dsrl-release", "cost_max": "task"},
     {"std_anneal": "0.5:0.1", "grid_filter": True},
 ]
 
@@ -382,7 +382,7 @@ def test_every_collect_option_can_be_set_in_a_study(tmp_path: Path, monkeypatch)
     settings = {f.name for f in fields(CollectSettings)}
     plan_sets = {f.name for f in fields(CollectConfig)} - {"settings"}
     assert options == settings | plan_sets
-    assert plan_sets == {"robot", "task", "out", "manifest", "resume"}
+    assert plan_sets == {"robot", "task", "out", "manifest", "resume", "force"}
     assert set().union(*EVERY_SETTING) == settings
     seen: list[SweepSpec] = []
 

@@ -26,12 +26,14 @@ import torch
 from geodt.core.atomic import atomic_path
 from geodt.core.errors import GeodtError, RunFolderError
 from geodt.core.settings import refused_change
+from geodt.dataset.errors import DatasetError
 from geodt.dataset.formats.base import short_reason
+from geodt.dataset.split import load_split, split_file_for
 from geodt.train.config import resolve
 
 __all__ = ["CHECKPOINT_KEYS", "PLAIN_TYPES", "RESUMABLE",
            "check_plain", "check_resumable", "check_statistics", "load_plain", "load_weights",
-           "read_checkpoint", "save_checkpoint"]
+           "read_checkpoint", "recorded_manifest", "save_checkpoint"]
 
 # What every checkpoint of `Trainer.checkpoint_state` holds and its readers rely on.
 CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "step")
@@ -115,6 +117,50 @@ def read_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
     if missing:
         raise RunFolderError(path, missing[0], "missing; not a geodt checkpoint")
     return state
+
+
+def recorded_manifest(path: Path, state: dict[str, Any]) -> Path:
+    """The manifest checkpoint `path` names (training records its absolute path), symlinks
+    resolved, once it is known to be the one the run trained on: training keeps the splits of
+    a manifest beside it (`dataset.split.split_file_for`), and that file must hold every
+    dataset of the checkpoint with the content hash the checkpoint records. A checkpoint can
+    name any path; so no other file (`/etc/shadow`, a symlink to one) is opened as a manifest.
+    RunFolderError at key `manifest` otherwise (pass --manifest)."""
+    named = state.get("manifest")
+    if not isinstance(named, str) or not named:
+        raise RunFolderError(path, "manifest", "the checkpoint does not name its manifest; "
+                             "pass --manifest")
+    datasets = _trained_datasets(path, state["normalization"])
+    refused = f"{named!r} is not known as the manifest this run trained on"
+    try:
+        manifest = Path(named).resolve()
+    except (OSError, RuntimeError):  # RuntimeError: a symlink loop (Python < 3.13)
+        raise RunFolderError(path, "manifest", f"{refused} (it cannot be resolved); pass "
+                             "--manifest") from None
+    split = split_file_for(manifest)
+    if not split.is_file():
+        raise RunFolderError(path, "manifest", f"{refused}: no {split.name} beside it "
+                             "(symlinks followed), as training leaves one; pass --manifest")
+    for dataset_id, content_hash in datasets:
+        try:
+            load_split(manifest, dataset_id, content_hash)
+        except DatasetError:  # its reason may quote that file: not repeated
+            raise RunFolderError(path, "manifest", f"{refused}: its {split.name} holds no "
+                                 f"split of {dataset_id} for the data the run trained on; "
+                                 "pass --manifest") from None
+    if not manifest.is_file():
+        raise RunFolderError(manifest, None, "the run's manifest is missing; pass --manifest")
+    return manifest
+
+
+def _trained_datasets(path: Path, saved: Any) -> list[tuple[str, str | None]]:
+    """(id, content hash or None) of each dataset a checkpoint's `normalization` records."""
+    if not isinstance(saved, list) or not all(isinstance(s, dict) and isinstance(
+            s.get("id"), str) for s in saved):
+        raise RunFolderError(path, "normalization", "expected one mapping with an `id` per "
+                             "dataset; not a geodt checkpoint")
+    return [(s["id"], s["content_hash"] if isinstance(s.get("content_hash"), str) else None)
+            for s in saved]
 
 
 def load_weights(target: torch.nn.Module | torch.optim.Optimizer, weights: Any, path: Path,

@@ -26,9 +26,10 @@ from collections.abc import Iterable
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
-from geodt.core.errors import OptionError
+from geodt.core.errors import GeodtError, OptionError
 from geodt.core.parsing import load_yaml, split_override
 from geodt.dataset.errors import ManifestError
+from geodt.dataset.model import MAX_EPISODE_STEPS
 from geodt.dataset.sampling import EPISODE_WEIGHTINGS
 from geodt.train.models import MODELS, config_class
 from geodt.train.models.batch import cost_transform_problem
@@ -49,6 +50,37 @@ AT_LEAST: dict[str, int] = {
     "train.select_episodes": 1, "train.grad_clip": 0,
 }
 ABOVE_ZERO = ("train.learning_rate", "train.reward_scale")
+# Upper bounds of the sizes a manifest or `--set` can give (docs/model.md lists them). Each is
+# far past any useful run; a larger value is a typo that would otherwise end in an allocation no
+# machine holds, or an integer the seeding cannot take.
+MAX_WINDOW = 1000  # context and prompt steps: the longest time limit of any task (Ant Reach)
+MAX_WIDTH = 4096  # embed_dim and MLP widths: 32x the paper's 128; a layer holds 16M+ weights
+MAX_DEPTH = 64  # Transformer blocks or MLP hidden layers: 20x the paper's 3
+MAX_HEADS = 64  # attention heads: 8x the paper's 8 (and embed_dim must divide by them)
+MAX_PROTOTYPES = 1024  # GeoDT's prototype memory M: 128x the paper's 8
+MAX_SAMPLES = 1024  # a Q-learner's actions per state: 100x OSRL's 10, batch x samples at once
+MAX_STEPS = 10**9  # updates, and the step counts of warmup and intervals: 10^4x the paper's 10^5
+MAX_BATCH = 65_536  # windows per batch: 128x the paper's 512
+MAX_BATCH_STEPS = 2**22  # batch x (context + prompt) steps drawn at once: ~2 GB of float32 inputs
+MAX_SELECT_EPISODES = 1000  # episodes per task of each train.select=rollout scoring: 50x eval's 20
+MAX_AUGMENT = 100  # relabelled copies per train episode: the train table grows 1 + augment times
+MAX_AUGMENT_DEGREE = 20  # of the fitted Pareto frontier: least squares is ill-conditioned past it
+SEED_LIMIT = 2**32  # seeds lie in [0, 2**32): NumPy's global generator takes 32 bits
+AT_MOST: dict[str, int] = {
+    "prompt.length": MAX_WINDOW, "train.steps": MAX_STEPS, "train.batch_size": MAX_BATCH,
+    "train.warmup_steps": MAX_STEPS, "train.log_every": MAX_STEPS,
+    "train.checkpoint_every": MAX_STEPS, "train.eval_every": MAX_STEPS,
+    "train.diagnostic_every": MAX_STEPS, "train.select_episodes": MAX_SELECT_EPISODES,
+    "data.augment": MAX_AUGMENT, "data.augment_degree": MAX_AUGMENT_DEGREE,
+}
+# The same for the model settings, by name, for every model that has the setting.
+MODEL_AT_MOST: dict[str, int] = {
+    "context": MAX_WINDOW, "embed_dim": MAX_WIDTH, "hidden_dim": MAX_WIDTH,
+    "vae_hidden_dim": MAX_WIDTH, "n_layers": MAX_DEPTH, "n_hidden": MAX_DEPTH,
+    "n_heads": MAX_HEADS, "prototypes": MAX_PROTOTYPES, "samples": MAX_SAMPLES,
+    "max_timestep": MAX_EPISODE_STEPS,  # timestep embedding rows: no episode read is longer
+}
+SEEDS = ("split.seed", "train.seed")
 # Whose train-split statistics scale the states (train/data.py): each task's, all tasks' pooled,
 # or none.
 STATE_NORMS = ("task", "pooled", "none")
@@ -263,6 +295,7 @@ def check(config: RunConfig) -> None:
     for key in ABOVE_ZERO:
         if values[key] <= 0:
             raise ManifestError(None, key, f"expected > 0, got {values[key]!r}")
+    _check_sizes(config, values)
     if not 0 <= config.split.eval_fraction < 1:
         raise ManifestError(None, "split.eval_fraction",
                             f"expected a share in [0, 1), got {config.split.eval_fraction!r}")
@@ -299,6 +332,30 @@ def usable_device(name: str, where: str) -> str:
             raise OptionError(None, where, f"{name!r}: this machine has {count} CUDA device(s), "
                               f"numbered from 0")
     return name
+
+
+def check_seed(value: int, key: str, error: type[GeodtError] = ManifestError) -> None:
+    """Refuse a seed outside [0, SEED_LIMIT), naming `key`."""
+    if not 0 <= value < SEED_LIMIT:
+        raise error(None, key, f"expected a seed in [0, 2**32), got {value!r}")
+
+
+def _check_sizes(config: RunConfig, values: dict[str, Any]) -> None:
+    """The upper bounds (AT_MOST, MODEL_AT_MOST, MAX_BATCH_STEPS) and the seeds' range."""
+    for key in SEEDS:
+        check_seed(values[key], key)
+    sized = {**{key: (values[key], most) for key, most in AT_MOST.items()},
+             **{f"model.{key}": (config.model.settings[key], most)
+                for key, most in MODEL_AT_MOST.items() if key in config.model.settings}}
+    for key, (value, most) in sized.items():
+        # a setting of another type (hidden_dim "wide") is refused by its own check
+        if isinstance(value, int | float) and not isinstance(value, bool) and value > most:
+            raise ManifestError(None, key, f"expected <= {most}, got {value!r}")
+    steps = config.train.batch_size * (config.model.context + config.prompt.length)
+    if steps > MAX_BATCH_STEPS:
+        raise ManifestError(None, "train.batch_size", f"{config.train.batch_size} windows of "
+                            f"{config.model.context} steps and a {config.prompt.length}-step "
+                            f"prompt are {steps} steps a batch; expected <= {MAX_BATCH_STEPS}")
 
 
 def _check_data(data: DataConfig) -> None:

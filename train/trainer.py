@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import yaml
 
-from geodt.core.atomic import write_text_atomic
+from geodt.core.atomic import check_name_lengths, write_text_atomic
 from geodt.core.errors import GeodtError, RunFolderError
 from geodt.dataset.manifest import parse_manifest, read_manifest_text
 from geodt.train.checkpoint import (
@@ -332,6 +332,7 @@ def train(manifest: Path, config: RunConfig, out: Path | None = None, resume: bo
     `rollout_scorer` (geodt.evaluate.selection.rollout_values)."""
     pick_device(config.train.device)  # a device this machine lacks: refused before any file
     folder = out or default_run_dir(manifest, config)
+    check_name_lengths(folder, "--out", written=False)
     checkpoint = prepare_folder(folder, resume)
     trainer = Trainer(manifest, config, folder, resuming=checkpoint is not None,
                       rollout_scorer=rollout_scorer)
