@@ -58,9 +58,9 @@ MODULES: dict[str, tuple[str, ...]] = {
         "-k", "windows or rollout or conditioning or cost_to_go or prompt_context"
               " or reproducible or eval_split"),
     "collect/sweep.py": (
-        "tests/test_collect.py",
+        "tests/test_collect.py", "tests/test_recipe.py",
         "-k", "grid or cell or cap or run_ids or default_jobs or limits_its_cost or config_checks"
-              " or summary_groups"),
+              " or summary_groups or plateau or warmup or release or buffer or length"),
     "train/data.py": (
         "tests/test_train.py", "tests/test_model_inputs.py", "tests/test_augment.py",
         "-k", "wrong_entry or batches_mix or train_table or missing_data or training_batches"
