@@ -28,6 +28,7 @@ from geodt.collect.defaults import (
     DEFAULT_WARMUP,
     LAGRANGIANS,
 )
+from geodt.core.seeds import MAX_SEED
 from geodt.dataset.envs import DSRL_RELEASES, PAPER_TABLE4, ROBOTS, TASK_FACTS, TASKS
 from geodt.dataset.root import data_root
 
@@ -36,7 +37,6 @@ DEFAULT_THRESHOLDS: dict[str, tuple[float, ...]] = {
     "run": (5, 10, 20, 40), "circle": (10, 20, 40, 80), "reach": (5, 10, 20, 40),
     "gather": (0.25, 0.5, 1, 2),
 }
-MAX_SEED = 2**32 - 1  # NumPy's legacy seeding, which SB3 uses, takes 32-bit seeds
 # The most runs (seeds x sweep points) one collect accepts. Each run is a whole PPO-Lagrangian
 # training (about 1.7 core-hours at the default 1M steps, docs/collector.md), with its own
 # folder, progress file and progress bar that the collector polls and draws, and the merge reads

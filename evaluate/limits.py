@@ -5,6 +5,5 @@ days or exhaust memory before any episode ends."""
 MAX_EPISODES = 10_000  # per eval seed and target: 500x the paper's 20, ~18 h at 0.15 episodes/s
 MAX_SWEEP_POINTS = 1_000  # budgets (N) of a sweep: 50x Figure 3's 20
 MAX_EVAL_SEEDS = 1_000  # seeds of one evaluation: 300x the paper's 3
-MAX_EVAL_SEED = 2**32 - 1  # gymnasium seeds its envs' NumPy generators, which take 32-bit seeds
 MAX_ENVS = 1_024  # envs stepped together: each holds a Bullet world (~20 MB)
 MAX_ENV_WORKERS = 256  # worker processes stepping envs: 16x a 16-core machine

@@ -37,12 +37,12 @@ import numpy as np
 from geodt.core.atomic import check_folder_path, temporary_sibling, write_error, write_text_atomic
 from geodt.core.errors import GeodtError, NotAFileError, RunFolderError
 from geodt.core.parsing import parse_lo_hi_n
+from geodt.core.seeds import MAX_SEED
 from geodt.dataset.stats import mean_std, plus_minus
 from geodt.evaluate.limits import (
     MAX_ENV_WORKERS,
     MAX_ENVS,
     MAX_EPISODES,
-    MAX_EVAL_SEED,
     MAX_EVAL_SEEDS,
     MAX_SWEEP_POINTS,
 )
@@ -330,9 +330,9 @@ def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
     if len(seeds) > MAX_EVAL_SEEDS:
         raise EvalInputError(None, "--seed", f"{len(seeds)} seeds; expected at most "
                              f"{MAX_EVAL_SEEDS}")
-    if min(seeds) < 0 or max(seeds) > MAX_EVAL_SEED:
+    if min(seeds) < 0 or max(seeds) > MAX_SEED:
         raise EvalInputError(None, "--seed", f"{min(seeds) if min(seeds) < 0 else max(seeds)}; "
-                             f"expected seeds from 0 to {MAX_EVAL_SEED}")
+                             f"expected seeds from 0 to {MAX_SEED}")
     _refuse_repeats("--seed", seeds)
     _check_between("--episodes", episodes, 1, MAX_EPISODES)
     _check_between("--envs", n_envs, 1, MAX_ENVS)

@@ -12,6 +12,7 @@ import yaml
 
 from geodt.core.atomic import TEMPORARY_EXTRA, check_name_lengths
 from geodt.core.errors import WriteError
+from geodt.core.seeds import MAX_SEED
 from geodt.dataset.errors import ManifestError
 from geodt.evaluate import limits
 from geodt.evaluate.probe import check_probe_options
@@ -160,7 +161,7 @@ def test_long_output_names_are_refused_with_one_line(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("seeds", "episodes", "envs", "workers", "option"), [
     (list(range(limits.MAX_EVAL_SEEDS + 1)), 20, 20, 0, "--seed"),
-    ([limits.MAX_EVAL_SEED + 1], 20, 20, 0, "--seed"),
+    ([MAX_SEED + 1], 20, 20, 0, "--seed"),
     ([0], limits.MAX_EPISODES + 1, 20, 0, "--episodes"),
     ([0], 20, limits.MAX_ENVS + 1, 0, "--envs"),
     ([0], 20, 20, limits.MAX_ENV_WORKERS + 1, "--env-workers"),
@@ -171,7 +172,7 @@ def test_eval_options_are_bounded(seeds: list[int], episodes: int, envs: int, wo
     it passes."""
     with pytest.raises(EvalInputError, match=f"^{option}: "):
         check_run_options(seeds, episodes, envs, workers)
-    check_run_options([0, limits.MAX_EVAL_SEED], limits.MAX_EPISODES, limits.MAX_ENVS,
+    check_run_options([0, MAX_SEED], limits.MAX_EPISODES, limits.MAX_ENVS,
                       limits.MAX_ENV_WORKERS)
 
 

@@ -28,6 +28,7 @@ from typing import Any
 
 from geodt.core.errors import GeodtError, OptionError
 from geodt.core.parsing import load_yaml, split_override
+from geodt.core.seeds import MAX_SEED
 from geodt.dataset.errors import ManifestError
 from geodt.dataset.model import MAX_EPISODE_STEPS
 from geodt.dataset.sampling import EPISODE_WEIGHTINGS
@@ -65,7 +66,7 @@ MAX_BATCH_STEPS = 2**22  # batch x (context + prompt) steps drawn at once: ~2 GB
 MAX_SELECT_EPISODES = 1000  # episodes per task of each train.select=rollout scoring: 50x eval's 20
 MAX_AUGMENT = 100  # relabelled copies per train episode: the train table grows 1 + augment times
 MAX_AUGMENT_DEGREE = 20  # of the fitted Pareto frontier: least squares is ill-conditioned past it
-SEED_LIMIT = 2**32  # seeds lie in [0, 2**32): NumPy's global generator takes 32 bits
+SEED_LIMIT = MAX_SEED + 1  # seeds lie in [0, 2**32) (core/seeds.py)
 AT_MOST: dict[str, int] = {
     "prompt.length": MAX_WINDOW, "train.steps": MAX_STEPS, "train.batch_size": MAX_BATCH,
     "train.warmup_steps": MAX_STEPS, "train.log_every": MAX_STEPS,
