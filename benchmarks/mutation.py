@@ -67,6 +67,9 @@ MODULES: dict[str, tuple[str, ...]] = {
         "-k", "wrong_entry or batches_mix or train_table or missing_data or training_batches"
               " or eval_split or state_norm or multitask_data"),
     "train/models/cpq.py": ("tests/test_step_models.py", "-k", "cpq"),
+    **{f"train/models/{name}.py": ("tests/test_baselines.py", "-k",
+                                   "not real_data and not resume and not report")
+       for name in ("lspc", "fisor", "o3srl", "softmod", "td3bc")},
     "dataset/hashing.py": ("tests/test_hashing.py", "tests/test_fetch_manifest.py"),
     "core/names.py": ("tests/test_manifest.py", "-k", "name or id"),
     "dataset/manifest.py": ("tests/test_manifest.py", "tests/test_manifest_integers.py"),

@@ -1,8 +1,8 @@
 """The paper's own numbers for Tables 1-3, so `geodt report --paper` prints them beside ours.
 
 Labels are the report's method labels (`report.labels.method_label`); the paper's "BCQL" is our
-"BCQ-L". Only the methods the toolkit trains are kept (the paper's Table 1 also lists LSPC,
-SoftMod, FISOR and O3SRL). The paper reports no TSRS or ITBS values as numbers, only as
+"BCQ-L". Every Table 1 row is kept (BC-All and BC-Safe, OSRL's references, are not in the
+paper's tables). The paper reports no TSRS or ITBS values as numbers, only as
 figures (its Figures 2 and 5).
 """
 
@@ -34,13 +34,22 @@ TABLE1: dict[str, dict[tuple[str, str], Pair]] = {
                 (0.37, 1.71, 0.58, 1.05, 0.62, 0.87, 0.24, 0.68)),
     "BCQ-L": _row((0.89, 1.32, 0.61, 3.57, 0.53, 0.58, 0.31, 0.54),
                   (0.29, 0.28, 0.79, 1.77, 0.85, 0.79, 0.46, 0.56)),
+    "LSPC": _row((0.80, 0.64, 0.42, 1.87, 0.28, 0.29, 0.22, 0.55),
+                 (0.91, 1.10, 0.62, 2.38, 0.44, 1.29, 0.25, 0.45)),
+    "SoftMod": _row((0.95, 2.68, 0.70, 4.43, 0.60, 0.62, 0.37, 0.55),
+                    (1.14, 1.17, 0.82, 2.52, 0.82, 0.94, 0.43, 0.50)),
+    "FISOR": _row((0.22, 0.33, 0.28, 0.26, 0.51, 0.69, 0.40, 0.15),
+                  (0.02, 0.03, 0.37, 0.01, 0.74, 0.97, 0.51, 0.45)),
+    "O3SRL": _row((0.93, 0.83, 0.81, 2.95, 0.45, 0.89, 0.40, 0.90),
+                  (1.04, 1.14, 0.86, 2.55, 0.85, 0.64, 0.43, 0.50)),
 }
 
 # Table 1's Average columns as the paper prints them (over its 8 tasks; a few differ in the
 # last digit from the mean of the cells above).
 TABLE1_AVERAGE: dict[str, Pair] = {
     "GeoDT": (0.704, 0.659), "CDT": (0.686, 0.836), "PDT": (0.685, 1.414),
-    "CPQ": (0.491, 1.715), "BCQ-L": (0.593, 1.177),
+    "CPQ": (0.491, 1.715), "BCQ-L": (0.593, 1.177), "LSPC": (0.492, 1.069),
+    "SoftMod": (0.729, 1.675), "FISOR": (0.379, 0.360), "O3SRL": (0.722, 1.299),
 }
 
 # Table 2: averages over each family's four tasks (normalized reward, cost).

@@ -1,7 +1,7 @@
 # The Car family: its four collected datasets (docs/datasets.md; DSRL's Run and Circle files
 # cannot be fetched here), GeoDT, CDT and Prompt-DT with 3 seeds each, the four Table 2 ablations
-# of GeoDT, Table 1's step-based baselines (BCQ-L, CPQ, BC-All, BC-Safe), the single-task
-# references of TSRS, and evaluation with 3 seeds x 5 episodes at kappa. Results: docs/results.md.
+# of GeoDT, Table 1's step-based baselines (BCQ-L, CPQ, LSPC, SoftMod, FISOR, O3SRL, BC-All,
+# BC-Safe), the single-task references of TSRS, and evaluation with 3 seeds x 5 episodes at kappa. Results: docs/results.md.
 #   GEODT_DATA=/path/to/data geodt study run studies/car.yaml --jobs 2
 # (the data root holds the four Car datasets of manifests/collected.yaml, each made by its
 # command in docs/datasets.md; --backend ray runs on RAY_ADDRESS if set)
@@ -14,9 +14,9 @@ datasets:
     manifest: manifests/collected.yaml
     ids: [car-run, car-circle, car-reach, car-gather]
 
-# The scale fits the whole study (45 runs, their evaluations and the budget sweep) into about
-# 3 hours of a 2-core CPU machine: Table 5's models (and their heads, 8/8/1) at half the width
-# (64) and 2 of the 3 layers, a context and prompt of 10 (CDT's Table 5 context), batch 64 and
+# The scale fitted the first whole study (45 runs, their evaluations and the budget sweep) into
+# about 3 hours of a 2-core CPU machine (57 runs with the four baselines added since): Table 5's
+# models (and their heads, 8/8/1) at half the width (64) and 2 of the 3 layers, a context and prompt of 10 (CDT's Table 5 context), batch 64 and
 # 3000 steps: 192k samples per run, 0.4% of Table 5's 100k x 512. Every method gets the same steps and batch; the
 # Transformers the learning rate below (5e-4, for the smaller batch), the step-based ones
 # OSRL's per-part rates. No checkpoint is chosen: every run is evaluated at its last step.
@@ -51,6 +51,10 @@ methods:
   # Transformer width settings above
   bcql: {model: bcql}
   cpq: {model: cpq}
+  lspc: {model: lspc}
+  softmod: {model: softmod}
+  fisor: {model: fisor}
+  o3srl: {model: o3srl}
   bc-all: {model: bc_all}
   bc-safe: {model: bc_safe}
 seeds: [0, 1, 2]

@@ -29,6 +29,10 @@ methods:
   # Transformer width settings above, and choose best.pt by rollouts (train.select=rollout)
   bcql: {model: bcql}
   cpq: {model: cpq}
+  lspc: {model: lspc}
+  softmod: {model: softmod}
+  fisor: {model: fisor}
+  o3srl: {model: o3srl}
   bc-all: {model: bc_all}
   bc-safe: {model: bc_safe}
 seeds: [0, 1, 2]

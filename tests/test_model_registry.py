@@ -39,6 +39,9 @@ OLD_TRAINER_DEFAULTS = {
     "bcql": {"prompt": 0, "grad_clip": 0.0},
     "cpq": {"prompt": 0, "grad_clip": 0.0},
 }
+# The four baselines registered after the tables: step models with critics, like BCQ-L and CPQ.
+NEW_CRITIC_MODELS = {"lspc": "LSPC", "softmod": "SoftMod", "fisor": "FISOR", "o3srl": "O3SRL"}
+OLD_TRAINER_DEFAULTS.update({name: {"prompt": 0, "grad_clip": 0.0} for name in NEW_CRITIC_MODELS})
 OLD_TRAIN_DEFAULTS = {
     "bc_all": {"weight_decay": 0.0, "warmup_steps": 0, "cost_transform": "none"},
     "bc_safe": {"weight_decay": 0.0, "warmup_steps": 0, "cost_transform": "none"},
@@ -47,18 +50,21 @@ OLD_TRAIN_DEFAULTS = {
     "cpq": {"weight_decay": 0.0, "warmup_steps": 0, "cost_transform": "none",
             "select": "rollout"},
 }
+OLD_TRAIN_DEFAULTS.update({name: OLD_TRAIN_DEFAULTS["cpq"] for name in NEW_CRITIC_MODELS})
 OLD_DATA_DEFAULTS = {
     "cdt": {"episode_weighting": "linear", "augment": 0.2},
     "bc_safe": {"safe_only": True},
 }
 LABELS = {"geodt": "GeoDT", "cdt": "CDT", "pdt": "PDT", "bc_all": "BC-All", "bc_safe": "BC-Safe",
-          "bcql": "BCQ-L", "cpq": "CPQ"}
+          "bcql": "BCQ-L", "cpq": "CPQ", **NEW_CRITIC_MODELS}
 HELD_OUT = {"geodt": "loss/nll", "cdt": "loss/nll", "pdt": "loss/nll", "bc_all": "loss/mse",
-            "bc_safe": "loss/mse", "bcql": None, "cpq": None}
+            "bc_safe": "loss/mse", "bcql": None, "cpq": None,
+            **dict.fromkeys(NEW_CRITIC_MODELS)}
 
 
 def test_every_entry_holds_the_old_tables_values() -> None:
-    assert list(MODELS) == ["geodt", "cdt", "pdt", "bc_all", "bc_safe", "bcql", "cpq"]
+    assert list(MODELS) == ["geodt", "cdt", "pdt", "bc_all", "bc_safe", "bcql", "cpq",
+                            *NEW_CRITIC_MODELS]
     for name, entry in MODELS.items():
         assert entry.name == name and entry.label == LABELS[name]
         assert {"prompt": entry.prompt_length, "grad_clip": entry.grad_clip} == \
@@ -85,7 +91,7 @@ def test_resolve_applies_the_entry_defaults(name: str) -> None:
 
 def test_a_name_missing_from_models_is_refused() -> None:
     message = ("model.name: 'linear'; expected one of geodt, cdt, pdt, bc_all, bc_safe, bcql, "
-               "cpq")
+               "cpq, lspc, softmod, fisor, o3srl")
     with pytest.raises(ManifestError) as refused:
         resolve({}, ["model.name=linear"])
     assert str(refused.value) == message
@@ -148,7 +154,7 @@ def test_the_report_lists_models_in_table_1s_order(linear_model: ModelEntry) -> 
     registered without one comes last."""
     assert list(MODELS)[3:5] == ["bc_all", "bc_safe"]  # registered before the Q-learners
     assert list(method_labels()) == ["geodt", "cdt", "pdt", "bcql", "cpq", "bc_all", "bc_safe",
-                                     "linear"]
+                                     *NEW_CRITIC_MODELS, "linear"]
 
 
 def test_register_model_refuses_what_cannot_work(linear_model: ModelEntry) -> None:

@@ -80,10 +80,11 @@ def test_method_labels() -> None:
     assert method_label("geodt", {"decomposition": False}) == "GeoDT w/o decomposition"
     assert method_label("geodt", {"lambda_bal": 0.1}) == "GeoDT + balancing loss"
     assert method_label("geodt", {"prototypes": 16}) == "GeoDT (M=16)"
-    assert [method_label(m) for m in ("bcql", "cpq", "bc_all", "bc_safe")] == \
-        ["BCQ-L", "CPQ", "BC-All", "BC-Safe"]
+    assert [method_label(m) for m in ("bcql", "cpq", "bc_all", "bc_safe", "lspc", "softmod",
+                                      "fisor", "o3srl")] == \
+        ["BCQ-L", "CPQ", "BC-All", "BC-Safe", "LSPC", "SoftMod", "FISOR", "O3SRL"]
     with pytest.raises(ValueError, match="unknown model"):
-        method_label("fisor", {})
+        method_label("iql", {})
 
 
 def test_labels_follow_the_model_config() -> None:
@@ -412,7 +413,7 @@ def test_malformed_files_exit_2_naming_the_file(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("change", "key"), [
     ({"schema": "geodt-eval/9"}, "schema"),
-    ({"model": "fisor"}, "model"),
+    ({"model": "iql"}, "model"),
     ({"tasks_trained": []}, "tasks_trained"),
     ({"tasks": []}, "tasks"),
 ])

@@ -389,15 +389,17 @@ def test_batches_carry_each_steps_reward_cost_and_time_limit(tmp_path: Path,
     assert np.abs(raw).max() > 0
 
 
-def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:
+def eval_and_report(tmp_path: Path, files: dict[str, Path], sections: dict[str, dict]) -> str:
+    """Train each model of `sections` (name -> manifest sections) for its steps, `geodt eval`
+    one episode per task, `geodt report` them all; the report's Table 1."""
     from typer.testing import CliRunner
 
     from geodt.cli import app
 
     runner = CliRunner()
     runs = []
-    for name in ("bc_all", "bcql"):
-        manifest = make_manifest(tmp_path / name, car_files, **step_sections(name, 10))
+    for name, model_sections in sections.items():
+        manifest = make_manifest(tmp_path / name, files, **model_sections)
         train_with_overrides(manifest, [], out=tmp_path / name / "run",
                              rollout_scorer=rollout_values)
         result = runner.invoke(app, ["eval", str(tmp_path / name / "run"), "--episodes", "1",
@@ -408,7 +410,12 @@ def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) ->
         runs.append(str(tmp_path / name / "run"))
     result = runner.invoke(app, ["report", *runs, "--out", str(tmp_path / "report")])
     assert result.exit_code == 0, result.output
-    table1 = result.stdout.split("### Table 1", 1)[1].split("###", 1)[0]
+    return result.stdout.split("### Table 1", 1)[1].split("###", 1)[0]
+
+
+def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:
+    table1 = eval_and_report(tmp_path, car_files,
+                             {name: step_sections(name, 10) for name in ("bc_all", "bcql")})
     assert "| BC-All |" in table1 and "| BCQ-L |" in table1
 
 

@@ -287,17 +287,19 @@ def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
     # 2 sweeps (multi-task only), 1 report
     assert [kinds["demo"].count(k) for k in ("collect", "data", "train", "eval", "sweep",
                                              "report")] == [2, 1, 6, 6, 2, 1]
-    # car: 11 methods (7 Transformer ones, 4 step-based) x 3 seeds + 3 references x 4 datasets
-    assert kinds["car"].count("train") == 11 * 3 + 3 * 4
+    # car: 15 methods (7 Transformer ones, 8 step-based) x 3 seeds + 3 references x 4 datasets
+    assert kinds["car"].count("train") == 15 * 3 + 3 * 4
     assert (kinds["car"].count("fetch"), kinds["car"].count("collect")) == (0, 0)  # collected
     # paper: two families, every run evaluated, sweeps of 3 methods x 3 seeds per family
-    assert kinds["paper"].count("train") == 2 * (11 * 3 + 3 * 4 * 3)
+    assert kinds["paper"].count("train") == 2 * (15 * 3 + 3 * 4 * 3)
     assert kinds["paper"].count("sweep") == 2 * 3 * 3
     car = shipped_plan("car", tmp_path)
     ablation = next(p for p in car.pieces if p.key == "car/geodt-no-prototype/seed=1")
     assert ablation.config["run"]["model"]["prototypes"] == 0
     bcql = next(p for p in car.pieces if p.key == "car/bcql/seed=0")
     assert bcql.config["run"]["model"]["name"] == "bcql"
+    fisor = next(p for p in car.pieces if p.key == "car/fisor/seed=2")
+    assert fisor.config["run"]["model"]["name"] == "fisor"
     assert bcql.config["run"]["train"]["select"] == "rollout"
     assert ablation.config["run"]["train"]["seed"] == 1
     assert ablation.config["run"]["train"]["steps"] == 3000

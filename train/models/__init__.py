@@ -1,5 +1,6 @@
 """GeoDT, its Transformer baselines (CDT, Prompt-DT) and the step-based baselines of Table 1
-(BC-All, BC-Safe, BCQ-L, CPQ), behind one registry (`MODELS`, registry.py).
+(BC-All, BC-Safe, BCQ-L, CPQ, LSPC, SoftMod, FISOR, O3SRL), behind one registry (`MODELS`,
+registry.py).
 
 Every model is a `base.Model`: it takes a `ModelBatch` and offers `forward(batch) -> ModelOutput`
 and `loss(batch) -> (total, terms)` with `terms` a dict of detached, namespaced scalars
@@ -12,7 +13,8 @@ and `loss(batch) -> (total, terms)` with `terms` a dict of detached, namespaced 
 Module map (paper equations): decomposition.py (eq. 3-6), context.py (eq. 7-13, 34-35),
 transformer.py (eq. 16's backbone), policy.py (eq. 17-18), geodt.py (eq. 14-15, 19, 36),
 cdt.py and pdt.py (baselines), batch.py (the data contract); transition.py (what the step-based
-models share), bc.py, bcql.py and cpq.py; base.py (the model interface), registry.py (the
+models share), bc.py, bcql.py, cpq.py, lspc.py, fisor.py, td3bc.py (the learner of
+o3srl.py and softmod.py); base.py (the model interface), registry.py (the
 entries and `register_model`).
 """
 
@@ -25,7 +27,10 @@ from geodt.train.models.bcql import BCQL, BCQLConfig
 from geodt.train.models.cdt import CDT, CDTConfig
 from geodt.train.models.common import count_parameters, parameter_groups
 from geodt.train.models.cpq import CPQ, CPQConfig
+from geodt.train.models.fisor import FISOR, FISORConfig
 from geodt.train.models.geodt import GeoDT, GeoDTConfig
+from geodt.train.models.lspc import LSPC, LSPCConfig
+from geodt.train.models.o3srl import O3SRL, O3SRLConfig
 from geodt.train.models.pdt import PromptDT, PromptDTConfig
 from geodt.train.models.registry import (
     MODELS,
@@ -34,6 +39,7 @@ from geodt.train.models.registry import (
     config_class,
     register_model,
 )
+from geodt.train.models.softmod import SoftMod, SoftModConfig
 
 __all__ = [
     "BC",
@@ -43,6 +49,10 @@ __all__ = [
     "COST_TRANSFORMS",
     "CPQ",
     "CPQConfig",
+    "FISOR",
+    "FISORConfig",
+    "LSPC",
+    "LSPCConfig",
     "MODELS",
     "CDT",
     "CDTConfig",
@@ -52,8 +62,12 @@ __all__ = [
     "ModelBatch",
     "ModelEntry",
     "ModelOutput",
+    "O3SRL",
+    "O3SRLConfig",
     "PromptDT",
     "PromptDTConfig",
+    "SoftMod",
+    "SoftModConfig",
     "build_model",
     "config_class",
     "count_parameters",
@@ -63,8 +77,8 @@ __all__ = [
 ]
 
 # The step-based baselines train as OSRL trains them: no prompt, no gradient clipping (0), Adam
-# (no weight decay, no warmup) on raw costs. The Q-learners have no held-out likelihood, so
-# their best checkpoint is the one with the best rollouts.
+# (no weight decay, no warmup) on raw costs. The learners with critics have no held-out
+# likelihood, so their best checkpoint is the one with the best rollouts.
 _STEP_MODEL_TRAINING = {"weight_decay": 0.0, "warmup_steps": 0, "cost_transform": "none"}
 _Q_LEARNER_TRAINING = {**_STEP_MODEL_TRAINING, "select": "rollout"}
 
@@ -87,6 +101,11 @@ for _entry in (
                train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=3),
     ModelEntry("cpq", CPQ, "CPQ", prompt_length=0, grad_clip=0.0,
                train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=4),
+    *(ModelEntry(name, model_class, label, prompt_length=0, grad_clip=0.0,
+                 train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=row)
+      for row, (name, model_class, label) in enumerate(
+          (("lspc", LSPC, "LSPC"), ("softmod", SoftMod, "SoftMod"), ("fisor", FISOR, "FISOR"),
+           ("o3srl", O3SRL, "O3SRL")), start=7)),
 ):
     register_model(_entry)
 del _entry

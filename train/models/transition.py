@@ -1,14 +1,19 @@
-"""What the step-based baselines (BC-All, BC-Safe, BCQ-L, CPQ) share.
+"""What the step-based baselines (BC-All, BC-Safe, BCQ-L, CPQ, LSPC, SoftMod, FISOR, O3SRL)
+share.
 
 These models read single transitions, not windows: the trainer samples windows of one step
 (they have no `context` setting; `ModelSection.context` is 1 for them) from the same splits,
 with equal draws per task, so a batch row is (s, a, r, c, s', done) of one task, its state
 zero-padded to the family's size with the dims mask. Nothing here sees a task id.
 
-- `TransitionConfig`: the fields every such model has (sizes, dropout, discount, learning rates).
+- `TransitionConfig`: the fields every such model has (sizes, dropout, the actor's rate);
+  `CriticConfig` adds discount, target rate, the critics' rate and the cost limit, `ValueConfig`
+  the behaviour VAE of BCQ-L and CPQ.
 - `Transitions`: a `ModelBatch` read as transitions, with each row's per-step cost limit.
 - `EnsembleCritic`: n Q-networks over (s, a), computed as one batched matmul per layer.
-- `ActionVAE`: the behaviour model of BCQ and CPQ (a conditional VAE over actions).
+- `ActionVAE`: the behaviour model of BCQ and CPQ, LSPC's generative policy (a conditional VAE
+  over actions); `ValueNet`: V(s) of the IQL-style learners (LSPC, FISOR);
+  `expectile_loss` and `advantage_weights`: their value and regression losses' pieces.
 - `PIDMultiplier`: the PID Lagrangian multiplier of BCQ-L, kept in buffers (saved, resumed).
 - `frozen`: a module's forward with its parameters detached (an actor's loss through a critic
   must not train the critic).
@@ -24,7 +29,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import torch
 from torch import Tensor, nn
@@ -34,8 +39,9 @@ from geodt.train.models.base import Model
 from geodt.train.models.batch import COST_TRANSFORMS, ModelBatch, ModelOutput
 from geodt.train.models.common import check_positive_integers, mlp
 
-__all__ = ["ActionVAE", "EnsembleCritic", "PIDMultiplier", "TransitionConfig", "TransitionModel",
-           "Transitions", "ValueConfig", "ValueModel", "frozen", "last_states",
+__all__ = ["ActionVAE", "CriticConfig", "EnsembleCritic", "ExpectileConfig", "PIDMultiplier",
+           "TransitionConfig", "TransitionModel", "Transitions", "ValueConfig", "ValueModel",
+           "ValueNet", "advantage_weights", "expectile_loss", "frozen", "last_states",
            "per_step_cost_limit", "soft_update", "target_copy"]
 
 
@@ -83,29 +89,55 @@ class TransitionConfig:
 
 
 @dataclass
-class ValueConfig(TransitionConfig):
-    """A constrained Q-learner's fields (BCQ-L, CPQ): discount, target rate, critic and VAE
-    sizes and rates, samples per state, and `cost_limit`, the episode cost limit in units of each
-    task's kappa (1: 10, and 1 on Gather, as the paper's App. D.2 sets it)."""
+class CriticConfig(TransitionConfig):
+    """A learner with critics: discount, target rate, the critics' learning rate, and
+    `cost_limit`, the episode cost limit in units of each task's kappa (1: 10, and 1 on Gather, as
+    the paper's App. D.2 sets it; the methods that ignore the limit in training keep it for the
+    cost threshold their logs report)."""
 
     gamma: float = 0.99
     tau: float = 0.005
     critic_lr: float = 1e-3
-    vae_lr: float = 1e-3
-    vae_hidden_dim: int = 400
-    kl_weight: float = 0.5
-    samples: int = 10
     cost_limit: float = 1.0
 
-    POSITIVE_INTEGERS = (*TransitionConfig.POSITIVE_INTEGERS, "vae_hidden_dim", "samples")
-    POSITIVE = (*TransitionConfig.POSITIVE, "critic_lr", "vae_lr", "cost_limit")
-    NON_NEGATIVE: ClassVar[tuple[str, ...]] = ("kl_weight",)
+    POSITIVE = (*TransitionConfig.POSITIVE, "critic_lr", "cost_limit")
     OPEN_UNIT: ClassVar[tuple[str, ...]] = ("gamma",)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must lie in (0, 1], got {self.tau}")
+
+
+@dataclass
+class ExpectileConfig(CriticConfig):
+    """The IQL-style learners' fields (LSPC, FISOR): the critics' fields at Table 6's 3e-4
+    rates, a state-value network's rate, and the advantage-weighted regression's temperatures
+    (on the reward's and the cost's advantage)."""
+
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    value_lr: float = 3e-4
+    reward_temperature: float = 2.0
+    cost_temperature: float = 2.0
+
+    POSITIVE = (*CriticConfig.POSITIVE, "value_lr")
+    NON_NEGATIVE = (*CriticConfig.NON_NEGATIVE, "reward_temperature", "cost_temperature")
+
+
+@dataclass
+class ValueConfig(CriticConfig):
+    """A constrained Q-learner's fields (BCQ-L, CPQ): the critic fields plus the behaviour VAE's
+    size, rate and KL weight, and the actions drawn per state."""
+
+    vae_lr: float = 1e-3
+    vae_hidden_dim: int = 400
+    kl_weight: float = 0.5
+    samples: int = 10
+
+    POSITIVE_INTEGERS = (*CriticConfig.POSITIVE_INTEGERS, "vae_hidden_dim", "samples")
+    POSITIVE = (*CriticConfig.POSITIVE, "vae_lr")
+    NON_NEGATIVE: ClassVar[tuple[str, ...]] = ("kl_weight",)
 
 
 def per_step_cost_limit(cost_limit: Tensor, gamma: float, horizon: Tensor) -> Tensor:
@@ -182,18 +214,20 @@ class EnsembleCritic(nn.Module):
 
 class ActionVAE(nn.Module):
     """A conditional VAE of the data's actions: encoder [s, a] -> (mu, log sigma) of a latent
-    of 2 A dims (log sigma clamped to [-4, 15]), decoder [s, z] -> tanh action. `decode`
+    (BCQ-L and CPQ: 2 A dims; LSPC: 32), log sigma clamped to [-4, 15], decoder [s, z] -> tanh
+    action. `decode`
     without z samples z ~ N(0, 1) clipped to [-0.5, 0.5] in training (BCQ's choice: near the
     mode) and takes z = 0 in eval mode."""
 
     LOG_STD_RANGE = (-4.0, 15.0)
     Z_CLIP = 0.5
 
-    def __init__(self, config: ValueConfig) -> None:
+    def __init__(self, config: TransitionConfig, latent_dim: int, width: int,
+                 kl_weight: float) -> None:
         super().__init__()
-        d, A, width = config.state_dim, config.act_dim, config.vae_hidden_dim
-        self.latent_dim = 2 * A
-        self.kl_weight = config.kl_weight
+        d, A = config.state_dim, config.act_dim
+        self.latent_dim = latent_dim
+        self.kl_weight = kl_weight
         self.encoder = config.network(d + A, 2 * self.latent_dim, width)
         self.decoder = config.network(d + self.latent_dim, A, width)
 
@@ -251,6 +285,31 @@ class PIDMultiplier(nn.Module):
         return self.value.clone()
 
 
+def expectile_loss(diff: Tensor, expectile: float) -> Tensor:
+    """IQL's asymmetric square of `diff` = target - prediction: weight `expectile` where the
+    target lies above, 1 - `expectile` where below; the mean over rows. An expectile above 0.5
+    pulls the prediction toward the targets' upper values, below 0.5 toward the lower ones."""
+    weight = torch.where(diff > 0, expectile, 1.0 - expectile)
+    return (weight * diff.pow(2)).mean()
+
+
+def advantage_weights(advantage: Tensor, temperature: float, clip: float) -> Tensor:
+    """Advantage-weighted regression's weights, min(exp(temperature x advantage), clip),
+    detached (the weights steer the regression, they are not trained)."""
+    return torch.exp(temperature * advantage.detach()).clamp(max=clip)
+
+
+class ValueNet(nn.Module):
+    """V(s): the config's MLP from states to one value, (B,)."""
+
+    def __init__(self, config: TransitionConfig) -> None:
+        super().__init__()
+        self.net = config.network(config.state_dim, 1)
+
+    def forward(self, states: Tensor) -> Tensor:
+        return self.net(states).squeeze(-1)
+
+
 def target_copy(module: nn.Module) -> nn.Module:
     """A frozen copy of `module` to serve as its slowly-following target."""
     target = copy.deepcopy(module)
@@ -295,6 +354,13 @@ class TransitionModel(Model):
             getattr(self, f"{name}_target").eval()
         return self
 
+    @torch.no_grad()
+    def after_step(self) -> None:
+        """Move every target a step `tau` (the config's) toward its network."""
+        for name in self.targets:
+            soft_update(getattr(self, f"{name}_target"), getattr(self, name),
+                        cast(CriticConfig, self.config).tau)
+
     def part_learning_rates(self) -> dict[str, float]:
         """Top-level submodule name -> its learning rate (every trainable part is listed)."""
         raise NotImplementedError
@@ -322,17 +388,12 @@ class ValueModel(TransitionModel):
 
     def add_value_parts(self, config: ValueConfig) -> None:
         """Build the VAE, the two critics and their targets."""
-        self.vae = ActionVAE(config)
+        self.vae = ActionVAE(config, 2 * config.act_dim, config.vae_hidden_dim,
+                             config.kl_weight)
         self.critic = EnsembleCritic(2, config)
         self.cost_critic = EnsembleCritic(2, config)
         self.critic_target = target_copy(self.critic)
         self.cost_critic_target = target_copy(self.cost_critic)
-
-    @torch.no_grad()
-    def after_step(self) -> None:
-        """Move every target a step `tau` toward its network."""
-        for name in self.targets:
-            soft_update(getattr(self, f"{name}_target"), getattr(self, name), self.config.tau)
 
     def part_learning_rates(self) -> dict[str, float]:
         cfg = self.config

@@ -1,0 +1,398 @@
+"""The four baselines of Table 1 with critics of their own (LSPC, SoftMod, FISOR, O3SRL): the
+contract's shapes, padded dims, each loss term against a hand-computed target, training on tiny
+real datasets, resume, eval and report."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor, nn
+
+from geodt.evaluate.selection import rollout_values
+from geodt.train.data import MultiTaskData
+from geodt.train.models import build_model, random_batch
+from geodt.train.models.batch import ModelBatch
+from geodt.train.models.fisor import vp_schedule
+from geodt.train.models.o3srl import EXP3
+from geodt.train.models.transition import Transitions, advantage_weights, expectile_loss
+from geodt.train.trainer import train_with_overrides
+from tests.conftest import csv_rows, make_manifest
+from tests.test_step_models import (
+    car_files,  # noqa: F401  (the costly Car fixture)
+    eval_and_report,
+)
+
+NEW = ("lspc", "softmod", "fisor", "o3srl")
+SMALL = {"hidden_dim": 32, "dropout": 0.0}
+PER_MODEL = {"fisor": {"candidates": 4, "actor_blocks": 1}, "lspc": {"latent_dim": 4}}
+
+
+def small(name: str, **settings) -> nn.Module:
+    return build_model(name, {"state_dim": 8, "act_dim": 2, **SMALL, **PER_MODEL.get(name, {}),
+                              **settings})
+
+
+def batch(n: int = 32, seed: int = 0, real_dims: int = 8) -> ModelBatch:
+    return random_batch(n, 1, 1, 8, 2, torch.Generator().manual_seed(seed), real_dims=real_dims)
+
+
+class Constant(nn.Module):
+    """A stand-in network: the same value for every row, (B,), or (n, B) as a twin critic."""
+
+    def __init__(self, values: Tensor | float, twins: bool = False) -> None:
+        super().__init__()
+        self.values = torch.as_tensor(values, dtype=torch.float32)
+        self.twins = twins
+
+    def forward(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
+        rows = states.shape[0]
+        if self.twins:
+            return self.values[:, None].expand(-1, rows)
+        return self.values.expand(rows)
+
+
+# --- the contract ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_actions_have_the_contract_shape_range_and_repeat(name: str) -> None:
+    model = small(name).eval()
+    out = model(batch(), last_only=True)
+    assert out.action_mean.shape == (32, 1, 2)
+    assert float(out.action_mean.detach().abs().max()) <= 1.0
+    assert torch.equal(out.action_mean, model(batch(), last_only=True).action_mean)
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_padded_state_dims_change_nothing(name: str) -> None:
+    model = small(name)
+    plain = batch(real_dims=5)
+    padded = ~plain.state_dim_mask[:, None, :]
+    noisy = plain.replace(states=plain.states + 9.0 * torch.randn(plain.states.shape) * padded,
+                          next_states=plain.next_states + 5.0 * padded)
+    model.eval()
+    assert torch.equal(model(plain).action_mean, model(noisy).action_mean)
+    model.train()
+    terms = []
+    for b in (plain, noisy):
+        torch.manual_seed(3)
+        terms.append(model.loss(b)[1])
+    for key in terms[0]:
+        assert torch.allclose(terms[0][key], terms[1][key]), key
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_every_part_gets_a_gradient_and_its_own_learning_rate(name: str) -> None:
+    model = small(name).train()
+    total, _ = model.loss(batch(64))
+    total.backward()
+    groups = model.optimizer_groups(0.0)
+    rates = model.part_learning_rates()
+    assert {g["name"] for g in groups} == set(rates)
+    for group in groups:
+        assert group["lr"] == rates[group["name"]]
+        assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in group["params"]), \
+            group["name"]
+    for name_, param in model.named_parameters():
+        if "_target" in name_:
+            assert param.grad is None, name_
+
+
+# --- shared pieces ----------------------------------------------------------------------------
+
+
+def test_the_expectile_loss_weighs_targets_above_and_below() -> None:
+    diff = torch.tensor([2.0, -1.0])  # target above by 2, below by 1
+    assert float(expectile_loss(diff, 0.7)) == pytest.approx((0.7 * 4 + 0.3 * 1) / 2)
+    assert float(expectile_loss(diff, 0.1)) == pytest.approx((0.1 * 4 + 0.9 * 1) / 2)
+
+
+def test_advantage_weights_grow_with_the_advantage_up_to_the_clip() -> None:
+    advantage = torch.tensor([-1.0, 0.0, 0.5, 10.0], requires_grad=True)
+    weights = advantage_weights(advantage, 2.0, 200.0)
+    assert weights.tolist() == pytest.approx([math.exp(-2), 1.0, math.e, 200.0])
+    assert not weights.requires_grad
+
+
+# --- LSPC -------------------------------------------------------------------------------------
+
+
+def test_lspc_targets_bootstrap_from_the_values_and_floor_the_cost_value() -> None:
+    model = small("lspc", gamma=0.5)
+    model.value, model.cost_value = Constant(4.0), Constant(-3.0)
+    model.critic_target = Constant([1.0, 3.0], twins=True)
+    model.cost_critic_target = Constant([-2.0, -1.0], twins=True)
+    b = batch(8)
+    t = Transitions.of(b, 1.0, 0.5)
+    q, qc, y, y_cost = model.targets_of(t)
+    assert q.tolist() == [1.0] * 8  # the reward twins' minimum
+    assert qc.tolist() == [0.0] * 8  # the cost twins' maximum (-1), floored at 0
+    assert torch.allclose(y, t.rewards + 0.5 * t.not_done * 4.0)
+    assert torch.allclose(y_cost, t.costs)  # Vc(s') = -3 floored at 0
+
+
+def test_lspc_weighs_cheaper_than_typical_actions_more() -> None:
+    # the VAE's weight is exp(beta_c (Vc - Qc)): with Vc = 2 and Qc = 1 it is e^2, not e^-2
+    model = small("lspc", cost_temperature=1.0, weight_clip=1000.0)
+    model.cost_value = Constant(2.0)
+    model.cost_critic_target = Constant([1.0, 0.5], twins=True)
+    model.train()
+    _, terms = model.loss(batch(8))
+    assert float(terms["cost/weight"]) == pytest.approx(math.exp(1.0))
+
+
+def test_lspc_acts_with_the_decoded_mode_of_its_bounded_latent() -> None:
+    model = small("lspc", latent_bound=0.6).eval()
+    states = torch.randn(5, 8)
+    z = model.actor(states, sample=False)
+    assert float(z.abs().max()) <= 0.6
+    assert torch.equal(model.act(states), model.vae.decode(states, z))
+
+
+# --- FISOR ------------------------------------------------------------------------------------
+
+
+def test_fisor_schedule_is_the_variance_preserving_one() -> None:
+    alphas = vp_schedule(5)
+    assert (1 - alphas).tolist() == pytest.approx([0.196, 0.459, 0.636, 0.755, 0.835], abs=1e-3)
+    assert torch.cumprod(alphas, 0).tolist() == pytest.approx(
+        [0.804, 0.435, 0.159, 0.039, 0.0064], abs=1e-3)
+
+
+def test_fisor_reachability_target_keeps_the_worst_of_now_and_later() -> None:
+    model = small("fisor", gamma=0.9)
+    b = batch(4)
+    b = b.replace(step_costs=torch.tensor([[0.0], [2.0], [0.0], [1.0]]),
+                  next_valid=torch.tensor([[True], [True], [False], [False]]))
+    model.feasibility_value = Constant(3.0)
+    model.value = Constant(0.0)
+    t = Transitions.of(b, 1.0, 0.9)
+    _, reach = model.targets_of(t)
+    # h = -1 (no cost) or 25 (a cost); going on: 0.1 h + 0.9 max(h, 3); at the end: h
+    assert reach.tolist() == pytest.approx([0.1 * -1 + 0.9 * 3, 0.1 * 25 + 0.9 * 25, -1.0, 25.0])
+
+
+@pytest.mark.parametrize("vh, qh, expected", [
+    (2.0, 1.0, min(math.exp(5 * 1.0), 150)),  # infeasible state: toward the least violation
+    (-1.0, -2.0, min(math.exp(3 * 0.5), 100)),  # feasible, safe action: reward advantage
+    (-1.0, 0.5, 0.0),  # feasible state, an action that leaves it: never imitated
+])
+def test_fisor_guidance_weights(vh: float, qh: float, expected: float) -> None:
+    model = small("fisor")
+    model.critic_target = Constant([1.5, 2.0], twins=True)  # Q = 1.5
+    model.value = Constant(1.0)  # A = 0.5
+    model.feasibility_critic_target = Constant([qh - 1.0, qh], twins=True)  # Qh: the maximum
+    model.feasibility_value = Constant(vh)
+    t = Transitions.of(batch(4), 1.0, 0.99)
+    assert model.guidance_weights(t).tolist() == pytest.approx([expected] * 4, rel=1e-5)
+
+
+def test_fisor_takes_the_least_violating_candidate() -> None:
+    model = small("fisor").eval()
+
+    class ByFirstAction(nn.Module):
+        def forward(self, states: Tensor, actions: Tensor) -> Tensor:
+            return torch.stack([actions[:, 0], actions[:, 0] - 1.0])
+
+    model.feasibility_critic_target = ByFirstAction()
+    states = torch.randn(6, 8)
+    candidates = model.sample(states, torch.Generator().manual_seed(0))
+    chosen = model.act(states)
+    assert torch.equal(chosen, candidates[candidates[..., 0].argmin(0), torch.arange(6)])
+
+
+def test_fisor_actor_average_moves_slower_than_the_critics_targets() -> None:
+    model = small("fisor", tau=0.5, actor_tau=0.1)
+    with torch.no_grad():
+        for param in [*model.actor.parameters(), *model.critic.parameters()]:
+            param.add_(1.0)
+    before_actor = [p.clone() for p in model.actor_target.parameters()]
+    before_critic = [p.clone() for p in model.critic_target.parameters()]
+    model.after_step()
+    for old, new, live in zip(before_actor, model.actor_target.parameters(),
+                              model.actor.parameters(), strict=True):
+        assert torch.allclose(new, old + 0.1 * (live - old))
+    for old, new, live in zip(before_critic, model.critic_target.parameters(),
+                              model.critic.parameters(), strict=True):
+        assert torch.allclose(new, old + 0.5 * (live - old))
+
+
+# --- O3SRL ------------------------------------------------------------------------------------
+
+
+def test_exp3_credits_the_played_arm_by_its_importance_weight() -> None:
+    bandit = EXP3(5, 0.1)
+    assert bandit.probabilities().tolist() == pytest.approx([0.2] * 5)
+    bandit.log_weights.copy_(torch.tensor([1.0, 0, 0, 0, 0]))
+    p0 = 0.9 * math.e / (math.e + 4) + 0.02
+    assert float(bandit.probabilities()[0]) == pytest.approx(p0)
+    torch.manual_seed(0)
+    bandit.update(0.8)  # arm 0 played: log w_0 += 0.1 x 0.8 / (p_0 x 5)
+    raised = torch.tensor([1.0 + 0.1 * 0.8 / (p0 * 5), 0, 0, 0, 0], dtype=torch.float64)
+    expected = 0.9 * torch.softmax(raised, 0) + 0.02
+    assert bandit.probabilities().tolist() == pytest.approx(expected.tolist())
+
+
+def test_o3srl_gains_favour_large_multipliers_only_while_overspending() -> None:
+    model = small("o3srl")
+    assert model.gain(5.0, 1.0) == 1.0 and model.gain(0.0, 1.0) == 0.5
+    assert model.gain(5.0, -0.5) == pytest.approx(0.25) and model.gain(2.5, -0.5) > 0.25
+    assert model.gain(5.0, 100.0) == 1.0  # clipped into [0, 1]
+
+
+def test_o3srl_bandit_moves_once_per_round_in_training_only() -> None:
+    model = small("o3srl", round_steps=3, cost_limit=1e-3)
+    model.cost_critic = Constant([50.0, 60.0], twins=True)  # far above the limit
+    model.cost_critic_target = Constant([50.0, 60.0], twins=True)
+    model.bandit.arm.fill_(4)  # lambda = 5
+    model.eval()
+    model.loss(batch())
+    assert int(model.round_count) == 0
+    model.train()
+    for step in range(3):
+        assert model.bandit.log_weights.tolist() == [0.0] * 5, step
+        model.loss(batch())
+    # the round's gain was 1 for arm 4 (overspending at the largest multiplier)
+    assert model.bandit.log_weights.argmax().item() == 4 and int(model.round_count) == 0
+    assert float(model.multiplier()) == float(model.arm_values[model.bandit.arm])
+
+
+def test_o3srl_actor_loss_falls_with_the_cost_of_its_actions() -> None:
+    # Q = 0 and Qc = a_0 + 10 above any limit: J = -lambda (Qc - q_limit) < 0 everywhere, so the
+    # scaled term -alpha mean(J) / mean|J| is +alpha, and it falls as the actions' cost falls
+    class CostOfFirstAction(nn.Module):
+        def forward(self, states: Tensor, actions: Tensor) -> Tensor:
+            return torch.stack([actions[:, 0] + 10.0] * 2)
+
+    model = small("o3srl", bc_alpha=2.0)
+    model.critic = Constant([0.0, 0.0], twins=True)
+    model.cost_critic = CostOfFirstAction()
+    model.bandit.arm.fill_(4)
+    _, terms = model.train().loss(batch())
+    assert float(terms["loss/actor"] - terms["loss/imitation"]) == pytest.approx(2.0)
+
+
+def test_o3srl_actor_objective_pays_for_cost_at_its_multiplier() -> None:
+    model = small("o3srl", bc_alpha=1.0)
+    b = batch()
+    model.bandit.arm.fill_(0)
+    torch.manual_seed(0)
+    _, free = model.loss(b)
+    model.bandit.arm.fill_(4)
+    torch.manual_seed(0)
+    _, paid = model.loss(b)
+    assert float(free["cost/lagrangian"]) == 0.0 and float(paid["cost/lagrangian"]) == 5.0
+    assert float(free["loss/actor"]) != float(paid["loss/actor"])
+
+
+# --- SoftMod ----------------------------------------------------------------------------------
+
+
+def test_softmod_routing_weights_sum_to_one_per_destination() -> None:
+    model = small("softmod", modules=3, module_layers=3)
+    x = torch.randn(7, 9)
+    squares, final, _ = model.actor.routing(x)
+    assert len(squares) == 2 and final.shape == (7, 3)
+    for p in squares:
+        assert p.shape == (7, 3, 3)
+        assert torch.allclose(p.sum(-1), torch.ones(7, 3))
+    assert torch.allclose(final.sum(-1), torch.ones(7))
+    assert not torch.allclose(squares[0][0], squares[0][1])  # routed per input, no task id
+
+
+def test_softmod_reads_the_budget_left_in_units_of_kappa() -> None:
+    model = small("softmod").eval()
+    b = batch(6)
+    b = b.replace(costs_to_go=torch.full((6, 1), 20.0), cost_scale=torch.full((6,), 10.0),
+                  step_costs=torch.full((6, 1), 5.0))
+    assert model.budget(b).tolist() == [[2.0]] * 6
+    assert model.budget(b, following=True).tolist() == [[1.5]] * 6
+    more = b.replace(costs_to_go=torch.full((6, 1), 80.0))
+    assert not torch.allclose(model(b).action_mean, model(more).action_mean)
+
+
+# --- on tiny real datasets ------------------------------------------------------------------
+
+
+def sections(model: str, steps: int) -> dict:
+    return {"model": {"name": model, **SMALL, **PER_MODEL.get(model, {})},
+            "train": {"steps": steps, "batch_size": 64, "log_every": 10, "eval_every": steps,
+                      "checkpoint_every": 10, "select_episodes": 1}}
+
+
+CRITIC_TERMS = {"lspc": ("loss/critic", "loss/cost_critic", "loss/value", "loss/vae"),
+                "softmod": ("loss/critic", "loss/cost_critic"),
+                "fisor": ("loss/critic", "policy/denoising_error"),
+                "o3srl": ("loss/critic", "loss/cost_critic")}
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_losses_fall_on_real_data(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
+    manifest = make_manifest(tmp_path, car_files, **sections(name, 150))
+    train_with_overrides(manifest, ["model.gamma=0.5"], out=tmp_path / "run",
+                         rollout_scorer=rollout_values)
+    rows = csv_rows(tmp_path / "run" / "train.csv")
+    for key in CRITIC_TERMS[name]:
+        values = [float(row[key]) for row in rows]
+        assert np.mean(values[-3:]) < values[0], key
+    assert max(float(row["cost/q_limit"]) for row in rows) > 0
+    if name == "fisor":  # the reachability targets move as Vh rises: check what Qh learnt
+        model = small(name, gamma=0.5)
+        model.load_state_dict(torch.load(tmp_path / "run" / "last.pt",
+                                         weights_only=False)["model"])
+        data = MultiTaskData(manifest, cost_transform="none")
+        b = ModelBatch(**{k: torch.as_tensor(v) for k, v in
+                          data.sample(512, 1, 0, np.random.default_rng(0)).items()})
+        t = Transitions.of(b, 1.0, 0.5)
+        with torch.no_grad():
+            qh = model.eval().feasibility_critic(t.states, t.actions).max(0).values
+        costly = t.costs > 0
+        assert costly.any() and float(qh[costly].mean()) > float(qh[~costly].mean()) + 1.0
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
+    manifest = make_manifest(tmp_path, car_files, **sections(name, 20))
+    scored = {"rollout_scorer": rollout_values}
+    train_with_overrides(manifest, ["model.round_steps=3"] if name == "o3srl" else [],
+                         out=tmp_path / "straight", **scored)
+    split = ["model.round_steps=3"] if name == "o3srl" else []
+    train_with_overrides(manifest, [*split, "train.steps=10"], out=tmp_path / "split", **scored)
+    train_with_overrides(manifest, split, out=tmp_path / "split", resume=True, **scored)
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_eval_and_report_label_them_as_the_paper(tmp_path: Path, car_files) -> None:  # noqa: F811
+    table1 = eval_and_report(tmp_path, car_files, {name: sections(name, 10) for name in NEW})
+    for label in ("LSPC", "SoftMod", "FISOR", "O3SRL"):
+        assert f"| {label} |" in table1, label
+
+
+@pytest.mark.parametrize("name", ["softmod", "o3srl"])
+def test_td3bc_targets_take_the_reward_twins_minimum_and_the_cost_twins_maximum(
+        name: str) -> None:
+    model = small(name, gamma=0.5)
+    model.critic_target = Constant([1.0, 3.0], twins=True)
+    model.cost_critic_target = Constant([2.0, 4.0], twins=True)
+    b = batch(8)
+    t = Transitions.of(b, 1.0, 0.5)
+    y, y_cost = model.targets_of(b, t)
+    assert torch.allclose(y, t.rewards + 0.5 * t.not_done * 1.0)
+    assert torch.allclose(y_cost, t.costs + 0.5 * t.not_done * 4.0)
+
+
+def test_lspc_latent_policy_weighs_reward_advantage() -> None:
+    # A_r = Q_target - V: with Q = 3 and V = 1 the weight is exp(2 x 2)
+    model = small("lspc", reward_temperature=2.0, weight_clip=1000.0)
+    model.value = Constant(1.0)
+    model.critic_target = Constant([3.0, 5.0], twins=True)
+    _, terms = model.train().loss(batch(8))
+    assert float(terms["policy/weight"]) == pytest.approx(math.exp(4.0))
