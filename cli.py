@@ -20,7 +20,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from geodt.collect.config import DEFAULT_MANIFEST, TASK_CAP, CollectConfig, CollectSettings
+from geodt.collect.config import DEFAULT_MANIFEST, NONE, TASK_CAP, CollectConfig, CollectSettings
 from geodt.collect.config import DEFAULTS as COLLECT_DEFAULTS
 from geodt.collect.progress import SweepProgress
 from geodt.core.atomic import check_folder_path, check_name_lengths
@@ -433,14 +433,21 @@ def _interval(text: str | None, option: str) -> tuple[float, float] | None:
         raise ValueError(f"{option}: {text!r}; {exc}") from None
 
 
-def _cost_max(text: str | None) -> float | str | None:
-    """`--cost-max`: a number, or `task` (the task's cap), as CollectSettings holds it."""
-    if text is None or text == TASK_CAP:
+def _cost_max(text: str) -> float | str | None:
+    """`--cost-max`: a number, `task` (the task's cap) or `none`, as CollectSettings holds it."""
+    if text == TASK_CAP:
         return text
+    return _optional_float(text, "--cost-max", f", {TASK_CAP}")
+
+
+def _optional_float(text: str, option: str, also: str = "") -> float | None:
+    """A number, or None for `none`; ValueError naming the option otherwise."""
+    if text == NONE:
+        return None
     try:
         return float(text)
     except ValueError:
-        raise ValueError(f"--cost-max: {text!r}; expected a number or {TASK_CAP}") from None
+        raise ValueError(f"{option}: {text!r}; expected a number{also} or {NONE}") from None
 
 
 @app.command("collect")
@@ -496,18 +503,19 @@ def collect_command(
     uniform_grid: Annotated[bool, typer.Option(
         "--uniform-grid", help="DSRL's uniform cost cells instead of cells cut at kappa (half "
                                "below, half above).")] = COLLECT_DEFAULTS.uniform_grid,
-    filter: Annotated[str, typer.Option(
-        help="grid (the grid filter above) or dsrl-release (the streaming buffer and final "
-             "grid DSRL's released files went through; docs/collector.md).")
-    ] = COLLECT_DEFAULTS.filter,
-    cost_max: Annotated[str | None, typer.Option(
-        help="Leave out episodes whose cost is above C (a number, or task: the task's cap, "
-             "docs/collector.md); the file name then gives C (default: no cap; the release "
-             "filter cuts at 100).")] = None,
-    plateau: Annotated[float | None, typer.Option(
+    filter: Annotated[str | None, typer.Option(
+        help="dsrl-release (the streaming buffer and final grid DSRL's released files went "
+             "through; docs/collector.md) or grid (the grid filter above); default: "
+             "dsrl-release, or grid with --no-grid-filter or --uniform-grid.")] = None,
+    cost_max: Annotated[str, typer.Option(
+        help="Leave out episodes whose cost is above C: a number, task (the task's cap, "
+             "docs/collector.md; none where the task has none) or none (no cap; the release "
+             "filter then cuts at 100); the file name gives the cap.")
+    ] = str(COLLECT_DEFAULTS.cost_max),
+    plateau: Annotated[str, typer.Option(
         help="Share in (0, 1]: keep each run's episodes from where its moving return (20 "
-             "episodes) first reaches this share of its final level (default: the warm-up "
-             "alone).")] = COLLECT_DEFAULTS.plateau,
+             "episodes) first reaches this share of its final level; none: the warm-up "
+             "alone.")] = f"{COLLECT_DEFAULTS.plateau:g}",
     warmup: Annotated[float, typer.Option(
         help="Share of each run's steps whose episodes the dataset leaves out (near-random "
              "early policies).")] = COLLECT_DEFAULTS.warmup,
@@ -530,8 +538,9 @@ def collect_command(
         cost_measure=cost_measure, learning_rate=learning_rate, log_std_init=log_std_init,
         cost_window=cost_window, lambda_max=lambda_max,
         std_anneal=_interval(std_anneal, "--std-anneal"), grid_filter=grid_filter,
-        uniform_grid=uniform_grid, filter=filter, cost_max=_cost_max(cost_max),
-        plateau=plateau, jobs=jobs, backend=backend)
+        uniform_grid=uniform_grid, filter=filter,
+        cost_max=_cost_max(cost_max),
+        plateau=_optional_float(plateau, "--plateau"), jobs=jobs, backend=backend)
     config = CollectConfig(robot, task, settings, out, manifest, resume, force)
     config.check()
     spec = SweepSpec.from_config(config)

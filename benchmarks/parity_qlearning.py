@@ -35,7 +35,9 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -57,35 +59,43 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     """The command line (module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=sorted(train_bench.Q_MODELS), default="bcql")
+    parser.add_argument("--out", type=Path, help="default runs/parity-ALGO")
+    args = parse_common(parser, argv, steps=5000, episodes=10)
+    args.out = args.out or ROOT / "runs" / f"parity-{args.algo}"
+    return args
+
+
+def parse_common(parser: argparse.ArgumentParser, argv: list[str], steps: int,
+                 episodes: int) -> argparse.Namespace:
+    """`argv` parsed with the options every parity run has added to `parser` (data, training,
+    evaluation, parallelism); at least two distinct training seeds."""
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="an override of our run alone (repeatable)")
     parser.add_argument("--manifest", type=Path, default=ROOT / "manifests" / "collected.yaml")
     parser.add_argument("--dataset", default="car-run")
-    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--steps", type=int, default=steps)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--episodes", type=int, default=10, help="per evaluation seed")
+    parser.add_argument("--episodes", type=int, default=episodes, help="per evaluation seed")
     parser.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--envs", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2, help="training runs at a time")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--out", type=Path, help="default runs/parity-ALGO")
+    parser.add_argument("--threads", type=int, default=1, help="threads per run, both sides")
     args = parser.parse_args(argv)
-    args.out = args.out or ROOT / "runs" / f"parity-{args.algo}"
     if len(set(args.seeds)) < 2:
         parser.error("--seeds: give at least two training seeds (parity is judged against "
                      "their spread)")
     return args
 
 
-def check_settings(args: argparse.Namespace) -> None:
-    """Record the training settings in `--out`, or refuse ones that differ from those
-    recorded there (its runs would be resumed as if they were the same)."""
+def check_settings(args: argparse.Namespace, keys: Sequence[str] = TRAINING_SETTINGS) -> None:
+    """Record the training settings (`keys` of `args`) in `--out`, or refuse ones that differ
+    from those recorded there (its runs would be resumed as if they were the same)."""
     stamp = args.out / "settings.json"
-    settings = {k: str(getattr(args, k)) for k in TRAINING_SETTINGS}
+    settings = {k: str(getattr(args, k)) for k in keys}
     if stamp.is_file():
         recorded = json.loads(stamp.read_text())
-        changed = [k for k in TRAINING_SETTINGS if recorded.get(k) != settings[k]]
+        changed = [k for k in keys if recorded.get(k) != settings[k]]
         if changed:
             raise SystemExit(f"{args.out}: trained with other {', '.join(changed)} "
                              f"({', '.join(f'{k}={recorded.get(k)}' for k in changed)}); "
@@ -111,18 +121,25 @@ def write_manifest(args: argparse.Namespace) -> Path:
 def our_overrides(args: argparse.Namespace, seed: int) -> list[str]:
     """Our run's settings: the model at OSRL's sizes, the parity's steps, batch and seed."""
     sizes = [f"model.{k}={v}" for k, v in train_bench.Q_SIZES.items()]
-    return [f"model.name={args.algo}", *sizes, *args.set, f"train.steps={args.steps}",
-            f"train.batch_size={args.batch}", f"train.seed={seed}",
+    return [f"model.name={args.algo}", *sizes, *args.set, *train_overrides(args, seed)]
+
+
+def train_overrides(args: argparse.Namespace, seed: int) -> list[str]:
+    """The parity's steps, batch and seed, one evaluation at the end, on the CPU."""
+    return [f"train.steps={args.steps}", f"train.batch_size={args.batch}", f"train.seed={seed}",
             f"train.eval_every={args.steps}", f"train.checkpoint_every={max(1, args.steps // 5)}",
             f"train.log_every={max(1, args.steps // 20)}", "train.device=cpu"]
 
 
-def our_command(args: argparse.Namespace, manifest: Path, seed: int) -> list[str] | None:
-    """`geodt train` for one seed, or None when its last checkpoint is there."""
+def our_command(args: argparse.Namespace, manifest: Path, seed: int,
+                overrides: list[str] | None = None) -> list[str] | None:
+    """`geodt train` for one seed with `overrides` (default `our_overrides`), or None when its
+    last checkpoint is there."""
     folder = args.out / "ours" / f"seed={seed}"
     if (folder / "last.pt").is_file() and (folder / "parity.done").is_file():
         return None
-    sets = [a for o in our_overrides(args, seed) for a in ("--set", o)]
+    overrides = our_overrides(args, seed) if overrides is None else overrides
+    sets = [a for o in overrides for a in ("--set", o)]
     return [sys.executable, "-m", "geodt", "train", "--manifest", str(manifest), *sets,
             "--out", str(folder), *(["--resume"] if (folder / "last.pt").is_file() else [])]
 
@@ -151,24 +168,39 @@ def run_logged(command: list[str], log: Path, env: dict[str, str]) -> None:
         raise SystemExit(f"exit {code}: {' '.join(command[:4])} ... (see {log})")
 
 
+Work = tuple[list[str], Path, Path | None]  # a command, its log, a file to write after it
+
+
 def train_all(args: argparse.Namespace, manifest: Path, python: Path, spec: Path,
               task: Any) -> None:
     """Every missing training run, `args.jobs` at a time, ours and OSRL's interleaved."""
-    env = train_bench.peer_env(args.threads)
-    work = []
+    work: list[Work] = []
     for seed in args.seeds:
-        ours = our_command(args, manifest, seed)
-        if ours is not None:
-            work.append((ours, args.out / "ours" / f"seed={seed}.log", seed))
+        work += our_work(args, our_command(args, manifest, seed), seed)
         peer = peer_command(args, python, spec, task, seed)
         if peer is not None:
             work.append((peer, args.out / "osrl" / f"seed={seed}.log", None))
+    run_work(args, work)
 
-    def run(item: tuple[list[str], Path, int | None]) -> None:
-        command, log, ours_seed = item
+
+def our_work(args: argparse.Namespace, command: list[str] | None, seed: int) -> list[Work]:
+    """Our run of `seed` as work (none where `command` is None): its log and its done mark."""
+    if command is None:
+        return []
+    folder = args.out / "ours" / f"seed={seed}"
+    return [(command, folder.with_name(f"seed={seed}.log"), folder / "parity.done")]
+
+
+def run_work(args: argparse.Namespace, work: list[Work]) -> None:
+    """Run the commands `args.jobs` at a time with `args.threads` threads each; each one's
+    done mark is written after it succeeds."""
+    env = train_bench.peer_env(args.threads)
+
+    def run(item: Work) -> None:
+        command, log, done = item
         run_logged(command, log, env)
-        if ours_seed is not None:
-            (args.out / "ours" / f"seed={ours_seed}" / "parity.done").write_text("")
+        if done is not None:
+            done.write_text("")
 
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         list(pool.map(run, work))
@@ -180,14 +212,19 @@ def osrl_policy(path: Path, task: Any):
     import torch
 
     module = torch.jit.load(str(path)).eval()
-    mean, std = task.state_mean, task.state_std
 
     def act(arrays: dict[str, np.ndarray]) -> np.ndarray:
-        raw = arrays["states"][:, -1, : task.obs_dim] * std + mean
         with torch.no_grad():
-            return module(torch.as_tensor(raw, dtype=torch.float32)).numpy()
+            return module(torch.as_tensor(raw_observations(arrays, task))).numpy()
 
     return act
+
+
+def raw_observations(arrays: dict[str, np.ndarray], task: Any) -> np.ndarray:
+    """The rollout window's last normalized states (B, d), unscaled again to the raw
+    observations (B, obs_dim) that a peer trained on, float32."""
+    raw = arrays["states"][:, -1, : task.obs_dim] * task.state_std + task.state_mean
+    return raw.astype(np.float32)
 
 
 def evaluate_policy(policy: Any, data: Any, task: Any, args: argparse.Namespace,
@@ -202,19 +239,27 @@ def evaluate_policy(policy: Any, data: Any, task: Any, args: argparse.Namespace,
     return {m: summary[m]["mean"] for m in METRICS}
 
 
-def evaluate_all(args: argparse.Namespace) -> dict[str, list[dict[str, Any]]]:
-    """Every trained seed of both sides, evaluated the same way."""
+PeerPolicy = Callable[[int, Any], AbstractContextManager[Any]]  # (seed, task) -> policy
+
+
+def evaluate_all(args: argparse.Namespace, peer: str = "osrl",
+                 peer_policy: PeerPolicy | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Every trained seed of both sides, evaluated the same way; `peer_policy(seed, task)`
+    gives the peer's rollout policy (default: OSRL's traced policy of that seed)."""
     from geodt.evaluate.runner import load_run
 
-    results: dict[str, list[dict[str, Any]]] = {"ours": [], "osrl": []}
+    def traced(seed: int, task: Any) -> AbstractContextManager[Any]:
+        return nullcontext(osrl_policy(args.out / "osrl" / f"seed={seed}" / "policy.pt", task))
+
+    results: dict[str, list[dict[str, Any]]] = {"ours": [], peer: []}
     for seed in args.seeds:
         run = load_run(args.out / "ours" / f"seed={seed}", "last", device="cpu")
         task = run.data.tasks[0]
         results["ours"].append({"seed": seed, **evaluate_policy(run.policy, run.data, task, args,
                                                                 run.context)})
-        peer = osrl_policy(args.out / "osrl" / f"seed={seed}" / "policy.pt", task)
-        results["osrl"].append({"seed": seed, **evaluate_policy(peer, run.data, task, args,
-                                                                run.context)})
+        with (peer_policy or traced)(seed, task) as policy:
+            results[peer].append({"seed": seed, **evaluate_policy(policy, run.data, task, args,
+                                                                  run.context)})
     return results
 
 
@@ -224,22 +269,23 @@ def spread(rows: list[dict[str, Any]], metric: str) -> tuple[float, float]:
     return float(values.mean()), float(values.std())
 
 
-def verdicts(results: dict[str, list[dict[str, Any]]]) -> dict[str, bool]:
-    """Per metric: the means differ by at most the larger seed std."""
+def verdicts(results: dict[str, list[dict[str, Any]]], peer: str = "osrl") -> dict[str, bool]:
+    """Per metric: the means differ by at most the larger seed std (ours against `peer`)."""
     out = {}
     for metric in METRICS:
-        (a, sa), (b, sb) = spread(results["ours"], metric), spread(results["osrl"], metric)
+        (a, sa), (b, sb) = spread(results["ours"], metric), spread(results[peer], metric)
         out[metric] = abs(a - b) <= max(sa, sb)
     return out
 
 
-def table(results: dict[str, list[dict[str, Any]]], held: dict[str, bool], algo: str) -> str:
-    """The markdown table: per side, each seed and the mean +/- std of both metrics."""
+def table(results: dict[str, list[dict[str, Any]]], held: dict[str, bool],
+          labels: dict[str, str]) -> str:
+    """The markdown table: per side (`labels`: side -> row label), each seed and the mean +/-
+    std of both metrics."""
     lines = ["| Side | " + " | ".join(f"seed {r['seed']}" for r in results["ours"])
              + " | Reward mean +/- std | Cost mean +/- std |",
              "|---|" + "---|" * (len(results["ours"]) + 2)]
-    name = train_bench.Q_MODELS[algo]
-    for side, label in (("ours", f"geodt {name}"), ("osrl", f"OSRL {name}")):
+    for side, label in labels.items():
         seeds = " | ".join(f"{r['normalized_reward']:.3f} / {r['normalized_cost']:.3f}"
                            for r in results[side])
         stats = " | ".join("{:.3f} +/- {:.3f}".format(*spread(results[side], m)) for m in METRICS)
@@ -268,13 +314,20 @@ def main(argv: list[str]) -> None:
     data = MultiTaskData.for_run(manifest, config)
     spec = train_bench.write_peer_spec(data, args.out / "peer_data.json")
     train_all(args, manifest, python, spec, data.tasks[0])
-    results = evaluate_all(args)
-    held = verdicts(results)
-    report = {"settings": {k: str(v) if isinstance(v, Path) else v
+    name = train_bench.model_label(args.algo)
+    report(args, evaluate_all(args), {"ours": f"geodt {name}", "osrl": f"OSRL {name}"})
+
+
+def report(args: argparse.Namespace, results: dict[str, list[dict[str, Any]]],
+           labels: dict[str, str]) -> None:
+    """The verdicts; everything in `--out`/parity.json; the table on stdout. `labels`: ours,
+    then the peer's side, each with its row label."""
+    held = verdicts(results, list(labels)[1])
+    record = {"settings": {k: str(v) if isinstance(v, Path) else v
                            for k, v in vars(args).items()},
               "results": results, "within_spread": held}
-    (args.out / "parity.json").write_text(json.dumps(report, indent=1))
-    print(table(results, held, args.algo))
+    (args.out / "parity.json").write_text(json.dumps(record, indent=1))
+    print(table(results, held, labels))
 
 
 if __name__ == "__main__":

@@ -56,13 +56,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def read_transitions(spec_path: str) -> tuple[dict[str, np.ndarray], int]:
-    """The train-split rows of the spec's single file, and the state dim."""
+def read_transitions(spec_path: str, names: tuple[str, ...] = COLUMNS
+                     ) -> tuple[dict[str, np.ndarray], int]:
+    """The train-split rows of the spec's single file (the columns `names`), and the state
+    dim."""
     with open(spec_path) as handle:
         spec = json.load(handle)
     (source,) = spec["files"]
     with h5py.File(source["path"], "r") as handle:
-        columns = {name: handle[name][()] for name in COLUMNS}
+        columns = {name: handle[name][()] for name in names}
     rows = np.concatenate([np.arange(s, s + n) for s, n in source["episodes"]])
     return {name: column[rows] for name, column in columns.items()}, int(spec["state_dim"])
 

@@ -1,8 +1,9 @@
-"""Training throughput: our CDT, BCQ-L and CPQ versus OSRL's, GeoDT versus our CDT, sampling share.
+"""Training throughput: our CDT, BCQ-L and CPQ versus OSRL's, our FISOR versus the authors',
+GeoDT versus our CDT, sampling share.
 
     .venv/bin/python benchmarks/train_bench.py [--steps 30] [--batch 64] [--context 20]
         [--skip-peer] [--rounds 2] [--big-steps 4] [--threads 2] [--profile 0]
-        [--peer-workers 0] [--sections cdt,bcql,cpq] [--q-batch 512]
+        [--peer-workers 0] [--sections cdt,bcql,cpq,fisor] [--q-batch 512] [--fisor-batch 512]
 
 Everything runs in one invocation on one machine, with the same torch thread count on both
 sides, and our and the peer's measurements interleaved round by round so that background load
@@ -38,7 +39,18 @@ hits all of them alike:
    judged on that pair, which leaves OSRL its data loading for free; our step minus its
    sampling seconds is shown next to it.
 
-`--sections` picks the comparisons: `cdt` (items 1-4), `bcql` and `cpq` (item 5).
+6. Samples/s of OUR FISOR (`--set model.name=fisor`, `train/models/fisor.py`, with
+   `FISOR_OVERRIDES`: dropout 0, as the authors' critics) against the authors' JAX/Flax code
+   (ZhengYinan-AIR/FISOR, cloned to `benchmarks/.work/FISOR` from `FISOR_SOURCE`, run by
+   `peer_fisor.py time` in the peer venv `benchmarks/.peer-fisor-venv`) at `--fisor-batch` (by
+   default 512, the paper's) and the same dims. Ours over whole `trainer.train_step()` calls on
+   the manifest (sampling INCLUDED); theirs over the learner's update on random batches put on
+   the device before timing (loading and the JIT compile EXCLUDED), in two variants: `full`, each
+   part updated once on the whole batch as ours (the target is judged on it), and FISOR's own
+   `update` (its actor twice on the two halves, its value networks on the first 256 rows).
+
+`--sections` picks the comparisons: `cdt` (items 1-4), `bcql` and `cpq` (item 5), `fisor`
+(item 6).
 
 The data (generated once, cached under `benchmarks/.work/train/`): SafetyCarRun-v0 and
 SafetyCarCircle-v0, 20 random-policy episodes each (`collect.random_policy`), written with
@@ -46,8 +58,8 @@ SafetyCarCircle-v0, 20 random-policy episodes each (`collect.random_policy`), wr
 
 Targets: our CDT >= 1.5x OSRL's samples/s (end to end); GeoDT <= 1.3x our CDT's step time (equal
 context); sampling < 10% of step time; our BCQ-L and our CPQ each >= 1.5x OSRL's samples/s (ours
-with sampling, OSRL's model step only). The report is markdown on stdout (progress on stderr); the
-exit status is 0 whatever the outcome.
+with sampling, OSRL's model step only); our FISOR >= 1.0x the authors' `full` update. The report
+is markdown on stdout (progress on stderr); the exit status is 0 whatever the outcome.
 """
 
 from __future__ import annotations
@@ -94,7 +106,7 @@ PAPER_BATCH = 512
 # the VAE vae_hidden_dim x n_hidden, `samples` actions per state. Dropout 0: OSRL's have none.
 Q_SIZES = {"hidden_dim": 256, "n_hidden": 2, "vae_hidden_dim": 400, "samples": 10, "dropout": 0}
 Q_MODELS = ("bcql", "cpq")  # the model.name of each Q-learner timed against OSRL's
-SECTIONS = ("cdt", *Q_MODELS)
+SECTIONS = ("cdt", *Q_MODELS, "fisor")
 
 # What osrl.algorithms needs to import, found by trying (osrl-lib 0.1.0 pins torch 1.13 and
 # more; the pins are ignored with --no-deps). fsrl is published on PyPI as fast-safe-rl.
@@ -105,7 +117,26 @@ PEER_NO_DEPS = ("osrl-lib==0.1.0", "fast-safe-rl==0.1.0")
 PEER_PACKAGES = ("numpy", "scipy", "gymnasium", "tqdm", "pyyaml", "tensorboard", "wandb",
                  "h5py")  # h5py: reading the HDF5 files for OSRL's own data pipeline
 
+# The authors' FISOR (JAX/Flax) in a peer venv of its own. Its requirements.txt pins jax 0.4.9,
+# flax 0.5.3 and optax 0.1.5; those are tried first, then the nearest jax/jaxlib with wheels for
+# this Python (jaxlib 0.4.9 has none for 3.11 on the index here). chex, numpy and scipy are held
+# at versions that jax 0.4.x imports with (its environment.yaml: chex 0.1.82; scipy >= 1.12
+# lacks the `tril` it wraps; numpy 2 breaks it); gym for its type hints and `Dataset` seeding,
+# gymnasium for `dsrl_datasets`, h5py to read our files.
+PEER_FISOR_VENV = BENCH_DIR / ".peer-fisor-venv"
+PEER_FISOR_SCRIPT = BENCH_DIR / "peer_fisor.py"
+FISOR_WORK = BENCH_DIR / ".work" / "FISOR"
+FISOR_MIRROR = Path("/work/.mirror/ZhengYinan-AIR+FISOR/repo")
+FISOR_URL = "https://github.com/ZhengYinan-AIR/FISOR"
+FISOR_PINS = (("jax==0.4.9", "jaxlib==0.4.9", "flax==0.5.3", "optax==0.1.5"),
+              ("jax==0.4.13", "jaxlib==0.4.13", "flax==0.5.3", "optax==0.1.5"))
+FISOR_PACKAGES = ("chex==0.1.82", "numpy==1.26.4", "scipy==1.11.4", "ml-collections",
+                  "gym==0.26.2", "gymnasium==0.28.1", "h5py")
+FISOR_OVERRIDES = ("model.dropout=0",)  # ours as the authors' critics and values (none)
+FISOR_VARIANTS = ("full", "update")  # peer_fisor.py's timed updates; the target is on the first
+
 MIN_SPEEDUP_VS_OSRL = 1.5
+MIN_SPEEDUP_VS_FISOR = 1.0
 MAX_GEODT_RATIO = 1.3
 MAX_SAMPLING_SHARE = 0.10
 
@@ -245,7 +276,9 @@ def describe_model(m: dict[str, Any], prompt: int) -> str:
                 f"{m['n_layers']} layers, {m['n_heads']} heads, dropout {m['dropout']}")
     vae = (f", VAE {m['vae_hidden_dim']} x {m['n_hidden']}, {m['samples']} samples"
            if "vae_hidden_dim" in m else "")
-    return f"hidden {m['hidden_dim']} x {m['n_hidden']}{vae}, dropout {m['dropout']}"
+    actor = (f", actor {m['actor_blocks']} residual blocks, T {m['diffusion_steps']}, "
+             f"N {m['candidates']}" if "actor_blocks" in m else "")
+    return f"hidden {m['hidden_dim']} x {m['n_hidden']}{vae}{actor}, dropout {m['dropout']}"
 
 
 # --- the OSRL peer ----------------------------------------------------------------------------
@@ -283,6 +316,58 @@ def ensure_peer_h5py(python: Path) -> str:
     return ""
 
 
+def fisor_source() -> str:
+    """Where FISOR is cloned from: `FISOR_SOURCE`, else the local mirror if any, else GitHub."""
+    return os.environ.get("FISOR_SOURCE") or (str(FISOR_MIRROR) if FISOR_MIRROR.exists()
+                                              else FISOR_URL)
+
+
+def ensure_fisor_clone() -> str:
+    """"" once `FISOR_WORK` holds a clone of FISOR (cloned now if missing), else why not."""
+    if (FISOR_WORK / "jaxrl5").is_dir():
+        return ""
+    partial = FISOR_WORK.with_name(f"{FISOR_WORK.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        subprocess.run(["git", "clone", "-q", fisor_source(), str(partial)], check=True,
+                       capture_output=True, text=True, timeout=peer_venv.BUILD_TIMEOUT_S)
+    except subprocess.CalledProcessError as exc:
+        return f"git clone {fisor_source()} failed: {exc.stderr.strip()[-200:]}"
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"git clone {fisor_source()}: {exc}"
+    partial.rename(FISOR_WORK)
+    return ""
+
+
+def fisor_commit() -> str:
+    """The commit of the FISOR clone, abbreviated ("unknown" if git cannot tell)."""
+    proc = subprocess.run(["git", "-C", str(FISOR_WORK), "rev-parse", "--short=12", "HEAD"],
+                          capture_output=True, text=True, timeout=60)
+    return proc.stdout.strip() or "unknown"
+
+
+def ensure_fisor_peer() -> tuple[Path | None, str]:
+    """(python of the FISOR peer venv, "") once FISOR's `jaxrl5.agents` imports there from the
+    clone, else (None, why): `FISOR_PINS` tried in order, a venv that fails rebuilt with the
+    next."""
+    why = ensure_fisor_clone()
+    if why:
+        return None, why
+    probe = (f"import sys; sys.path.insert(0, {str(FISOR_WORK)!r}); "
+             "from jaxrl5.agents import FISOR")
+    env = {**peer_env(1), "JAX_PLATFORMS": "cpu"}
+    pip = [str(peer_venv.venv_python(PEER_FISOR_VENV)), "-m", "pip", "install", "-q"]
+    whys = []
+    for pins in FISOR_PINS:
+        python, why = peer_venv.ensure(PEER_FISOR_VENV, [[*pip, *pins, *FISOR_PACKAGES]], probe,
+                                       env)
+        if python is not None:
+            return python, ""
+        whys.append(f"{' '.join(pins)}: {why}")
+        shutil.rmtree(PEER_FISOR_VENV, ignore_errors=True)
+    return None, "; ".join(whys)
+
+
 def write_peer_spec(data: Any, path: Path = PEER_SPEC) -> Path:
     """The data OSRL's pipeline reads, written to `path`: each task's HDF5 file and its
     train-split episodes (the rows our sampler draws from), and the padded state dim."""
@@ -307,13 +392,15 @@ def run_peer_script(python: Path, script: Path, options: list[str], threads: int
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def measure_peer(timing: Timing, measure: Callable[[], dict]) -> dict | None:
-    """`measure()`'s report, or None with `timing.error` set when the peer failed."""
+def measure_peer(timing: Timing, measure: Callable[[], dict], *others: Timing) -> dict | None:
+    """`measure()`'s report, or None with the error set on `timing` (and `others`) when the
+    peer failed."""
     try:
         return measure()
     except (RuntimeError, subprocess.TimeoutExpired, ValueError, KeyError) as exc:
-        timing.error = str(exc)
-        print(f"OSRL peer failed: {exc}", file=sys.stderr)
+        for failed in (timing, *others):
+            failed.error = str(exc)
+        print(f"peer failed: {exc}", file=sys.stderr)
         return None
 
 
@@ -345,6 +432,20 @@ def run_peer_q(python: Path, timing: Timing, args: argparse.Namespace, algo: str
                str(Q_SIZES["samples"]), "--seed", str(len(timing.rounds))]
     report = run_peer_script(python, PEER_Q_SCRIPT, options, args.threads)
     timing.add(report["times"])
+    return report
+
+
+def run_peer_fisor(python: Path, timings: dict[str, Timing], args: argparse.Namespace,
+                   state_dim: int, act_dim: int) -> dict:
+    """One peer process: `args.steps` timed updates of the authors' FISOR per variant in
+    `timings` at `--fisor-batch` on random batches; returns its JSON report."""
+    options = ["time", "--fisor", str(FISOR_WORK), "--obs-dim", str(state_dim), "--act-dim",
+               str(act_dim), "--batch", str(args.fisor_batch), "--steps", str(args.steps),
+               "--warmup", str(args.warmup), "--variants", ",".join(timings),
+               "--seed", str(len(next(iter(timings.values())).rounds))]
+    report = run_peer_script(python, PEER_FISOR_SCRIPT, options, args.threads)
+    for name, timing in timings.items():
+        timing.add(report["variants"][name]["times"])
     return report
 
 
@@ -444,6 +545,8 @@ def drop_failed(*timings: Timing) -> None:
 class CdtSection:
     """Items 1-4 of the module doc: our CDT against OSRL's, GeoDT against our CDT, the sampling
     share, and batch 512."""
+
+    osrl = True  # its peer is OSRL's (the header's OSRL line)
 
     def __init__(self, args: argparse.Namespace, peer: Path | None) -> None:
         self.args, self.peer = args, peer
@@ -646,6 +749,8 @@ def model_label(name: str) -> str:
 class QSection:
     """Item 5 of the module doc: our BCQ-L and CPQ against OSRL's at `--q-batch`."""
 
+    osrl = True
+
     def __init__(self, args: argparse.Namespace, peer: Path | None, algos: list[str]) -> None:
         self.args, self.peer, self.algos = args, peer, algos
         sizes = [f"model.{k}={v}" for k, v in Q_SIZES.items()]
@@ -755,7 +860,112 @@ class QSection:
         return []
 
 
-Section = CdtSection | QSection
+class FisorSection:
+    """Item 6 of the module doc: our FISOR against the authors' JAX code at `--fisor-batch`."""
+
+    osrl = False  # its peer is not OSRL's: the header's OSRL line leaves it out
+
+    def __init__(self, args: argparse.Namespace, peer: Path | None, why: str) -> None:
+        self.args, self.peer, self.why = args, peer, why
+        self.ours = Ours("our FISOR", "fisor", list(FISOR_OVERRIDES), args.fisor_batch)
+        self.fisor = {name: Timing(args.fisor_batch) for name in FISOR_VARIANTS}
+        self.reports: dict[str, dict] = {}  # "time" -> the peer's last report
+
+    @property
+    def first(self) -> Ours:
+        return self.ours
+
+    def build(self, folder: Path) -> None:
+        self.ours.build(folder)
+
+    def run_round(self) -> None:
+        """Ours, then the authors' (both variants in one process)."""
+        data = self.ours.trainer.data
+        self.ours.run(self.args.steps, self.args.warmup)
+        if self.peer is None or self.errors():
+            return
+        report = measure_peer(self.fisor[FISOR_VARIANTS[0]], lambda: run_peer_fisor(
+            self.peer, self.fisor, self.args, data.state_dim, data.act_dim),
+            *list(self.fisor.values())[1:])
+        if report is not None:
+            self.reports["time"] = report
+
+    def finish(self) -> None:
+        drop_failed(*self.fisor.values())
+
+    def errors(self) -> list[str]:
+        return [t.error for t in self.fisor.values() if t.error][:1]
+
+    def speedup(self, variant: str, timing: Timing | None = None) -> float | None:
+        """Our samples/s (whole step, or `timing`'s) over the variant's."""
+        peer = self.fisor[variant]
+        ours = timing or self.ours.timing
+        return ours.samples_per_s / peer.samples_per_s if peer.ok else None
+
+    def peer_line(self) -> str:
+        report = self.reports.get("time")
+        if report is None:
+            return f"not measured: {self.why or (self.errors() or ['no report'])[0]}"
+        return (f"`{PEER_FISOR_VENV.relative_to(ROOT)}`: jax {report['jax']}, jaxlib "
+                f"{report['jaxlib']}, flax {report['flax']}, optax {report['optax']}, numpy "
+                f"{report['numpy']}; FISOR at {fisor_commit()} (`{FISOR_WORK.relative_to(ROOT)}`"
+                f", cloned from {fisor_source()}); device {report['device']}, "
+                f"{report['threads']} threads")
+
+    def method(self) -> list[str]:
+        args, report = self.args, self.reports.get("time", {})
+        rows = "; ".join(f"`{name}`: actor {v['rows']['actor']} rows, value networks "
+                         f"{v['rows']['critics']}, compile {v['compile_s']:.1f} s"
+                         for name, v in report.get("variants", {}).items())
+        params = f"ours {self.ours.parameters:,}" + (
+            f", the authors' {report['parameters']:,}" if report else "")
+        return [
+            f"- FISOR peer: {self.peer_line()}",
+            f"- method: {args.rounds} interleaved rounds (ours, then the authors' two variants in "
+            f"one process) of {args.steps} timed steps each after {args.warmup} untimed warmup "
+            f"steps, at batch {args.fisor_batch} on both sides; samples/s = batch x steps / "
+            "seconds of the timed steps.",
+            "- ours: whole `Trainer.train_step()` with `--set model.name=fisor` and "
+            + ", ".join(f"`{o}`" for o in FISOR_OVERRIDES)
+            + " (the authors' critics and values have none; their actor has 0.1), sampling "
+            "one-step windows from the real data included. Theirs: `FISOR.create` with the "
+            "`fisor` agent_kwargs of its configs/train_config.py (hidden 256, 3 residual blocks, "
+            "T 5, N 16), the update on random batches on the device (loading and the JIT compile "
+            f"excluded); {rows or 'no report'}. Parameters (targets included): {params}.",
+        ]
+
+    def lines(self) -> list[str]:
+        """The section's markdown: method, the table and the ratios."""
+        config = "hidden 256 x 2, actor 3 residual blocks, T 5, N 16, actor dropout 0.1"
+        rows = [timing_row(self.ours.label, self.ours.describe, self.ours.timing)]
+        rows += [timing_row(f"the authors' FISOR, `{name}`", config, timing, "excluded")
+                 for name, timing in self.fisor.items()]
+        notes = [f"- our FISOR / the authors' `{name}` samples/s, our whole step: "
+                 f"{ratio_text(self.speedup(name), per_round(self.ours.timing.rounds, t.rounds))}"
+                 f"; our step minus its sampling: {ratio_text(self.speedup_model(name))}"
+                 for name, t in self.fisor.items()]
+        return [f"### FISOR at batch {self.args.fisor_batch}", "", *self.method(), "",
+                markdown(TIMING_HEADER, rows), "", *notes, ""]
+
+    def speedup_model(self, variant: str) -> float | None:
+        peer, ours = self.fisor[variant], self.ours.timing
+        return ours.samples_per_s_without_sampling / peer.samples_per_s if peer.ok else None
+
+    def targets(self) -> list[list[str]]:
+        variant = FISOR_VARIANTS[0]
+        whole, model = self.speedup(variant), self.speedup_model(variant)
+        measured = ("not measured" if whole is None
+                    else f"{whole:.2f}x (our step minus sampling: {model:.2f}x)")
+        return [[f"our FISOR samples/s vs the authors' `{variant}` update (batch "
+                 f"{self.args.fisor_batch}; ours with sampling, theirs on device-resident "
+                 "random batches)", measured, f">= {MIN_SPEEDUP_VS_FISOR}x",
+                 verdict(None if whole is None else whole >= MIN_SPEEDUP_VS_FISOR)]]
+
+    def appendix(self) -> list[str]:
+        return []
+
+
+Section = CdtSection | QSection | FisorSection
 
 
 # --- main -------------------------------------------------------------------------------------
@@ -792,27 +1002,34 @@ def parse_args() -> argparse.Namespace:
                         "(default: all)")
     parser.add_argument("--q-batch", type=int, default=PAPER_BATCH,
                         help="batch of the BCQ-L and CPQ comparisons, both sides")
+    parser.add_argument("--fisor-batch", type=int, default=PAPER_BATCH,
+                        help="batch of the FISOR comparison, both sides")
     return parser.parse_args()
 
 
-def prepare_peer(args: argparse.Namespace) -> tuple[Path | None, str]:
-    """(the peer venv's python, "") or (None, why it is not measured)."""
+def prepare_peer(args: argparse.Namespace, name: str = "OSRL",
+                 ensure: Callable[[], tuple[Path | None, str]] = ensure_peer_venv
+                 ) -> tuple[Path | None, str]:
+    """(the peer venv's python, "") or (None, why it is not measured); `ensure` builds it."""
     if args.skip_peer:
         return None, "skipped (--skip-peer)"
-    python, why = ensure_peer_venv()
+    python, why = ensure()
     if python is None:
-        print(f"OSRL peer venv unavailable: {why}", file=sys.stderr)
+        print(f"{name} peer venv unavailable: {why}", file=sys.stderr)
         return None, f"not measured: {why}"
     return python, ""
 
 
 def make_sections(args: argparse.Namespace, peer: Path | None) -> list[Section]:
+    """The sections asked for; FISOR's prepares its own peer."""
     sections: list[Section] = []
     if "cdt" in args.sections:
         sections.append(CdtSection(args, peer))
     algos = [name for name in args.sections if name in Q_MODELS]
     if algos:
         sections.append(QSection(args, peer, algos))
+    if "fisor" in args.sections:
+        sections.append(FisorSection(args, *prepare_peer(args, "FISOR", ensure_fisor_peer)))
     return sections
 
 
@@ -824,8 +1041,9 @@ def header(args: argparse.Namespace, sections: list[Section], loads: tuple[str, 
 
     first = sections[0].first.trainer
     data, device = first.data, first.device
-    reports = [r for s in sections for r in s.reports.values()]
-    errors = [e for s in sections for e in s.errors()]
+    osrl = [s for s in sections if s.osrl]
+    reports = [r for s in osrl for r in s.reports.values()]
+    errors = [e for s in osrl for e in s.errors()]
     note = peer_why or (peer_note(reports) if reports
                         else f"not measured: {errors[0] if errors else 'no report'}")
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -834,7 +1052,7 @@ def header(args: argparse.Namespace, sections: list[Section], loads: tuple[str, 
         "",
         f"- machine: nproc {cpus} ({os.cpu_count()} online), {cpu_model()}; Python "
         f"{platform.python_version()}, torch {torch.__version__}, numpy {np.__version__}; "
-        f"torch threads {torch.get_num_threads()} (ours) and {args.threads} (OSRL peer); "
+        f"torch threads {torch.get_num_threads()} (ours) and {args.threads} (peers); "
         f"device {device}",
         f"- load before: `{loads[0]}`",
         f"- load after: `{loads[1]}`",
@@ -842,7 +1060,7 @@ def header(args: argparse.Namespace, sections: list[Section], loads: tuple[str, 
         f"({sum(t.train.n_steps for t in data.tasks)} train steps; state dim padded to "
         f"{data.state_dim}, act dim {data.act_dim}); {data_note} under "
         f"`{WORK.relative_to(ROOT)}/`",
-        f"- OSRL peer: {note}",
+        *([f"- OSRL peer: {note}"] if osrl else []),
         f"- sections: {', '.join(args.sections)}",
         "",
     ]
@@ -857,7 +1075,8 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    peer, peer_why = prepare_peer(args)
+    wants_osrl = any(name != "fisor" for name in args.sections)
+    peer, peer_why = prepare_peer(args) if wants_osrl else (None, "")
     sections = make_sections(args, peer)
     for section in sections:
         section.build(WORK / "runs")

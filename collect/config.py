@@ -15,7 +15,7 @@ torch or NumPy: a study reads it to plan.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,7 @@ BACKENDS = ("local", "ray")
 # released files went through (collect/sweep.py's ReleaseFilter).
 FILTERS = ("grid", "dsrl-release")
 TASK_CAP = "task"  # `--cost-max task`: the task's cap in TASK_COST_CAPS
+NONE = "none"  # `--cost-max none`, `--plateau none`: the setting off
 
 
 def _task_cost_caps() -> dict[tuple[str, str], float]:
@@ -120,17 +121,25 @@ class CollectSettings:
     lagrangian: str = LAGRANGIANS[0]
     cost_measure: str = COST_MEASURES[0]
     learning_rate: float = DEFAULT_LEARNING_RATE
-    log_std_init: float = 0.0
+    log_std_init: float = -0.5  # FSRL's and DSRL's value (docs/collector.md, "The recipe")
     cost_window: int | None = None  # None: one episode per env
     lambda_max: float | None = None  # None: no bound
     std_anneal: tuple[float, float] | None = None  # None: a learned std
     grid_filter: bool = True
     uniform_grid: bool = False
-    filter: str = FILTERS[0]
-    cost_max: float | str | None = None  # None: no cap; TASK_CAP: the task's (TASK_COST_CAPS)
-    plateau: float | None = None  # None: the warm-up alone cuts each run's start
+    filter: str | None = None  # None: `chosen_filter`, the default for the grid options
+    cost_max: float | str | None = TASK_CAP  # None: no cap; TASK_CAP: the task's, if it has one
+    plateau: float | None = 0.8  # None: the warm-up alone cuts each run's start
     jobs: int | None = None  # None: one per core, at most one per run
     backend: str = BACKENDS[0]
+
+    @property
+    def chosen_filter(self) -> str:
+        """`filter`, or where not given: `dsrl-release`, or `grid` when a grid filter option is
+        off its default (`--no-grid-filter`, `--uniform-grid`: they belong to the grid filter)."""
+        if self.filter is not None:
+            return self.filter
+        return "grid" if (not self.grid_filter or self.uniform_grid) else "dsrl-release"
 
     def seed_list(self) -> list[int]:
         """The seeds of each threshold: seed, seed + 1, ..."""
@@ -213,14 +222,14 @@ class CollectSettings:
     def recipe_checks(self) -> list[Check]:
         """The checks of the options that choose the merged dataset's episodes."""
         cap = self.cost_max
-        release = self.filter == "dsrl-release"
+        release = self.chosen_filter == "dsrl-release"
         return [
             (_cap_ok(cap), "cost_max", f"--cost-max {cap!r}; expected a finite number >= 0 "
              f"or {TASK_CAP} (the task's cap)"),
             (self.plateau is None or (math.isfinite(self.plateau) and 0 < self.plateau <= 1),
              "plateau", f"--plateau {self.plateau}; expected a share of the final return in "
              f"(0, 1]"),
-            (self.filter in FILTERS, "filter",
+            (self.chosen_filter in FILTERS, "filter",
              f"--filter {self.filter!r}; expected one of {', '.join(FILTERS)}"),
             (not release or (self.grid_filter and not self.uniform_grid), "filter",
              "--filter dsrl-release with --no-grid-filter or --uniform-grid; those two are the "
@@ -236,6 +245,10 @@ def _cap_ok(cap: float | str | None) -> bool:
 
 
 DEFAULTS = CollectSettings()
+# The values a study piece's hash compares each setting with (`recorded_settings`): the defaults
+# before the recipe of 2026-12-24 changed four of them, so that pieces made before keep their
+# hash. The command line (`command_args`) is written against DEFAULTS.
+HASH_BASELINE = replace(DEFAULTS, log_std_init=0.0, filter="grid", cost_max=None, plateau=None)
 
 
 @dataclass(frozen=True)
@@ -256,15 +269,12 @@ class CollectConfig:
                  f"--robot {self.robot!r}; expected one of {', '.join(ROBOTS)}"),
                 (self.task in TASKS, "task",
                  f"--task {self.task!r}; expected one of {', '.join(TASKS)}"),
-                *self.settings.checks(),
-                (self.settings.cost_max != TASK_CAP or self.cost_cap() is not None, "cost_max",
-                 f"--cost-max {TASK_CAP}: {self.robot} {self.task} has no per-task cap (no "
-                 f"DSRL file nor a row of the paper's Table 4); give the cap as a number, "
-                 f"--cost-max C")]
+                *self.settings.checks()]
 
     def cost_cap(self) -> float | None:
         """The cap on episodic cost `--cost-max` asks for: its number, the task's
-        (TASK_COST_CAPS) for `task` (None where the task has none), or None."""
+        (TASK_COST_CAPS) for `task` (None, no cap, where the task has none: Drone and Ant
+        Reach and Gather), or None."""
         cap = self.settings.cost_max
         if cap == TASK_CAP:
             return TASK_COST_CAPS.get((self.robot, self.task))
@@ -294,23 +304,30 @@ def recorded_settings(config: CollectConfig) -> dict[str, Any]:
         value = getattr(settings, f.name)
         if f.name == "thresholds":
             value = settings.limits(config.task)
+        if f.name == "filter":
+            value = settings.chosen_filter
         if f.name in ALWAYS_RECORDED or (f.name not in HOW_IT_RUNS
-                                         and value != getattr(DEFAULTS, f.name)):
+                                         and value != getattr(HASH_BASELINE, f.name)):
             recorded[f.name] = value
     return recorded
 
 
 def command_args(config: CollectConfig, where_written: bool = True) -> list[str]:
-    """The `geodt collect` arguments that make `config`: its recorded settings (a flag only
-    when it is off its default; `cost_measure` always, as study commands have written it since
-    the option existed), then how it runs (when not the default) and, with `where_written`,
-    where it is written (`--out`, `--manifest`)."""
+    """The `geodt collect` arguments that make `config`: the settings that define its data,
+    each where it is off its default or always recorded (a flag only when off its default;
+    `cost_measure` always, as study commands have written it since the option existed), then
+    how it runs (when not the default) and, with `where_written`, where it is written (`--out`,
+    `--manifest`)."""
     settings = config.settings
     recorded = recorded_settings(config)
-    shown = {name: recorded[name] if name in recorded else getattr(settings, name) for name in
+    defining = {**recorded, **{f.name: getattr(settings, f.name) for f in fields(settings)
+                               if f.name not in HOW_IT_RUNS and f.name != "filter"
+                               and getattr(settings, f.name) != getattr(DEFAULTS, f.name)},
+                "filter": settings.chosen_filter}
+    shown = {name: defining[name] if name in defining else getattr(settings, name) for name in
              ("robot", "task", *(f.name for f in fields(settings)))
-             if (name in recorded or name in ALWAYS_SHOWN)
-             and not _flag_at_default(name, recorded.get(name))}
+             if (name in defining or name in ALWAYS_SHOWN)
+             and not _at_default(name, defining.get(name), settings)}
     running = {name: getattr(settings, name) for name in HOW_IT_RUNS
                if getattr(settings, name) != getattr(DEFAULTS, name)}
     where = {"out": config.folder(), "manifest": config.manifest} if where_written else {}
@@ -318,14 +335,22 @@ def command_args(config: CollectConfig, where_written: bool = True) -> list[str]
             for a in option_args(name, value)]
 
 
-def _flag_at_default(name: str, value: Any) -> bool:
-    return isinstance(value, bool) and value == getattr(DEFAULTS, name)
+def _at_default(name: str, value: Any, settings: CollectSettings) -> bool:
+    """A flag at its default, or a recorded setting whose value is the default (recorded only
+    because it differs from HASH_BASELINE): neither needs writing."""
+    if name in ("robot", "task") or name in ALWAYS_RECORDED or name in ALWAYS_SHOWN:
+        return isinstance(value, bool) and value == getattr(DEFAULTS, name)
+    if name == "filter":  # written where it is not what the grid options alone give
+        return value == replace(settings, filter=None).chosen_filter
+    return value == getattr(DEFAULTS, name)
 
 
 def option_args(name: str, value: Any) -> list[str]:
     """One option as `geodt collect` reads it: `--name VALUE`, a flag for a bool (`--no-name`
     when false), a list comma-separated, a START:END pair colon-separated."""
     option = "--" + name.replace("_", "-")
+    if value is None:  # an optional setting off (at a default that sets it): `--name none`
+        return [option, NONE]
     if isinstance(value, bool):
         return [option] if value else ["--no-" + option[2:]]
     if isinstance(value, list):

@@ -270,7 +270,7 @@ class SweepSpec:
     def from_config(cls, config: CollectConfig) -> SweepSpec:
         """The sweep one `geodt collect` invocation asks for."""
         s = config.settings
-        release = s.filter == "dsrl-release"
+        release = s.chosen_filter == "dsrl-release"
         return cls(
             robot=config.robot, task=config.task, out=config.folder(), thresholds=s.thresholds,
             schedule=s.schedule, seeds=s.seed_list(), steps=s.steps, n_envs=s.envs,

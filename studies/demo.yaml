@@ -16,6 +16,13 @@ datasets:
       steps: 24000
       envs: 4
       jobs: 2
+      # 24k steps are too few for a converged policy to cut at (a plateau) or a cap to choose
+      # from: the demo keeps every episode after the warm-up, through the grid filter, with
+      # SB3's initial std (the collector's defaults before the recipe of docs/collector.md)
+      log_std_init: 0.0
+      filter: grid
+      cost_max: null
+      plateau: null
 
 defaults:                          # every run: Table 5's structure at a small width
   - model.embed_dim=64

@@ -91,7 +91,8 @@ def test_recording_is_lossless_and_valid(tmp_path: Path) -> None:
 def _collect_args(out: Path, steps: int) -> list[str]:
     return ["collect", "--robot", "ball", "--task", "run", "--thresholds", "5", "--steps",
             str(steps), "--envs", "2", "--n-steps", "128", "--out", str(out), "--manifest",
-            str(out / "m.yaml"), "--no-grid-filter", "--warmup", "0"]
+            str(out / "m.yaml"), "--no-grid-filter", "--warmup", "0", "--plateau", "none",
+            "--cost-max", "none"]  # every episode kept
 
 
 def _collected_hash(out: Path, env: dict[str, str]) -> str:
@@ -407,7 +408,7 @@ def test_a_resume_with_other_settings_is_refused(tmp_path: Path, monkeypatch) ->
     out = tmp_path / "sweep"
     args = _collect_args(out, 1024)
     sweep = SweepSpec(robot="ball", task="run", out=out, thresholds=[5.0], steps=1024, n_envs=2,
-                      ppo=PPOSettings(n_steps=128))
+                      ppo=PPOSettings(n_steps=128, log_std_init=-0.5))  # the command's default
     [job] = plan_jobs(sweep)
     _interrupted_run(job, monkeypatch)
     config = Path(job.run_dir) / "config.json"
@@ -519,11 +520,11 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
 
     monkeypatch.setattr(collect_sweep, "run_sweep", capture)
     for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1", "--cost-window", "32",
-                       "--lambda-max", "2.5"], ["--std-anneal", "0.5:0.1"]):
+                       "--lambda-max", "2.5"], ["--std-anneal", "0.5:0.1", "--log-std-init", "0"]):
         CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
     assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window, s.ppo.lambda_max,
              s.ppo.std_anneal) for s in seen] == [
-        (5e-4, 0.0, None, None, None), (2e-4, -1.0, 32, 2.5, None),
+        (5e-4, -0.5, None, None, None), (2e-4, -1.0, 32, 2.5, None),
         (5e-4, 0.0, None, None, (0.5, 0.1))]
     job = tiny_job(tmp_path, "lr")
     settings = replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0, cost_window=32,
@@ -621,6 +622,10 @@ def test_the_config_checks_a_sweep_spec_as_the_command_line_does() -> None:
         thresholds=[5.0], seed=3, seeds=2, envs=2, n_steps=64, cost_window=8, lambda_max=2.0,
         grid_filter=True, uniform_grid=True, jobs=1), out=Path("o"), manifest=Path("m.yaml"))
     spec = SweepSpec.from_config(config)
+    # the spec holds what the defaults resolve to: the grid filter for --uniform-grid, BallRun's
+    # cap for `task`; its options are those, written out
+    assert (spec.cost_max, spec.release_filter) == (80.0, None)
+    config = replace(config, settings=replace(config.settings, filter="grid", cost_max=80.0))
     assert spec.seeds == [3, 4] and spec.grid_filter == GridFilter(split_at_kappa=False)
     assert (spec.ppo.n_steps, spec.ppo.cost_window, spec.ppo.lambda_max) == (64, 8, 2.0)
     assert spec.options() == config

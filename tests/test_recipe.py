@@ -96,15 +96,23 @@ def test_the_task_cap_of_each_car_and_ball_task(tmp_path: Path, robot: str, task
     assert SweepSpec.from_config(config).cost_max == TASK_CAPS[(robot, task)]
 
 
-def test_the_task_cap_is_refused_where_there_is_none(tmp_path: Path) -> None:
+def test_the_task_cap_is_none_where_the_task_has_none(tmp_path: Path) -> None:
+    """Drone and Ant Reach and Gather have neither a DSRL file nor a Table 4 row: `task` (the
+    default) caps nothing there."""
+    for robot, task in (("drone", "reach"), ("ant", "gather")):
+        config = CollectConfig(robot, task, CollectSettings(cost_max="task"), tmp_path)
+        config.check()
+        assert config.cost_cap() is None and SweepSpec.from_config(config).cost_max is None
+
+
+def test_bad_recipe_options_are_refused(tmp_path: Path) -> None:
     """Refused before any run starts (the tiny runs' settings and a manifest of the test's own,
     so that a refusal that let one through would touch nothing shipped)."""
     where = ["--out", tmp_path / "s", "--manifest", tmp_path / "m.yaml"]
-    cli_error(["collect", *TINY[4:], "--robot", "drone", "--task", "reach", "--cost-max", "task",
-               *where], "--cost-max task: drone reach has no per-task cap",
-              "give the cap as a number")
     cli_error(["collect", *TINY, "--cost-max", "lots", *where],
-              "--cost-max: 'lots'; expected a number or task")
+              "--cost-max: 'lots'; expected a number, task or none")
+    cli_error(["collect", *TINY, "--plateau", "most", *where],
+              "--plateau: 'most'; expected a number or none")
     cli_error(["collect", *TINY, "--plateau", "0", *where], "--plateau 0.0", "(0, 1]")
     cli_error(["collect", *TINY, "--uniform-grid", "--filter", "dsrl-release", *where],
               "--filter dsrl-release with --no-grid-filter or --uniform-grid")

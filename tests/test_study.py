@@ -356,17 +356,18 @@ def test_the_cost_measure_reaches_the_collector(tmp_path: Path) -> None:
     assert rate.args[rate.args.index("--cost-measure") + 1] == "rate"
 
 
-# The hashes of the shipped studies' collect pieces as they were before a study could set every
-# `geodt collect` option: data collected with them must stay done.
+# The hashes of the shipped studies' collect pieces: the demo's as they were before a study could
+# set every `geodt collect` option (data collected with them must stay done; the demo pins the
+# settings the recipe of 2026-12-24 changed), the paper's as the recipe's defaults make them.
 SHIPPED_COLLECT_HASHES = {
     ("demo", "collect car-run"):
         "8a6722d0b3cef62ada6ef68f513974a0d4164f216852ad2e5275202ff3a239af",
     ("demo", "collect car-circle"):
         "5ed8d497af87aaa0fdd6e72c356adf918606f290b6824e779e12c6c69c4cc60b",
     ("paper", "collect car-reach"):
-        "722b58507d0e036f5735e957c2709ea049d88bf7ea951aae6d95554785b523cb",
+        "af41ad61a4020ae15062d1bc7dfde01ae4aba5a5cdd83ca92dca2f3f690ef805",
     ("paper", "collect ball-gather"):
-        "ef256d9e7724f21c6c7063072cf100948ed12a490081c6b0f8299deec1f550b5",
+        "0f7897a88df05fe34cd42984b59bb23d38dae3ba74d4f1ff7ce97df42f7b2be7",
 }
 
 
@@ -375,16 +376,18 @@ def test_the_shipped_collect_pieces_keep_their_hashes(tmp_path: Path) -> None:
         assert shipped_plan(name, tmp_path).piece(piece_id).hash == expected, piece_id
 
 
-# Every collect setting at a value other than its default (std_anneal apart: it needs the
-# default log_std_init), the thresholds two that `:g` writes alike.
+# Every collect setting at a value other than its hash baseline (collect/config.py's
+# HASH_BASELINE: the defaults before the recipe; std_anneal apart: it needs log_std_init 0), the
+# thresholds two that `:g` writes alike.
 EVERY_SETTING = [
     {"thresholds": [2.5, 10.0000001, 10.0000002], "schedule": "5:100", "steps": 700, "seed": 3,
      "seeds": 2, "envs": 3, "n_steps": 64, "warmup": 0.1, "lagrangian": "gradient",
      "cost_measure": "crash", "learning_rate": 0.0002, "log_std_init": -0.5, "cost_window": 32,
      "lambda_max": 2.5, "grid_filter": False, "uniform_grid": True, "jobs": 2,
      "backend": "ray", "cost_max": 40.5, "plateau": 0.5},
-    {"std_anneal": [0.5, 0.1], "filter": "dsrl-release", "cost_max": "task"},
-    {"std_anneal": "0.5:0.1", "grid_filter": True},
+    {"std_anneal": [0.5, 0.1], "log_std_init": 0.0, "filter": "dsrl-release",
+     "cost_max": "task"},
+    {"std_anneal": "0.5:0.1", "log_std_init": 0.0, "grid_filter": True, "filter": "grid"},
 ]
 
 
@@ -398,7 +401,7 @@ def test_every_collect_option_can_be_set_in_a_study(tmp_path: Path, monkeypatch)
     import typer.main
 
     import geodt.collect.sweep as collect_sweep
-    from geodt.collect.config import HOW_IT_RUNS, CollectConfig, CollectSettings
+    from geodt.collect.config import HASH_BASELINE, HOW_IT_RUNS, CollectConfig, CollectSettings
     from geodt.collect.sweep import SweepSpec
 
     command = typer.main.get_command(app).get_command(None, "collect")
@@ -421,7 +424,8 @@ def test_every_collect_option_can_be_set_in_a_study(tmp_path: Path, monkeypatch)
             "manifest": str(tmp_path / "ball.yaml"), "collect": changed}})
         piece = plan_of(study).piece("collect ball-run")
         family = parse_study(yaml.safe_load(study.read_text()), study).families[0]
-        hashed = {k for k in changed if k not in HOW_IT_RUNS and k != "grid_filter"}
+        hashed = {k for k in changed if k not in HOW_IT_RUNS and k != "grid_filter"
+                  and changed[k] != getattr(HASH_BASELINE, k)}
         assert hashed <= set(piece.config) and piece.hash != default.hash
         assert not set(HOW_IT_RUNS) & set(piece.config)
         out = tmp_path / "data" / "collect" / "ball-run"
