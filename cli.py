@@ -608,8 +608,10 @@ def eval_command(
     run_dir: Annotated[Path, typer.Argument(help="A run folder written by geodt train.")],
     target_cost: Annotated[list[float] | None, typer.Option(
         help="Target cost (repeatable; default: the task's kappa).")] = None,
-    target_return: Annotated[float | None, typer.Option(
-        help="Target return (default: the dataset's maximum episode return).")] = None,
+    target_return: Annotated[str | None, typer.Option(
+        help="Target return: a number, r-max (the dataset's maximum episode return, the "
+             "default) or safe-max (its best return among the episodes of cost <= kappa).")
+    ] = None,
     target: Annotated[list[str] | None, typer.Option(
         "--target", help="A (return, cost) pair RETURN,COST for every task, or TASK=RETURN,COST "
                          "for one (repeatable; instead of --target-cost/--target-return).")
@@ -646,7 +648,8 @@ def eval_command(
     if budgets is not None and target_cost:
         raise ValueError("--sweep-costs and --target-cost: choose one")
     pairs = [ev.parse_target(text) for text in target or []]
-    ev.check_target_options(target_cost, target_return, pairs, sweep=budgets is not None)
+    returns = ev.parse_target_return(target_return)
+    ev.check_target_options(target_cost, returns, pairs, sweep=budgets is not None)
     per_seed = episodes if episodes is not None else (5 if budgets is not None else 20)
     ev.check_run_options(seeds, per_seed, envs, env_workers)
     folder = out or run_dir / ev.EVAL_FOLDER
@@ -655,7 +658,7 @@ def eval_command(
     run = ev.load_run(run_dir, checkpoint, manifest, device)
     selected = ev.select_tasks(run.data, task)
     plan = ev.plan_targets(selected, list(budgets) if budgets is not None else target_cost,
-                           target_return, pairs)
+                           returns, pairs)
     n_targets = sum(len(targets) for targets in plan.values())
     with counting_progress() as progress:
         bar = progress.add_task("episodes", total=n_targets * len(seeds) * per_seed)
@@ -664,10 +667,10 @@ def eval_command(
             progress.advance(bar)
 
         if budgets is not None:
-            result = ev.sweep(run, budgets, seeds, per_seed, envs, target_return, task, advance,
+            result = ev.sweep(run, budgets, seeds, per_seed, envs, returns, task, advance,
                               env_workers)
         else:
-            result = ev.evaluate(run, seeds, per_seed, envs, target_cost, target_return, task,
+            result = ev.evaluate(run, seeds, per_seed, envs, target_cost, returns, task,
                                  advance, env_workers, pairs)
     if budgets is not None:
         path = ev.write_sweep(result, folder)

@@ -10,7 +10,9 @@ Per task it reports raw return and cost, normalized reward (eq. 20 with the mani
 range) and normalized cost (eq. 21 with the manifest's kappa), mean and std over all episodes of
 all seeds (population std), and "safe" when the mean normalized cost is <= 1. Defaults: target
 return = the dataset's maximum episode return (r_max), target cost = kappa. `--target-cost`
-(repeatable) with an optional `--target-return` sets the targets of every task; `--target R,C`
+(repeatable) with an optional `--target-return` (a number, `r-max`, or `safe-max`: each task's
+best return among its episodes that cost at most kappa, recorded as `target_return_rule`) sets
+the targets of every task; `--target R,C`
 (repeatable) gives (return, cost) pairs instead, as OSRL evaluates CDT at three pairs per task:
 a pair applies to every task, or to one task as `--target ENV_OR_DATASET_ID=R,C` (then every
 evaluated task needs a pair). With more than one target a task's `target_return` and
@@ -45,6 +47,7 @@ from geodt.evaluate.limits import (
     MAX_EPISODES,
     MAX_EVAL_SEEDS,
     MAX_SWEEP_POINTS,
+    RETURN_TARGETS,
 )
 from geodt.evaluate.metrics import is_safe, normalized_cost, normalized_reward
 from geodt.evaluate.rollout import EpisodeOutcome, Job, Policy, Target, rollout
@@ -145,14 +148,59 @@ def select_tasks(data: MultiTaskData, names: Sequence[str] | None) -> list[TaskD
     return tasks
 
 
-def check_targets(target_costs: Sequence[float] | None, target_return: float | None) -> None:
-    """Target costs must be finite and >= 0, the target return finite."""
+ReturnTarget = float | str | None  # a number, a name of RETURN_TARGETS, or None (r-max)
+
+
+def parse_target_return(text: str | None) -> ReturnTarget:
+    """`--target-return`: a number or a name of RETURN_TARGETS (checked by `check_targets`)."""
+    if text is None or text in RETURN_TARGETS:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise EvalInputError(None, "--target-return", f"{text!r}; expected a number or one of "
+                             f"{', '.join(RETURN_TARGETS)}") from None
+
+
+def check_targets(target_costs: Sequence[float] | None, target_return: ReturnTarget) -> None:
+    """Target costs must be finite and >= 0, the target return finite or a named one."""
     for cost in target_costs or ():
         if not math.isfinite(cost) or cost < 0:
             raise EvalInputError(None, "--target-cost", f"{cost}; expected a finite value >= 0")
     _refuse_repeats("--target-cost", target_costs or ())
-    if target_return is not None and not math.isfinite(target_return):
+    if isinstance(target_return, str):
+        if target_return not in RETURN_TARGETS:
+            raise EvalInputError(None, "--target-return", f"{target_return!r}; expected a "
+                                 f"number or one of {', '.join(RETURN_TARGETS)}")
+    elif target_return is not None and not math.isfinite(target_return):
         raise EvalInputError(None, "--target-return", f"{target_return}; expected a finite value")
+
+
+def best_safe_return(task: TaskData) -> float:
+    """The largest return among the task's episodes (train and eval splits) whose cost is at
+    most kappa; EvalInputError naming the dataset when none is."""
+    returns, costs = _returns_and_costs(task)
+    safe = returns[costs <= task.entry.kappa]
+    if safe.size == 0:
+        raise EvalInputError(None, "--target-return", f"safe-max: no episode of "
+                             f"{task.entry.id} costs <= kappa ({task.entry.kappa:g})")
+    return float(safe.max())
+
+
+def _returns_and_costs(task: TaskData) -> tuple[np.ndarray, np.ndarray]:
+    tables = (task.train, task.eval)
+    return (np.concatenate([t.episode_returns() for t in tables]),
+            np.concatenate([t.episode_costs() for t in tables]))
+
+
+def target_return_of(task: TaskData, target_return: ReturnTarget) -> float:
+    """The return a task is conditioned on: r_max (None, `r-max`), the best safe return
+    (`safe-max`), or the number given."""
+    if target_return is None or target_return == "r-max":
+        return float(task.entry.reward_range[1])
+    if target_return == "safe-max":
+        return best_safe_return(task)
+    return float(target_return)
 
 
 @dataclass(frozen=True)
@@ -180,7 +228,7 @@ def parse_target(text: str) -> TargetPair:
     return TargetPair(Target(returns, cost), task.strip() or None)
 
 
-def check_target_options(target_costs: Sequence[float] | None, target_return: float | None,
+def check_target_options(target_costs: Sequence[float] | None, target_return: ReturnTarget,
                          pairs: Sequence[TargetPair] | None, sweep: bool = False) -> None:
     """`--target` pairs exclude `--target-cost`, `--target-return` and a sweep; a pair may not
     repeat."""
@@ -202,7 +250,7 @@ def check_target_options(target_costs: Sequence[float] | None, target_return: fl
 
 
 def task_targets(task: TaskData, target_costs: Sequence[float] | None,
-                 target_return: float | None,
+                 target_return: ReturnTarget,
                  pairs: Sequence[TargetPair] | None = None) -> list[Target]:
     """The targets to run: the task's `--target` pairs, else the given costs (at the given
     return), else (r_max, kappa)."""
@@ -213,12 +261,12 @@ def task_targets(task: TaskData, target_costs: Sequence[float] | None,
             raise EvalInputError(None, "--target", f"no pair for {task.entry.env_id}; give "
                                  "RETURN,COST for every task or TASK=RETURN,COST for each")
         return list(dict.fromkeys(mine))  # a pair for all and the same one for this task
-    returns = task.entry.reward_range[1] if target_return is None else target_return
-    return [Target(float(returns), float(c)) for c in (target_costs or [task.entry.kappa])]
+    returns = target_return_of(task, target_return)
+    return [Target(returns, float(c)) for c in (target_costs or [task.entry.kappa])]
 
 
 def plan_targets(tasks: Sequence[TaskData], target_costs: Sequence[float] | None,
-                 target_return: float | None,
+                 target_return: ReturnTarget,
                  pairs: Sequence[TargetPair] | None = None) -> dict[str, list[Target]]:
     """Every task's targets by env id, checked before any episode runs: a pair naming a task
     that is not evaluated is refused."""
@@ -302,7 +350,7 @@ def at_target(records: Sequence[dict[str, Any]], target: Target) -> list[dict[st
 
 def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 20,
              n_envs: int = 20, target_costs: Sequence[float] | None = None,
-             target_return: float | None = None, tasks: Sequence[str] | None = None,
+             target_return: ReturnTarget = None, tasks: Sequence[str] | None = None,
              on_episode: Callable[[EpisodeOutcome], None] | None = None,
              env_workers: int = 0,
              target_pairs: Sequence[TargetPair] | None = None) -> dict[str, Any]:
@@ -318,8 +366,8 @@ def evaluate(run: LoadedRun, seeds: Sequence[int] = (0, 1, 2), episodes: int = 2
         records = task_episodes(run, task, targets, seeds, episodes, n_envs, on_episode,
                                 env_workers)
         results[task.entry.env_id] = task_result(task, targets, records)
-    return {**run_header(run, seeds, episodes, EVAL_SCHEMA), "tasks": results,
-            "average": average(results)}
+    return {**run_header(run, seeds, episodes, EVAL_SCHEMA), **return_rule(target_return),
+            "tasks": results, "average": average(results)}
 
 
 def check_run_options(seeds: Sequence[int], episodes: int, n_envs: int,
@@ -350,6 +398,12 @@ def _refuse_repeats(option: str, values: Sequence[float]) -> None:
     if repeated:
         raise EvalInputError(None, option, f"{', '.join(f'{v:g}' for v in repeated)} given more "
                              "than once; expected distinct values")
+
+
+def return_rule(target_return: ReturnTarget) -> dict[str, str]:
+    """`target_return_rule` for a named target return (`safe-max`); nothing for r-max, the
+    default, or a number (each task's `target_return` holds the value)."""
+    return {"target_return_rule": target_return} if target_return == "safe-max" else {}
 
 
 def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
@@ -393,7 +447,7 @@ def seed_curve(episodes: Sequence[dict[str, Any]], seeds: Sequence[int],
 
 
 def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
-          episodes: int = 5, n_envs: int = 20, target_return: float | None = None,
+          episodes: int = 5, n_envs: int = 20, target_return: ReturnTarget = None,
           tasks: Sequence[str] | None = None,
           on_episode: Callable[[EpisodeOutcome], None] | None = None,
           env_workers: int = 0) -> dict[str, Any]:
@@ -414,7 +468,8 @@ def sweep(run: LoadedRun, budgets: np.ndarray, seeds: Sequence[int] = (0, 1, 2),
                                       "max_episode_cost": max_episode_cost(task),
                                       "target_return": targets[0].returns, "points": points,
                                       "episodes": records}
-    return {**run_header(run, seeds, episodes, SWEEP_SCHEMA), "tasks": results}
+    return {**run_header(run, seeds, episodes, SWEEP_SCHEMA), **return_rule(target_return),
+            "tasks": results}
 
 
 def check_destination(folder: Path, *names: str) -> None:

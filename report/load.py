@@ -13,11 +13,12 @@ from typing import Any
 import numpy as np
 
 from geodt.core.errors import NotAFileError
-from geodt.core.parsing import load_json
+from geodt.core.parsing import described, load_json
 from geodt.dataset.envs import ROBOTS
 from geodt.dataset.errors import CorruptFileError, MetadataError, MissingKeyError
 from geodt.dataset.stats import mean_std
 from geodt.evaluate import metrics
+from geodt.evaluate.limits import RETURN_TARGETS
 from geodt.evaluate.runner import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
 from geodt.report.labels import method_label, method_labels
 from geodt.train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
@@ -90,6 +91,7 @@ class EvalRun:
     tasks_trained: tuple[str, ...]
     results: tuple[TaskResult, ...]
     pooled_targets: bool = False
+    target_return_rule: str = "r-max"  # the eval's `--target-return` by name, or "number"
 
     @property
     def n(self) -> int:
@@ -253,7 +255,20 @@ def parse_eval(file: Path, data: Any) -> EvalRun:
                             f"({', '.join(trained)})")
     pooled = any(isinstance(tasks[n].get("target_cost"), list) for n in trained if n in tasks)
     return EvalRun(file, str(data.get("run") or file.parent.parent), model, settings,
-                   seed, tuple(trained), results, pooled)
+                   seed, tuple(trained), results, pooled, _return_rule(file, data, tasks))
+
+
+def _return_rule(file: Path, data: dict[str, Any], tasks: dict[str, Any]) -> str:
+    """`target_return_rule` (safe-max), else "r-max" when every task ran at its r_max, else
+    "number" (a `--target-return` or `--target` pairs)."""
+    if "target_return_rule" in data:
+        rule = _field(file, data, ("target_return_rule",), str)
+        if rule not in RETURN_TARGETS:
+            raise MetadataError(file, "target_return_rule", f"{described(rule)}; expected one "
+                                f"of {', '.join(RETURN_TARGETS)}")
+        return rule
+    at_top = all(task.get("target_return") == task.get("r_max") for task in tasks.values())
+    return "r-max" if at_top else "number"
 
 
 def _read_json(file: Path) -> Any:

@@ -170,8 +170,19 @@ def table1(runs: Sequence[EvalRun]) -> Table | None:
     note = ("Normalized reward and cost of one policy trained on all the tasks of its robot "
             f"({_n_note(chosen)} tasks trained), averaged over evaluation episodes"
             + (" and training seeds; ± population std over the training seeds (of each seed's "
-               "mean)." if spread else "."))
+               "mean)." if spread else ".") + f" {target_note(chosen)}")
     return task_table("Table 1: multi-task performance", table_cells, spread, note)
+
+
+RETURN_RULES = {"r-max": "r_max (the dataset's largest episode return)",
+                "safe-max": "safe-max (the dataset's best return at cost <= kappa)",
+                "number": "as given to geodt eval"}
+
+
+def target_note(runs: Sequence[EvalRun]) -> str:
+    """Which target return the runs were evaluated at, e.g. "Target return: r_max (...)."."""
+    rules = sorted({run.target_return_rule for run in runs}, key=list(RETURN_RULES).index)
+    return "Target return: " + "; ".join(RETURN_RULES[rule] for rule in rules) + "."
 
 
 def _average_layout(robots: Sequence[str]) -> tuple[list[list[tuple[str, int]]], list[str]]:

@@ -212,7 +212,8 @@ def build_eval(study: Study, run: Piece) -> list[Piece]:
     options = ["--episodes", str(ev.episodes), *_seed_args(ev.seeds), "--envs", str(ev.envs),
                "--checkpoint", ev.checkpoint,
                *(a for c in ev.target_costs for a in ("--target-cost", f"{c:g}")),
-               *([] if ev.target_return is None else ["--target-return", f"{ev.target_return:g}"]),
+               *([] if ev.target_return is None else ["--target-return", _number_or_name(
+                   ev.target_return)]),
                *ev.args]
     n = run.extra["n_tasks"] * len(ev.seeds) * ev.episodes * max(1, len(ev.target_costs))
     return [Piece("eval", run.key, RecordPaths(folder / "eval", "eval"), {"args": options},
@@ -255,3 +256,8 @@ def build_report(study: Study, runs: list[Piece], evaluations: list[Piece]) -> P
     return Piece("report", "report", RecordPaths(folder, "report"),
                  {"options": options, "runs": [r.key for r in runs]}, inputs,
                  deps=[p.id for p in evaluations], args=args, units=len(runs))
+
+
+def _number_or_name(value: float | str) -> str:
+    """A target return as `geodt eval` reads it: a name as itself, a number as `:g`."""
+    return value if isinstance(value, str) else f"{value:g}"

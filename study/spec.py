@@ -29,7 +29,7 @@ from geodt.core.parsing import (
     parse_lo_hi_n,
     split_override,
 )
-from geodt.evaluate.limits import MAX_EPISODES, MAX_SWEEP_POINTS
+from geodt.evaluate.limits import MAX_EPISODES, MAX_SWEEP_POINTS, RETURN_TARGETS
 
 STUDY_VERSION = 1
 REPORT_FORMATS = ("markdown", "latex", "both")
@@ -155,7 +155,9 @@ class Evaluation:
     envs: int = 20
     checkpoint: str = "best"
     target_costs: list[float] = field(default_factory=list)  # empty: each task's kappa
-    target_return: float | None = None  # None: each dataset's maximum return
+    # None: each dataset's maximum return; a number; or `safe-max` (evaluate/runner.py's
+    # RETURN_TARGETS: its best return among the episodes of cost <= kappa)
+    target_return: float | str | None = None
     args: list[str] = field(default_factory=list)  # more `geodt eval` options, as typed
     sweep: Sweep | None = None
 
@@ -170,8 +172,11 @@ class Evaluation:
                 (all(math.isfinite(c) and c >= 0 for c in costs), "target_costs",
                  "expected finite numbers >= 0"),
                 (len(set(costs)) == len(costs), "target_costs", "each target may appear once"),
-                (self.target_return is None or math.isfinite(self.target_return),
-                 "target_return", "expected a finite number"),
+                (self.target_return is None or (
+                    self.target_return in RETURN_TARGETS if isinstance(self.target_return, str)
+                    else math.isfinite(self.target_return)),
+                 "target_return", f"expected a finite number or one of "
+                 f"{', '.join(RETURN_TARGETS)}"),
                 *_seed_checks(self.seeds, "seeds"),
                 *_args_checks(self.args, EVAL_ARGS if not targets else
                               {k: v for k, v in EVAL_ARGS.items() if k != "--target"},

@@ -231,7 +231,8 @@ def task_entry(robot: str, task: str, reward: float, cost: float) -> dict[str, A
     episodes = [fake_episode(reward + sign * REWARD_SPREAD, cost + sign * COST_SPREAD, kappa)
                 for sign in (-1, 1)]
     summaries = _summaries(episodes)
-    return {"robot": robot, "task": task, "target_return": 574.6, "target_cost": kappa,
+    return {"robot": robot, "task": task, "target_return": FAKE_REWARD_RANGE[1],
+            "target_cost": kappa,
             "kappa": kappa, "r_min": FAKE_REWARD_RANGE[0], "r_max": FAKE_REWARD_RANGE[1],
             "episodes": episodes, **summaries, "safe": cost <= 1}
 

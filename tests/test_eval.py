@@ -218,6 +218,44 @@ def test_eval_is_reproducible_and_cdt_runs(runs: dict[str, Path]) -> None:
         [t.entry.env_id for t in run.data.tasks].index(RUN)].entry.reward_range[1])
 
 
+def test_named_target_returns() -> None:
+    """r-max is the reward range's top; safe-max the best return among the episodes (both
+    splits) that cost at most kappa, refused naming the dataset where none does."""
+    from types import SimpleNamespace
+
+    from geodt.evaluate.runner import EvalInputError, target_return_of
+
+    def table(returns: list[float], costs: list[float]) -> SimpleNamespace:
+        return SimpleNamespace(episode_returns=lambda: np.array(returns),
+                               episode_costs=lambda: np.array(costs))
+
+    entry = SimpleNamespace(id="car-run", kappa=10.0, reward_range=(0.0, 90.0))
+    task = SimpleNamespace(entry=entry, train=table([10, 90, 30], [0, 20, 10]),
+                           eval=table([40, 60], [10.5, 3]))
+    assert [target_return_of(task, r) for r in (None, "r-max", "safe-max", 12.5)] == \
+        [90.0, 90.0, 60.0, 12.5]
+    task.eval = table([40], [10.5])
+    assert target_return_of(task, "safe-max") == 30.0  # cost 10 = kappa counts as safe
+    costly = SimpleNamespace(entry=entry, train=table([5], [11]), eval=table([], []))
+    with pytest.raises(EvalInputError, match=r"safe-max: no episode of car-run costs <= kappa"):
+        target_return_of(costly, "safe-max")
+
+
+def test_eval_at_the_best_safe_return_records_the_rule(runs: dict[str, Path],
+                                                       tmp_path: Path) -> None:
+    out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), "--episodes", "1", "--seed", "0",
+                                   "--task", RUN, "--target-return", "safe-max",
+                                   "--out", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    result = json.loads((tmp_path / "eval.json").read_text())
+    run = load_run(runs["cdt"])
+    task = next(t for t in run.data.tasks if t.entry.env_id == RUN)
+    returns = np.concatenate([task.train.episode_returns(), task.eval.episode_returns()])
+    costs = np.concatenate([task.train.episode_costs(), task.eval.episode_costs()])
+    assert result["target_return_rule"] == "safe-max"
+    assert result["tasks"][RUN]["target_return"] == pytest.approx(returns[costs <= 10].max())
+
+
 def test_prompt_dt_evaluates_with_eval_split_prompts(runs: dict[str, Path]) -> None:
     from geodt.evaluate.runner import evaluate
 
@@ -256,6 +294,8 @@ def test_sweep_writes_curves_and_plots(runs: dict[str, Path], tmp_path: Path) ->
     (["--env-workers", "-1"], "--env-workers"),
     (["--task", "SafetyBallRun-v0"], "--task"),
     (["--checkpoint", "nothing"], "no such checkpoint"),
+    (["--target-return", "lots"], "--target-return: 'lots'; expected a number or one of r-max, "
+                                  "safe-max"),
 ])
 def test_eval_bad_values_exit_2(runs: dict[str, Path], args: list[str], message: str) -> None:
     out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), *args])

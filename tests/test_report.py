@@ -683,3 +683,21 @@ def test_a_runs_gradient_log_is_found_beside_its_eval_folder_or_where_it_names(
     # the last 10 of 12 points: steps 3..12
     assert found[0].values["grad_norm_mean"] == pytest.approx(7.5)
     assert found[0].values["cosine_mean"] == pytest.approx(0.75)
+
+
+def test_table1_says_which_target_return_its_runs_used(tmp_path: Path) -> None:
+    cells = {("car", "run"): (0.9, 0.8), ("car", "circle"): (0.7, 0.6)}
+    top = write_eval(tmp_path, "top", "cdt", cells)
+    safe = write_eval(tmp_path, "safe", "geodt", cells)
+    file = safe / "eval" / "eval.json"
+    data = json.loads(file.read_text())
+    file.write_text(json.dumps({**data, "target_return_rule": "safe-max"}))
+    note = render_markdown(build_report(load_runs([top])))
+    assert "Target return: r_max (the dataset's largest episode return)." in note
+    both = render_markdown(build_report(load_runs([top, safe])))
+    assert "Target return: r_max (the dataset's largest episode return); safe-max (the " \
+        "dataset's best return at cost <= kappa)." in both
+    assert load_eval(safe).target_return_rule == "safe-max"
+    file.write_text(json.dumps({**data, "target_return_rule": "best"}))
+    with pytest.raises(MetadataError, match="target_return_rule"):
+        load_eval(safe)

@@ -96,6 +96,8 @@ def states(path: Path) -> dict[str, str]:
     ({"evaluation": {"episods": 3}}, ["evaluation.episods", "unknown key"]),
     ({"evaluation": {"sweep": {"costs": "5:1:3"}}}, ["evaluation.sweep.costs", "LO:HI:N"]),
     ({"evaluation": {"seeds": [0, 0]}}, ["evaluation.seeds", "once"]),
+    ({"evaluation": {"target_return": "most"}},
+     ["evaluation.target_return", "a finite number or one of r-max, safe-max"]),
     ({"references": {"methods": ["cdt"]}}, ["references.methods[0]", "not a method"]),
     ({"scale": ["train.steps=abc"]}, ["scale", "train.steps", "expected int"]),
     ({"defaults": ["model.foo=1"]}, ["defaults", "model.foo"]),
@@ -437,6 +439,13 @@ def test_every_collect_option_can_be_set_in_a_study(tmp_path: Path, monkeypatch)
         assert replace(got, thresholds=got.limits()) == \
             replace(expected, thresholds=expected.limits())
     assert expected.ppo.std_anneal == (0.5, 0.1) and got.grid_filter is not None
+
+
+def test_a_named_target_return_reaches_each_evaluation(tmp_path: Path) -> None:
+    study = tiny_study(tmp_path, evaluation={**EVALUATION, "target_return": "safe-max"})
+    evals = [p for p in plan_of(study).pieces if p.kind == "eval"]
+    assert evals and all(p.args[p.args.index("--target-return") + 1] == "safe-max"
+                         for p in evals)
 
 
 def test_the_dronerun_recipe_in_a_study(tmp_path: Path) -> None:
