@@ -632,3 +632,24 @@ def test_padding_and_causality_with_dropout(name: str, overrides: dict) -> None:
     a, b = run(batch), run(other)
     assert torch.allclose(a[:, : t + 1], b[:, : t + 1], atol=1e-5)
     assert not torch.allclose(a[:, t + 1], b[:, t + 1], atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["geodt", "cdt", "pdt"])
+def test_osrl_init_starts_every_layer_small_and_pytorch_init_leaves_them(name: str) -> None:
+    """`model.init=osrl`: Linear and Embedding weights N(0, 0.02), biases 0, LayerNorms 1 / 0;
+    the timestep embedding of PyTorch's default is N(0, 1)."""
+    torch.manual_seed(0)
+    osrl = build_model(name, {**TINY, "init": "osrl"})
+    torch.manual_seed(0)
+    default = build_model(name, dict(TINY))
+    for model, scale in ((osrl, 0.02), (default, 1.0)):
+        table = model.transformer.timestep_embedding.weight.detach()
+        assert float(table.std()) == pytest.approx(scale, rel=0.15)
+    for module in osrl.modules():
+        if isinstance(module, torch.nn.Linear) and module.weight.numel() >= 16:
+            assert float(module.weight.detach().std()) == pytest.approx(0.02, rel=0.5)
+            assert module.bias is None or not module.bias.any()
+        if isinstance(module, torch.nn.LayerNorm):
+            assert bool((module.weight == 1).all()) and not module.bias.any()
+    with pytest.raises(ValueError, match="init must be one of pytorch, osrl"):
+        build_model(name, {**TINY, "init": "xavier"})

@@ -24,7 +24,12 @@ from torch import Tensor, nn
 
 from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, ModelOutput
-from geodt.train.models.common import SequenceModelConfig, expand_dim_mask, masked_mean
+from geodt.train.models.common import (
+    SequenceModelConfig,
+    apply_init,
+    expand_dim_mask,
+    masked_mean,
+)
 from geodt.train.models.policy import GaussianPolicyHead
 from geodt.train.models.transformer import CausalTransformer
 
@@ -67,6 +72,7 @@ class CDT(Model):
         self.policy = GaussianPolicyHead(D, config.act_dim, config.log_std_min,
                                          config.log_std_max, config.init_temperature)
         self.cost_head = nn.Linear(D, 1) if config.cost_loss_weight > 0 else None
+        apply_init(self, config.init)
 
     def forward(self, batch: ModelBatch, last_only: bool = False) -> ModelOutput:
         """The model's outputs; `last_only`: the action distribution of the last step alone

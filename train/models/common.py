@@ -17,7 +17,9 @@ from torch import Tensor, nn
 from geodt.train.models.batch import cost_transform_problem
 
 __all__ = [
+    "INITS",
     "TEMPERATURE_PARAMETER",
+    "apply_init",
     "check_positive_integers",
     "PromptedModelConfig",
     "SequenceModelConfig",
@@ -137,6 +139,29 @@ def check_positive_integers(config: object, names: tuple[str, ...]) -> None:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
+# How a Transformer's weights start (`model.init`): PyTorch's own layer defaults (Linear:
+# uniform in +-1/sqrt(fan_in), Embedding: N(0, 1)), or OSRL's (and GPT-2's): every Linear and
+# Embedding weight N(0, 0.02), biases 0, LayerNorm weight 1 and bias 0.
+INITS = ("pytorch", "osrl")
+OSRL_INIT_STD = 0.02
+
+
+def apply_init(model: nn.Module, scheme: str) -> None:
+    """Re-initialise `model`'s Linear, Embedding and LayerNorm layers by `scheme` (one of
+    INITS); "pytorch" leaves them as built. Other parameters (prototypes, the temperature) keep
+    their own initialisation."""
+    if scheme == "pytorch":
+        return
+    for module in model.modules():
+        if isinstance(module, nn.Linear | nn.Embedding):
+            nn.init.normal_(module.weight, 0.0, OSRL_INIT_STD)
+        if isinstance(module, nn.Linear) and module.bias is not None:
+            nn.init.zeros_(module.bias)
+        if isinstance(module, nn.LayerNorm):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+
+
 @dataclass
 class SequenceModelConfig:
     """The fields every model config shares, with the paper's Table 5 defaults of GeoDT; a model
@@ -156,9 +181,12 @@ class SequenceModelConfig:
     init_temperature: float = 0.1
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    init: str = "pytorch"  # INITS: how the weights start
 
     def __post_init__(self) -> None:
         """Validate the shared fields; raise ValueError naming the field."""
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {', '.join(INITS)}, got {self.init!r}")
         check_positive_integers(self, ("state_dim", "act_dim", "embed_dim", "n_layers",
                                        "n_heads", "context", "max_timestep"))
         if self.embed_dim % self.n_heads:

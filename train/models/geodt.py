@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, ModelOutput
-from geodt.train.models.common import PromptedModelConfig, masked_mean, mlp
+from geodt.train.models.common import PromptedModelConfig, apply_init, masked_mean, mlp
 from geodt.train.models.context import (
     WEIGHTINGS,
     ContextOutput,
@@ -142,6 +142,7 @@ class GeoDT(Model):
                                              config.max_timestep)
         self.policy = GaussianPolicyHead(D, A, config.log_std_min, config.log_std_max,
                                          config.init_temperature)
+        apply_init(self, config.init)
 
     # The batch fields `encode_prompt` reads: equal fields give an equal context (base.Model).
     PROMPT_INPUTS = ("prompt_states", "prompt_mask", "prompt_costs_to_go", "cost_scale",

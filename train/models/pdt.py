@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from geodt.train.models.base import Model
 from geodt.train.models.batch import ModelBatch, ModelOutput
-from geodt.train.models.common import PromptedModelConfig, expand_dim_mask
+from geodt.train.models.common import PromptedModelConfig, apply_init, expand_dim_mask
 from geodt.train.models.policy import GaussianPolicyHead
 from geodt.train.models.transformer import CausalTransformer
 
@@ -68,6 +68,7 @@ class PromptDT(Model):
                                              config.max_timestep)
         self.policy = GaussianPolicyHead(D, A, config.log_std_min, config.log_std_max,
                                          config.init_temperature)
+        apply_init(self, config.init)
 
     def _tokens(self, returns: Tensor, costs: Tensor, states: Tensor, actions: Tensor,
                 dim_mask: Tensor, prompt: bool) -> Tensor:
