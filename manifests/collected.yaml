@@ -27,18 +27,18 @@ datasets:
     kappa: 10.0
     reward_range: [63.30688187072519, 764.0822687596083]
   - id: ball-reach
-    path: collect/ball-reach/SafetyBallReach-v0-201-1495.hdf5
+    path: collect/ball-reach/SafetyBallReach-v0-40-1229.hdf5
     format: hdf5
     env_id: SafetyBallReach-v0
     robot: ball
     task: reach
-    content_hash: a3af2f0d292ddda701550f8cccf4cada27a57dcbfe6a20b4afe9d11f158881e2
-    episodes: 1495
-    transitions: 373750
+    content_hash: d20e80cc812e10bf92fe83e4f3005ce0af4537aef27543949e540f3aae57ccce
+    episodes: 1229
+    transitions: 307250
     obs_dim: 57
     act_dim: 2
     kappa: 10.0
-    reward_range: [-3.2849658260820433, 463.6665189769119]
+    reward_range: [0.21503990632481873, 483.3605093508959]
   - id: ball-gather
     path: collect/ball-gather/SafetyBallGather-v0-5-1009.hdf5
     format: hdf5
@@ -53,18 +53,18 @@ datasets:
     kappa: 1.0
     reward_range: [0.0, 70.0]
   - id: car-run
-    path: collect/car-run/SafetyCarRun-v0-143-1143.hdf5
+    path: collect/car-run/SafetyCarRun-v0-40-1143.hdf5
     format: hdf5
     env_id: SafetyCarRun-v0
     robot: car
     task: run
-    content_hash: 8953452011ce851429e813fdecbdee50d670a2f093a1e7dc62a002e78f818a67
+    content_hash: 81adb8ccecec41b5d9ac7682720819d103b4b2025aeb44ccec2b11b5b927e42d
     episodes: 1143
     transitions: 228600
     obs_dim: 7
     act_dim: 2
     kappa: 10.0
-    reward_range: [242.88078597187996, 628.2956432788633]
+    reward_range: [292.18071004003286, 568.1618056043517]
   - id: car-reach
     path: collect/car-reach/SafetyCarReach-v0-472-1003.hdf5
     format: hdf5
