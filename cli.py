@@ -485,6 +485,9 @@ def collect_command(
     learning_rate: Annotated[float, typer.Option(
         help="The policy's and value function's Adam learning rate.")
     ] = COLLECT_DEFAULTS.learning_rate,
+    gamma: Annotated[float, typer.Option(
+        help="PPO's discount of rewards and costs (a horizon of about 1 / (1 - gamma) steps).")
+    ] = COLLECT_DEFAULTS.gamma,
     log_std_init: Annotated[float, typer.Option(
         help="The policy's initial log std of its actions (0: std 1, SB3's default).")
     ] = COLLECT_DEFAULTS.log_std_init,
@@ -535,7 +538,8 @@ def collect_command(
         thresholds=_floats(thresholds, "--thresholds") if thresholds is not None else None,
         schedule=_interval(schedule, "--schedule"), steps=steps, seed=seed, seeds=seeds,
         envs=envs, n_steps=n_steps, warmup=warmup, lagrangian=lagrangian,
-        cost_measure=cost_measure, learning_rate=learning_rate, log_std_init=log_std_init,
+        cost_measure=cost_measure, learning_rate=learning_rate, gamma=gamma,
+        log_std_init=log_std_init,
         cost_window=cost_window, lambda_max=lambda_max,
         std_anneal=_interval(std_anneal, "--std-anneal"), grid_filter=grid_filter,
         uniform_grid=uniform_grid, filter=filter,

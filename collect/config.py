@@ -22,6 +22,7 @@ from typing import Any
 from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
+    DEFAULT_GAMMA,
     DEFAULT_LEARNING_RATE,
     DEFAULT_N_STEPS,
     DEFAULT_STEPS,
@@ -121,6 +122,7 @@ class CollectSettings:
     lagrangian: str = LAGRANGIANS[0]
     cost_measure: str = COST_MEASURES[0]
     learning_rate: float = DEFAULT_LEARNING_RATE
+    gamma: float = DEFAULT_GAMMA
     log_std_init: float = -0.5  # FSRL's and DSRL's value (docs/collector.md, "The recipe")
     cost_window: int | None = None  # None: one episode per env
     lambda_max: float | None = None  # None: no bound
@@ -187,6 +189,8 @@ class CollectSettings:
              f"number"),
             (math.isfinite(self.learning_rate) and self.learning_rate > 0, "learning_rate",
              f"--learning-rate {self.learning_rate:g}; expected a finite number > 0"),
+            (0 < self.gamma < 1, "gamma", f"--gamma {self.gamma:g}; expected a discount in "
+             f"(0, 1)"),
             (math.isfinite(self.log_std_init), "log_std_init",
              f"--log-std-init {self.log_std_init:g}; expected a finite number"),
             (self.cost_window is None or self.cost_window > 0, "cost_window",

@@ -41,6 +41,7 @@ from geodt.collect.config import number_text, schedule_label
 from geodt.collect.defaults import (
     COST_MEASURES,
     DEFAULT_ENVS,
+    DEFAULT_GAMMA,
     DEFAULT_LEARNING_RATE,
     DEFAULT_N_STEPS,
     LAGRANGIANS,
@@ -74,7 +75,7 @@ class PPOSettings:
     n_steps: int = DEFAULT_N_STEPS  # per env and rollout
     batch_size: int = 512  # FSRL uses 256; 512 halves the optimizer steps per rollout
     n_epochs: int = 10  # FSRL: 4
-    gamma: float = 0.99
+    gamma: float = DEFAULT_GAMMA
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     target_kl: float | None = 0.02

@@ -280,7 +280,7 @@ class SweepSpec:
             if s.grid_filter and not release else None,
             release_filter=ReleaseFilter() if release else None, cost_max=config.cost_cap(),
             plateau=s.plateau, warmup=s.warmup, manifest=config.manifest, force=config.force,
-            ppo=PPOSettings(n_steps=s.n_steps, learning_rate=s.learning_rate,
+            ppo=PPOSettings(n_steps=s.n_steps, learning_rate=s.learning_rate, gamma=s.gamma,
                             log_std_init=s.log_std_init, cost_window=s.cost_window,
                             lambda_max=s.lambda_max, std_anneal=s.std_anneal))
 
@@ -293,7 +293,8 @@ class SweepSpec:
             thresholds=self.thresholds, schedule=self.schedule, steps=self.steps, seed=first,
             seeds=last - first + 1, envs=self.n_envs, n_steps=self.ppo.n_steps,
             warmup=self.warmup, lagrangian=self.lagrangian, cost_measure=self.cost_measure,
-            learning_rate=self.ppo.learning_rate, log_std_init=self.ppo.log_std_init,
+            learning_rate=self.ppo.learning_rate, gamma=self.ppo.gamma,
+            log_std_init=self.ppo.log_std_init,
             cost_window=self.ppo.cost_window, lambda_max=self.ppo.lambda_max,
             std_anneal=self.ppo.std_anneal,
             grid_filter=grid is not None or self.release_filter is not None,

@@ -520,12 +520,13 @@ def test_the_learning_rate_and_initial_std_reach_the_runs(tmp_path: Path, monkey
 
     monkeypatch.setattr(collect_sweep, "run_sweep", capture)
     for extra in ([], ["--learning-rate", "0.0002", "--log-std-init", "-1", "--cost-window", "32",
-                       "--lambda-max", "2.5"], ["--std-anneal", "0.5:0.1", "--log-std-init", "0"]):
+                       "--lambda-max", "2.5", "--gamma", "0.995"],
+                  ["--std-anneal", "0.5:0.1", "--log-std-init", "0"]):
         CliRunner().invoke(app, [*_collect_args(tmp_path / "sweep", 256), *extra])
     assert [(s.ppo.learning_rate, s.ppo.log_std_init, s.ppo.cost_window, s.ppo.lambda_max,
-             s.ppo.std_anneal) for s in seen] == [
-        (5e-4, -0.5, None, None, None), (2e-4, -1.0, 32, 2.5, None),
-        (5e-4, 0.0, None, None, (0.5, 0.1))]
+             s.ppo.std_anneal, s.ppo.gamma) for s in seen] == [
+        (5e-4, -0.5, None, None, None, 0.99), (2e-4, -1.0, 32, 2.5, None, 0.995),
+        (5e-4, 0.0, None, None, (0.5, 0.1), 0.99)]
     job = tiny_job(tmp_path, "lr")
     settings = replace(job.ppo, learning_rate=2e-4, log_std_init=-1.0, cost_window=32,
                        lambda_max=2.5)

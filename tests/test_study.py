@@ -384,7 +384,8 @@ def test_the_shipped_collect_pieces_keep_their_hashes(tmp_path: Path) -> None:
 EVERY_SETTING = [
     {"thresholds": [2.5, 10.0000001, 10.0000002], "schedule": "5:100", "steps": 700, "seed": 3,
      "seeds": 2, "envs": 3, "n_steps": 64, "warmup": 0.1, "lagrangian": "gradient",
-     "cost_measure": "crash", "learning_rate": 0.0002, "log_std_init": -0.5, "cost_window": 32,
+     "cost_measure": "crash", "learning_rate": 0.0002, "gamma": 0.995, "log_std_init": -0.5,
+     "cost_window": 32,
      "lambda_max": 2.5, "grid_filter": False, "uniform_grid": True, "jobs": 2,
      "backend": "ray", "cost_max": 40.5, "plateau": 0.5},
     {"std_anneal": [0.5, 0.1], "log_std_init": 0.0, "filter": "dsrl-release",
