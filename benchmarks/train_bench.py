@@ -910,7 +910,7 @@ class FisorSection:
                 f"{report['jaxlib']}, flax {report['flax']}, optax {report['optax']}, numpy "
                 f"{report['numpy']}; FISOR at {fisor_commit()} (`{FISOR_WORK.relative_to(ROOT)}`"
                 f", cloned from {fisor_source()}); device {report['device']}, "
-                f"{report['threads']} threads")
+                f"threads {report['threads']}")
 
     def method(self) -> list[str]:
         args, report = self.args, self.reports.get("time", {})
