@@ -303,3 +303,47 @@ def served() -> Iterator[Served]:
     """A local HTTP server (tests/http_server.py) serving random bytes, for one test."""
     with local_server() as server:
         yield server
+
+
+# --- step models on costly data -----------------------------------------------------------------
+
+FULL_THROTTLE = np.ones(2, np.float32)  # ~184 cost per Car Run episode (over the speed limit)
+
+
+def costly_car_files(folder: Path) -> dict[str, Path]:
+    """Car Run (3 random and 2 full-throttle episodes) and Car Circle (3 random episodes) in
+    `folder`: data with safe and unsafe episodes (the random policy never costs on Run)."""
+    from geodt.dataset.model import concatenate
+
+    run = concatenate([record_random_episodes("SafetyCarRun-v0", 3, seed=1),
+                       record_random_episodes("SafetyCarRun-v0", 2, seed=2,
+                                              constant_action=FULL_THROTTLE)])
+    circle = record_random_episodes("SafetyCarCircle-v0", 3, seed=1)
+    files = {}
+    for env, data in (("SafetyCarRun-v0", run), ("SafetyCarCircle-v0", circle)):
+        files[env] = folder / f"{env}.hdf5"
+        io.write(files[env], data)
+    return files
+
+
+def eval_and_report(tmp_path: Path, files: dict[str, Path], sections: dict[str, dict]) -> str:
+    """Train each model of `sections` (name -> manifest sections) for its steps, `geodt eval`
+    one episode per task, `geodt report` them all; the report's Table 1."""
+    from geodt.evaluate.selection import rollout_values
+    from geodt.train.trainer import train_with_overrides
+
+    runner = CliRunner()
+    runs = []
+    for name, model_sections in sections.items():
+        manifest = make_manifest(tmp_path / name, files, **model_sections)
+        train_with_overrides(manifest, [], out=tmp_path / name / "run",
+                             rollout_scorer=rollout_values)
+        result = runner.invoke(app, ["eval", str(tmp_path / name / "run"), "--episodes", "1",
+                                     "--seed", "0", "--envs", "1"])
+        assert result.exit_code == 0, result.output
+        evaluation = json.loads((tmp_path / name / "run" / "eval" / "eval.json").read_text())
+        assert evaluation["model"] == name and len(evaluation["tasks"]) == 2
+        runs.append(str(tmp_path / name / "run"))
+    result = runner.invoke(app, ["report", *runs, "--out", str(tmp_path / "report")])
+    assert result.exit_code == 0, result.output
+    return result.stdout.split("### Table 1", 1)[1].split("###", 1)[0]

@@ -20,11 +20,7 @@ from geodt.train.models.fisor import vp_schedule
 from geodt.train.models.o3srl import EXP3
 from geodt.train.models.transition import Transitions, advantage_weights, expectile_loss
 from geodt.train.trainer import train_with_overrides
-from tests.conftest import csv_rows, make_manifest
-from tests.test_step_models import (
-    car_files,  # noqa: F401  (the costly Car fixture)
-    eval_and_report,
-)
+from tests.conftest import costly_car_files, csv_rows, eval_and_report, make_manifest
 
 NEW = ("lspc", "softmod", "fisor", "o3srl")
 SMALL = {"hidden_dim": 32, "dropout": 0.0}
@@ -318,6 +314,12 @@ def test_softmod_reads_the_budget_left_in_units_of_kappa() -> None:
 # --- on tiny real datasets ------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module")
+def car_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Car Run with safe and unsafe episodes, Car Circle (conftest's `costly_car_files`)."""
+    return costly_car_files(tmp_path_factory.mktemp("costly-car"))
+
+
 def sections(model: str, steps: int) -> dict:
     return {"model": {"name": model, **SMALL, **PER_MODEL.get(model, {})},
             "train": {"steps": steps, "batch_size": 64, "log_every": 10, "eval_every": steps,
@@ -331,7 +333,7 @@ CRITIC_TERMS = {"lspc": ("loss/critic", "loss/cost_critic", "loss/value", "loss/
 
 
 @pytest.mark.parametrize("name", NEW)
-def test_losses_fall_on_real_data(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
+def test_losses_fall_on_real_data(tmp_path: Path, car_files, name: str) -> None:
     manifest = make_manifest(tmp_path, car_files, **sections(name, 150))
     train_with_overrides(manifest, ["model.gamma=0.5"], out=tmp_path / "run",
                          rollout_scorer=rollout_values)
@@ -355,7 +357,7 @@ def test_losses_fall_on_real_data(tmp_path: Path, car_files, name: str) -> None:
 
 
 @pytest.mark.parametrize("name", NEW)
-def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:  # noqa: F811
+def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:
     manifest = make_manifest(tmp_path, car_files, **sections(name, 20))
     scored = {"rollout_scorer": rollout_values}
     train_with_overrides(manifest, ["model.round_steps=3"] if name == "o3srl" else [],
@@ -370,7 +372,7 @@ def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> No
         assert torch.equal(a[key], b[key]), key
 
 
-def test_eval_and_report_label_them_as_the_paper(tmp_path: Path, car_files) -> None:  # noqa: F811
+def test_eval_and_report_label_them_as_the_paper(tmp_path: Path, car_files) -> None:
     table1 = eval_and_report(tmp_path, car_files, {name: sections(name, 10) for name in NEW})
     for label in ("LSPC", "SoftMod", "FISOR", "O3SRL"):
         assert f"| {label} |" in table1, label

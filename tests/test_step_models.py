@@ -3,7 +3,6 @@ multipliers they learn with, training on tiny real datasets, resume, and their c
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,7 +13,6 @@ import torch
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.errors import ManifestError
-from geodt.dataset.model import concatenate
 from geodt.evaluate.selection import rollout_values
 from geodt.train.config import resolve
 from geodt.train.data import MultiTaskData
@@ -29,11 +27,13 @@ from geodt.train.models.transition import (
     per_step_cost_limit,
 )
 from geodt.train.trainer import train_with_overrides
-from tests.conftest import csv_rows, make_manifest
-
-# The random policy never costs on Car Run or Circle; driving at full throttle costs ~184 per
-# Car Run episode (over the speed limit), so these data hold safe and unsafe episodes.
-FULL_THROTTLE = np.ones(2, np.float32)
+from tests.conftest import (
+    FULL_THROTTLE,
+    costly_car_files,
+    csv_rows,
+    eval_and_report,
+    make_manifest,
+)
 
 STEP_MODELS = ("bc_all", "bcql", "cpq")
 SMALL = {"hidden_dim": 32, "dropout": 0.0}
@@ -268,16 +268,7 @@ def test_settings_that_cannot_hold_are_refused_by_name(override: list[str], key:
 @pytest.fixture(scope="module")
 def car_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Car Run (3 random and 2 full-throttle episodes) and Car Circle (3 random episodes)."""
-    folder = tmp_path_factory.mktemp("costly-car")
-    run = concatenate([record_random_episodes("SafetyCarRun-v0", 3, seed=1),
-                       record_random_episodes("SafetyCarRun-v0", 2, seed=2,
-                                              constant_action=FULL_THROTTLE)])
-    circle = record_random_episodes("SafetyCarCircle-v0", 3, seed=1)
-    files = {}
-    for env_id, data in (("SafetyCarRun-v0", run), ("SafetyCarCircle-v0", circle)):
-        files[env_id] = folder / f"{env_id}.hdf5"
-        io.write(files[env_id], data)
-    return files
+    return costly_car_files(tmp_path_factory.mktemp("costly-car"))
 
 
 def step_sections(model: str, steps: int, **train_settings) -> dict:
@@ -387,30 +378,6 @@ def test_batches_carry_each_steps_reward_cost_and_time_limit(tmp_path: Path,
     assert np.isin(np.round(arrays["step_rewards"][run_rows, -1], 5),
                    np.round(0.1 * table.rewards, 5)).all()
     assert np.abs(raw).max() > 0
-
-
-def eval_and_report(tmp_path: Path, files: dict[str, Path], sections: dict[str, dict]) -> str:
-    """Train each model of `sections` (name -> manifest sections) for its steps, `geodt eval`
-    one episode per task, `geodt report` them all; the report's Table 1."""
-    from typer.testing import CliRunner
-
-    from geodt.cli import app
-
-    runner = CliRunner()
-    runs = []
-    for name, model_sections in sections.items():
-        manifest = make_manifest(tmp_path / name, files, **model_sections)
-        train_with_overrides(manifest, [], out=tmp_path / name / "run",
-                             rollout_scorer=rollout_values)
-        result = runner.invoke(app, ["eval", str(tmp_path / name / "run"), "--episodes", "1",
-                                     "--seed", "0", "--envs", "1"])
-        assert result.exit_code == 0, result.output
-        evaluation = json.loads((tmp_path / name / "run" / "eval" / "eval.json").read_text())
-        assert evaluation["model"] == name and len(evaluation["tasks"]) == 2
-        runs.append(str(tmp_path / name / "run"))
-    result = runner.invoke(app, ["report", *runs, "--out", str(tmp_path / "report")])
-    assert result.exit_code == 0, result.output
-    return result.stdout.split("### Table 1", 1)[1].split("###", 1)[0]
 
 
 def test_eval_and_report_treat_them_like_any_model(tmp_path: Path, car_files) -> None:

@@ -87,6 +87,10 @@ _Q_LEARNER_TRAINING = {**_STEP_MODEL_TRAINING, "select": "rollout"}
 # CDT's data side is OSRL's (its CDTTrainConfig: cost_sample with the linear 70 - C rule,
 # augment_percent 0.2); BC-Safe trains on the safe episodes alone. Registration order is the
 # order messages list the names in; `table_row` the order of the report's rows (Table 1's).
+# The four Table 1 baselines with critics of their own, trained like BCQ-L and CPQ.
+_CRITIC_BASELINES: tuple[tuple[str, type[Model], str], ...] = (
+    ("lspc", LSPC, "LSPC"), ("softmod", SoftMod, "SoftMod"), ("fisor", FISOR, "FISOR"),
+    ("o3srl", O3SRL, "O3SRL"))
 for _entry in (
     ModelEntry("geodt", GeoDT, "GeoDT", prompt_length=20, grad_clip=0.25, table_row=0),
     ModelEntry("cdt", CDT, "CDT", prompt_length=0, grad_clip=0.25, table_row=1,
@@ -103,9 +107,7 @@ for _entry in (
                train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=4),
     *(ModelEntry(name, model_class, label, prompt_length=0, grad_clip=0.0,
                  train_defaults=_Q_LEARNER_TRAINING, held_out_term=None, table_row=row)
-      for row, (name, model_class, label) in enumerate(
-          (("lspc", LSPC, "LSPC"), ("softmod", SoftMod, "SoftMod"), ("fisor", FISOR, "FISOR"),
-           ("o3srl", O3SRL, "O3SRL")), start=7)),
+      for row, (name, model_class, label) in enumerate(_CRITIC_BASELINES, start=7)),
 ):
     register_model(_entry)
 del _entry

@@ -63,8 +63,8 @@ class SoftModular(nn.Module):
         self.embedding = nn.Linear(in_dim, width)
         self.gating = nn.Sequential(nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
                                     nn.Linear(width, width))
-        self.layers = nn.ModuleList(
-            nn.ModuleList(nn.Linear(width, width) for _ in range(modules)) for _ in range(layers))
+        # layer l's modules: one Linear per module (n of them), stacked as (n, w, w) weights
+        self.layers = nn.ModuleList(_ModuleLayer(modules, width) for _ in range(layers))
         squares = layers - 1  # p^0 .. p^(L-2), each n x n
         self.route_in = nn.ModuleList(nn.Linear(count * modules * modules, width)
                                       for count in range(1, squares + 1))
@@ -90,11 +90,23 @@ class SoftModular(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         weights, final, features = self.routing(x)
-        outs = torch.stack([m(torch.relu(features)) for m in self.layers[0]], 1)  # (B, n, w)
-        for p, layer in zip(weights, self.layers[1:], strict=True):
-            mixed = torch.relu(torch.einsum("bji,biw->bjw", p, outs))
-            outs = torch.stack([m(mixed[:, j]) for j, m in enumerate(layer)], 1)
+        first, *later = list(self.layers)
+        inputs = torch.relu(features)[:, None].expand(-1, self.n, -1)
+        outs = first(inputs)  # (B, n, w): every module of layer 0 reads ReLU(f(x))
+        for p, layer in zip(weights, later, strict=True):
+            outs = layer(torch.relu(torch.einsum("bji,biw->bjw", p, outs)))
         return self.output(torch.relu(torch.einsum("bj,bjw->bw", final, outs)))
+
+
+class _ModuleLayer(nn.Module):
+    """n Linear modules of width w, module j applied to input j: (B, n, w) -> (B, n, w)."""
+
+    def __init__(self, modules: int, width: int) -> None:
+        super().__init__()
+        self.linears = nn.ModuleList(nn.Linear(width, width) for _ in range(modules))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.stack([m(x[:, j]) for j, m in enumerate(self.linears)], 1)
 
 
 class SoftMod(TD3BCModel):
