@@ -66,18 +66,18 @@ datasets:
     kappa: 10.0
     reward_range: [292.18071004003286, 568.1618056043517]
   - id: car-reach
-    path: collect/car-reach/SafetyCarReach-v0-472-1003.hdf5
+    path: collect/car-reach/SafetyCarReach-v0-30-1054.hdf5
     format: hdf5
     env_id: SafetyCarReach-v0
     robot: car
     task: reach
-    content_hash: 340ae3bee15ffc0588f092f34eb37a12abf2c4f533c96dc42712ebec8f7f0c69
-    episodes: 1003
-    transitions: 501500
+    content_hash: 77e7a325f6df56b257652263d6950741efc92f31924963ba074203c7ab01c0e4
+    episodes: 1054
+    transitions: 527000
     obs_dim: 33
     act_dim: 2
     kappa: 10.0
-    reward_range: [-11.152759808605879, 92.29640585523339]
+    reward_range: [0.4342782903695479, 95.1650583022813]
   - id: car-gather
     path: collect/car-gather/SafetyCarGather-v0-3-1003.hdf5
     format: hdf5
