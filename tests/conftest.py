@@ -347,3 +347,24 @@ def eval_and_report(tmp_path: Path, files: dict[str, Path], sections: dict[str, 
     result = runner.invoke(app, ["report", *runs, "--out", str(tmp_path / "report")])
     assert result.exit_code == 0, result.output
     return result.stdout.split("### Table 1", 1)[1].split("###", 1)[0]
+
+
+def assert_resume_equals_uninterrupted(folder: Path, manifest: Path,
+                                       overrides: list[str] | None = None) -> None:
+    """Train 20 steps straight and 10 + 10 with a resume (both scoring rollouts, as the
+    learners with critics select): the two last checkpoints' weights and buffers are equal."""
+    import torch
+
+    from geodt.evaluate.selection import rollout_values
+    from geodt.train.trainer import train_with_overrides
+
+    extra = overrides or []
+    scored = {"rollout_scorer": rollout_values}
+    train_with_overrides(manifest, extra, out=folder / "straight", **scored)
+    train_with_overrides(manifest, [*extra, "train.steps=10"], out=folder / "split", **scored)
+    train_with_overrides(manifest, extra, out=folder / "split", resume=True, **scored)
+    a = torch.load(folder / "straight" / "last.pt", weights_only=False)["model"]
+    b = torch.load(folder / "split" / "last.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key

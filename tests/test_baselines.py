@@ -20,7 +20,13 @@ from geodt.train.models.fisor import vp_schedule
 from geodt.train.models.o3srl import EXP3
 from geodt.train.models.transition import Transitions, advantage_weights, expectile_loss
 from geodt.train.trainer import train_with_overrides
-from tests.conftest import costly_car_files, csv_rows, eval_and_report, make_manifest
+from tests.conftest import (
+    assert_resume_equals_uninterrupted,
+    costly_car_files,
+    csv_rows,
+    eval_and_report,
+    make_manifest,
+)
 
 NEW = ("lspc", "softmod", "fisor", "o3srl")
 SMALL = {"hidden_dim": 32, "dropout": 0.0}
@@ -359,17 +365,9 @@ def test_losses_fall_on_real_data(tmp_path: Path, car_files, name: str) -> None:
 @pytest.mark.parametrize("name", NEW)
 def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:
     manifest = make_manifest(tmp_path, car_files, **sections(name, 20))
-    scored = {"rollout_scorer": rollout_values}
-    train_with_overrides(manifest, ["model.round_steps=3"] if name == "o3srl" else [],
-                         out=tmp_path / "straight", **scored)
-    split = ["model.round_steps=3"] if name == "o3srl" else []
-    train_with_overrides(manifest, [*split, "train.steps=10"], out=tmp_path / "split", **scored)
-    train_with_overrides(manifest, split, out=tmp_path / "split", resume=True, **scored)
-    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
-    assert a.keys() == b.keys()
-    for key in a:
-        assert torch.equal(a[key], b[key]), key
+    # O3SRL's bandit moves every 3 updates: the resume lands inside a round
+    assert_resume_equals_uninterrupted(tmp_path, manifest,
+                                       ["model.round_steps=3"] if name == "o3srl" else [])
 
 
 def test_eval_and_report_label_them_as_the_paper(tmp_path: Path, car_files) -> None:

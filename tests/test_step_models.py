@@ -29,6 +29,7 @@ from geodt.train.models.transition import (
 from geodt.train.trainer import train_with_overrides
 from tests.conftest import (
     FULL_THROTTLE,
+    assert_resume_equals_uninterrupted,
     costly_car_files,
     csv_rows,
     eval_and_report,
@@ -328,16 +329,8 @@ def test_q_learners_fit_their_targets_and_improve_on_the_data(tmp_path: Path, ca
 @pytest.mark.parametrize("name", ["bc_all", "bcql", "cpq"])
 def test_resume_equals_uninterrupted(tmp_path: Path, car_files, name: str) -> None:
     # the split run also scores at step 10: its draws must not change the training that follows
-    manifest = make_manifest(tmp_path, car_files, **step_sections(name, 20))
-    scored = {"rollout_scorer": rollout_values}  # the Q-learners select by rollouts
-    train_with_overrides(manifest, [], out=tmp_path / "straight", **scored)
-    train_with_overrides(manifest, ["train.steps=10"], out=tmp_path / "split", **scored)
-    train_with_overrides(manifest, [], out=tmp_path / "split", resume=True, **scored)
-    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "split" / "last.pt", weights_only=False)["model"]
-    assert a.keys() == b.keys()
-    for key in a:
-        assert torch.equal(a[key], b[key]), key
+    assert_resume_equals_uninterrupted(tmp_path, make_manifest(tmp_path, car_files,
+                                                               **step_sections(name, 20)))
 
 
 def test_bc_safe_trains_on_the_safe_episodes_alone(tmp_path: Path, car_files) -> None:
