@@ -182,11 +182,18 @@ class FISOR(TransitionModel):
         return y, torch.where(t.not_done > 0, reach, h)
 
     @torch.no_grad()
-    def guidance_weights(self, t: Transitions) -> Tensor:
-        """w (B,) of the actor's weighted denoising (see the module docstring)."""
+    def target_values(self, t: Transitions) -> tuple[Tensor, Tensor]:
+        """Q_target(s, a) (min over twins) and Qh_target(s, a) (max) of the data's actions."""
+        return (self.critic_target(t.states, t.actions).min(0).values,
+                self.feasibility_critic_target(t.states, t.actions).max(0).values)
+
+    @torch.no_grad()
+    def guidance_weights(self, t: Transitions,
+                         values: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """w (B,) of the actor's weighted denoising (see the module docstring), from
+        `target_values` (computed here when not given)."""
         cfg = self.config
-        q = self.critic_target(t.states, t.actions).min(0).values
-        qh = self.feasibility_critic_target(t.states, t.actions).max(0).values
+        q, qh = self.target_values(t) if values is None else values
         v, vh = self.value(t.states), self.feasibility_value(t.states)
         recover = advantage_weights(vh - qh, cfg.cost_temperature, cfg.cost_weight_clip)
         improve = advantage_weights(q - v, cfg.reward_temperature, cfg.reward_weight_clip)
@@ -198,15 +205,13 @@ class FISOR(TransitionModel):
         cfg = self.config
         t = Transitions.of(batch, cfg.cost_limit, cfg.gamma)
         y, y_reach = self.targets_of(t)
-        with torch.no_grad():
-            q_target = self.critic_target(t.states, t.actions).min(0).values
-            qh_target = self.feasibility_critic_target(t.states, t.actions).max(0).values
+        q_target, qh_target = self.target_values(t)
         vh = self.feasibility_value(t.states)
         value = expectile_loss(q_target - self.value(t.states), cfg.reward_expectile)
         feasibility_value = expectile_loss(qh_target - vh, 1.0 - cfg.feasibility_expectile)
         critic = (self.critic(t.states, t.actions) - y).pow(2).mean(1).sum()
         feasibility = (self.feasibility_critic(t.states, t.actions) - y_reach).pow(2).mean(1).sum()
-        weights = self.guidance_weights(t)
+        weights = self.guidance_weights(t, (q_target, qh_target))
         error = self.denoising_error(t.states, t.actions)
         actor = (weights * error).mean()
         total = value + feasibility_value + critic + feasibility + actor
