@@ -45,6 +45,7 @@ console = Console(soft_wrap=True, emoji=False)
 err_console = Console(stderr=True, emoji=False)
 F = TypeVar("F", bound=Callable[..., Any])
 EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 1, 2
+CHECKPOINT_HELP = "best, last, step-N (a snapshot of train.snapshot_every) or a checkpoint file."
 
 
 def _version(value: bool) -> None:
@@ -632,7 +633,7 @@ def eval_command(
              "worth it on machines with more than 2 cores).")] = 0,
     task: Annotated[list[str] | None, typer.Option(
         help="Only this task (env id or dataset id; repeatable).")] = None,
-    checkpoint: Annotated[str, typer.Option(help="best, last or a checkpoint file.")] = "best",
+    checkpoint: Annotated[str, typer.Option(help=CHECKPOINT_HELP)] = "best",
     manifest: Annotated[Path | None, typer.Option(
         help="The manifest the run trained on (default: the one its checkpoint names).")] = None,
     out: Annotated[Path | None, typer.Option(help="Output folder (default RUN_DIR/eval).")
@@ -698,7 +699,7 @@ def probe_command(
     windows: Annotated[int, typer.Option(help="Windows drawn per task.")] = 512,
     seed: Annotated[int, typer.Option(help="Seed of the windows, prompts and shuffle.")] = 0,
     split: Annotated[str, typer.Option(help="eval (held-out episodes) or train.")] = "eval",
-    checkpoint: Annotated[str, typer.Option(help="best, last or a checkpoint file.")] = "last",
+    checkpoint: Annotated[str, typer.Option(help=CHECKPOINT_HELP)] = "last",
     manifest: Annotated[Path | None, typer.Option(
         help="The manifest the run trained on (default: the one its checkpoint names).")] = None,
     out: Annotated[Path | None, typer.Option(help="Output folder (default RUN_DIR/eval).")

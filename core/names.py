@@ -20,3 +20,13 @@ NAME_RULE = (f"a name is letters, digits, '.', '_' and '-', starting with a lett
 def is_name(value: Any) -> bool:
     """Whether `value` is a string that follows the name rule."""
     return isinstance(value, str) and len(value) <= MAX_NAME_LENGTH and bool(NAME.fullmatch(value))
+
+
+# `train.snapshot_every` keeps the checkpoint of step N as `step-N.pt` beside `last.pt`; the
+# name `step-N` is how `geodt eval --checkpoint` and a study's `evaluation.checkpoints` ask for it.
+SNAPSHOT = re.compile(r"step-([0-9]+)")
+
+
+def snapshot_name(step: int) -> str:
+    """The name of a run's kept checkpoint of `step` (its file is NAME.pt): `step-3000`."""
+    return f"step-{step}"

@@ -38,6 +38,7 @@ import numpy as np
 
 from geodt.core.atomic import check_folder_path, temporary_sibling, write_error, write_text_atomic
 from geodt.core.errors import GeodtError, NotAFileError, RunFolderError
+from geodt.core.names import SNAPSHOT
 from geodt.core.parsing import parse_lo_hi_n
 from geodt.core.seeds import MAX_SEED
 from geodt.dataset.stats import mean_std, plus_minus
@@ -84,6 +85,7 @@ class LoadedRun:
     config: RunConfig
     data: MultiTaskData
     policy: Policy
+    step: int | None = None  # the training step of the checkpoint
 
     @property
     def context(self) -> int:
@@ -96,10 +98,12 @@ class LoadedRun:
 
 
 def checkpoint_path(folder: Path, checkpoint: str) -> Path:
-    """`best`/`last` name a file of the run folder; anything else is a path."""
+    """`best`/`last`/`step-N` (a kept snapshot) name a file of the run folder; anything else
+    is a path."""
     if not folder.is_dir():
         raise RunFolderError(folder, None, "no such run folder")
-    path = folder / f"{checkpoint}.pt" if checkpoint in ("best", "last") else Path(checkpoint)
+    named = checkpoint in ("best", "last") or SNAPSHOT.fullmatch(checkpoint)
+    path = folder / f"{checkpoint}.pt" if named else Path(checkpoint)
     if not path.is_file():
         raise RunFolderError(path, None, "no such checkpoint; train the run first "
                              "(geodt train --manifest FILE --out RUN_DIR)")
@@ -124,7 +128,9 @@ def load_run(folder: Path, checkpoint: str = "best", manifest: Path | None = Non
     check_statistics(path, state, data)
     model = build_model(config.model.name, model_settings(config, data))
     load_weights(model, state["model"], path)
-    return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target))
+    step = state.get("step")
+    return LoadedRun(folder, path, manifest, config, data, Policy(model.to(target), target),
+                     step if isinstance(step, int) else None)
 
 
 def select_tasks(data: MultiTaskData, names: Sequence[str] | None) -> list[TaskData]:
@@ -411,6 +417,7 @@ def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
     inside = run.checkpoint.resolve().parent == run.folder.resolve()
     return {"schema": schema, "run": str(run.folder),
             "checkpoint": run.checkpoint.name if inside else str(run.checkpoint),
+            "checkpoint_step": run.step,
             "manifest": str(run.manifest), "model": run.config.model.name,
             "model_settings": dict(run.config.model.settings),
             "train_seed": run.config.train.seed,

@@ -16,6 +16,11 @@ Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
   n, and the Figure 2 and Figure 5 style plots.
 - Figure 3 style: the zero-shot budget sweeps of the runs that have `eval/sweep.json` (written by
   `geodt eval --sweep-costs`), all methods on the same axes per task.
+- Learning curves, when runs are evaluated at several checkpoint steps (eval files of their
+  `step-N` snapshots, `checkpoint_step`): per method and step the mean ± std over seeds of the
+  average normalized reward and cost, GeoDT minus each other method seed-paired at the last step
+  and over the curve's area with bootstrap intervals (report/curves.py), and their figure. Every
+  other table reads each run's evaluation of its latest step.
 
 Runs with the same method label on the same task (several training seeds) are pooled into the
 mean and population std of all their episodes (each run weighted by its episode count). Reading
@@ -35,6 +40,12 @@ from pathlib import Path
 from geodt.core.atomic import write_text_atomic
 from geodt.evaluate import metrics
 from geodt.evaluate.runner import check_destination
+from geodt.report.curves import (
+    curve_points,
+    curve_tables,
+    plot_learning_curves,
+    reference_comparisons,
+)
 from geodt.report.document import Report, Section
 from geodt.report.figures import plot_budget_sweep, plot_scaling, plot_sweep
 from geodt.report.labels import label_order
@@ -42,6 +53,7 @@ from geodt.report.load import (
     EvalRun,
     GradientRun,
     SweepCurve,
+    latest_evaluations,
     load_gradients,
     load_runs,
     load_sweeps,
@@ -73,6 +85,7 @@ DEFAULT_OUT = Path("runs/report")
 FIGURE_BUDGET = "budget_sweep.png"
 FIGURE_SCALING = "tsrs_itbs_vs_n.png"
 FIGURE_SWEEP = "tsrs_itbs_vs_lambda.png"
+FIGURE_LEARNING = "learning_curves.png"
 
 
 def _setting_notes(runs: Sequence[EvalRun]) -> list[str]:
@@ -115,9 +128,11 @@ def _run_notes(runs: Sequence[EvalRun], scores: Sequence[RunScore]) -> list[str]
 
 def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
                  curves: Sequence[SweepCurve] = (),
-                 gradients: Sequence[GradientRun] = (), with_paper: bool = False) -> Report:
+                 gradients: Sequence[GradientRun] = (), with_paper: bool = False,
+                 along: Sequence[EvalRun] = ()) -> Report:
     """The tables, notes and figure data of a set of runs (and of their budget sweeps and
-    gradient diagnostics); `with_paper` puts the paper's Tables 1-3 after ours."""
+    gradient diagnostics); `with_paper` puts the paper's Tables 1-3 after ours. `along`: every
+    evaluation, at every checkpoint step, for the learning curves (`runs`: the latest ones)."""
     metrics.check_lambda(lam)
     scores = score_runs(runs, lam)
     scale, sweeps = scaling(scores), lambda_sweeps(scores)
@@ -146,8 +161,16 @@ def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
             "the target cost, mean ± std over seeds; dashed: the dataset's largest episode cost; "
             "black: the ideal y = x."],
             figures=[(FIGURE_BUDGET, "Reward and cost vs target cost (Figure 3 style)")]))
+    learning = curve_points(along)
+    if learning:
+        sections.append(Section("Learning curves", curve_tables(
+            learning, reference_comparisons(learning)), notes=[
+            "From the runs' evaluations at several checkpoint steps: the average normalized "
+            "reward and cost over each run's tasks, mean ± std over training seeds; the other "
+            "tables read each run at its latest step."],
+            figures=[(FIGURE_LEARNING, "Reward and cost vs training step, ± std over seeds")]))
     sections.append(Section("Runs read", [runs_table(runs)], _run_notes(runs, scores)))
-    return Report(lam, sections, scale, sweeps, list(curves))
+    return Report(lam, sections, scale, sweeps, list(curves), learning)
 
 
 @dataclass
@@ -166,8 +189,10 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
     if fmt not in FORMATS:
         raise ValueError(f"--format: {fmt!r}; expected one of {', '.join(FORMATS)}")
     metrics.check_lambda(lam)
-    runs = load_runs(run_dirs)
-    report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs), with_paper)
+    evaluations = load_runs(run_dirs)
+    runs = latest_evaluations(evaluations)
+    report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs), with_paper,
+                          along=evaluations)
     out = Path(out)
     markdown = render_markdown(report)
     check_destination(out, *report_files(report, fmt))  # before any file is written
@@ -183,6 +208,8 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
                   plot_sweep(report.sweeps, out / FIGURE_SWEEP)]
     if report.curves:
         files.append(plot_budget_sweep(report.curves, out / FIGURE_BUDGET))
+    if report.learning:
+        files.append(plot_learning_curves(report.learning, out / FIGURE_LEARNING))
     return ReportOutput(markdown, files)
 
 
@@ -191,4 +218,5 @@ def report_files(report: Report, fmt: str) -> list[str]:
     names = [name for name, wanted in (("report.md", fmt in ("markdown", "both")),
                                        ("report.tex", fmt in ("latex", "both"))) if wanted]
     names += [FIGURE_SCALING, FIGURE_SWEEP] if report.scaling else []
-    return names + ([FIGURE_BUDGET] if report.curves else [])
+    names += [FIGURE_BUDGET] if report.curves else []
+    return names + ([FIGURE_LEARNING] if report.learning else [])

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from geodt.evaluate import metrics
+from geodt.report.curves import CurvePoint
 from geodt.report.load import SweepCurve
 from geodt.report.scores import ScoreKey
 from geodt.report.tables import Table
@@ -29,3 +30,4 @@ class Report:
     scaling: dict[ScoreKey, dict[int, tuple[float | None, float]]]
     sweeps: dict[ScoreKey, tuple[int, list[metrics.LambdaPoint]]]
     curves: list[SweepCurve] = field(default_factory=list)
+    learning: list[CurvePoint] = field(default_factory=list)  # runs evaluated along training

@@ -92,6 +92,7 @@ class EvalRun:
     results: tuple[TaskResult, ...]
     pooled_targets: bool = False
     target_return_rule: str = "r-max"  # the eval's `--target-return` by name, or "number"
+    step: int | None = None  # the training step of the evaluated checkpoint (when recorded)
 
     @property
     def n(self) -> int:
@@ -254,8 +255,10 @@ def parse_eval(file: Path, data: Any) -> EvalRun:
         raise MetadataError(file, "tasks", "no results for any trained task "
                             f"({', '.join(trained)})")
     pooled = any(isinstance(tasks[n].get("target_cost"), list) for n in trained if n in tasks)
+    step = data.get("checkpoint_step")
     return EvalRun(file, str(data.get("run") or file.parent.parent), model, settings,
-                   seed, tuple(trained), results, pooled, _return_rule(file, data, tasks))
+                   seed, tuple(trained), results, pooled, _return_rule(file, data, tasks),
+                   step if isinstance(step, int) and not isinstance(step, bool) else None)
 
 
 def _return_rule(file: Path, data: dict[str, Any], tasks: dict[str, Any]) -> str:
@@ -354,17 +357,34 @@ def _seed_identity(run: EvalRun) -> tuple[str, int | None]:
 
 
 def check_one_file_per_seed(runs: Sequence[EvalRun]) -> None:
-    """One run folder and training seed is one seed of its method: a second eval file of it
-    (another checkpoint, other targets, a re-evaluation) would be pooled as another seed, so it
-    is refused, naming both files."""
-    seen: dict[tuple[str, int | None], EvalRun] = {}
+    """One run folder and training seed is one seed of its method: a second eval file of it at
+    the same checkpoint step (other targets, a re-evaluation) would be pooled as another seed,
+    so it is refused, naming both files. Files of other steps are points of its learning curve
+    (`latest_evaluations`)."""
+    seen: dict[tuple[str, int | None, int | None], EvalRun] = {}
     for run in runs:
-        first = seen.setdefault(_seed_identity(run), run)
+        first = seen.setdefault((*_seed_identity(run), run.step), run)
         if first is not run:
             seed = "no training seed" if run.train_seed is None else f"seed={run.train_seed}"
             raise MetadataError(run.file, "run", f"{run.run} ({seed}) is also evaluated in "
-                                f"{first.file}; one run and seed counts as one seed: give "
-                                "one eval file per run")
+                                f"{first.file} at the same checkpoint step; one run and seed "
+                                "counts as one seed: give one eval file per run and step")
+
+
+def latest_evaluations(runs: Sequence[EvalRun]) -> list[EvalRun]:
+    """Each run's evaluation of its latest checkpoint step (the tables' input), in the order
+    given; a run evaluated at one step keeps that evaluation."""
+    latest: dict[tuple[str, int | None], EvalRun] = {}
+    for run in runs:
+        key = _seed_identity(run)
+        if key not in latest or _step_order(run) > _step_order(latest[key]):
+            latest[key] = run
+    chosen = {id(run) for run in latest.values()}
+    return [run for run in runs if id(run) in chosen]
+
+
+def _step_order(run: EvalRun) -> int:
+    return -1 if run.step is None else run.step
 
 
 def check_normalizations(runs: Sequence[EvalRun]) -> None:

@@ -206,19 +206,27 @@ def _seed_args(seeds: list[int]) -> list[str]:
 
 
 def build_eval(study: Study, run: Piece) -> list[Piece]:
-    """The evaluation of a trained run (`geodt eval`)."""
+    """The evaluation of a trained run (`geodt eval`) at `evaluation.checkpoint`, in its
+    `eval/` folder, and at each of `evaluation.checkpoints` in `eval-<name>/`."""
     ev = study.evaluation
     folder: Path = run.extra["folder"]
-    options = ["--episodes", str(ev.episodes), *_seed_args(ev.seeds), "--envs", str(ev.envs),
-               "--checkpoint", ev.checkpoint,
-               *(a for c in ev.target_costs for a in ("--target-cost", f"{c:g}")),
+    shared = ["--episodes", str(ev.episodes), *_seed_args(ev.seeds), "--envs", str(ev.envs)]
+    targets = [*(a for c in ev.target_costs for a in ("--target-cost", f"{c:g}")),
                *([] if ev.target_return is None else ["--target-return", _number_or_name(
                    ev.target_return)]),
                *ev.args]
     n = run.extra["n_tasks"] * len(ev.seeds) * ev.episodes * max(1, len(ev.target_costs))
-    return [Piece("eval", run.key, RecordPaths(folder / "eval", "eval"), {"args": options},
-                  _run_input(run), deps=[run.id], args=["eval", str(folder), *options],
-                  units=n)]
+
+    def piece(key: str, where: Path, checkpoint: list[str]) -> Piece:
+        options = [*shared, *checkpoint, *targets]
+        return Piece("eval", key, RecordPaths(where, "eval"), {"args": options},
+                     _run_input(run), deps=[run.id], args=["eval", str(folder), *options],
+                     units=n)
+
+    main = piece(run.key, folder / "eval", ["--checkpoint", ev.checkpoint])
+    return [main, *(piece(f"{run.key}@{name}", folder / f"eval-{name}",
+                          ["--checkpoint", name, "--out", str(folder / f"eval-{name}")])
+                    for name in ev.checkpoints)]
 
 
 def build_sweep(study: Study, run: Piece) -> list[Piece]:
@@ -252,7 +260,10 @@ def build_report(study: Study, runs: list[Piece], evaluations: list[Piece]) -> P
     inputs = None if any(h is None for h in hashes.values()) else hashes
     options = ["--out", str(folder), "--format", study.report.format,
                "--lam", f"{study.report.lam:g}", *(["--paper"] if study.report.paper else [])]
-    args = ["report", *(str(r.extra["folder"]) for r in runs), *options]
+    # A run folder stands for its main evaluation; snapshot evaluations are named by file.
+    snapshots = [str(p.records.folder / "eval.json") for p in evaluations
+                 if p.kind == "eval" and "@" in p.key]
+    args = ["report", *(str(r.extra["folder"]) for r in runs), *snapshots, *options]
     return Piece("report", "report", RecordPaths(folder, "report"),
                  {"options": options, "runs": [r.key for r in runs]}, inputs,
                  deps=[p.id for p in evaluations], args=args, units=len(runs))

@@ -6,7 +6,7 @@ the launcher and the status read of it.
 | collect | `build_collect` | `geodt collect` | dataset, manifest | env steps (90) | its own |
 | fetch | `build_fetch` | `geodt dataset fetch` | dataset, manifest | - (a download) | shared |
 | data | `build_data` | in-process | manifests | datasets (2) | shared |
-| train | `build_train` | `geodt train` | best.pt, last.pt, config | samples (60) | its own |
+| train | `build_train` | `geodt train` | checkpoints, config | samples (60) | its own |
 | eval | `build_eval` | `geodt eval` | eval.json | episodes (0.15) | shared |
 | sweep | `build_sweep` | `geodt eval --sweep-costs` | sweep.json | episodes (0.25) | shared |
 | report | `build_report` | `geodt report` | report.md / .tex | runs (0.3) | shared |
@@ -68,8 +68,11 @@ def _data_outputs(piece: Piece) -> Outputs:
 
 
 def _train_outputs(piece: Piece) -> Outputs:
+    """The checkpoints and config of a run, with the snapshots it kept (`step-N.pt`)."""
     check_run_config(piece)
-    return [piece.records.folder / name for name in ("best.pt", "last.pt", "config.yaml")], {}
+    folder = piece.records.folder
+    snapshots = sorted(folder.glob("step-*.pt"), key=lambda path: path.name)
+    return [folder / name for name in ("best.pt", "last.pt", "config.yaml")] + snapshots, {}
 
 
 def _files(*names: str) -> Callable[[Piece], Outputs]:

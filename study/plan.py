@@ -136,7 +136,8 @@ def planned_pieces(study: Study, families: list[Entries]) -> tuple[int, int, int
     pending = sum(not isinstance(e, DatasetEntry) for entries in families for e in entries)
     sweeps = sum(seeds(study.method(name), False) for name in swept)
     runs = multi * len(families) + sum(singles)
-    pieces = pending + len(families) + 2 * runs + sweeps * len(families) + 1
+    evaluations = 1 + len(study.evaluation.checkpoints)  # per run
+    pieces = pending + len(families) + (1 + evaluations) * runs + sweeps * len(families) + 1
     return pieces, multi * len(families), sum(singles)
 
 

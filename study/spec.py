@@ -20,7 +20,7 @@ from typing import Any, Protocol, runtime_checkable
 from geodt.collect.config import MAX_SEED, CollectSettings
 from geodt.core.atomic import SHOWN_NAME, check_folder_path, check_name_lengths
 from geodt.core.errors import GeodtError
-from geodt.core.names import NAME_RULE, is_name
+from geodt.core.names import NAME_RULE, SNAPSHOT, is_name
 from geodt.core.parsing import (
     described,
     load_yaml,
@@ -160,15 +160,22 @@ class Evaluation:
     target_return: float | str | None = None
     args: list[str] = field(default_factory=list)  # more `geodt eval` options, as typed
     sweep: Sweep | None = None
+    # Snapshots (`step-N`, kept by `train.snapshot_every`) evaluated as well, each in its own
+    # folder `eval-step-N/` of the run: the points of a learning curve
+    checkpoints: list[str] = field(default_factory=list)
 
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
-        costs = self.target_costs
+        costs, snapshots = self.target_costs, self.checkpoints
         targets = bool(costs) or self.target_return is not None
         return [(self.episodes >= 1, "episodes", "expected an integer >= 1"),
                 _at_most(self.episodes, MAX_EPISODES, "episodes", "episodes"),
                 (self.envs >= 1, "envs", "expected an integer >= 1"),
                 (bool(self.checkpoint.strip()), "checkpoint", "expected best, last or a file"),
+                (all(SNAPSHOT.fullmatch(c) for c in snapshots), "checkpoints",
+                 "expected snapshot names step-N (train.snapshot_every keeps them)"),
+                (len(set(snapshots)) == len(snapshots) and self.checkpoint not in snapshots,
+                 "checkpoints", "each snapshot may appear once, and not as `checkpoint` too"),
                 (all(math.isfinite(c) and c >= 0 for c in costs), "target_costs",
                  "expected finite numbers >= 0"),
                 (len(set(costs)) == len(costs), "target_costs", "each target may appear once"),

@@ -238,8 +238,10 @@ def task_entry(robot: str, task: str, reward: float, cost: float) -> dict[str, A
 
 
 def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str], tuple],
-               seed: int = 0, **settings: Any) -> Path:
-    """Write RUN_DIR/eval/eval.json as `geodt eval` does; returns the run folder."""
+               seed: int = 0, step: int | None = None, folder: str = "eval",
+               **settings: Any) -> Path:
+    """Write RUN_DIR/<folder>/eval.json as `geodt eval` does (of the checkpoint of `step` when
+    given); returns the run folder."""
     run_dir = root / name
     tasks = {env_id(*key): task_entry(*key, *value) for key, value in results.items()}
     data = {"schema": "geodt-eval/1", "run": str(run_dir), "model": model,
@@ -247,9 +249,10 @@ def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str],
                                "decomposition": True, "lambda_geo": 1.0, "lambda_bal": 0.0,
                                **settings} if model == "geodt" else {},
             "train_seed": seed, "tasks_trained": list(tasks), "seeds": [0],
-            "episodes_per_seed": 2, "tasks": tasks, "average": {}}
-    (run_dir / "eval").mkdir(parents=True)
-    (run_dir / "eval" / "eval.json").write_text(json.dumps(data))
+            "episodes_per_seed": 2, "tasks": tasks, "average": {},
+            **({} if step is None else {"checkpoint_step": step})}
+    (run_dir / folder).mkdir(parents=True)
+    (run_dir / folder / "eval.json").write_text(json.dumps(data))
     return run_dir
 
 

@@ -18,11 +18,18 @@ from geodt.collect.random_policy import record_random_episodes
 from geodt.core.errors import GeodtError
 from geodt.dataset import io
 from geodt.evaluate.rollout import Job, Target, Windows, job_seed, rollout
-from geodt.evaluate.runner import EvalInputError, LoadedRun, evaluate, load_run, parse_sweep
+from geodt.evaluate.runner import (
+    EvalInputError,
+    LoadedRun,
+    evaluate,
+    load_run,
+    parse_sweep,
+    parse_target_return,
+)
 from geodt.train.data import MultiTaskData
 from geodt.train.models.batch import ModelBatch
 from geodt.train.trainer import load_config, train_with_overrides
-from tests.conftest import make_manifest, tiny_sections
+from tests.conftest import cli_error, make_manifest, tiny_sections
 
 RUN, CIRCLE = "SafetyCarRun-v0", "SafetyCarCircle-v0"
 
@@ -241,6 +248,16 @@ def test_named_target_returns() -> None:
         target_return_of(costly, "safe-max")
 
 
+def test_parse_target_return() -> None:
+    """`--target-return`: absent (r-max) or a name of RETURN_TARGETS passes as it is, a number
+    is read as one, anything else is refused naming the option."""
+    texts = (None, "r-max", "safe-max", "12.5", "-3")
+    assert [parse_target_return(t) for t in texts] == [None, "r-max", "safe-max", 12.5, -3.0]
+    with pytest.raises(EvalInputError, match="--target-return: 'lots'; expected a number or "
+                                             "one of r-max, safe-max"):
+        parse_target_return("lots")
+
+
 def test_eval_at_the_best_safe_return_records_the_rule(runs: dict[str, Path],
                                                        tmp_path: Path) -> None:
     out = CliRunner().invoke(app, ["eval", str(runs["cdt"]), "--episodes", "1", "--seed", "0",
@@ -380,6 +397,22 @@ def test_another_runs_checkpoint_is_recorded_by_its_path(runs: dict[str, Path],
     assert out.exit_code == 0, out.output
     result = json.loads((tmp_path / "e" / "eval.json").read_text())
     assert (result["checkpoint"], result["model"]) == (str(other), "cdt")
+
+
+def test_a_snapshot_is_evaluated_by_its_name_and_records_its_step(
+        car_manifest: Path, tmp_path: Path) -> None:
+    run = tmp_path / "snapshots"
+    train_with_overrides(car_manifest, ["model.name=cdt", "train.steps=20", "model.context=5",
+                                        "train.snapshot_every=10"], run)
+    for checkpoint, step in (("step-10", 10), ("last", 20)):
+        out = CliRunner().invoke(app, ["eval", str(run), "--checkpoint", checkpoint,
+                                       "--episodes", "1", "--seed", "0", "--envs", "1",
+                                       "--task", RUN, "--out", str(tmp_path / checkpoint)])
+        assert out.exit_code == 0, out.output
+        result = json.loads((tmp_path / checkpoint / "eval.json").read_text())
+        assert (result["checkpoint"], result["checkpoint_step"]) == (f"{checkpoint}.pt", step)
+    cli_error(["eval", run, "--checkpoint", "step-30", "--episodes", "1"], "step-30.pt",
+              "no such checkpoint")
 
 
 def test_a_changed_kappa_is_refused(runs: dict[str, Path], car_manifest: Path,

@@ -701,3 +701,31 @@ def test_table1_says_which_target_return_its_runs_used(tmp_path: Path) -> None:
     file.write_text(json.dumps({**data, "target_return_rule": "best"}))
     with pytest.raises(MetadataError, match="target_return_rule"):
         load_eval(safe)
+
+
+def test_runs_evaluated_along_training_give_learning_curves(tmp_path: Path) -> None:
+    """Evaluations of snapshots are points of a curve: the tables read each run's latest step,
+    the learning-curve section pairs GeoDT and CDT by seed at the last step and over the area."""
+    curves = {"geodt": {10: (0.2, 2.0), 20: (0.6, 0.5)}, "cdt": {10: (0.2, 2.0), 20: (0.4, 1.5)}}
+    paths: list[Path] = []
+    for model, by_step in curves.items():
+        for seed in (0, 1):
+            for step, (reward, cost) in by_step.items():
+                folder = "eval" if step == 20 else f"eval-step-{step}"
+                values = (reward + 0.1 * seed, cost)
+                run = write_eval(tmp_path, f"{model}-{seed}", model,
+                                 {("car", "run"): values, ("car", "circle"): values},
+                                 seed=seed, step=step, folder=folder)
+            paths += [run, run / "eval-step-10" / "eval.json"]
+    output = report.write_report(paths, tmp_path / "report")
+    latest, curve_part = output.markdown.split("\n## Learning curves\n")
+    assert "| GeoDT | ***0.65 +/- 0.05*** | **0.50 +/- 0.00** |" in latest  # step 20, not 10
+    assert "| Step 10 Reward |" not in latest
+    assert "| GeoDT | 0.250 +/- 0.050 | 2.000 +/- 0.000 | 0.650 +/- 0.050 |" in curve_part
+    # GeoDT - CDT: at step 20 reward 0.2 and cost -1 for both seeds; area (trapezoid mean over
+    # steps 10-20) (0.2 + 0.6) / 2 - (0.2 + 0.4) / 2 = 0.1 and (2 + 0.5) / 2 - (2 + 1.5) / 2
+    assert "| GeoDT − CDT (car) | 2 | 0.200 [0.200, 0.200] | -1.000 [-1.000, -1.000] | " \
+        "0.100 [0.100, 0.100] | -0.500 [-0.500, -0.500] |" in curve_part
+    assert (tmp_path / "report" / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    single = report.write_report([tmp_path / "geodt-0"], tmp_path / "one")
+    assert "Learning curves" not in single.markdown

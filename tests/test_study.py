@@ -96,6 +96,9 @@ def states(path: Path) -> dict[str, str]:
     ({"evaluation": {"episods": 3}}, ["evaluation.episods", "unknown key"]),
     ({"evaluation": {"sweep": {"costs": "5:1:3"}}}, ["evaluation.sweep.costs", "LO:HI:N"]),
     ({"evaluation": {"seeds": [0, 0]}}, ["evaluation.seeds", "once"]),
+    ({"evaluation": {"checkpoints": ["best"]}}, ["evaluation.checkpoints", "step-N"]),
+    ({"evaluation": {"checkpoints": ["step-10", "step-10"]}},
+     ["evaluation.checkpoints", "once"]),
     ({"evaluation": {"target_return": "most"}},
      ["evaluation.target_return", "a finite number or one of r-max, safe-max"]),
     ({"references": {"methods": ["cdt"]}}, ["references.methods[0]", "not a method"]),
@@ -276,7 +279,7 @@ def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
     """The three study files of the repository plan the pieces they describe (a dry run)."""
     monkeypatch.chdir(REPO)
     printed = {}
-    for name in ("demo", "car", "paper"):
+    for name in ("demo", "car", "paper", "car-decisive", "car-two-task", "car-long"):
         result = CliRunner().invoke(app, ["study", "run", f"studies/{name}.yaml", "--dry-run"])
         assert result.exit_code == 0, result.output
         printed[name] = result.output
@@ -447,6 +450,29 @@ def test_a_named_target_return_reaches_each_evaluation(tmp_path: Path) -> None:
     evals = [p for p in plan_of(study).pieces if p.kind == "eval"]
     assert evals and all(p.args[p.args.index("--target-return") + 1] == "safe-max"
                          for p in evals)
+
+
+def test_snapshot_evaluations_are_pieces_of_their_own(tmp_path: Path) -> None:
+    """`evaluation.checkpoints` adds one evaluation per snapshot, in the run's eval-step-N/,
+    and the report reads them beside each run's main evaluation."""
+    study = tiny_study(tmp_path, evaluation={**EVALUATION, "checkpoint": "last",
+                                             "checkpoints": ["step-100", "step-200"]})
+    plan = plan_of(study)
+    run = tmp_path / "runs" / "ball" / "geodt" / "seed=0"
+    evals = {p.key: p for p in plan.pieces if p.kind == "eval"}
+    assert sorted(evals) == ["ball/geodt/seed=0", "ball/geodt/seed=0@step-100",
+                             "ball/geodt/seed=0@step-200"]
+    snapshot = evals["ball/geodt/seed=0@step-100"]
+    assert snapshot.records.folder == run / "eval-step-100"
+    assert snapshot.args[snapshot.args.index("--checkpoint") + 1] == "step-100"
+    assert snapshot.args[snapshot.args.index("--out") + 1] == str(run / "eval-step-100")
+    main = evals["ball/geodt/seed=0"]
+    assert "--out" not in main.args and main.records.folder == run / "eval"
+    assert snapshot.config != main.config and snapshot.deps == main.deps
+    report = plan.piece("report report")
+    assert report.args[1:4] == [str(run), str(run / "eval-step-100" / "eval.json"),
+                                str(run / "eval-step-200" / "eval.json")]
+    assert set(report.deps) >= {e.id for e in evals.values()}
 
 
 def test_the_dronerun_recipe_in_a_study(tmp_path: Path) -> None:

@@ -147,6 +147,27 @@ def test_resume_equals_uninterrupted(tmp_path: Path, car_files) -> None:
         assert torch.equal(a[key], b[key]), key
 
 
+def test_snapshots_keep_the_checkpoint_of_their_steps(tmp_path: Path, car_files) -> None:
+    """`train.snapshot_every` keeps step-N.pt at each N-th step: the state of that step (what a
+    run of N steps ends with), kept beside last.pt; extending the run adds the later ones."""
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=20,
+                                                                  checkpoint_every=5))
+    run = tmp_path / "long"
+    train_with_overrides(manifest, ["train.snapshot_every=10"], out=run)
+    assert sorted(p.name for p in run.glob("step-*.pt")) == ["step-10.pt", "step-20.pt"]
+    train_with_overrides(manifest, ["train.steps=10"], out=tmp_path / "short")
+    for snapshot, other in (("step-10.pt", tmp_path / "short" / "last.pt"),
+                            ("step-20.pt", run / "last.pt")):
+        kept = torch.load(run / snapshot, weights_only=False)
+        assert kept["step"] == int(snapshot[5:7])
+        reference = torch.load(other, weights_only=False)["model"]
+        assert all(torch.equal(kept["model"][k], reference[k]) for k in reference), snapshot
+    train_with_overrides(manifest, ["train.steps=30", "train.snapshot_every=15"], out=run,
+                         resume=True)
+    assert sorted(p.name for p in run.glob("step-*.pt")) == ["step-10.pt", "step-20.pt",
+                                                             "step-30.pt"]
+
+
 def test_cli_prints_and_saves_resolved_config(tmp_path: Path, car_files) -> None:
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
     out = tmp_path / "cli-run"

@@ -40,8 +40,9 @@ CHECKPOINT_KEYS = ("model", "config", "normalization", "state_dim", "act_dim", "
 STATS_TOLERANCE = 1e-4
 # Settings a resumed run may change: how long it runs, what it logs and where. The rest changes
 # the model, the data it sees, the optimization it continues or what best.pt means.
-RESUMABLE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.eval_every",
-             "train.gradient_diagnostic", "train.diagnostic_every", "train.device")
+RESUMABLE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.snapshot_every",
+             "train.eval_every", "train.gradient_diagnostic", "train.diagnostic_every",
+             "train.device")
 
 
 # What a checkpoint may hold besides tensors: what `torch.load(weights_only=True)` builds.

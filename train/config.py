@@ -47,7 +47,8 @@ MANIFEST_ONLY = ("name", "description")
 AT_LEAST: dict[str, int] = {
     "split.seed": 0, "prompt.length": 0, "train.steps": 1, "train.batch_size": 1,
     "train.warmup_steps": 0, "train.weight_decay": 0, "train.seed": 0, "train.log_every": 1,
-    "train.checkpoint_every": 1, "train.eval_every": 1, "train.diagnostic_every": 1,
+    "train.checkpoint_every": 1, "train.snapshot_every": 0, "train.eval_every": 1,
+    "train.diagnostic_every": 1,
     "train.select_episodes": 1, "train.grad_clip": 0,
 }
 ABOVE_ZERO = ("train.learning_rate", "train.reward_scale")
@@ -70,7 +71,8 @@ SEED_LIMIT = MAX_SEED + 1  # seeds lie in [0, 2**32) (core/seeds.py)
 AT_MOST: dict[str, int] = {
     "prompt.length": MAX_WINDOW, "train.steps": MAX_STEPS, "train.batch_size": MAX_BATCH,
     "train.warmup_steps": MAX_STEPS, "train.log_every": MAX_STEPS,
-    "train.checkpoint_every": MAX_STEPS, "train.eval_every": MAX_STEPS,
+    "train.checkpoint_every": MAX_STEPS, "train.snapshot_every": MAX_STEPS,
+    "train.eval_every": MAX_STEPS,
     "train.diagnostic_every": MAX_STEPS, "train.select_episodes": MAX_SELECT_EPISODES,
     "data.augment": MAX_AUGMENT, "data.augment_degree": MAX_AUGMENT_DEGREE,
 }
@@ -156,6 +158,7 @@ class TrainConfig:
     device: str = "auto"
     log_every: int = 100
     checkpoint_every: int = 1000
+    snapshot_every: int = 0  # also keep step-N.pt every this many steps (0: none)
     eval_every: int = 1000  # scores the model; the best so far is best.pt (train.select)
     select: str = "loss"  # best.pt by eval-split nll ("loss") or by episodes ("rollout")
     select_episodes: int = 2  # episodes per task of each evaluation with select=rollout

@@ -6,7 +6,8 @@ terms, mean gate, prototype usage entropy, learning rate, samples/s and the shar
 spent sampling go to `metrics.csv` and TensorBoard; every `eval_every` steps the model is scored
 (`train.selection`: the eval-split nll, or episodes with `train.select=rollout`) and the best so
 far is `best.pt`; every `checkpoint_every` steps `last.pt` is written (model, optimizer,
-scheduler, step, RNG states, the best score, resolved config, normalization statistics), so
+scheduler, step, RNG states, the best score, resolved config, normalization statistics), and
+every `snapshot_every` steps (when set) the same as `step-N.pt`, kept; so
 `--resume` continues exactly, with a larger `train.steps` if asked (`check_resumable`). Under
 `torchrun` the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU);
 rank 0 logs and checkpoints.
@@ -28,6 +29,7 @@ import yaml
 
 from geodt.core.atomic import check_name_lengths, write_text_atomic
 from geodt.core.errors import GeodtError, RunFolderError
+from geodt.core.names import snapshot_name
 from geodt.dataset.manifest import parse_manifest, read_manifest_text
 from geodt.train.checkpoint import (
     check_resumable,
@@ -390,4 +392,6 @@ def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, f
                 trainer.save("best.pt")
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             trainer.save("last.pt")
+        if cfg.snapshot_every and step % cfg.snapshot_every == 0:
+            trainer.save(f"{snapshot_name(step)}.pt")
     return terms
