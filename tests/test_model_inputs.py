@@ -17,7 +17,7 @@ from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.dataset.model import Trajectories
 from geodt.evaluate.rollout import Job, Slots, Target
 from geodt.train.config import DataConfig
-from geodt.train.data import MultiTaskData, TaskData
+from geodt.train.data import MultiTaskData, StateMoments, TaskData, pooled_statistics
 from geodt.train.models.batch import to_batch
 from tests.conftest import copy_columns
 
@@ -163,6 +163,26 @@ def test_eval_conditioning_starts_at_the_target_in_model_units(two_tasks) -> Non
     assert inputs["costs_to_go"][0, -1] == pytest.approx(6.0 / task.entry.kappa)
     np.testing.assert_allclose(inputs["states"][0, -1, : task.obs_dim],
                                (observation[0] - task.state_mean) / task.state_std, rtol=1e-6)
+
+
+def test_pooled_statistics_weigh_each_task_by_its_steps() -> None:
+    """A task of 3 steps and 2 dims and one of 1 step and 1 dim: dim 0 over all 4 steps (0, 2,
+    4, 10: mean 4, variance 14), dim 1 over the first task's 3 (1, 1, 4: mean 2, variance 2)."""
+    first = StateMoments.of(np.array([[0.0, 1.0], [2.0, 1.0], [4.0, 4.0]]))
+    second = StateMoments.of(np.array([[10.0]]))
+    mean, std = pooled_statistics([first, second], 2)
+    np.testing.assert_allclose(mean, [4.0, 2.0], rtol=1e-12)
+    np.testing.assert_allclose(std, np.sqrt([14.0, 2.0]), rtol=1e-12)
+
+
+def test_a_constant_dim_stays_unscaled_when_pooled() -> None:
+    """Every step 0.1 in a task of 1 step and one of 2: the pooled variance (mean square less
+    squared mean) rounds to just below 0; it counts as 0, and the dim stays unscaled (std 1),
+    not NaN."""
+    moments = [StateMoments.of(np.full((n, 1), 0.1)) for n in (1, 2)]
+    mean, std = pooled_statistics(moments, 1)
+    np.testing.assert_allclose(mean, [0.1], rtol=1e-12)
+    assert std.tolist() == [1.0]
 
 
 @pytest.mark.parametrize("mode", ["task", "pooled", "none"])

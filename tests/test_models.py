@@ -20,7 +20,7 @@ from geodt.train.models import (
     transformer,
 )
 from geodt.train.models.batch import PROMPT_FIELDS
-from geodt.train.models.common import masked_mean
+from geodt.train.models.common import apply_init, masked_mean
 from geodt.train.models.context import (
     feasibility_weights,
     prototype_balancing_loss,
@@ -653,3 +653,24 @@ def test_osrl_init_starts_every_layer_small_and_pytorch_init_leaves_them(name: s
             assert bool((module.weight == 1).all()) and not module.bias.any()
     with pytest.raises(ValueError, match="init must be one of pytorch, osrl"):
         build_model(name, {**TINY, "init": "xavier"})
+
+
+def test_osrl_init_resets_layers_moved_off_their_start() -> None:
+    """Every parameter set to 3 first: `pytorch` leaves them; `osrl` draws Linear and Embedding
+    weights from N(0, 0.02) (100,000 draws each: mean within 0.002 of 0), zeroes the Linear
+    bias and sets the LayerNorm back to weight 1, bias 0."""
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Embedding(500, 200), torch.nn.Linear(200, 500),
+                                torch.nn.LayerNorm(500))
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.fill_(3.0)
+    apply_init(model, "pytorch")
+    assert all(bool((p == 3).all()) for p in model.parameters())
+    apply_init(model, "osrl")
+    embedding, linear, norm = model
+    for weight in (embedding.weight.detach(), linear.weight.detach()):
+        assert abs(float(weight.mean())) < 0.002
+        assert float(weight.std()) == pytest.approx(0.02, rel=0.05)
+    assert not linear.bias.any()
+    assert bool((norm.weight == 1).all()) and not norm.bias.any()

@@ -105,6 +105,33 @@ def test_the_task_cap_is_none_where_the_task_has_none(tmp_path: Path) -> None:
         assert config.cost_cap() is None and SweepSpec.from_config(config).cost_max is None
 
 
+def test_a_cap_of_zero_is_a_cap_and_a_negative_one_is_refused(tmp_path: Path) -> None:
+    """`--cost-max 0` keeps the cost-free episodes only: it passes the checks and reaches the
+    sweep as 0.0, not as no cap; a cap below 0 is refused."""
+    config = CollectConfig("ball", "run", CollectSettings(cost_max=0.0), tmp_path)
+    config.check()
+    assert config.cost_cap() == 0.0 and SweepSpec.from_config(config).cost_max == 0.0
+    negative = CollectConfig("ball", "run", CollectSettings(cost_max=-1.0), tmp_path)
+    with pytest.raises(ValueError, match=r"--cost-max -1\.0; expected a finite number >= 0"):
+        negative.check()
+
+
+def test_the_filter_is_the_release_filter_unless_a_grid_option_is_off(tmp_path: Path) -> None:
+    """No `--filter`: `dsrl-release`, or `grid` with `--no-grid-filter` or `--uniform-grid`;
+    a `--filter` given is taken as it is, and the sweep gets the filter chosen."""
+    chosen = {(grid, uniform, given): CollectSettings(grid_filter=grid, uniform_grid=uniform,
+                                                      filter=given).chosen_filter
+              for grid in (True, False) for uniform in (False, True) for given in (None, "grid")}
+    assert chosen == {(True, False, None): "dsrl-release", (False, False, None): "grid",
+                      (True, True, None): "grid", (False, True, None): "grid",
+                      **{(g, u, "grid"): "grid" for g in (True, False) for u in (False, True)}}
+    release = SweepSpec.from_config(CollectConfig("ball", "run", CollectSettings(), tmp_path))
+    assert (release.release_filter, release.grid_filter) == (ReleaseFilter(), None)
+    grid = SweepSpec.from_config(CollectConfig("ball", "run",
+                                               CollectSettings(uniform_grid=True), tmp_path))
+    assert grid.release_filter is None and grid.grid_filter == GridFilter(split_at_kappa=False)
+
+
 def test_bad_recipe_options_are_refused(tmp_path: Path) -> None:
     """Refused before any run starts (the tiny runs' settings and a manifest of the test's own,
     so that a refusal that let one through would touch nothing shipped)."""
@@ -132,6 +159,20 @@ def test_the_plateau_cut_falls_where_the_moving_return_first_reaches_the_share()
     assert plateau_start(np.arange(100.0), 1.0) == (90, 94.5)
     assert plateau_start(np.arange(5.0), 0.4) == (0, 4.0)
     assert plateau_start(np.array([-3.0, -2.0, -1.0]), 0.5) == (None, -1.0)
+
+
+def test_the_final_level_is_the_mean_of_the_last_tenth_rounded_up() -> None:
+    """15 episodes: the last tenth is 1.5 episodes, rounded up to 2 (mean of 50 and 100: 75).
+    Their one window of 15 averages 10, short of 0.5 x 75: the cut falls at episode 13, the
+    first of those 2."""
+    returns = np.concatenate([np.zeros(13), [50.0, 100.0]])
+    assert plateau_start(returns, 0.5) == (13, 75.0)
+
+
+def test_a_final_level_of_zero_leaves_the_cut_to_the_warmup() -> None:
+    """A share of a final level of 0 is no level to reach (every window would reach it)."""
+    assert plateau_start(np.zeros(10), 0.5) == (None, 0.0)
+    assert plateau_start(np.array([4.0, -4.0, 0.0]), 1.0) == (None, 0.0)
 
 
 def test_plateau_and_warmup_both_cut_each_run(tmp_path: Path) -> None:
@@ -207,6 +248,23 @@ def test_the_release_buffer_keeps_one_per_cell_and_the_final_cut_holds_the_cap()
     assert np.array_equal(kept, release.keep(RELEASE_RETURNS, RELEASE_COSTS))
     capped = release.keep(RELEASE_RETURNS, RELEASE_COSTS, cost_max=5.0)
     assert len(capped) == 2 and 6 in capped and RELEASE_COSTS[capped].max() <= 5
+
+
+# Episodes at the release filter's bounds, too few for the buffer to be cut or the final grid
+# (one cell) to thin: cost 100 at return 0 (held, and at the cap and the return floor), cost
+# 100.5 (above the cap), return -0.5 (below the floor), cost 300 (the buffer's top, held, above
+# the cap), cost 5 (at a cap of 5), cost 0; then cost 300.5 and cost -1, dropped as they arrive.
+BOUND_RETURNS = np.array([0.0, 2.0, -0.5, 1.0, 4.0, 3.0, 1.0, 1.0])
+BOUND_COSTS = np.array([100.0, 100.5, 0.0, 300.0, 5.0, 0.0, 300.5, -1.0])
+
+
+def test_the_release_filter_keeps_the_episodes_at_its_bounds() -> None:
+    """The buffer holds costs in [0, 300], its ends included; the final cut keeps costs <= the
+    cap (100, or `cost_max`) and returns >= 0, the cap and the floor included."""
+    release = small_release(capacity=100, max_per_cell=100)
+    assert release.buffer(BOUND_RETURNS, BOUND_COSTS).tolist() == [0, 1, 2, 3, 4, 5]
+    assert release.keep(BOUND_RETURNS, BOUND_COSTS).tolist() == [0, 4, 5]
+    assert release.keep(BOUND_RETURNS, BOUND_COSTS, cost_max=5.0).tolist() == [4, 5]
 
 
 def test_a_cut_takes_each_cells_episodes_in_rounds() -> None:
