@@ -1,13 +1,14 @@
 # Issue 28's decisive experiments on the four Car datasets, at the Car study's scale
 # (studies/car.yaml): multi-task CDT with states scaled per task (the default), pooled over the
-# tasks or not at all; OSRL's initialisation; no learning-rate warm-up; GeoDT beside them. Every
-# run is evaluated at target costs 0 and 40 with the target return of each task's best safe
-# episode. Results and verdicts: docs/results.md, "Why the multi-task Transformers ignored
-# their cost target".
+# tasks or not at all; OSRL's initialisation; no learning-rate warm-up; GeoDT beside them; CDT
+# without its data-side practices and GeoDT with them. Every run is evaluated at target costs 0
+# and 40 with the target return r_max (the default, under which the Car study saw CarRun's full
+# throttle); the target-return experiment evaluates CDT and GeoDT at lower ones. Results and
+# verdicts: docs/results.md, "Why the multi-task Transformers ignored their cost target".
 #   GEODT_DATA=/path/to/data geodt study run studies/car-decisive.yaml --jobs 2
 version: 1
 name: car-decisive
-description: state normalisation, initialisation and warm-up of multi-task CDT on the Car family.
+description: state normalisation, initialisation, warm-up and data side of multi-task CDT and GeoDT on the Car family.
 
 datasets:
   car:
@@ -34,6 +35,9 @@ methods:
   cdt-init-osrl: {model: cdt, overrides: [model.init=osrl]}
   cdt-no-warmup: {model: cdt, overrides: [train.warmup_steps=0]}
   geodt: {model: geodt}
+  # the data side: CDT without OSRL's cost-weighted sampling and relabelling, GeoDT with them
+  cdt-plain-data: {model: cdt, overrides: [data.episode_weighting=uniform, data.augment=0]}
+  geodt-cdt-data: {model: geodt, overrides: [data.episode_weighting=linear, data.augment=0.2]}
 seeds: [0, 1, 2]
 
 evaluation:
@@ -42,7 +46,6 @@ evaluation:
   envs: 15
   checkpoint: last
   target_costs: [0, 40]
-  target_return: safe-max
 
 report:
   format: markdown

@@ -38,7 +38,6 @@ evaluation:
   envs: 15
   checkpoint: last
   target_costs: [0, 40]
-  target_return: safe-max
 
 report:
   format: markdown
