@@ -24,9 +24,15 @@ def is_name(value: Any) -> bool:
 
 # `train.snapshot_every` keeps the checkpoint of step N as `step-N.pt` beside `last.pt`; the
 # name `step-N` is how `geodt eval --checkpoint` and a study's `evaluation.checkpoints` ask for it.
-SNAPSHOT = re.compile(r"step-([0-9]+)")
+SNAPSHOT = re.compile(r"step-([1-9][0-9]*)")
 
 
 def snapshot_name(step: int) -> str:
     """The name of a run's kept checkpoint of `step` (its file is NAME.pt): `step-3000`."""
     return f"step-{step}"
+
+
+def snapshot_step(name: str) -> int | None:
+    """The step of a snapshot's name or file name (`step-3000`, `step-3000.pt`), else None."""
+    match = SNAPSHOT.fullmatch(name.removesuffix(".pt"))
+    return int(match.group(1)) if match else None

@@ -59,9 +59,12 @@ def normalized_cost(costs: Values, kappa: float, eps: float = EPS) -> Values:
     return _like_input(costs, result)
 
 
+SAFE_COST = 1.0  # the largest normalized cost within budget: the threshold kappa itself
+
+
 def is_safe(normalized_cost: float) -> bool:
-    """Whether a normalized cost is within budget (<= 1); NaN is not safe."""
-    return bool(normalized_cost <= 1.0)
+    """Whether a normalized cost is within budget (<= SAFE_COST); NaN is not safe."""
+    return bool(normalized_cost <= SAFE_COST)
 
 
 def check_lambda(lam: float) -> None:

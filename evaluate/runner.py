@@ -58,7 +58,7 @@ from geodt.train.checkpoint import (
     read_checkpoint,
     recorded_manifest,
 )
-from geodt.train.config import RunConfig, resolve
+from geodt.train.config import RunConfig, arm_settings, resolve
 from geodt.train.data import MultiTaskData, TaskData
 from geodt.train.models import build_model
 from geodt.train.trainer import model_settings, pick_device
@@ -420,6 +420,7 @@ def run_header(run: LoadedRun, seeds: Sequence[int], episodes: int,
             "checkpoint_step": run.step,
             "manifest": str(run.manifest), "model": run.config.model.name,
             "model_settings": dict(run.config.model.settings),
+            "arm_settings": arm_settings(run.config),
             "train_seed": run.config.train.seed,
             "tasks_trained": [t.entry.env_id for t in run.data.tasks],
             "seeds": list(seeds), "episodes_per_seed": episodes}

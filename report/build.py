@@ -16,11 +16,11 @@ Reads `RUN_DIR/eval/eval.json` (schema `geodt-eval/1`) of each run and builds:
   n, and the Figure 2 and Figure 5 style plots.
 - Figure 3 style: the zero-shot budget sweeps of the runs that have `eval/sweep.json` (written by
   `geodt eval --sweep-costs`), all methods on the same axes per task.
-- Learning curves, when runs are evaluated at several checkpoint steps (eval files of their
-  `step-N` snapshots, `checkpoint_step`): per method and step the mean ± std over seeds of the
-  average normalized reward and cost, GeoDT minus each other method seed-paired at the last step
-  and over the curve's area with bootstrap intervals (report/curves.py), and their figure. Every
-  other table reads each run's evaluation of its latest step.
+- Learning curves, when multi-task runs are evaluated at their snapshots (eval files of
+  `step-N.pt`, with `checkpoint_step`) besides their last checkpoint: per method and step the
+  mean ± std over seeds of the average normalized reward and cost, GeoDT minus each other method
+  seed-paired at the last step and over the curve's area with bootstrap intervals
+  (report/curves.py), and their figure. The other tables never read a snapshot's evaluation.
 
 Runs with the same method label on the same task (several training seeds) are pooled into the
 mean and population std of all their episodes (each run weighted by its episode count). Reading
@@ -53,10 +53,10 @@ from geodt.report.load import (
     EvalRun,
     GradientRun,
     SweepCurve,
-    latest_evaluations,
     load_gradients,
     load_runs,
     load_sweeps,
+    table_evaluations,
 )
 from geodt.report.render import render_latex, render_markdown
 from geodt.report.scores import (
@@ -132,7 +132,7 @@ def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
                  along: Sequence[EvalRun] = ()) -> Report:
     """The tables, notes and figure data of a set of runs (and of their budget sweeps and
     gradient diagnostics); `with_paper` puts the paper's Tables 1-3 after ours. `along`: every
-    evaluation, at every checkpoint step, for the learning curves (`runs`: the latest ones)."""
+    evaluation, snapshots' too, for the learning curves (`runs`: the tables' ones)."""
     metrics.check_lambda(lam)
     scores = score_runs(runs, lam)
     scale, sweeps = scaling(scores), lambda_sweeps(scores)
@@ -163,11 +163,11 @@ def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
             figures=[(FIGURE_BUDGET, "Reward and cost vs target cost (Figure 3 style)")]))
     learning = curve_points(along)
     if learning:
-        sections.append(Section("Learning curves", curve_tables(
-            learning, reference_comparisons(learning)), notes=[
-            "From the runs' evaluations at several checkpoint steps: the average normalized "
-            "reward and cost over each run's tasks, mean ± std over training seeds; the other "
-            "tables read each run at its latest step."],
+        comparisons, unpaired = reference_comparisons(learning)
+        sections.append(Section("Learning curves", curve_tables(learning, comparisons), notes=[
+            "From the multi-task runs' evaluations of their snapshots and last checkpoints: the "
+            "average normalized reward and cost over each run's tasks, mean ± std over training "
+            "seeds; the other tables never read a snapshot's evaluation.", *unpaired],
             figures=[(FIGURE_LEARNING, "Reward and cost vs training step, ± std over seeds")]))
     sections.append(Section("Runs read", [runs_table(runs)], _run_notes(runs, scores)))
     return Report(lam, sections, scale, sweeps, list(curves), learning)
@@ -190,7 +190,7 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path = DEFAULT_OUT,
         raise ValueError(f"--format: {fmt!r}; expected one of {', '.join(FORMATS)}")
     metrics.check_lambda(lam)
     evaluations = load_runs(run_dirs)
-    runs = latest_evaluations(evaluations)
+    runs = table_evaluations(evaluations)
     report = build_report(runs, lam, load_sweeps(run_dirs), load_gradients(runs), with_paper,
                           along=evaluations)
     out = Path(out)

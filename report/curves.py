@@ -12,6 +12,7 @@ each seed's area, each with a percentile bootstrap interval over the training se
 
 from __future__ import annotations
 
+import os
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -20,13 +21,16 @@ from typing import Any
 
 import numpy as np
 
+from geodt.dataset.errors import MetadataError
+from geodt.evaluate.metrics import SAFE_COST
 from geodt.report.figures import _colors, _families, _figure, _save
-from geodt.report.labels import family_order, label_order
+from geodt.report.labels import family_order, label_order, method_label
 from geodt.report.load import EvalRun
 from geodt.report.tables import DASH, Cell, Table, _fmt
 
 DIGITS = 3  # the points are averages over a run's tasks: 3 decimals, as the tables' averages
-COST_THRESHOLD = 1.0  # a normalized cost at or below 1 is safe
+# The file of a run's last checkpoint (train/trainer.py), as an eval file names it.
+LAST_CHECKPOINT = "last.pt"
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,8 @@ class Comparison:
     auc_reward: Interval
     auc_cost: Interval
     level: float
+    # the seeds' own differences at the last shared step, in `seeds` order (reward, cost)
+    by_seed: tuple[tuple[float, float], ...] = ()
 
 
 Curves = dict[tuple[str, str], dict[int, dict[int, CurvePoint]]]  # (label, family) -> step -> seed
@@ -189,13 +195,14 @@ def compare(points: Iterable[CurvePoint], first: str, second: str, family: str, 
         return area_under_curve(steps, [getattr(curve[step][s], field) for step in steps])
 
     last = steps[-1]
+    rewards = [a[last][s].reward - b[last][s].reward for s in seeds]
+    costs = [a[last][s].cost - b[last][s].cost for s in seeds]
     return Comparison(
         first, second, family, tuple(seeds), tuple(steps),
-        reward=interval([a[last][s].reward - b[last][s].reward for s in seeds]),
-        cost=interval([a[last][s].cost - b[last][s].cost for s in seeds]),
+        reward=interval(rewards), cost=interval(costs),
         auc_reward=interval([auc(a, s, "reward") - auc(b, s, "reward") for s in seeds]),
         auc_cost=interval([auc(a, s, "cost") - auc(b, s, "cost") for s in seeds]),
-        level=level)
+        level=level, by_seed=tuple(zip(rewards, costs, strict=True)))
 
 
 def _stat_cells(stat: CurveStat | None) -> list[Cell]:
@@ -234,6 +241,18 @@ def _interval_text(interval: Interval) -> str:
             f"{_fmt(interval.high, digits=DIGITS)}]")
 
 
+def _per_seed(comparison: Comparison) -> str:
+    """The seeds' own differences, e.g. " (at the last step, reward and cost: seed 0: 0.120,
+    -0.300; seed 1: ...)"; nothing when the comparison does not hold them."""
+    if len(comparison.by_seed) != len(comparison.seeds):
+        return ""
+    values = "; ".join(f"seed {seed}: {_fmt(reward, digits=DIGITS)}, "
+                       f"{_fmt(cost, digits=DIGITS)}"
+                       for seed, (reward, cost) in zip(comparison.seeds, comparison.by_seed,
+                                                       strict=True))
+    return f" (at the last step, reward and cost: {values})"
+
+
 def _comparison_table(comparisons: Sequence[Comparison]) -> Table:
     """Rows = comparisons; the seed count, then the four differences with their intervals."""
     rows = [[Cell(f"{c.first} − {c.second} ({c.family})"), Cell(str(len(c.seeds))),
@@ -243,7 +262,7 @@ def _comparison_table(comparisons: Sequence[Comparison]) -> Table:
     headers = ["Comparison", "Seeds", "Reward diff", "Cost diff", "Reward diff", "Cost diff"]
     levels = "/".join(f"{level:.0%}" for level in sorted({c.level for c in comparisons}))
     used = "; ".join(f"{c.first} − {c.second} ({c.family}): steps {', '.join(map(str, c.steps))}"
-                     f", seeds {', '.join(map(str, c.seeds))}" for c in comparisons)
+                     f", seeds {', '.join(map(str, c.seeds))}{_per_seed(c)}" for c in comparisons)
     note = ("Differences first − second, paired by training seed (the seeds both methods have "
             f"at every step both have), mean [{levels} CI]; the CI is a percentile bootstrap "
             "over the training seeds of the mean difference (one seed: the difference alone). "
@@ -286,8 +305,8 @@ def plot_learning_curves(points: Iterable[CurvePoint], path: Path) -> Path:
                       [s.reward_std for s in stats], label, colors[label])
                 _band(cost_ax, steps, [s.cost_mean for s in stats],
                       [s.cost_std for s in stats], label, colors[label])
-        cost_ax.axhline(COST_THRESHOLD, color="gray", linestyle="--", linewidth=1,
-                        label=f"threshold (cost = {COST_THRESHOLD:g})")
+        cost_ax.axhline(SAFE_COST, color="gray", linestyle="--", linewidth=1,
+                        label=f"threshold (cost = {SAFE_COST:g})")
         for ax, name in ((reward_ax, "normalized reward"), (cost_ax, "normalized cost")):
             ax.set(title=f"{family.capitalize()}: {name}", xlabel="training step")
             ax.grid(alpha=0.3)
@@ -297,35 +316,45 @@ def plot_learning_curves(points: Iterable[CurvePoint], path: Path) -> Path:
 
 # --- from the report's evaluations ----------------------------------------------------------------
 
-REFERENCE_LABEL = "GeoDT"  # the method the comparisons put first
-
 
 def curve_points(runs: Sequence[EvalRun]) -> list[CurvePoint]:
-    """A point per evaluation of each run (folder and training seed) evaluated at two or more
-    checkpoint steps: its normalized reward and cost averaged over the tasks it trained on."""
-    steps: dict[tuple[str, int], set[int]] = defaultdict(set)
+    """A point per evaluation of a snapshot (`step-N.pt`) or of the last checkpoint (`last.pt`)
+    of each multi-task run (folder and training seed) evaluated at two or more steps: its
+    normalized reward and cost averaged over the tasks it trained on. Single-task runs have no
+    curve here. Two evaluations of one run at one step are refused, naming both files."""
+    along: dict[tuple[str, int], dict[int, EvalRun]] = defaultdict(dict)
     for run in runs:
-        if run.step is not None and run.train_seed is not None:
-            steps[(run.run, run.train_seed)].add(run.step)
-    return [CurvePoint(run.label, run.family, run.train_seed, run.step,
+        if run.n < 2 or run.train_seed is None or run.step is None:
+            continue
+        if not (run.snapshot or run.checkpoint == LAST_CHECKPOINT):
+            continue
+        key = (os.path.normpath(os.path.abspath(run.run)), run.train_seed)
+        other = along[key].setdefault(run.step, run)
+        if other is not run:
+            raise MetadataError(run.file, "checkpoint_step", f"step {run.step} of {run.run} "
+                                f"is also evaluated in {other.file}; one evaluation per step")
+    return [CurvePoint(run.label, run.family, seed, step,
                        float(np.mean([t.reward for t in run.results])),
                        float(np.mean([t.cost for t in run.results])))
-            for run in runs if run.step is not None and run.train_seed is not None
-            and len(steps[(run.run, run.train_seed)]) >= 2]
+            for (_, seed), by_step in along.items() if len(by_step) >= 2
+            for step, run in sorted(by_step.items())]
 
 
-def reference_comparisons(points: Sequence[CurvePoint]) -> list[Comparison]:
-    """GeoDT against each other method of its family, where they share seeds and steps."""
+def reference_comparisons(points: Sequence[CurvePoint]) -> tuple[list[Comparison], list[str]]:
+    """GeoDT against each other method of its family, and a note for each pair that shares no
+    seed or step (so it has no comparison)."""
+    reference = method_label("geodt")
     found: list[Comparison] = []
+    unpaired: list[str] = []
     for family in sorted({p.family for p in points}, key=family_order):
         labels = sorted({p.label for p in points if p.family == family}, key=label_order)
-        if REFERENCE_LABEL not in labels:
+        if reference not in labels:
             continue
         for other in labels:
-            if other == REFERENCE_LABEL:
+            if other == reference:
                 continue
             try:
-                found.append(compare(points, REFERENCE_LABEL, other, family))
-            except ValueError:  # no seed or step in common: nothing to pair
-                continue
-    return found
+                found.append(compare(points, reference, other, family))
+            except ValueError as exc:
+                unpaired.append(f"No comparison of {reference} and {other} ({family}): {exc}")
+    return found, unpaired

@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import math
 import os
+import re
+from collections import defaultdict
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from geodt.core.errors import NotAFileError
+from geodt.core.names import snapshot_step
 from geodt.core.parsing import described, load_json
 from geodt.dataset.envs import ROBOTS
 from geodt.dataset.errors import CorruptFileError, MetadataError, MissingKeyError
@@ -21,6 +24,7 @@ from geodt.evaluate import metrics
 from geodt.evaluate.limits import RETURN_TARGETS
 from geodt.evaluate.runner import EVAL_FILE, EVAL_FOLDER, EVAL_SCHEMA, SWEEP_FILE, SWEEP_SCHEMA
 from geodt.report.labels import method_label, method_labels
+from geodt.train.config import ARM_SETTINGS, default_arm_settings
 from geodt.train.diagnostics import GRADIENT_LOG, LAST_POINTS, average_last, read_gradient_log
 
 # Tables 1 and 12-15 order tasks Run, Circle, Reach, Gather; dataset.envs.TASKS keeps Table 4's
@@ -93,6 +97,9 @@ class EvalRun:
     pooled_targets: bool = False
     target_return_rule: str = "r-max"  # the eval's `--target-return` by name, or "number"
     step: int | None = None  # the training step of the evaluated checkpoint (when recorded)
+    checkpoint: str = ""  # as the eval file names it: `best.pt`, `step-3000.pt`, a path
+    arm_settings: dict[str, Any] = field(default_factory=dict)  # train/config.py ARM_SETTINGS
+    arm: str = ""  # what tells this run apart from others of its method (`distinguish_arms`)
 
     @property
     def n(self) -> int:
@@ -101,7 +108,14 @@ class EvalRun:
 
     @property
     def label(self) -> str:
-        return method_label(self.model, self.settings)
+        base = method_label(self.model, self.settings)
+        return f"{base} [{self.arm}]" if self.arm else base
+
+    @property
+    def snapshot(self) -> bool:
+        """Whether it evaluates a snapshot its run kept (`step-N.pt` of its own folder): a point
+        of the run's learning curve, not an input of the tables."""
+        return "/" not in self.checkpoint and snapshot_step(self.checkpoint) is not None
 
     @property
     def family(self) -> str:
@@ -256,9 +270,12 @@ def parse_eval(file: Path, data: Any) -> EvalRun:
                             f"({', '.join(trained)})")
     pooled = any(isinstance(tasks[n].get("target_cost"), list) for n in trained if n in tasks)
     step = data.get("checkpoint_step")
+    checkpoint = data.get("checkpoint")
+    arms = _field(file, data, ("arm_settings",), dict) if "arm_settings" in data else {}
     return EvalRun(file, str(data.get("run") or file.parent.parent), model, settings,
                    seed, tuple(trained), results, pooled, _return_rule(file, data, tasks),
-                   step if isinstance(step, int) and not isinstance(step, bool) else None)
+                   step if isinstance(step, int) and not isinstance(step, bool) else None,
+                   checkpoint if isinstance(checkpoint, str) else "", arms)
 
 
 def _return_rule(file: Path, data: dict[str, Any], tasks: dict[str, Any]) -> str:
@@ -348,7 +365,7 @@ def load_runs(paths: Iterable[str | Path]) -> list[EvalRun]:
     runs = [load_eval(f) for f in files.values()]
     check_one_file_per_seed(runs)
     check_normalizations(runs)
-    return runs
+    return distinguish_arms(runs)
 
 
 def _seed_identity(run: EvalRun) -> tuple[str, int | None]:
@@ -357,34 +374,57 @@ def _seed_identity(run: EvalRun) -> tuple[str, int | None]:
 
 
 def check_one_file_per_seed(runs: Sequence[EvalRun]) -> None:
-    """One run folder and training seed is one seed of its method: a second eval file of it at
-    the same checkpoint step (other targets, a re-evaluation) would be pooled as another seed,
-    so it is refused, naming both files. Files of other steps are points of its learning curve
-    (`latest_evaluations`)."""
+    """One run folder and training seed is one seed of its method: a second eval file of it
+    (another checkpoint, other targets, a re-evaluation) would be pooled as another seed, so it
+    is refused, naming both files. Evaluations of the run's snapshots (`step-N.pt`) are points
+    of its learning curve: one per snapshot."""
     seen: dict[tuple[str, int | None, int | None], EvalRun] = {}
     for run in runs:
-        first = seen.setdefault((*_seed_identity(run), run.step), run)
+        first = seen.setdefault((*_seed_identity(run), run.step if run.snapshot else None), run)
         if first is not run:
             seed = "no training seed" if run.train_seed is None else f"seed={run.train_seed}"
-            raise MetadataError(run.file, "run", f"{run.run} ({seed}) is also evaluated in "
-                                f"{first.file} at the same checkpoint step; one run and seed "
-                                "counts as one seed: give one eval file per run and step")
+            what = f"at the same snapshot ({run.checkpoint}) " if run.snapshot else ""
+            raise MetadataError(run.file, "run", f"{run.run} ({seed}) is also evaluated "
+                                f"{what}in {first.file}; one run and seed counts as one seed: "
+                                "give one eval file per run (and snapshot)")
 
 
-def latest_evaluations(runs: Sequence[EvalRun]) -> list[EvalRun]:
-    """Each run's evaluation of its latest checkpoint step (the tables' input), in the order
-    given; a run evaluated at one step keeps that evaluation."""
-    latest: dict[tuple[str, int | None], EvalRun] = {}
+def table_evaluations(runs: Sequence[EvalRun]) -> list[EvalRun]:
+    """The evaluations the tables read: each run's of its chosen checkpoint (`best`, `last`, a
+    file), not those of its snapshots."""
+    return [run for run in runs if not run.snapshot]
+
+
+def distinguish_arms(runs: Sequence[EvalRun]) -> list[EvalRun]:
+    """Runs of one method label that differ in a setting of ARM_SETTINGS (`data.state_norm`,
+    ...), or multi-task runs of one label, family and task count trained on different task sets,
+    get an `arm` that tells them apart: the settings where a run differs from its model's
+    default (`CDT [data.state_norm=pooled]`) and the tasks it trained on (`CDT
+    [CarRun+CarCircle]`). Settings all the label's runs share are not shown."""
+    groups: dict[str, list[EvalRun]] = defaultdict(list)
     for run in runs:
-        key = _seed_identity(run)
-        if key not in latest or _step_order(run) > _step_order(latest[key]):
-            latest[key] = run
-    chosen = {id(run) for run in latest.values()}
-    return [run for run in runs if id(run) in chosen]
+        groups[run.label].append(run)
+    task_sets: dict[tuple[str, str, int], set[frozenset[str]]] = defaultdict(set)
+    for run in runs:
+        if run.n >= 2:
+            task_sets[(run.label, run.family, run.n)].add(frozenset(run.tasks_trained))
+    arms: dict[int, str] = {}
+    for group in groups.values():
+        varied = [key for key in ARM_SETTINGS
+                  if len({repr(r.arm_settings.get(key)) for r in group}) > 1]
+        for run in group:
+            defaults = default_arm_settings(run.model)
+            parts = [f"{key}={run.arm_settings[key]}" for key in varied
+                     if key in run.arm_settings and run.arm_settings[key] != defaults.get(key)]
+            if len(task_sets.get((run.label, run.family, run.n), ())) > 1:
+                parts.append("+".join(_short_task(env_id) for env_id in run.tasks_trained))
+            arms[id(run)] = ", ".join(parts)
+    return [replace(run, arm=arms[id(run)]) if arms[id(run)] else run for run in runs]
 
 
-def _step_order(run: EvalRun) -> int:
-    return -1 if run.step is None else run.step
+def _short_task(env_id: str) -> str:
+    """`SafetyCarRun-v0` -> `CarRun`."""
+    return re.sub(r"-v\d+$", "", env_id.removeprefix("Safety"))
 
 
 def check_normalizations(runs: Sequence[EvalRun]) -> None:

@@ -60,7 +60,7 @@ _TEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "
                 "~": r"\textasciitilde{}",
                 "^": r"\textasciicircum{}", "±": r"$\pm$", "≤": r"$\leq$", "λ": r"$\lambda$",
                 "↑": r"$\uparrow$", "↓": r"$\downarrow$", DASH: "--", "<": r"$<$", ">": r"$>$",
-                "|": r"$|$"}
+                "|": r"$|$", "−": r"$-$"}
 
 
 def tex(text: str) -> str:

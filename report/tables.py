@@ -14,7 +14,7 @@ from geodt.dataset.envs import ROBOTS
 from geodt.dataset.stats import plus_minus
 from geodt.evaluate import metrics
 from geodt.report import paper
-from geodt.report.labels import family_order, label_order, method_labels
+from geodt.report.labels import family_order, label_order, method_label, method_labels
 from geodt.report.load import TABLE_TASKS, EvalRun, GradientRun, TaskResult, seed_spread
 from geodt.report.pooling import CellKey, cells, mean_and_spread, multi_task_cells
 from geodt.report.scores import ScoreKey
@@ -156,8 +156,9 @@ def _n_note(runs: Sequence[EvalRun]) -> str:
 
 def _table1_cells(runs: Sequence[EvalRun]) -> tuple[dict[CellKey, TaskResult], list[EvalRun]]:
     """Table 1's cells and runs: every model's multi-task runs but GeoDT's ablations."""
-    labels = set(method_labels().values())
-    return multi_task_cells(r for r in runs if r.n >= 2 and r.label in labels)
+    labels = set(method_labels().values())  # a model's own label: no ablation (arms stay)
+    return multi_task_cells(r for r in runs if r.n >= 2
+                            and method_label(r.model, r.settings) in labels)
 
 
 def table1(runs: Sequence[EvalRun]) -> Table | None:

@@ -20,6 +20,7 @@ from typing import Any
 
 from geodt.collect.config import CollectConfig, command_args, recorded_settings
 from geodt.core.errors import GeodtError
+from geodt.core.names import snapshot_step
 from geodt.core.parsing import parse_lo_hi_n
 from geodt.dataset.envs import DSRL_RELEASES
 from geodt.dataset.manifest import (
@@ -207,7 +208,8 @@ def _seed_args(seeds: list[int]) -> list[str]:
 
 def build_eval(study: Study, run: Piece) -> list[Piece]:
     """The evaluation of a trained run (`geodt eval`) at `evaluation.checkpoint`, in its
-    `eval/` folder, and at each of `evaluation.checkpoints` in `eval-<name>/`."""
+    `eval/` folder, and at each of `evaluation.checkpoints` in `eval-step-N/` (its piece's key
+    `<run>@step-N`, `extra["snapshot"]` the name)."""
     ev = study.evaluation
     folder: Path = run.extra["folder"]
     shared = ["--episodes", str(ev.episodes), *_seed_args(ev.seeds), "--envs", str(ev.envs)]
@@ -216,17 +218,36 @@ def build_eval(study: Study, run: Piece) -> list[Piece]:
                    ev.target_return)]),
                *ev.args]
     n = run.extra["n_tasks"] * len(ev.seeds) * ev.episodes * max(1, len(ev.target_costs))
+    check_snapshots(study, run)
 
-    def piece(key: str, where: Path, checkpoint: list[str]) -> Piece:
-        options = [*shared, *checkpoint, *targets]
-        return Piece("eval", key, RecordPaths(where, "eval"), {"args": options},
-                     _run_input(run), deps=[run.id], args=["eval", str(folder), *options],
-                     units=n)
+    def piece(checkpoint: str, snapshot: bool) -> Piece:
+        options = [*shared, "--checkpoint", checkpoint, *targets]
+        where = folder / (f"eval-{checkpoint}" if snapshot else "eval")
+        # the folder is not hashed: a study moved elsewhere keeps its evaluations
+        out = ["--out", str(where)] if snapshot else []
+        return Piece("eval", f"{run.key}@{checkpoint}" if snapshot else run.key,
+                     RecordPaths(where, "eval"), {"args": options}, _run_input(run),
+                     deps=[run.id], args=["eval", str(folder), *options, *out], units=n,
+                     extra={"snapshot": checkpoint} if snapshot else {})
 
-    main = piece(run.key, folder / "eval", ["--checkpoint", ev.checkpoint])
-    return [main, *(piece(f"{run.key}@{name}", folder / f"eval-{name}",
-                          ["--checkpoint", name, "--out", str(folder / f"eval-{name}")])
-                    for name in ev.checkpoints)]
+    return [piece(ev.checkpoint, False), *(piece(name, True) for name in ev.checkpoints)]
+
+
+def check_snapshots(study: Study, run: Piece) -> None:
+    """Each snapshot `evaluation.checkpoints` names is one the run will keep: a multiple of its
+    `train.snapshot_every` within its steps, and before its last step when the main evaluation
+    is of `last` (that point would be there twice)."""
+    train = run.config["run"]["train"]
+    every, steps = train.get("snapshot_every", 0), train["steps"]
+    for name in study.evaluation.checkpoints:
+        step = snapshot_step(name)
+        last = study.evaluation.checkpoint == "last"
+        if step is None or not every or step % every or step > steps or (last and step == steps):
+            why = ("it keeps none: train.snapshot_every is 0" if not every else
+                   f"it keeps step-N for N a multiple of {every} up to {steps}"
+                   + (f"; step-{steps} is `last`, evaluated already" if last else ""))
+            raise StudyError(study.path, "evaluation.checkpoints", f"{name}: run {run.key} "
+                             f"has no such snapshot ({why})")
 
 
 def build_sweep(study: Study, run: Piece) -> list[Piece]:
@@ -262,7 +283,7 @@ def build_report(study: Study, runs: list[Piece], evaluations: list[Piece]) -> P
                "--lam", f"{study.report.lam:g}", *(["--paper"] if study.report.paper else [])]
     # A run folder stands for its main evaluation; snapshot evaluations are named by file.
     snapshots = [str(p.records.folder / "eval.json") for p in evaluations
-                 if p.kind == "eval" and "@" in p.key]
+                 if p.extra.get("snapshot")]
     args = ["report", *(str(r.extra["folder"]) for r in runs), *snapshots, *options]
     return Piece("report", "report", RecordPaths(folder, "report"),
                  {"options": options, "runs": [r.key for r in runs]}, inputs,

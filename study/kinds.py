@@ -26,6 +26,7 @@ from typing import IO, Any
 
 import yaml
 
+from geodt.core.names import snapshot_step
 from geodt.dataset.manifest import load_manifest
 from geodt.study import build
 from geodt.study.commands import RunContext, run_data, run_geodt
@@ -71,7 +72,8 @@ def _train_outputs(piece: Piece) -> Outputs:
     """The checkpoints and config of a run, with the snapshots it kept (`step-N.pt`)."""
     check_run_config(piece)
     folder = piece.records.folder
-    snapshots = sorted(folder.glob("step-*.pt"), key=lambda path: path.name)
+    snapshots = sorted((path for path in folder.glob("step-*.pt") if snapshot_step(path.name)),
+                       key=lambda path: snapshot_step(path.name) or 0)
     return [folder / name for name in ("best.pt", "last.pt", "config.yaml")] + snapshots, {}
 
 

@@ -239,9 +239,10 @@ def task_entry(robot: str, task: str, reward: float, cost: float) -> dict[str, A
 
 def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str], tuple],
                seed: int = 0, step: int | None = None, folder: str = "eval",
+               checkpoint: str | None = None, arms: dict[str, Any] | None = None,
                **settings: Any) -> Path:
-    """Write RUN_DIR/<folder>/eval.json as `geodt eval` does (of the checkpoint of `step` when
-    given); returns the run folder."""
+    """Write RUN_DIR/<folder>/eval.json as `geodt eval` does (of `checkpoint`, written at
+    training step `step`, with the run's `arm_settings` when given); returns the run folder."""
     run_dir = root / name
     tasks = {env_id(*key): task_entry(*key, *value) for key, value in results.items()}
     data = {"schema": "geodt-eval/1", "run": str(run_dir), "model": model,
@@ -250,7 +251,9 @@ def write_eval(root: Path, name: str, model: str, results: dict[tuple[str, str],
                                **settings} if model == "geodt" else {},
             "train_seed": seed, "tasks_trained": list(tasks), "seeds": [0],
             "episodes_per_seed": 2, "tasks": tasks, "average": {},
-            **({} if step is None else {"checkpoint_step": step})}
+            **({} if step is None else {"checkpoint_step": step}),
+            **({} if checkpoint is None else {"checkpoint": checkpoint}),
+            **({} if arms is None else {"arm_settings": arms})}
     (run_dir / folder).mkdir(parents=True)
     (run_dir / folder / "eval.json").write_text(json.dumps(data))
     return run_dir

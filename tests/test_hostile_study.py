@@ -309,7 +309,7 @@ def test_the_planned_count_is_the_plan_s(study: Path, tmp_path: Path) -> None:
             (REPO / "studies" / f"{name}.yaml",
              {**yaml.safe_load((REPO / "studies" / f"{name}.yaml").read_text()),
               "out": str(tmp_path / name), "data_root": str(tmp_path / "data")})
-            for name in ("demo", "car", "paper")]:
+            for name in ("demo", "car", "paper", "car-decisive", "car-two-task", "car-long")]:
         parsed = parse_study(raw, path)
         entries = [_read_family(parsed, family)[2] for family in parsed.families]
         assert planned_pieces(parsed, entries)[0] == len(make_plan(parsed).pieces), path

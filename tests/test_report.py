@@ -703,21 +703,44 @@ def test_table1_says_which_target_return_its_runs_used(tmp_path: Path) -> None:
         load_eval(safe)
 
 
-def test_runs_evaluated_along_training_give_learning_curves(tmp_path: Path) -> None:
-    """Evaluations of snapshots are points of a curve: the tables read each run's latest step,
-    the learning-curve section pairs GeoDT and CDT by seed at the last step and over the area."""
+def curve_eval_files(folder: Path) -> list[Path]:
+    """GeoDT and CDT, seeds 0 and 1, each evaluated at its snapshot of step 10 and at its last
+    checkpoint (step 20), on Car Run and Circle alike: the run folders and snapshot files."""
     curves = {"geodt": {10: (0.2, 2.0), 20: (0.6, 0.5)}, "cdt": {10: (0.2, 2.0), 20: (0.4, 1.5)}}
     paths: list[Path] = []
     for model, by_step in curves.items():
         for seed in (0, 1):
             for step, (reward, cost) in by_step.items():
-                folder = "eval" if step == 20 else f"eval-step-{step}"
+                last = step == 20
                 values = (reward + 0.1 * seed, cost)
-                run = write_eval(tmp_path, f"{model}-{seed}", model,
+                run = write_eval(folder, f"{model}-{seed}", model,
                                  {("car", "run"): values, ("car", "circle"): values},
-                                 seed=seed, step=step, folder=folder)
+                                 seed=seed, step=step, folder="eval" if last else "eval-step-10",
+                                 checkpoint="last.pt" if last else "step-10.pt")
             paths += [run, run / "eval-step-10" / "eval.json"]
+    return paths
+
+
+def test_learning_curves_compile_in_latex(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    report.write_report(curve_eval_files(tmp_path), out, "latex")
+    assert r"GeoDT $-$ CDT (car)" in (out / "report.tex").read_text()
+    result = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error",
+                             "report.tex"], cwd=out, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout[-2000:]
+
+
+def test_runs_evaluated_along_training_give_learning_curves(tmp_path: Path) -> None:
+    """Evaluations of snapshots are points of a curve: the tables read each run's last
+    checkpoint, the learning-curve section pairs GeoDT and CDT by seed at the last step and over
+    the area."""
+    paths = curve_eval_files(tmp_path)
+    for step, checkpoint, folder in ((10, "step-10.pt", "eval-step-10"), (20, "last.pt", "eval")):
+        single = write_eval(tmp_path, "single", "geodt", {("car", "run"): (0.3, 0.3)},
+                            step=step, folder=folder, checkpoint=checkpoint)
+    paths += [single, single / "eval-step-10" / "eval.json"]  # single-task: no curve
     output = report.write_report(paths, tmp_path / "report")
+    assert "Single-task performance on Car" in output.markdown
     latest, curve_part = output.markdown.split("\n## Learning curves\n")
     assert "| GeoDT | ***0.65 +/- 0.05*** | **0.50 +/- 0.00** |" in latest  # step 20, not 10
     assert "| Step 10 Reward |" not in latest
@@ -729,3 +752,45 @@ def test_runs_evaluated_along_training_give_learning_curves(tmp_path: Path) -> N
     assert (tmp_path / "report" / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     single = report.write_report([tmp_path / "geodt-0"], tmp_path / "one")
     assert "Learning curves" not in single.markdown
+    # a snapshot's evaluation never reaches the tables, alone or beside a best.pt one
+    best = write_eval(tmp_path, "best-run", "geodt", {("car", "run"): (0.9, 0.1),
+                                                     ("car", "circle"): (0.9, 0.1)},
+                      step=15, checkpoint="best.pt")
+    write_eval(tmp_path, "best-run", "geodt", {("car", "run"): (0.1, 3.0),
+                                              ("car", "circle"): (0.1, 3.0)},
+               step=20, folder="eval-step-20", checkpoint="step-20.pt")
+    both = report.write_report([best, best / "eval-step-20" / "eval.json"], tmp_path / "best")
+    assert "| GeoDT | ***0.90*** | **0.10** |" in both.markdown
+    assert "Learning curves" not in both.markdown  # best.pt is no point of the curve
+
+
+def test_a_second_evaluation_of_one_step_is_refused(tmp_path: Path) -> None:
+    results = {("car", "run"): (0.5, 0.5), ("car", "circle"): (0.5, 0.5)}
+    run = write_eval(tmp_path, "r", "cdt", results, step=20, checkpoint="last.pt")
+    write_eval(tmp_path, "r", "cdt", results, step=10, folder="a", checkpoint="step-10.pt")
+    write_eval(tmp_path, "r", "cdt", results, step=10, folder="b", checkpoint="step-10.pt")
+    with pytest.raises(MetadataError, match="at the same snapshot"):
+        load_runs([run, run / "a" / "eval.json", run / "b" / "eval.json"])
+    write_eval(tmp_path, "r", "cdt", results, step=20, folder="c", checkpoint="step-20.pt")
+    with pytest.raises(MetadataError, match="step 20 of .* is also evaluated"):
+        report.write_report([run, run / "a" / "eval.json", run / "c" / "eval.json"],
+                            tmp_path / "out")
+
+
+def test_arms_of_one_method_get_labels_of_their_own(tmp_path: Path) -> None:
+    """Runs of one model that differ in a study arm's setting, or train on other task sets,
+    are rows of their own; settings every run shares stay out of the label."""
+    two = {("car", "run"): (0.5, 0.5), ("car", "circle"): (0.5, 0.5)}
+    base = {"data.state_norm": "task", "train.warmup_steps": 5}
+    runs = [write_eval(tmp_path, "plain", "cdt", two, arms=base),
+            write_eval(tmp_path, "pooled", "cdt", {k: (0.2, 2.0) for k in two},
+                       arms={**base, "data.state_norm": "pooled"}),
+            write_eval(tmp_path, "reach", "cdt", {("car", "run"): (0.3, 0.3),
+                                                  ("car", "reach"): (0.3, 0.3)}, arms=base)]
+    labels = [r.label for r in load_runs(runs)]
+    assert labels == ["CDT [CarRun+CarCircle]", "CDT [data.state_norm=pooled, CarRun+CarCircle]",
+                      "CDT [CarRun+CarReach]"]
+    assert [r.label for r in load_runs(runs[:2])] == ["CDT", "CDT [data.state_norm=pooled]"]
+    markdown = report.write_report(runs[:2], tmp_path / "report").markdown.replace("*", "")
+    assert "| CDT [data.state_norm=pooled] | 0.20 | 2.00 | 0.20 | 2.00 |" in markdown
+    assert "| CDT | 0.50 | 0.50 | 0.50 | 0.50 |" in markdown

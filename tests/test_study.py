@@ -30,6 +30,8 @@ from tests.processes import live_members
 
 REPO = Path(__file__).resolve().parent.parent
 TRAIN_STEPS = 400  # long enough (a few seconds) to be killed between two checkpoints
+SCALE = [f"train.steps={TRAIN_STEPS}", "train.batch_size=8", "train.log_every=10",
+         "train.eval_every=50", "train.checkpoint_every=10", "train.warmup_steps=5"]
 EVALUATION = {"episodes": 1, "seeds": [0], "envs": 1,
               "sweep": {"costs": "0:10:2", "episodes": 1, "seeds": [0], "envs": 2}}
 
@@ -61,8 +63,7 @@ def tiny_study(folder: Path, **changes: object) -> Path:
             "grid_filter": False, "jobs": 1}}},
         "defaults": ["model.embed_dim=16", "model.n_layers=1", "model.n_heads=2",
                      "model.context=4", "model.dropout=0.0"],
-        "scale": [f"train.steps={TRAIN_STEPS}", "train.batch_size=8", "train.log_every=10",
-                  "train.eval_every=50", "train.checkpoint_every=10", "train.warmup_steps=5"],
+        "scale": SCALE,
         "methods": {"geodt": {"model": "geodt"}},
         "seeds": [0],
         "evaluation": EVALUATION,
@@ -276,7 +277,7 @@ def shipped_plan(name: str, folder: Path):
 
 
 def test_shipped_studies_plan(monkeypatch, tmp_path: Path) -> None:
-    """The three study files of the repository plan the pieces they describe (a dry run)."""
+    """The shipped study files of the repository plan the pieces they describe (a dry run)."""
     monkeypatch.chdir(REPO)
     printed = {}
     for name in ("demo", "car", "paper", "car-decisive", "car-two-task", "car-long"):
@@ -455,8 +456,10 @@ def test_a_named_target_return_reaches_each_evaluation(tmp_path: Path) -> None:
 def test_snapshot_evaluations_are_pieces_of_their_own(tmp_path: Path) -> None:
     """`evaluation.checkpoints` adds one evaluation per snapshot, in the run's eval-step-N/,
     and the report reads them beside each run's main evaluation."""
+    snapshots = {"scale": [*SCALE, "train.snapshot_every=100"]}
     study = tiny_study(tmp_path, evaluation={**EVALUATION, "checkpoint": "last",
-                                             "checkpoints": ["step-100", "step-200"]})
+                                             "checkpoints": ["step-100", "step-200"]},
+                       **snapshots)
     plan = plan_of(study)
     run = tmp_path / "runs" / "ball" / "geodt" / "seed=0"
     evals = {p.key: p for p in plan.pieces if p.kind == "eval"}
@@ -473,6 +476,20 @@ def test_snapshot_evaluations_are_pieces_of_their_own(tmp_path: Path) -> None:
     assert report.args[1:4] == [str(run), str(run / "eval-step-100" / "eval.json"),
                                 str(run / "eval-step-200" / "eval.json")]
     assert set(report.deps) >= {e.id for e in evals.values()}
+
+
+@pytest.mark.parametrize("scale, checkpoints, fragment", [
+    ([], ["step-100"], "train.snapshot_every is 0"),
+    (["train.snapshot_every=100"], ["step-150"], "a multiple of 100 up to 400"),
+    (["train.snapshot_every=100"], ["step-500"], "a multiple of 100 up to 400"),
+    (["train.snapshot_every=100"], ["step-400"], "step-400 is `last`, evaluated already"),
+])
+def test_a_snapshot_the_runs_will_not_keep_is_refused_when_planned(
+        tmp_path: Path, scale: list[str], checkpoints: list[str], fragment: str) -> None:
+    study = tiny_study(tmp_path, scale=[*SCALE, *scale], evaluation={
+        **EVALUATION, "checkpoint": "last", "checkpoints": checkpoints})
+    cli_error(["study", "run", study, "--dry-run"], "tiny.yaml: evaluation.checkpoints: ",
+              f"{checkpoints[0]}: run ball/geodt/seed=0 has no such snapshot", fragment)
 
 
 def test_the_dronerun_recipe_in_a_study(tmp_path: Path) -> None:

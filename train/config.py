@@ -268,6 +268,29 @@ def _scalar(raw: str, item: str) -> Any:
         raise ManifestError(None, "--set", f"{shown!r}: {exc.reason}") from None
 
 
+# Settings a study varies between arms of one method (docs/results.md's decisive experiments):
+# `geodt eval` records them, and the report tells apart the runs of one method that differ in
+# them (report/load.py, `distinguish_arms`).
+ARM_SETTINGS = ("data.state_norm", "data.episode_weighting", "data.augment", "model.init",
+                "train.warmup_steps")
+
+
+def arm_settings(config: RunConfig) -> dict[str, Any]:
+    """The run's values of ARM_SETTINGS (a model without the setting leaves it out)."""
+    sections = config.to_dict()
+    found = {}
+    for key in ARM_SETTINGS:
+        section, name = key.split(".", 1)
+        if name in sections[section]:
+            found[key] = sections[section][name]
+    return found
+
+
+def default_arm_settings(model: str) -> dict[str, Any]:
+    """ARM_SETTINGS as `geodt train` resolves them for `model` with nothing set."""
+    return arm_settings(resolve({"model": {"name": model}}, []))
+
+
 def resolve(sections: dict[str, Any], overrides: list[str]) -> RunConfig:
     """Defaults, then the model's own (its registry entry: Table 5's and others), then the
     manifest, then `--set`; the result is checked (`check`). Errors are `ManifestError`s naming

@@ -390,8 +390,10 @@ def _loop(trainer: Trainer, log: MetricLog | None, progress: Any) -> dict[str, f
             if result.better_than(trainer.best):
                 trainer.best = result
                 trainer.save("best.pt")
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            trainer.save("last.pt")
+        # The snapshot first: a last.pt of step N means step-N.pt is there too, so a run
+        # resumed from it never skips one.
         if cfg.snapshot_every and step % cfg.snapshot_every == 0:
             trainer.save(f"{snapshot_name(step)}.pt")
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            trainer.save("last.pt")
     return terms
