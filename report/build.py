@@ -78,6 +78,7 @@ from geodt.report.tables import (
     table1,
     table2,
     table3,
+    target_table,
 )
 
 FORMATS = ("markdown", "latex", "both")
@@ -140,6 +141,8 @@ def build_report(runs: Sequence[EvalRun], lam: float = metrics.DEFAULT_LAMBDA,
     performance = [t for make, make_paper in ours_and_paper
                    for t in (make(runs), make_paper(runs) if with_paper else None)
                    if t is not None]
+    by_target = target_table(runs)
+    performance += [by_target] if by_target else []
     sections = [Section("Multi-task performance", performance)] if performance else []
     conflict = table3(gradients)
     if conflict:

@@ -63,6 +63,9 @@ class TaskResult:
     # seed ("seed=N"), or its eval file when it names none
     run_means: tuple[tuple[str, float, float], ...] = ()
     normalization: Normalization | None = None
+    # (target cost, mean normalized reward, mean normalized cost) at each target cost of an
+    # evaluation at several (empty at one)
+    by_target: tuple[tuple[float, float, float], ...] = ()
 
     @property
     def safe(self) -> bool:
@@ -192,7 +195,23 @@ def _task_result(file: Path, data: dict[str, Any], name: str, run_key: str) -> T
     cost, cost_std = _episode_summary(file, data, name, "normalized_cost",
                                       values["normalized_cost"])
     return TaskResult(robot, task, reward, reward_std, cost, cost_std, episodes=len(episodes),
-                      run_means=((run_key, reward, cost),), normalization=normalization)
+                      run_means=((run_key, reward, cost),), normalization=normalization,
+                      by_target=_by_target(file, data, name, values))
+
+
+def _by_target(file: Path, data: dict[str, Any], name: str,
+               values: dict[str, np.ndarray]) -> tuple[tuple[float, float, float], ...]:
+    """Each target cost's mean normalized reward and cost, when the episodes ran at several."""
+    episodes = data["tasks"][name]["episodes"]
+    where = ("tasks", name, "episodes")
+    targets = [_number(file, data, (*where, i, "target_cost")) if isinstance(episode, dict)
+               and "target_cost" in episode else math.nan for i, episode in enumerate(episodes)]
+    costs = sorted({t for t in targets if not math.isnan(t)})
+    if len(costs) < 2:
+        return ()
+    chosen = np.asarray(targets)
+    return tuple((c, float(values["normalized_reward"][chosen == c].mean()),
+                  float(values["normalized_cost"][chosen == c].mean())) for c in costs)
 
 
 def _normalized_episodes(file: Path, data: dict[str, Any], name: str, count: int,

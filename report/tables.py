@@ -216,6 +216,44 @@ def table2(runs: Sequence[EvalRun]) -> Table | None:
     return Table("Table 2: ablations of GeoDT", headers, rows, groups, note)
 
 
+def target_table(runs: Sequence[EvalRun]) -> Table | None:
+    """The multi-task runs evaluated at several target costs: per method, task and target
+    cost, the normalized reward and cost (mean ± std over the training seeds); None when no run
+    was evaluated at more than one."""
+    cells: dict[tuple[str, str, str, float], list[tuple[float, float]]] = defaultdict(list)
+    for run in runs:
+        if run.n < 2:
+            continue
+        for result in run.results:
+            for target, reward, cost in result.by_target:
+                cells[(run.label, result.robot, result.task, target)].append((reward, cost))
+    if not cells:
+        return None
+    labels = sorted({k[0] for k in cells}, key=label_order)
+    columns = sorted({k[1:] for k in cells},
+                     key=lambda c: (ROBOTS.index(c[0]), TABLE_TASKS.index(c[1]), c[2]))
+    rows = []
+    for label in labels:
+        row = [Cell(label)]
+        for robot, task, target in columns:
+            values = np.asarray(cells.get((label, robot, task, target), []), np.float64)
+            several = len(values) > 1
+            row += [Cell(DASH), Cell(DASH)] if not len(values) else [
+                Cell(_fmt(*_mean_and_seed_std(values[:, i], several))) for i in (0, 1)]
+        rows.append(row)
+    groups = [[("", 1), *((f"{robot.capitalize()} {task.capitalize()} at cost {target:g}", 2)
+                         for robot, task, target in columns)]]
+    headers = ["Method", *(["Reward", "Cost"] * len(columns))]
+    note = ("Normalized reward and cost at each target cost of the evaluations run at several "
+            "(the other tables pool the targets), mean over the training seeds of each seed's "
+            "mean; ± population std over the seeds, with several.")
+    return Table("Multi-task performance by target cost", headers, rows, groups, note)
+
+
+def _mean_and_seed_std(values: np.ndarray, several: bool) -> tuple[float, float | None]:
+    return float(values.mean()), float(values.std()) if several else None
+
+
 PAPER_NOTE = "The paper's numbers for the methods and columns above (report/paper.py)."
 PAPER_ROBOTS = ("car", "ball")  # the families the paper's Tables 1-3 cover
 

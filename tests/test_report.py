@@ -794,3 +794,29 @@ def test_arms_of_one_method_get_labels_of_their_own(tmp_path: Path) -> None:
     markdown = report.write_report(runs[:2], tmp_path / "report").markdown.replace("*", "")
     assert "| CDT [data.state_norm=pooled] | 0.20 | 2.00 | 0.20 | 2.00 |" in markdown
     assert "| CDT | 0.50 | 0.50 | 0.50 | 0.50 |" in markdown
+
+
+def test_evaluations_at_several_target_costs_get_a_table_by_target(tmp_path: Path) -> None:
+    """Each target cost's episodes are averaged on their own (the other tables pool them): the
+    first fake episode at target 0, the second at 40, for two seeds."""
+    runs = []
+    for seed, cost in ((0, 1.0), (1, 2.0)):
+        run = write_eval(tmp_path, f"cdt-{seed}", "cdt", {("car", "run"): (0.5, cost),
+                                                         ("car", "circle"): (0.5, cost)},
+                         seed=seed)
+        file = run / "eval" / "eval.json"
+        data = json.loads(file.read_text())
+        for task in data["tasks"].values():
+            task["target_cost"] = [0.0, 40.0]
+            for episode, target in zip(task["episodes"], (0.0, 40.0), strict=True):
+                episode["target_cost"] = target
+        file.write_text(json.dumps(data))
+        runs.append(run)
+    text = render_markdown(build_report(load_runs(runs))).replace("*", "")
+    # at 0: costs 1 - 0.1 and 2 - 0.1 (mean 1.40, seed std 0.50), rewards 0.5 - 0.02
+    assert "| CDT | 0.48 +/- 0.00 | 1.40 +/- 0.50 | 0.52 +/- 0.00 | 1.60 +/- 0.50 | " \
+        "0.48 +/- 0.00 | 1.40 +/- 0.50 |" in text
+    assert "Car Run at cost 0 Reward" in text and "Car Circle at cost 40 Cost" in text
+    single = write_eval(tmp_path, "one", "cdt", {("car", "run"): (0.5, 1.0),
+                                                 ("car", "circle"): (0.5, 1.0)})
+    assert "by target cost" not in render_markdown(build_report(load_runs([single])))
