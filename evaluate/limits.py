@@ -2,7 +2,7 @@
 no torch). Each is far past any useful evaluation; a larger value is a typo that would run for
 days or exhaust memory before any episode ends."""
 
-MAX_EPISODES = 10_000  # per eval seed and target: 500x the paper's 20, ~18 h at 0.15 episodes/s
+MAX_EPISODES = 10_000  # per eval seed and target: 500x the paper's 20, ~3 h per task at 1 episode/s
 MAX_SWEEP_POINTS = 1_000  # budgets (N) of a sweep: 50x Figure 3's 20
 MAX_EVAL_SEEDS = 1_000  # seeds of one evaluation: 300x the paper's 3
 MAX_ENVS = 1_024  # envs stepped together: each holds a Bullet world (~20 MB)

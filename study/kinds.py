@@ -3,12 +3,12 @@ the launcher and the status read of it.
 
 | kind | builder | runner | outputs recorded | units (built-in rate /s) | its folder |
 |---|---|---|---|---|---|
-| collect | `build_collect` | `geodt collect` | dataset, manifest | env steps (90) | its own |
+| collect | `build_collect` | `geodt collect` | dataset, manifest | env steps (890) | its own |
 | fetch | `build_fetch` | `geodt dataset fetch` | dataset, manifest | - (a download) | shared |
 | data | `build_data` | in-process | manifests | datasets (2) | shared |
-| train | `build_train` | `geodt train` | checkpoints, config | samples (60) | its own |
-| eval | `build_eval` | `geodt eval` | eval.json | episodes (0.15) | shared |
-| sweep | `build_sweep` | `geodt eval --sweep-costs` | sweep.json | episodes (0.25) | shared |
+| train | `build_train` | `geodt train` | checkpoints, config | samples (1070) | its own |
+| eval | `build_eval` | `geodt eval` | eval.json | episodes (1.0) | shared |
+| sweep | `build_sweep` | `geodt eval --sweep-costs` | sweep.json | episodes (0.9) | shared |
 | report | `build_report` | `geodt report` | report.md / .tex | runs (0.3) | shared |
 
 A kind that owns its folder (collect, train) resumes the work it finds there; its folder holding
@@ -46,6 +46,7 @@ class PieceKind:
     run: Runner
     outputs: Callable[[Piece], Outputs]  # a finished piece's outputs, and what later ones read
     rate: float | None  # built-in units of work per second (None: no estimate)
+    overhead: float = 0.0  # seconds a piece takes besides its units (a process starting)
     run_args: Callable[[Piece], list[str]] = lambda piece: list(piece.args)
     makes: Callable[[Any], bool] | None = None  # producers: whether it makes a pending dataset
     own_folder: bool = False  # the folder holds its work (resumed; emptied by a forced redo)
@@ -138,19 +139,28 @@ def _train_work(piece: Piece) -> bool:
     return any((piece.records.folder / name).exists() for name in RUN_FILES)
 
 
+# Seconds a `geodt` piece takes before its work: a process starting, importing torch, pybullet
+# and the rest, and reading its data (12-18 s for pieces of almost no work, two at a time beside
+# other jobs, on the 2-core machine of 2026-12-24).
+STARTUP_S = 12.0
+
 KINDS: dict[str, PieceKind] = {kind.name: kind for kind in (
-    PieceKind("collect", build.build_collect, run_geodt, _dataset_outputs, rate=90.0,
+    PieceKind("collect", build.build_collect, run_geodt, _dataset_outputs, rate=890.0,
+              overhead=STARTUP_S,
               run_args=_collect_args, makes=build.makes_collect, own_folder=True,
               has_work=_collect_work),
     PieceKind("fetch", build.build_fetch, run_geodt, _dataset_outputs, rate=None,
               makes=build.makes_fetch),
     PieceKind("data", build.build_data, run_data, _data_outputs, rate=2.0),
-    PieceKind("train", build.build_train, run_geodt, _train_outputs, rate=60.0,
+    PieceKind("train", build.build_train, run_geodt, _train_outputs, rate=1070.0,
+              overhead=STARTUP_S,
               run_args=_train_args, own_folder=True, has_work=_train_work, evaluated=True,
               gpus=True),
-    PieceKind("eval", build.build_eval, run_geodt, _files("eval.json"), rate=0.15,
+    PieceKind("eval", build.build_eval, run_geodt, _files("eval.json"), rate=1.0,
+              overhead=STARTUP_S,
               made=("eval.json",), reported=True),
-    PieceKind("sweep", build.build_sweep, run_geodt, _files("sweep.json"), rate=0.25,
+    PieceKind("sweep", build.build_sweep, run_geodt, _files("sweep.json"), rate=0.9,
+              overhead=STARTUP_S,
               made=("sweep.json", "sweep-*.png"), reported=True),
     PieceKind("report", build.build_report, run_geodt, _files("report.md", "report.tex"),
               rate=0.3),

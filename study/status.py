@@ -1,11 +1,15 @@
 """Where a study stands: each piece's state and time, and an estimate of the time left.
 
-The estimate divides each piece's amount of work (env steps to collect, samples to train on,
-episodes to run) by the rate of that kind of piece: the rate of this study's finished pieces of
-the kind when there are any, else a built-in rate. The built-in rates come from one `make demo`
-(width-64 models, each piece a fresh process) on a 2-core machine that other jobs shared, so
-they give an order of magnitude at best; they are replaced as soon as one piece of the kind is
-done. A download (fetch) has no built-in rate: its time is left out until one is done.
+A piece's estimate is its kind's start-up time (`overhead`: a process starting, its imports,
+its data read) plus its amount of work (env steps to collect, samples to train on, episodes to
+run) divided by the rate of that kind: the rate of this study's finished pieces of the kind when
+there are any (their units over their seconds past the start-up), else a built-in rate. The
+built-in rates are the Car study's (docs/results.md, 2026-12-21, a 2-core machine, one piece a
+core): a width-64 multi-task Transformer trained 192k samples in 160-200 s, an evaluation ran
+60 episodes in 50-70 s and a sweep 80 in about 90 s, a Car collection of 4 runs x 1M steps took
+75 min (Ball's envs are about 4x faster); they are replaced as soon as one piece of the kind is
+done. The time left is the sum over pieces, one at a time: `--jobs N` shortens it by up to N. A
+download (fetch) has no built-in rate: its time is left out until one is done.
 """
 
 from __future__ import annotations
@@ -54,10 +58,22 @@ def study_rates(plan: Plan) -> tuple[dict[str, float], list[str]]:
         marker = read_json(piece.records.done) if piece.state == DONE else None
         if marker and marker.get("seconds", 0) > 0 and marker.get("attempts", 1) == 1:
             units[piece.kind] = units.get(piece.kind, 0.0) + float(marker.get("units", 1))
-            seconds[piece.kind] = seconds.get(piece.kind, 0.0) + float(marker["seconds"])
+            seconds[piece.kind] = seconds.get(piece.kind, 0.0) + working_seconds(
+                piece.kind, float(marker["seconds"]))
     rates = dict(BUILT_IN_RATES)
     rates.update({kind: units[kind] / seconds[kind] for kind in units})
     return rates, sorted(units)
+
+
+def working_seconds(kind: str, seconds: float) -> float:
+    """A piece's seconds past its kind's start-up (at least a tenth of them)."""
+    return max(seconds - KINDS[kind].overhead, 0.1 * seconds)
+
+
+def estimate(piece: Piece, rates: dict[str, float]) -> float | None:
+    """Seconds the piece takes: its kind's start-up and its units at the kind's rate."""
+    rate = rates.get(piece.kind)
+    return None if rate is None else KINDS[piece.kind].overhead + piece.units / rate
 
 
 def study_status(plan: Plan, now: float | None = None) -> Status:
@@ -66,18 +82,17 @@ def study_status(plan: Plan, now: float | None = None) -> Status:
     rates, measured = study_rates(plan)
     rows = []
     for piece in plan.pieces:
-        rate = rates.get(piece.kind)
-        estimate = None if rate is None else piece.units / rate
+        expected = estimate(piece, rates)
         if piece.state == DONE:
             marker = read_json(piece.records.done) or {}
             rows.append(StatusRow(piece, marker.get("seconds"), 0.0))
         elif piece.state == RUNNING:
             attempt = read_json(piece.records.attempt) or {}
             elapsed = now - attempt.get("started", now)
-            rows.append(StatusRow(piece, elapsed, None if estimate is None
-                                  else max(0.0, estimate - elapsed)))
+            rows.append(StatusRow(piece, elapsed, None if expected is None
+                                  else max(0.0, expected - elapsed)))
         else:
-            rows.append(StatusRow(piece, None, estimate))
+            rows.append(StatusRow(piece, None, expected))
     unknown = sum(r.left is None for r in rows)
     return Status(rows, plan.counts(), sum(r.left or 0.0 for r in rows), measured, unknown)
 
@@ -103,4 +118,5 @@ def summary_line(status: Status) -> str:
         "rates of the pieces done" if kinds <= set(status.measured) else \
         "rates of the pieces done, built-in ones for the other kinds"
     unknown = f", and {status.unknown} download(s)" if status.unknown else ""
-    return f"{counts}; about {duration(status.left)} left{unknown} ({source})"
+    return (f"{counts}; about {duration(status.left)} left{unknown}, one piece at a time "
+            f"({source})")

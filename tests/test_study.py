@@ -515,13 +515,27 @@ def test_the_kinds_table_holds_what_plan_launch_and_status_read(tmp_path: Path) 
                                         "report"]
     assert {p.kind for p in plan.pieces} == set(KINDS)
     assert all(KINDS[p.kind].build.__name__ == f"build_{p.kind}" for p in plan.pieces)
-    assert BUILT_IN_RATES == {"collect": 90.0, "data": 2.0, "train": 60.0, "eval": 0.15,
-                              "sweep": 0.25, "report": 0.3}
+    assert BUILT_IN_RATES == {"collect": 890.0, "data": 2.0, "train": 1070.0, "eval": 1.0,
+                              "sweep": 0.9, "report": 0.3}
     assert [k for k, kind in KINDS.items() if kind.gpus] == ["train"]
     assert [k for k, kind in KINDS.items() if kind.own_folder] == ["collect", "train"]
     assert [k for k, kind in KINDS.items() if kind.reported] == ["eval", "sweep"]
     assert [KINDS[k].run.__name__ for k in KINDS] == ["run_geodt"] * 2 + ["run_data"] + \
         ["run_geodt"] * 4
+
+
+def test_an_estimate_is_the_start_up_and_the_work_at_its_rate(tmp_path: Path) -> None:
+    """A piece's estimate: its kind's start-up plus its units at the kind's rate; a finished
+    piece's rate counts its seconds past the start-up."""
+    from geodt.study.status import estimate, working_seconds
+
+    train = plan_of(tiny_study(tmp_path)).piece("train ball/geodt/seed=0")
+    assert train.units == TRAIN_STEPS * 8
+    assert estimate(train, {"train": 100.0}) == pytest.approx(12.0 + TRAIN_STEPS * 8 / 100.0)
+    assert estimate(train, {}) is None
+    assert working_seconds("train", 42.0) == pytest.approx(30.0)
+    assert working_seconds("train", 10.0) == pytest.approx(1.0)  # at least a tenth
+    assert working_seconds("data", 5.0) == pytest.approx(5.0)  # in-process: no start-up
 
 
 def _complete(folder: Path) -> Path:
