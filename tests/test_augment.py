@@ -65,6 +65,54 @@ def test_relabel_by_hand() -> None:
     np.testing.assert_allclose(out.return_shift, out.target_returns - [100.0, 300.0, 400.0])
 
 
+class PinnedRng:
+    """A stand-in for `np.random.Generator` that makes `relabel` exact: `random` gives `u`
+    everywhere and `uniform(low, high)` gives `high` (or `low`)."""
+
+    def __init__(self, u: float, take_high: bool) -> None:
+        self.u, self.take_high = u, take_high
+
+    def random(self, size: int) -> np.ndarray:
+        return np.full(size, self.u)
+
+    def uniform(self, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+        return np.array(high if self.take_high else low, dtype=np.float64)
+
+
+def frontier_and_dominated() -> tuple[np.ndarray, np.ndarray]:
+    """(0, 100), (10, 300), (20, 400) and the dominated (10, 200), three copies each (positions
+    0-2, 3-5, 6-8, 9-11; the filter keeps all 12). The frontier through the first three is
+    R_pf(C) = 100 + 25 C - C^2 / 2; the return range is 300."""
+    points = np.array([[0.0, 100.0], [10.0, 300.0], [20.0, 400.0], [10.0, 200.0]])
+    both = np.repeat(points, 3, axis=0)
+    return both[:, 0], both[:, 1]
+
+
+def test_relabel_with_pinned_draws_by_hand() -> None:
+    """Every step of `relabel` (frontier fit, gain, headroom, nearest source, spreading within
+    `max_decrease`) on pinned draws, against values worked out by hand."""
+    costs, returns = frontier_and_dominated()
+    settings = RelabelSettings(share=0.5, degree=4, headroom=0.1, max_decrease=0.5)
+    out = relabel(costs, returns, settings, PinnedRng(0.0, take_high=False))
+    # int(0.5 x 12) = 6 targets at costs 0, 4, .., 20. Drawn at the low end: R_pf(C) + 0.42,
+    # where R_pf is fitted to the frontier alone (the dominated cell would pull it down).
+    np.testing.assert_allclose(out.target_costs, [0.0, 4.0, 8.0, 12.0, 16.0, 20.0])
+    frontier = np.array([100.0, 192.0, 268.0, 328.0, 372.0, 400.0])
+    np.testing.assert_allclose(out.target_returns, frontier + 0.42, rtol=0, atol=1e-9)
+    # Nearest sources at or below each target cost: positions 0, 0, 0, 3, 3, 6. The repeats
+    # move; u = 0 draws the last allowed episode. Around (0, 100) only its copies are allowed
+    # (-> 2); around (10, 300) its copies and, as 100 <= 0.5 x 300 lower, (10, 200) (-> 11),
+    # but not (0, 100), 200 lower.
+    assert out.rows.tolist() == [0, 2, 2, 3, 11, 6]
+    np.testing.assert_allclose(out.cost_shift, [0.0, 4.0, 8.0, 2.0, 6.0, 0.0])
+    np.testing.assert_allclose(out.return_shift, [0.42, 92.42, 168.42, 28.42, 172.42, 0.42],
+                               rtol=0, atol=1e-9)
+    # Drawn at the high end: the largest return plus 0.1 x 300 of headroom, 430, everywhere.
+    high = relabel(costs, returns, settings, PinnedRng(0.0, take_high=True))
+    np.testing.assert_allclose(high.target_returns, 430.0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(high.return_shift, 430.0 - returns[high.rows], rtol=0, atol=1e-9)
+
+
 def test_relabel_properties_on_a_cloud() -> None:
     rng = np.random.default_rng(5)
     costs = rng.uniform(0, 80, 800)
@@ -111,6 +159,19 @@ def test_weighted_rows_pick_windows_by_weight() -> None:
     # within an episode the last step is uniform: episode 1 has 25 steps
     last = flat_index(batch.states[:, -1])[batch.episodes == 1] - LENGTHS[0]
     np.testing.assert_allclose(np.bincount(last, minlength=25) / len(last), 1 / 25, rtol=0.3)
+
+
+def test_subset_renormalizes_row_weights() -> None:
+    """Weights 3:1:0 are 0.75, 0.25, 0; rows (2, 0) keep 0 and 0.75, renormalized to 0, 1."""
+    table = EpisodeTable.from_trajectories(make_data()).weighted(np.array([3.0, 1.0, 0.0]))
+    np.testing.assert_allclose(table.weights, [0.75, 0.25, 0.0])
+    part = table.subset(np.array([2, 0]))
+    assert part.episodes.tolist() == [2, 0]
+    np.testing.assert_allclose(part.weights, [0.0, 1.0])
+    np.testing.assert_allclose(table.subset(np.array([1, 0])).weights, [0.25, 0.75])
+    assert table.subset(np.array([2])).weights is None  # all weight 0: back to by length
+    batch = sample_windows(part, 200, 3, rng=np.random.default_rng(0))
+    assert set(batch.episodes.tolist()) == {0}
 
 
 def test_copies_carry_their_shifts_into_windows_and_prompts() -> None:

@@ -51,6 +51,17 @@ def test_pid_integral_is_bounded_so_lambda_unwinds_after_a_burst() -> None:
     assert np.all(after[50:] == 0.0)
 
 
+def test_pid_integral_never_goes_below_zero() -> None:
+    """Safe updates floor the integral at 0, so a later violation gets no negative carry-over."""
+    pid = PIDLagrangian()
+    for _ in range(5):
+        assert pid.update(0.0, 10.0) == 0.0  # e = -10 each time: I stays 0, not -50
+    assert (pid.integral, pid.previous_error) == (0.0, -10.0)
+    # Jc = 30: e = 20, I = 0 + 20, D = max(0, 20 - (-10)) = 30
+    assert pid.update(30.0, 10.0) == pytest.approx(0.05 * 20 + 0.005 * 20 + 0.1 * 30)
+    assert pid.integral == 20.0
+
+
 def test_pid_without_integral_gain_has_no_bound() -> None:
     pid = PIDLagrangian(kp=0.0, ki=0.0, kd=0.0)
     pid.update(1e6, 0.0)

@@ -46,6 +46,14 @@ def test_normalized_cost_and_safety() -> None:
     assert is_safe(normalized_cost(0.0, 0.0)) and not is_safe(normalized_cost(1.0, 0.0))
 
 
+def test_normalized_cost_divides_by_kappa_plus_eps() -> None:
+    """Eq. 21's eps is in the denominator: visible when it is not negligible next to kappa."""
+    assert normalized_cost(3.0, 10.0, eps=2.0) == pytest.approx(0.25, rel=1e-12)
+    assert normalized_cost(1.0, 1e-8) == pytest.approx(0.5e8, rel=1e-9)  # 1 / (1e-8 + 1e-8)
+    np.testing.assert_allclose(normalized_cost(np.array([0.0, 6.0]), 1.0, eps=0.5),
+                               [0.0, 4.0], rtol=1e-12)
+
+
 def test_normalization_rejects_bad_constants() -> None:
     with pytest.raises(ValueError, match="r_max"):
         normalized_reward(1.0, 5.0, 5.0)

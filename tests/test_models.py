@@ -22,6 +22,8 @@ from geodt.train.models import (
 from geodt.train.models.batch import PROMPT_FIELDS
 from geodt.train.models.common import apply_init, masked_mean
 from geodt.train.models.context import (
+    PrototypeMemory,
+    RelationalStructure,
     feasibility_weights,
     prototype_balancing_loss,
     prototype_usage_stats,
@@ -311,6 +313,69 @@ def test_feasibility_weights_scale_and_saturation() -> None:
     assert torch.isfinite(log_w).all() and float(log_w) == pytest.approx(-1e3)
 
 
+def _identity_relation(weighting: str) -> RelationalStructure:
+    """Eq. 8-10 with W_q = W_k = W_v = I on D = 2, so every logit is z_i . z_j / sqrt(2)."""
+    relation = RelationalStructure(2, alpha=1.0, weighting=weighting)
+    with torch.no_grad():
+        for layer in (relation.query, relation.key, relation.value):
+            layer.weight.copy_(torch.eye(2, dtype=torch.float64))
+    return relation.double()
+
+
+def test_feasibility_weighting_of_the_relational_logits_by_hand() -> None:
+    """Three real prompt steps and one padded; the weights w_i differ from step to step."""
+    z = torch.tensor([[[1.0, 0.0], [0.0, 2.0], [1.0, 1.0], [5.0, 5.0]]], dtype=torch.float64)
+    mask = torch.tensor([[True, True, True, False]])
+    costs = torch.tensor([[0.0, 2.0, 6.0, 0.0]], dtype=torch.float64)
+    kappa = torch.tensor([2.0], dtype=torch.float64)
+    w = torch.sigmoid(-costs[0, :3] / 2.0)  # sigmoid(0), sigmoid(-1), sigmoid(-3)
+    real = z[0, :3]
+    logits = real @ real.T / math.sqrt(2.0)
+    expected = {
+        "multiplicative": torch.softmax(logits * w[:, None] * w[None, :], dim=-1),  # eq. 10
+        "additive": torch.softmax(logits + torch.log(w)[None, :], dim=-1),
+    }
+    for weighting, attention in expected.items():
+        with torch.no_grad():
+            out = _identity_relation(weighting)(z, mask, costs, kappa)
+        torch.testing.assert_close(out.weights[0, :3], w, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out.attention[0, :3, :3], attention, rtol=1e-12, atol=1e-12)
+        assert float(out.attention[0, :, 3].abs().max()) == 0.0  # the padded key
+        # h_i = sum_j A_ij z_j, pooled over the real steps only
+        torch.testing.assert_close(out.summary[0], (attention @ real).mean(0), rtol=1e-12,
+                                   atol=1e-12)
+
+
+def test_prototype_memory_retrieval_by_hand() -> None:
+    """Eq. 12 with phi_q = I: beta = softmax_m(h . p_m / sqrt(D)), h_proto = sum_m beta_m p_m."""
+    memory = PrototypeMemory(3, 2).double()
+    prototypes = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]], dtype=torch.float64)
+    with torch.no_grad():
+        memory.prototypes.copy_(prototypes)
+        memory.query.weight.copy_(torch.eye(2, dtype=torch.float64))
+        memory.query.bias.zero_()
+    summary = torch.tensor([[2.0, 0.0], [0.0, -1.0]], dtype=torch.float64)
+    with torch.no_grad():
+        h_proto, beta = memory(summary)
+    # Row 0: logits (2, 0, -2) / sqrt(2); row 1: (0, -1, 1) / sqrt(2).
+    logits = torch.tensor([[2.0, 0.0, -2.0], [0.0, -1.0, 1.0]], dtype=torch.float64)
+    expected = torch.exp(logits / math.sqrt(2.0))
+    expected = expected / expected.sum(-1, keepdim=True)
+    torch.testing.assert_close(beta, expected, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(beta.sum(-1), torch.ones(2, dtype=torch.float64))
+    torch.testing.assert_close(h_proto, expected @ prototypes, rtol=1e-12, atol=1e-12)
+
+
+def test_geodt_total_loss_weighs_l_geo_by_lambda_geo() -> None:
+    """Eq. 19: total = L_pol (+ its temperature loss) + lambda_geo x L_geo, at lambda_geo != 1."""
+    batch = make_batch()
+    model = tiny("geodt", lambda_geo=0.25).eval()
+    total, terms = model.loss(batch)
+    assert float(terms["loss/geo"]) > 0.1  # a term big enough for its weight to show
+    expected = terms["loss/policy"] + terms["loss/temperature"] + 0.25 * terms["loss/geo"]
+    torch.testing.assert_close(total.detach(), expected, rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize(("name", "overrides"), ALL_MODELS, ids=ALL_IDS)
 def test_every_parameter_gets_a_gradient(name: str, overrides: dict) -> None:
     model = tiny(name, dropout=0.1, **overrides).train()
@@ -393,6 +458,26 @@ def test_gate_collapse_inside_geodt_loss() -> None:
         results[normalization] = float(terms["loss/geo"])
     assert results["none"] < 1e-6
     assert results["magnitude"] > 0.98
+
+
+def test_geodt_l_geo_targets_the_gated_next_states() -> None:
+    """With the gate fixed at 0.5 and f_psi outputting 0, raw eq. 6 is the mean over valid pairs
+    and real dims of (0.5 s_{t+1})^2 per sample, averaged over the samples with a pair."""
+    batch = make_batch()
+    model = tiny("geodt", geo_normalization="none").eval()
+    with torch.no_grad():
+        model.gate.mlp[-1].weight.zero_()
+        model.gate.mlp[-1].bias.zero_()  # m = sigmoid(0) = 0.5 on every real dim
+        model.predictor.net[-1].weight.zero_()
+        model.predictor.net[-1].bias.zero_()
+        _, terms = model.loss(batch)
+    entries = (batch.mask & batch.next_valid)[..., None] & batch.state_dim_mask[:, None, :]
+    squares = (0.5 * batch.next_states).pow(2) * entries
+    count = entries.sum((1, 2))
+    assert bool((count > 0).all())
+    expected = (squares.sum((1, 2)) / count).mean()
+    torch.testing.assert_close(terms["loss/geo"], expected, rtol=1e-6, atol=1e-7)
+    assert float(terms["gate/mean"]) == pytest.approx(0.5)
 
 
 def test_geometry_loss_masks_pairs_and_dims() -> None:

@@ -193,3 +193,20 @@ def test_empty_batch_shapes():
     rng = np.random.default_rng(0)
     assert sample_windows(table, 0, 4, rng=rng).next_states.shape == (0, 4, OBS)
     assert sample_prompts(table, 0, K=5, rng=rng).actions.shape == (0, 5, ACT)
+
+
+def test_episode_returns_and_costs_by_hand() -> None:
+    """Each row's episode return and cost are its first step's to-go sums, plus its shifts.
+
+    Rewards are the step index: 0+1+2 = 3, 0+..+24 = 300 and 0+..+7 = 28. Costs are 1 on the
+    flat steps divisible by 3: step 0 (episode 0), 3, 6, .., 27 (nine in episode 1) and 30, 33.
+    """
+    table = EpisodeTable.from_trajectories(make_data())
+    assert table.episode_returns().tolist() == [3.0, 300.0, 28.0]
+    assert table.episode_costs().tolist() == [1.0, 9.0, 2.0]
+    copied = table.with_copies(np.array([2, 0]), np.array([10.0, -1.5]), np.array([0.5, 4.0]))
+    assert copied.episode_returns().tolist() == [3.0, 300.0, 28.0, 38.0, 1.5]
+    assert copied.episode_costs().tolist() == [1.0, 9.0, 2.0, 2.5, 5.0]
+    only_last = EpisodeTable.from_trajectories(make_data(), np.array([2]))
+    assert only_last.episode_returns().tolist() == [28.0]
+    assert only_last.episode_costs().tolist() == [2.0]
