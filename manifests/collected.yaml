@@ -79,28 +79,28 @@ datasets:
     kappa: 10.0
     reward_range: [0.4342782903695479, 95.1650583022813]
   - id: car-gather
-    path: collect/car-gather/SafetyCarGather-v0-3-1003.hdf5
+    path: collect/car-gather/SafetyCarGather-v0-4-1618.hdf5
     format: hdf5
     env_id: SafetyCarGather-v0
     robot: car
     task: gather
-    content_hash: 35e2f560f622dfe07c038e2f8102d8707ae0b95ba2047bd870992f6b255724fd
-    episodes: 1003
-    transitions: 501500
+    content_hash: 3322da47bfd96b561e37871fbd4b2caa7551db7eca7055bf3edb14e6c9534100
+    episodes: 1618
+    transitions: 809000
     obs_dim: 39
     act_dim: 2
     kappa: 1.0
-    reward_range: [0.0, 30.0]
+    reward_range: [0.0, 50.0]
   - id: car-circle
-    path: collect/car-circle/SafetyCarCircle-v0-264-1078.hdf5
+    path: collect/car-circle/SafetyCarCircle-v0-100-2088.hdf5
     format: hdf5
     env_id: SafetyCarCircle-v0
     robot: car
     task: circle
-    content_hash: 120308741b78a51b3225d834c9d8ea2fca4f92a31740020117835cc8cca55454
-    episodes: 1078
-    transitions: 323400
+    content_hash: 8b4556f49c5bdfb69d1206956a78dc251e72ff8d53ed651e85a505edacbfa972
+    episodes: 2088
+    transitions: 626400
     obs_dim: 8
     act_dim: 2
     kappa: 10.0
-    reward_range: [-45.01143794844393, 504.2627143319696]
+    reward_range: [5.128360154250913, 497.4805408194661]
