@@ -12,7 +12,6 @@ each seed's area, each with a percentile bootstrap interval over the training se
 
 from __future__ import annotations
 
-import os
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from geodt.dataset.errors import MetadataError
 from geodt.evaluate.metrics import SAFE_COST
 from geodt.report.figures import _colors, _families, _figure, _save
 from geodt.report.labels import family_order, label_order, method_label
-from geodt.report.load import EvalRun
+from geodt.report.load import EvalRun, seed_identity
 from geodt.report.tables import DASH, Cell, Table, _fmt
 
 DIGITS = 3  # the points are averages over a run's tasks: 3 decimals, as the tables' averages
@@ -328,7 +327,7 @@ def curve_points(runs: Sequence[EvalRun]) -> list[CurvePoint]:
             continue
         if not (run.snapshot or run.checkpoint == LAST_CHECKPOINT):
             continue
-        key = (os.path.normpath(os.path.abspath(run.run)), run.train_seed)
+        key = (seed_identity(run)[0], run.train_seed)
         other = along[key].setdefault(run.step, run)
         if other is not run:
             raise MetadataError(run.file, "checkpoint_step", f"step {run.step} of {run.run} "

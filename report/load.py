@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
@@ -17,7 +16,7 @@ import numpy as np
 from geodt.core.errors import NotAFileError
 from geodt.core.names import snapshot_step
 from geodt.core.parsing import described, load_json
-from geodt.dataset.envs import ROBOTS
+from geodt.dataset.envs import ROBOTS, parse_env_id
 from geodt.dataset.errors import CorruptFileError, MetadataError, MissingKeyError
 from geodt.dataset.stats import mean_std
 from geodt.evaluate import metrics
@@ -387,7 +386,7 @@ def load_runs(paths: Iterable[str | Path]) -> list[EvalRun]:
     return distinguish_arms(runs)
 
 
-def _seed_identity(run: EvalRun) -> tuple[str, int | None]:
+def seed_identity(run: EvalRun) -> tuple[str, int | None]:
     """The run folder an eval file names (made absolute) and its training seed."""
     return os.path.normpath(os.path.abspath(run.run)), run.train_seed
 
@@ -399,7 +398,7 @@ def check_one_file_per_seed(runs: Sequence[EvalRun]) -> None:
     of its learning curve: one per snapshot."""
     seen: dict[tuple[str, int | None, int | None], EvalRun] = {}
     for run in runs:
-        first = seen.setdefault((*_seed_identity(run), run.step if run.snapshot else None), run)
+        first = seen.setdefault((*seed_identity(run), run.step if run.snapshot else None), run)
         if first is not run:
             seed = "no training seed" if run.train_seed is None else f"seed={run.train_seed}"
             what = f"at the same snapshot ({run.checkpoint}) " if run.snapshot else ""
@@ -427,14 +426,14 @@ def distinguish_arms(runs: Sequence[EvalRun]) -> list[EvalRun]:
     for run in runs:
         if run.n >= 2:
             task_sets[(run.label, run.family, run.n)].add(frozenset(run.tasks_trained))
+    defaults = {model: default_arm_settings(model) for model in {r.model for r in runs}}
     arms: dict[int, str] = {}
     for group in groups.values():
         varied = [key for key in ARM_SETTINGS
                   if len({repr(r.arm_settings.get(key)) for r in group}) > 1]
         for run in group:
-            defaults = default_arm_settings(run.model)
-            parts = [f"{key}={run.arm_settings[key]}" for key in varied
-                     if key in run.arm_settings and run.arm_settings[key] != defaults.get(key)]
+            parts = [f"{key}={run.arm_settings[key]}" for key in varied if key in run.arm_settings
+                     and run.arm_settings[key] != defaults[run.model].get(key)]
             if len(task_sets.get((run.label, run.family, run.n), ())) > 1:
                 parts.append("+".join(_short_task(env_id) for env_id in run.tasks_trained))
             arms[id(run)] = ", ".join(parts)
@@ -442,8 +441,9 @@ def distinguish_arms(runs: Sequence[EvalRun]) -> list[EvalRun]:
 
 
 def _short_task(env_id: str) -> str:
-    """`SafetyCarRun-v0` -> `CarRun`."""
-    return re.sub(r"-v\d+$", "", env_id.removeprefix("Safety"))
+    """`SafetyCarRun-v0` -> `CarRun` (an env id `parse_env_id` does not know: as it is)."""
+    parsed = parse_env_id(env_id)
+    return env_id if parsed is None else "".join(part.capitalize() for part in parsed)
 
 
 def check_normalizations(runs: Sequence[EvalRun]) -> None:

@@ -236,10 +236,8 @@ def target_table(runs: Sequence[EvalRun]) -> Table | None:
     for label in labels:
         row = [Cell(label)]
         for robot, task, target in columns:
-            values = np.asarray(cells.get((label, robot, task, target), []), np.float64)
-            several = len(values) > 1
-            row += [Cell(DASH), Cell(DASH)] if not len(values) else [
-                Cell(_fmt(*_mean_and_seed_std(values[:, i], several))) for i in (0, 1)]
+            values = cells.get((label, robot, task, target), [])
+            row += [Cell(_fmt(*mean_and_spread(v[i] for v in values))) for i in (0, 1)]
         rows.append(row)
     groups = [[("", 1), *((f"{robot.capitalize()} {task.capitalize()} at cost {target:g}", 2)
                          for robot, task, target in columns)]]
@@ -248,10 +246,6 @@ def target_table(runs: Sequence[EvalRun]) -> Table | None:
             "(the other tables pool the targets), mean over the training seeds of each seed's "
             "mean; ± population std over the seeds, with several.")
     return Table("Multi-task performance by target cost", headers, rows, groups, note)
-
-
-def _mean_and_seed_std(values: np.ndarray, several: bool) -> tuple[float, float | None]:
-    return float(values.mean()), float(values.std()) if several else None
 
 
 PAPER_NOTE = "The paper's numbers for the methods and columns above (report/paper.py)."

@@ -239,10 +239,10 @@ def check_snapshots(study: Study, run: Piece) -> None:
     is of `last` (that point would be there twice)."""
     train = run.config["run"]["train"]
     every, steps = train.get("snapshot_every", 0), train["steps"]
+    last = study.evaluation.checkpoint == "last"
     for name in study.evaluation.checkpoints:
-        step = snapshot_step(name)
-        last = study.evaluation.checkpoint == "last"
-        if step is None or not every or step % every or step > steps or (last and step == steps):
+        step = snapshot_step(name) or 0  # a step-N name: `Evaluation.checks` saw to it
+        if not every or step % every or step > steps or (last and step == steps):
             why = ("it keeps none: train.snapshot_every is 0" if not every else
                    f"it keeps step-N for N a multiple of {every} up to {steps}"
                    + (f"; step-{steps} is `last`, evaluated already" if last else ""))

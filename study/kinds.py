@@ -73,9 +73,10 @@ def _train_outputs(piece: Piece) -> Outputs:
     """The checkpoints and config of a run, with the snapshots it kept (`step-N.pt`)."""
     check_run_config(piece)
     folder = piece.records.folder
-    snapshots = sorted((path for path in folder.glob("step-*.pt") if snapshot_step(path.name)),
-                       key=lambda path: snapshot_step(path.name) or 0)
-    return [folder / name for name in ("best.pt", "last.pt", "config.yaml")] + snapshots, {}
+    steps = sorted((step, path) for path in folder.glob("step-*.pt")
+                   if (step := snapshot_step(path.name)) is not None)
+    return [folder / name for name in ("best.pt", "last.pt", "config.yaml")] + \
+        [path for _, path in steps], {}
 
 
 def _files(*names: str) -> Callable[[Piece], Outputs]:

@@ -155,6 +155,9 @@ def test_snapshots_keep_the_checkpoint_of_their_steps(tmp_path: Path, car_files)
     run = tmp_path / "long"
     train_with_overrides(manifest, ["train.snapshot_every=10"], out=run)
     assert sorted(p.name for p in run.glob("step-*.pt")) == ["step-10.pt", "step-20.pt"]
+    first, second = (torch.load(run / f"step-{n}.pt", weights_only=False)["model"]
+                     for n in (10, 20))
+    assert any(not torch.equal(first[k], second[k]) for k in first)  # the check below can bite
     train_with_overrides(manifest, ["train.steps=10"], out=tmp_path / "short")
     for snapshot, other in (("step-10.pt", tmp_path / "short" / "last.pt"),
                             ("step-20.pt", run / "last.pt")):

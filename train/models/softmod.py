@@ -63,7 +63,7 @@ class SoftModular(nn.Module):
         self.embedding = nn.Linear(in_dim, width)
         self.gating = nn.Sequential(nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
                                     nn.Linear(width, width))
-        # layer l's modules: one Linear per module (n of them), stacked as (n, w, w) weights
+        # layer l's modules: one Linear per module (n of them), module j on its input j
         self.layers = nn.ModuleList(_ModuleLayer(modules, width) for _ in range(layers))
         squares = layers - 1  # p^0 .. p^(L-2), each n x n
         self.route_in = nn.ModuleList(nn.Linear(count * modules * modules, width)
