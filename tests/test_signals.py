@@ -169,19 +169,24 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_the_command_exits_130_and_leaves_nothing(tmp_path: Path, source: Path,
                                                   signum: signal.Signals, fmt: str,
                                                   size: int) -> None:
-    out = tmp_path / "out"
-    out.mkdir()
-    command = [sys.executable, "-m", "geodt", "dataset", "convert", str(source),
-               str(out / f"x.{fmt}")]
-    process = subprocess.Popen(command, cwd=REPO, text=True, stdin=subprocess.DEVNULL,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        _wait_for_temporary(out, f"x.{fmt}", process, size)
-        time.sleep(random.Random(signum).uniform(0, 0.2))
-        process.send_signal(signum)
-        stdout, stderr = process.communicate(timeout=WAIT_S)
-    finally:
-        process.kill()
+    # A quick format can finish its write before the signal lands (stdout says `wrote`):
+    # that attempt interrupted nothing, so it is made again, at most three times in all.
+    for attempt in range(3):
+        out = tmp_path / f"out-{attempt}"
+        out.mkdir()
+        command = [sys.executable, "-m", "geodt", "dataset", "convert", str(source),
+                   str(out / f"x.{fmt}")]
+        process = subprocess.Popen(command, cwd=REPO, text=True, stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            _wait_for_temporary(out, f"x.{fmt}", process, size)
+            time.sleep(random.Random(signum).uniform(0, 0.2) / (attempt + 1))
+            process.send_signal(signum)
+            stdout, stderr = process.communicate(timeout=WAIT_S)
+        finally:
+            process.kill()
+        if not stdout.startswith("wrote"):
+            break
     assert (process.returncode, stdout) == (130, "")
     assert " ".join(stderr.split()) == INTERRUPTED  # nothing else: no "Exception ignored"
     assert _left(out) == []
