@@ -84,7 +84,11 @@ def cli_error(args: list, *fragments: str) -> None:
 
 # --- training on two real Car tasks ---------------------------------------------------------------
 
-TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0}
+# The tiny runs keep the starting point their numeric bars were measured with: PyTorch's layer
+# init and per-task state statistics. The defaults (OSRL's init, pooled statistics) have tests of
+# their own (test_models.py, test_model_inputs.py, test_augment.py).
+TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0, "init": "pytorch"}
+TINY_DATA = {"state_norm": "task"}
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +123,7 @@ def tiny_sections(model: str = "geodt", steps: int = 40, **train) -> dict:
             "train": {"steps": steps, "batch_size": 16, "log_every": 10, "eval_every": 20,
                       "checkpoint_every": 10, "warmup_steps": 5, "learning_rate": 1e-3,
                       **train},
-            "prompt": {"length": 5}}
+            "prompt": {"length": 5}, "data": dict(TINY_DATA)}
 
 
 def csv_rows(path: Path) -> list[dict[str, str]]:

@@ -230,16 +230,16 @@ def test_multitask_data_adds_copies_and_weights_to_train_windows_only(
     assert plain.window_table("train") is plain.train and plain.train.weights is None
 
 
-def test_cdt_defaults_follow_osrl_and_the_others_train_on_the_data_as_is() -> None:
-    cdt = resolve({"model": {"name": "cdt"}}, []).data
-    assert (cdt.episode_weighting, cdt.augment, cdt.augment_degree) == ("linear", 0.2, 4)
-    assert cdt.state_norm == "task"
-    for name in ("geodt", "pdt"):
+def test_every_transformer_trains_on_the_data_as_is_with_pooled_statistics() -> None:
+    """The defaults docs/model.md chose from the decisive experiments: no data-side practice for
+    any Transformer (CDT's OSRL practice is a setting), states scaled with pooled statistics."""
+    for name in ("geodt", "cdt", "pdt"):
         data = resolve({"model": {"name": name}}, []).data
-        assert (data.episode_weighting, data.augment) == ("uniform", 0.0)
-    off = resolve({"model": {"name": "cdt"}, "data": {"augment": 0}},
-                  ["data.episode_weighting=uniform"]).data
-    assert (off.episode_weighting, off.augment) == ("uniform", 0.0)
+        assert (data.episode_weighting, data.augment, data.augment_degree) == ("uniform", 0.0, 4)
+        assert data.state_norm == "pooled"
+    osrl = resolve({"model": {"name": "cdt"}, "data": {"augment": 0.2}},
+                   ["data.episode_weighting=linear"]).data
+    assert (osrl.episode_weighting, osrl.augment) == ("linear", 0.2)
     on = resolve({}, ["data.augment=0.3", "data.state_norm=pooled"]).data
     assert (on.augment, on.state_norm) == (0.3, "pooled")
 

@@ -69,6 +69,27 @@ def hand_stats(observations: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return states.mean(axis=0), np.where(std < 1e-6, 1.0, std)
 
 
+def train_states(data: MultiTaskData, raw: dict[str, Trajectories]) -> dict[str, np.ndarray]:
+    """Each task's train-split observations, by env id."""
+    return {t.entry.env_id: raw[t.entry.env_id].columns["observations"][
+        steps_of(raw[t.entry.env_id], t.train.episodes)] for t in data.tasks}
+
+
+def hand_scaling(mode: str, raw: dict[str, Trajectories],
+                 data: MultiTaskData) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(mean, std) per env id of the two-task fixture under `data.state_norm` = `mode`."""
+    train = train_states(data, raw)
+    circle, ball = train["SafetyCarCircle-v0"], train["SafetyBallRun-v0"]
+    if mode == "pooled":  # dims 0-6 over both tasks' train steps, dim 7 over CarCircle's alone
+        first_mean, first_std = hand_stats([circle[:, :7], ball])
+        last_mean, last_std = hand_stats([circle[:, 7:]])
+        mean, std = np.append(first_mean, last_mean), np.append(first_std, last_std)
+        return {"SafetyCarCircle-v0": (mean, std), "SafetyBallRun-v0": (mean[:7], std[:7])}
+    if mode == "task":
+        return {k: hand_stats([v]) for k, v in train.items()}
+    return {k: (np.zeros(v.shape[1]), np.ones(v.shape[1])) for k, v in train.items()}
+
+
 def match_steps(states: np.ndarray, candidates: np.ndarray, normalized: np.ndarray) -> np.ndarray:
     """The flat step (among `candidates`) whose normalized state each row of `states` is."""
     distance = np.abs(states[:, None, :] - normalized[candidates][None, :, :]).max(axis=2)
@@ -102,6 +123,7 @@ def check_segment(fields: dict[str, np.ndarray], prefix: str, task: TaskData, da
 def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    scaling = hand_scaling("pooled", raw, data)  # the default: pooled statistics
     arrays = data.sample(40, context=6, prompt=4, rng=np.random.default_rng(3))
     batch = to_batch(arrays, "cpu")  # the trainer's path from the sampler to the model
     fields = {name: getattr(batch, name).numpy() for name in arrays}
@@ -111,7 +133,7 @@ def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
         part = {k: v[begin: begin + n] for k, v in fields.items()}
         begin += n
         train = steps_of(source, task.train.episodes)
-        mean, std = hand_stats([source.columns["observations"][train]])
+        mean, std = scaling[task.entry.env_id]
         for prefix in ("", "prompt_"):  # windows and prompts, both from the train split only
             check_segment(part, prefix, task, source, train, mean, std, data.state_dim)
         assert np.all(part["cost_scale"] == 1.0)  # kappa in units of kappa
@@ -121,12 +143,12 @@ def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
 def test_eval_split_windows_and_prompts_come_from_held_out_episodes(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    scaling = hand_scaling("pooled", raw, data)  # the default: pooled statistics
     for task in data.tasks:
         source = raw[task.entry.env_id]
         part = data.task_batch(task, 12, 5, 3, np.random.default_rng(1), "eval")
-        train = steps_of(source, task.train.episodes)
         held_out = steps_of(source, task.eval.episodes)
-        mean, std = hand_stats([source.columns["observations"][train]])  # train statistics
+        mean, std = scaling[task.entry.env_id]  # the train split's, pooled
         for prefix in ("", "prompt_"):
             check_segment(part, prefix, task, source, held_out, mean, std, data.state_dim)
 
@@ -134,6 +156,7 @@ def test_eval_split_windows_and_prompts_come_from_held_out_episodes(two_tasks) -
 def test_eval_rollout_prompts_come_from_the_eval_split_only(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
+    scaling = hand_scaling("pooled", raw, data)  # the default: pooled statistics
     for task in data.tasks:
         source = raw[task.entry.env_id]
         slots = Slots(data, task, n=1, context=5, prompt=3)
@@ -143,9 +166,8 @@ def test_eval_rollout_prompts_come_from_the_eval_split_only(two_tasks) -> None:
             for key, value in slots.prompts.items():
                 prompts.setdefault(key, []).append(value.copy())
         stacked = {k: np.concatenate(v) for k, v in prompts.items()}
-        train = steps_of(source, task.train.episodes)
         held_out = steps_of(source, task.eval.episodes)
-        mean, std = hand_stats([source.columns["observations"][train]])
+        mean, std = scaling[task.entry.env_id]
         check_segment(stacked, "prompt_", task, source, held_out, mean, std, data.state_dim)
         assert len(np.unique(stacked["prompt_timesteps"][:, 0])) > 5  # many different starts
 
@@ -189,18 +211,8 @@ def test_a_constant_dim_stays_unscaled_when_pooled() -> None:
 def test_state_norm_modes_by_hand(two_tasks, mode: str) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, options=DataConfig(state_norm=mode))
-    train = {t.entry.env_id: raw[t.entry.env_id].columns["observations"][
-        steps_of(raw[t.entry.env_id], t.train.episodes)] for t in data.tasks}
-    circle, ball = train["SafetyCarCircle-v0"], train["SafetyBallRun-v0"]
-    if mode == "pooled":  # dims 0-6 over both tasks' train steps, dim 7 over CarCircle's alone
-        first_mean, first_std = hand_stats([circle[:, :7], ball])
-        last_mean, last_std = hand_stats([circle[:, 7:]])
-        mean, std = np.append(first_mean, last_mean), np.append(first_std, last_std)
-        expected = {"SafetyCarCircle-v0": (mean, std), "SafetyBallRun-v0": (mean[:7], std[:7])}
-    elif mode == "task":
-        expected = {k: hand_stats([v]) for k, v in train.items()}
-    else:
-        expected = {k: (np.zeros(v.shape[1]), np.ones(v.shape[1])) for k, v in train.items()}
+    train = train_states(data, raw)
+    expected = hand_scaling(mode, raw, data)
     for task in data.tasks:
         mean, std = expected[task.entry.env_id]
         np.testing.assert_allclose(task.state_mean, mean, rtol=1e-5, atol=1e-5)
@@ -216,3 +228,44 @@ def test_state_norm_modes_by_hand(two_tasks, mode: str) -> None:
         circle_task, ball_task = (next(t for t in data.tasks if t.entry.env_id == e)
                                   for e in ("SafetyCarCircle-v0", "SafetyBallRun-v0"))
         assert np.array_equal(circle_task.state_mean[:7], ball_task.state_mean)
+
+
+@pytest.fixture
+def look_alike_tasks(tmp_path: Path, car_circle: Trajectories,
+                     ball_run: Trajectories) -> Path:
+    """A CarRun-like task (CarCircle's episodes, every state dim near 1.0, std 0.01) and a
+    CarCircle-like one (BallRun's episodes, near -1.0, std 1.0): after per-task scaling both
+    sit at 0 in their 7 shared dims; only pooled statistics keep them apart."""
+    manifest = tmp_path / "alike.yaml"
+    rng = np.random.default_rng(0)
+    for env_id, data, centre, spread in (("SafetyCarCircle-v0", car_circle, 1.0, 0.01),
+                                         ("SafetyBallRun-v0", ball_run, -1.0, 1.0)):
+        columns = copy_columns(with_costs(data, 3))
+        shape = columns["observations"].shape
+        columns["observations"] = (centre + spread * rng.standard_normal(shape)).astype(np.float32)
+        path = tmp_path / f"{env_id}.hdf5"
+        io.write(path, Trajectories(columns, data.meta))
+        upsert_entry(manifest, entry_for_file(path, env_id.lower(), kappa=KAPPAS[env_id]))
+    return manifest
+
+
+@pytest.mark.parametrize("mode, apart", [("task", False), ("pooled", True), ("none", True)])
+def test_only_shared_statistics_tell_look_alike_tasks_apart(look_alike_tasks, mode: str,
+                                                            apart: bool) -> None:
+    """Each task's own mean state, scaled as the model sees it: the same vector under per-task
+    scaling (the policy cannot tell the tasks apart from one state), 2 / pooled std apart per
+    dim under pooled scaling, 2 apart unscaled."""
+    data = MultiTaskData(look_alike_tasks, options=DataConfig(state_norm=mode))
+    seen = {}
+    for task in data.tasks:
+        own_mean = task.moments.mean[None].astype(np.float32)
+        seen[task.entry.env_id] = task.normalize(own_mean)[0, :7]
+    gap = np.abs(seen["SafetyCarCircle-v0"] - seen["SafetyBallRun-v0"])
+    if not apart:
+        assert gap.max() < 1e-3
+        return
+    pooled_std = data.tasks[0].state_std[:7] if mode == "pooled" else np.ones(7)
+    assert gap.min() > 1.0
+    np.testing.assert_allclose(gap, np.abs(data.tasks[0].moments.mean[:7]
+                                           - data.tasks[1].moments.mean[:7]) / pooled_std,
+                               rtol=1e-4)

@@ -51,8 +51,7 @@ OLD_TRAIN_DEFAULTS = {
             "select": "rollout"},
 }
 OLD_TRAIN_DEFAULTS.update({name: OLD_TRAIN_DEFAULTS["cpq"] for name in NEW_CRITIC_MODELS})
-OLD_DATA_DEFAULTS = {
-    "cdt": {"episode_weighting": "linear", "augment": 0.2},
+OLD_DATA_DEFAULTS = {  # CDT's OSRL data side (linear weighting, relabelling) is a setting now
     "bc_safe": {"safe_only": True},
 }
 LABELS = {"geodt": "GeoDT", "cdt": "CDT", "pdt": "PDT", "bc_all": "BC-All", "bc_safe": "BC-Safe",

@@ -14,7 +14,7 @@ from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
 from geodt.dataset.errors import ManifestError
 from geodt.evaluate.selection import rollout_values
-from geodt.train.config import resolve
+from geodt.train.config import DataConfig, resolve
 from geodt.train.data import MultiTaskData
 from geodt.train.models import build_model, random_batch
 from geodt.train.models.batch import ModelBatch
@@ -29,6 +29,7 @@ from geodt.train.models.transition import (
 from geodt.train.trainer import train_with_overrides
 from tests.conftest import (
     FULL_THROTTLE,
+    TINY_DATA,
     assert_resume_equals_uninterrupted,
     costly_car_files,
     csv_rows,
@@ -276,7 +277,8 @@ def step_sections(model: str, steps: int, **train_settings) -> dict:
     settings = SMALL if model.startswith("bc_") else SMALL_VALUE
     return {"model": {"name": model, **settings},
             "train": {"steps": steps, "batch_size": 64, "log_every": 10, "eval_every": steps,
-                      "checkpoint_every": 10, "select_episodes": 1, **train_settings}}
+                      "checkpoint_every": 10, "select_episodes": 1, **train_settings},
+            "data": dict(TINY_DATA)}
 
 
 def _column(folder: Path, name: str) -> list[float]:
@@ -311,7 +313,7 @@ def test_q_learners_fit_their_targets_and_improve_on_the_data(tmp_path: Path, ca
     model = small(name, gamma=0.5)
     model.load_state_dict(state["model"])
     model.eval()
-    data = MultiTaskData(manifest, cost_transform="none")
+    data = MultiTaskData(manifest, cost_transform="none", options=DataConfig(**TINY_DATA))
     b = ModelBatch(**{k: torch.as_tensor(v) for k, v in
                       data.sample(256, 1, 0, np.random.default_rng(0)).items()})
     states = (b.states * b.state_dim_mask[:, None, :])[:, -1]

@@ -20,10 +20,10 @@ from geodt.dataset import io
 from geodt.dataset.errors import HashMismatchError, ManifestError
 from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.dataset.split import load_split
-from geodt.train.config import resolve
+from geodt.train.config import DataConfig, resolve
 from geodt.train.data import MultiTaskData
 from geodt.train.trainer import train_with_overrides
-from tests.conftest import cli_error, csv_rows, make_manifest, tiny_sections
+from tests.conftest import TINY_DATA, cli_error, csv_rows, make_manifest, tiny_sections
 
 
 @pytest.mark.parametrize("key, value, error", [
@@ -44,7 +44,7 @@ def test_a_wrong_entry_stops_before_any_split_is_saved(tmp_path: Path, car_files
 
 
 def test_batches_mix_tasks_equally_with_padded_dims(tmp_path: Path, car_files) -> None:
-    data = MultiTaskData(make_manifest(tmp_path, car_files))
+    data = MultiTaskData(make_manifest(tmp_path, car_files), options=DataConfig(**TINY_DATA))
     assert (data.state_dim, data.act_dim) == (8, 2)
     batch = data.sample(10, context=6, prompt=5, rng=np.random.default_rng(0))
     real_dims = batch["state_dim_mask"].sum(axis=1)
@@ -64,7 +64,7 @@ def test_the_train_table_holds_only_the_train_episodes(tmp_path: Path, car_files
     """The held-out episodes stay unseen: neither training windows nor the state statistics
     come from them (the split's indices read back from its file, the steps from the dataset)."""
     manifest = make_manifest(tmp_path, car_files)
-    data = MultiTaskData(manifest)
+    data = MultiTaskData(manifest, options=DataConfig(**TINY_DATA))  # per task: one task's steps
     for task in data.tasks:
         split = load_split(manifest, task.entry.id, task.entry.content_hash)
         assert split.eval and not set(split.eval) & set(split.train)  # episodes held out

@@ -84,8 +84,9 @@ _Q_LEARNER_TRAINING = {**_STEP_MODEL_TRAINING, "select": "rollout"}
 
 # Prompt lengths and gradient clipping of the Transformers: Table 5 of the paper (heads and
 # context are defaults of each model's own config class, the one place they are written down).
-# CDT's data side is OSRL's (its CDTTrainConfig: cost_sample with the linear 70 - C rule,
-# augment_percent 0.2); BC-Safe trains on the safe episodes alone. Registration order is the
+# No Transformer gets a data-side practice by default (OSRL's CDT one is the setting
+# data.episode_weighting=linear, data.augment=0.2; docs/model.md); BC-Safe trains on the safe
+# episodes alone. Registration order is the
 # order messages list the names in; `table_row` the order of the report's rows (Table 1's).
 # The four Table 1 baselines with critics of their own, trained like BCQ-L and CPQ.
 _CRITIC_BASELINES: tuple[tuple[str, type[Model], str], ...] = (
@@ -93,8 +94,7 @@ _CRITIC_BASELINES: tuple[tuple[str, type[Model], str], ...] = (
     ("o3srl", O3SRL, "O3SRL"))
 for _entry in (
     ModelEntry("geodt", GeoDT, "GeoDT", prompt_length=20, grad_clip=0.25, table_row=0),
-    ModelEntry("cdt", CDT, "CDT", prompt_length=0, grad_clip=0.25, table_row=1,
-               data_defaults={"episode_weighting": "linear", "augment": 0.2}),
+    ModelEntry("cdt", CDT, "CDT", prompt_length=0, grad_clip=0.25, table_row=1),
     ModelEntry("pdt", PromptDT, "PDT", prompt_length=20, grad_clip=0.50, table_row=2),
     ModelEntry("bc_all", BC, "BC-All", prompt_length=0, grad_clip=0.0,
                train_defaults=_STEP_MODEL_TRAINING, held_out_term="loss/mse", table_row=5),
