@@ -12,6 +12,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -24,6 +25,11 @@ from geodt.study.piece import Piece
 
 FOLLOW_INTERVAL_S = 0.1  # how often an echoed log is read while its command runs
 INTERRUPT_GRACE_S = 10.0  # how long a command has to stop by itself after Ctrl-C
+
+# The commands running now, for the launcher's main thread to stop when it is interrupted: with
+# several pieces at once the commands wait in worker threads, which never see the interrupt.
+_LIVE: set[subprocess.Popen] = set()
+_LIVE_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -59,11 +65,16 @@ def run_command(args: list[str], log_path: Path, lock: IO[bytes],
                                    stdin=subprocess.DEVNULL, pass_fds=(lock.fileno(),))
     if ctx.echo:
         print(header.strip(), flush=True)
+    with _LIVE_LOCK:
+        _LIVE.add(process)
     try:
         _follow(log_path, start, process, ctx.echo)
     except KeyboardInterrupt:
         stop(process)
         raise
+    finally:
+        with _LIVE_LOCK:
+            _LIVE.discard(process)
     code = process.returncode
     return code, "" if code == 0 else last_error(log_path, start)
 
@@ -76,6 +87,21 @@ def stop(process: subprocess.Popen) -> None:
         process.wait(timeout=INTERRUPT_GRACE_S)
     except subprocess.TimeoutExpired:
         process.send_signal(signal.SIGINT)
+        process.wait()
+
+
+def stop_running() -> None:
+    """After an interrupt of the launcher: stop every command still running (`stop`: a grace
+    period, then SIGINT), as Ctrl-C in a terminal stops the whole process group."""
+    with _LIVE_LOCK:
+        running = list(_LIVE)
+    deadline = time.monotonic() + INTERRUPT_GRACE_S
+    for process in running:
+        try:
+            process.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            process.send_signal(signal.SIGINT)
+    for process in running:
         process.wait()
 
 

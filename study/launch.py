@@ -21,7 +21,7 @@ from typing import Any
 from geodt.collect.config import BACKENDS
 from geodt.collect.sweep import usable_cores
 from geodt.collect.workers import environment
-from geodt.study.commands import RunContext
+from geodt.study.commands import RunContext, stop_running
 from geodt.study.kinds import kind_of
 from geodt.study.piece import STALE, Piece
 from geodt.study.pieces import PieceResult, execute
@@ -147,9 +147,15 @@ class LocalLauncher:
                 announce(piece, say, False)
                 futures.append(pool.submit(execute, piece, ctx))
             results = []
-            for future in futures:
-                results.append(future.result())
-                say(outcome(results[-1]))
+            try:
+                for future in futures:
+                    results.append(future.result())
+                    say(outcome(results[-1]))
+            except KeyboardInterrupt:  # no queued piece starts; the running ones stop
+                for future in futures:
+                    future.cancel()
+                stop_running()
+                raise
         return results
 
     def close(self) -> None:

@@ -699,3 +699,48 @@ def test_ray_backend_runs_the_same_pieces(tmp_path: Path) -> None:
     data = read_json(tmp_path / "runs" / "manifests" / "ball.attempt.json")
     assert data["pid"] != os.getpid()  # even the in-process piece ran in a Ray worker
     assert "| GeoDT |" in (tmp_path / "runs" / "report" / "report.md").read_text()
+
+
+def test_an_interrupt_starts_no_queued_piece_and_stops_the_running_ones(monkeypatch) -> None:
+    """With several pieces at once, an interrupt of the launcher (SIGINT or SIGTERM to its pid,
+    which its commands do not get) cancels the queued pieces instead of running them all first,
+    and stops the commands still running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    import geodt.study.commands as commands
+    import geodt.study.launch as launch
+    from geodt.study.pieces import PieceResult
+
+    started: list[str] = []
+
+    def fake_execute(piece: SimpleNamespace, ctx: object) -> PieceResult:
+        started.append(piece.id)
+        time.sleep(1.0)
+        return PieceResult(piece.id, True)
+
+    monkeypatch.setattr(launch, "execute", fake_execute)
+    pieces = [SimpleNamespace(id=f"p{i}", state="missing", note="") for i in range(5)]
+    signal_it = threading.Timer(0.2, os.kill, args=(os.getpid(), signal.SIGINT))
+    signal_it.start()  # lands in the main thread while p0 and p1 run, p2-p4 queued
+    with pytest.raises(KeyboardInterrupt):
+        launch.LocalLauncher(2).run(pieces, launch.RunContext(cwd="."), lambda line: None)
+    signal_it.join()
+    time.sleep(1.2)  # the two workers finish p0 and p1 and find the rest cancelled
+    assert sorted(started) == ["p0", "p1"]
+    monkeypatch.setattr(commands, "INTERRUPT_GRACE_S", 0.2)
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    commands._LIVE.add(child)
+    try:
+        begin = time.monotonic()
+        commands.stop_running()
+        assert child.poll() is not None and time.monotonic() - begin < 30
+    finally:
+        commands._LIVE.discard(child)
+        if child.poll() is None:
+            child.kill()
