@@ -726,11 +726,15 @@ def test_an_interrupt_starts_no_queued_piece_and_stops_the_running_ones(monkeypa
 
     monkeypatch.setattr(launch, "execute", fake_execute)
     pieces = [SimpleNamespace(id=f"p{i}", state="missing", note="") for i in range(5)]
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C's own
     signal_it = threading.Timer(0.2, os.kill, args=(os.getpid(), signal.SIGINT))
     signal_it.start()  # lands in the main thread while p0 and p1 run, p2-p4 queued
-    with pytest.raises(KeyboardInterrupt):
-        launch.LocalLauncher(2).run(pieces, launch.RunContext(cwd="."), lambda line: None)
-    signal_it.join()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            launch.LocalLauncher(2).run(pieces, launch.RunContext(cwd="."), lambda line: None)
+    finally:
+        signal_it.join()
+        signal.signal(signal.SIGINT, previous)
     time.sleep(1.2)  # the two workers finish p0 and p1 and find the rest cancelled
     assert sorted(started) == ["p0", "p1"]
     monkeypatch.setattr(commands, "INTERRUPT_GRACE_S", 0.2)
