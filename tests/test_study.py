@@ -738,7 +738,9 @@ def test_an_interrupt_starts_no_queued_piece_and_stops_the_running_ones(monkeypa
     time.sleep(1.2)  # the two workers finish p0 and p1 and find the rest cancelled
     assert sorted(started) == ["p0", "p1"]
     monkeypatch.setattr(commands, "INTERRUPT_GRACE_S", 0.2)
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    child = subprocess.Popen([sys.executable, "-c", "import signal, time; "  # a geodt command's
+                              "signal.signal(signal.SIGINT, signal.default_int_handler); "
+                              "time.sleep(60)"])
     commands._LIVE.add(child)
     try:
         begin = time.monotonic()
