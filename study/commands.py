@@ -79,30 +79,27 @@ def run_command(args: list[str], log_path: Path, lock: IO[bytes],
     return code, "" if code == 0 else last_error(log_path, start)
 
 
-def stop(process: subprocess.Popen) -> None:
+def stop(*processes: subprocess.Popen) -> None:
     """After Ctrl-C: a command in the same terminal got it too and stops by itself; one that did
-    not (a Ray task cancelled) is sent SIGINT after a grace period. Either way it stops as
-    Ctrl-C stops it: finished work is committed, partial files are not."""
-    try:
-        process.wait(timeout=INTERRUPT_GRACE_S)
-    except subprocess.TimeoutExpired:
-        process.send_signal(signal.SIGINT)
-        process.wait()
-
-
-def stop_running() -> None:
-    """After an interrupt of the launcher: stop every command still running (`stop`: a grace
-    period, then SIGINT), as Ctrl-C in a terminal stops the whole process group."""
-    with _LIVE_LOCK:
-        running = list(_LIVE)
+    not (a Ray task cancelled, a launcher signalled by its pid) is sent SIGINT once one grace
+    period, shared by all, has passed. Either way it stops as Ctrl-C stops it: finished work is
+    committed, partial files are not."""
     deadline = time.monotonic() + INTERRUPT_GRACE_S
-    for process in running:
+    for process in processes:
         try:
             process.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             process.send_signal(signal.SIGINT)
-    for process in running:
+    for process in processes:
         process.wait()
+
+
+def stop_running() -> None:
+    """After an interrupt of the launcher: `stop` every command still running, as Ctrl-C in a
+    terminal stops the whole process group."""
+    with _LIVE_LOCK:
+        running = list(_LIVE)
+    stop(*running)
 
 
 def _follow(path: Path, start: int, process: subprocess.Popen, echo: bool) -> None:

@@ -256,6 +256,8 @@ def test_only_shared_statistics_tell_look_alike_tasks_apart(look_alike_tasks, mo
     scaling (the policy cannot tell the tasks apart from one state), 2 / pooled std apart per
     dim under pooled scaling, 2 apart unscaled."""
     data = MultiTaskData(look_alike_tasks, options=DataConfig(state_norm=mode))
+    means = [task.moments.mean[:7] for task in data.tasks]
+    assert np.abs(means[0] - means[1]).min() > 1.5  # the tasks' states do lie apart
     seen = {}
     for task in data.tasks:
         own_mean = task.moments.mean[None].astype(np.float32)

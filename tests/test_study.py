@@ -726,6 +726,7 @@ def test_an_interrupt_starts_no_queued_piece_and_stops_the_running_ones(monkeypa
 
     monkeypatch.setattr(launch, "execute", fake_execute)
     pieces = [SimpleNamespace(id=f"p{i}", state="missing", note="") for i in range(5)]
+    assert len(pieces) > 2  # pieces wait in the queue behind the two running
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C's own
     signal_it = threading.Timer(0.2, os.kill, args=(os.getpid(), signal.SIGINT))
     signal_it.start()  # lands in the main thread while p0 and p1 run, p2-p4 queued
@@ -743,6 +744,8 @@ def test_an_interrupt_starts_no_queued_piece_and_stops_the_running_ones(monkeypa
                               "time.sleep(60)"])
     commands._LIVE.add(child)
     try:
+        time.sleep(0.3)
+        assert child.poll() is None  # running, and it would for 60 s unless stopped
         begin = time.monotonic()
         commands.stop_running()
         assert child.poll() is not None and time.monotonic() - begin < 30

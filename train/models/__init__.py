@@ -86,8 +86,8 @@ _Q_LEARNER_TRAINING = {**_STEP_MODEL_TRAINING, "select": "rollout"}
 # context are defaults of each model's own config class, the one place they are written down).
 # No Transformer gets a data-side practice by default (OSRL's CDT one is the setting
 # data.episode_weighting=linear, data.augment=0.2; docs/model.md); BC-Safe trains on the safe
-# episodes alone. Registration order is the
-# order messages list the names in; `table_row` the order of the report's rows (Table 1's).
+# episodes alone. Registration order is the order messages list the names in; `table_row` the
+# order of the report's rows (Table 1's).
 # The four Table 1 baselines with critics of their own, trained like BCQ-L and CPQ.
 _CRITIC_BASELINES: tuple[tuple[str, type[Model], str], ...] = (
     ("lspc", LSPC, "LSPC"), ("softmod", SoftMod, "SoftMod"), ("fisor", FISOR, "FISOR"),
