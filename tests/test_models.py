@@ -466,8 +466,13 @@ def test_gate_collapse_inside_geodt_loss() -> None:
 
 def test_geodt_l_geo_targets_the_gated_next_states() -> None:
     """With the gate fixed at 0.5 and f_psi outputting 0, raw eq. 6 is the mean over valid pairs
-    and real dims of (0.5 s_{t+1})^2 per sample, averaged over the samples with a pair."""
+    and real dims of (0.5 s_{t+1})^2 per sample, averaged over the samples with a pair. Sample
+    1's episode ends at its last step (no successor there), so a pair needs `next_valid` too."""
     batch = make_batch()
+    next_valid = batch.next_valid.clone()
+    next_valid[1, -1] = False
+    batch = batch.replace(next_valid=next_valid)
+    assert not torch.equal(batch.mask & batch.next_valid, batch.mask)
     model = tiny("geodt", geo_normalization="none").eval()
     with torch.no_grad():
         model.gate.mlp[-1].weight.zero_()
@@ -482,6 +487,29 @@ def test_geodt_l_geo_targets_the_gated_next_states() -> None:
     expected = (squares.sum((1, 2)) / count).mean()
     torch.testing.assert_close(terms["loss/geo"], expected, rtol=1e-6, atol=1e-7)
     assert float(terms["gate/mean"]) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("name,overrides",
+                         [("geodt", {}), ("cdt", {}), ("pdt", {"use_cost": True})],
+                         ids=["geodt", "cdt", "pdt-cost"])
+def test_return_and_cost_to_go_each_enter_through_their_own_embedding(
+        name: str, overrides: dict) -> None:
+    """With `embed_return` zeroed the actions no longer depend on the return-to-go and still
+    depend on the cost-to-go, and the other way round: the two targets are not swapped."""
+    batch = make_batch()
+    moved = {"returns_to_go": batch.returns_to_go + 3.0, "costs_to_go": batch.costs_to_go + 3.0}
+    for zeroed, ignored in (("embed_return", "returns_to_go"), ("embed_cost", "costs_to_go")):
+        model = tiny(name, **overrides).eval()
+        with torch.no_grad():
+            getattr(model, zeroed).weight.zero_()
+            getattr(model, zeroed).bias.zero_()
+            base = model(batch).action_mean
+            for field, values in moved.items():
+                changed = model(batch.replace(**{field: values})).action_mean
+                if field == ignored:
+                    torch.testing.assert_close(changed, base)
+                else:
+                    assert not torch.allclose(changed, base, atol=1e-5), (zeroed, field)
 
 
 def test_geometry_loss_masks_pairs_and_dims() -> None:
