@@ -189,12 +189,14 @@ class FISOR(TransitionModel):
 
     @torch.no_grad()
     def guidance_weights(self, t: Transitions,
-                         values: tuple[Tensor, Tensor] | None = None) -> Tensor:
+                         values: tuple[Tensor, Tensor] | None = None,
+                         state_values: tuple[Tensor, Tensor] | None = None) -> Tensor:
         """w (B,) of the actor's weighted denoising (see the module docstring), from
-        `target_values` (computed here when not given)."""
+        `target_values` and V(s), Vh(s) (each computed here when not given)."""
         cfg = self.config
         q, qh = self.target_values(t) if values is None else values
-        v, vh = self.value(t.states), self.feasibility_value(t.states)
+        v, vh = ((self.value(t.states), self.feasibility_value(t.states))
+                 if state_values is None else state_values)
         recover = advantage_weights(vh - qh, cfg.cost_temperature, cfg.cost_weight_clip)
         improve = advantage_weights(q - v, cfg.reward_temperature, cfg.reward_weight_clip)
         feasible = vh <= 0
@@ -206,12 +208,12 @@ class FISOR(TransitionModel):
         t = Transitions.of(batch, cfg.cost_limit, cfg.gamma)
         y, y_reach = self.targets_of(t)
         q_target, qh_target = self.target_values(t)
-        vh = self.feasibility_value(t.states)
-        value = expectile_loss(q_target - self.value(t.states), cfg.reward_expectile)
+        v, vh = self.value(t.states), self.feasibility_value(t.states)
+        value = expectile_loss(q_target - v, cfg.reward_expectile)
         feasibility_value = expectile_loss(qh_target - vh, 1.0 - cfg.feasibility_expectile)
         critic = (self.critic(t.states, t.actions) - y).pow(2).mean(1).sum()
         feasibility = (self.feasibility_critic(t.states, t.actions) - y_reach).pow(2).mean(1).sum()
-        weights = self.guidance_weights(t, (q_target, qh_target))
+        weights = self.guidance_weights(t, (q_target, qh_target), (v.detach(), vh.detach()))
         error = self.denoising_error(t.states, t.actions)
         actor = (weights * error).mean()
         total = value + feasibility_value + critic + feasibility + actor
