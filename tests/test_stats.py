@@ -112,3 +112,27 @@ def test_non_finite_rewards_or_costs_are_one_line(tmp_path: Path, ball_run: Traj
         path = tmp_path / f"bad-{column}.hdf5"
         io.write(path, bad)
         cli_error(["dataset", "stats", str(path)], path.name, column, "non-finite")
+
+
+def test_pooled_rows_sum_transitions_and_gather_rows_use_kappa_1(
+        tmp_path: Path, ball_file: Path, ball_run: Trajectories) -> None:
+    """Two files of one task give one row whose transitions are both files'; a Gather row's
+    safe share counts episodes at cost <= 1 (the paper's kappa for Gather), not <= 10."""
+    import dataclasses
+
+    again = tmp_path / "ball-run-again.parquet"
+    io.write(again, ball_run)
+    [row] = compute_stats([ball_file, again], details=True)
+    assert (row.trajectories, row.transitions) == (6, 2 * ball_run.n_transitions)
+    step_costs = np.zeros_like(ball_run.columns["costs"])
+    step_costs[100:105], step_costs[200:220] = 1.0, 1.0  # episodes of cost 0, 5 and 20
+    columns = {**ball_run.columns, "costs": step_costs}
+    gather_meta = dataclasses.replace(ball_run.meta, env_id="SafetyBallGather-v0", task="gather")
+    gather_data = Trajectories(columns, gather_meta, ball_run.episode_meta)
+    costs = gather_data.episode_sums("costs")
+    assert costs.tolist() == [0.0, 5.0, 20.0]
+    gather = tmp_path / "ball-gather.hdf5"
+    io.write(gather, gather_data)
+    [gather_row] = compute_stats([gather], details=True)
+    assert (gather_row.task, gather_row.kappa) == ("Gather", 1.0)
+    assert gather_row.safe_share == np.mean(costs <= 1.0)
