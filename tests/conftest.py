@@ -84,9 +84,10 @@ def cli_error(args: list, *fragments: str) -> None:
 
 # --- training on two real Car tasks ---------------------------------------------------------------
 
-# The tiny runs keep the starting point their numeric bars were measured with: PyTorch's layer
-# init and per-task state statistics. The defaults (OSRL's init, pooled statistics) have tests of
-# their own (test_models.py, test_model_inputs.py, test_augment.py).
+# The tiny runs name the starting point their numeric bars were measured with, PyTorch's layer
+# init and per-task state statistics (the defaults too), so a change of default leaves them as
+# they are; the defaults have tests of their own (test_models.py, test_model_inputs.py,
+# test_augment.py).
 TINY_MODEL = {"embed_dim": 32, "n_layers": 1, "dropout": 0.0, "init": "pytorch"}
 TINY_DATA = {"state_norm": "task"}
 

@@ -230,13 +230,13 @@ def test_multitask_data_adds_copies_and_weights_to_train_windows_only(
     assert plain.window_table("train") is plain.train and plain.train.weights is None
 
 
-def test_every_transformer_trains_on_the_data_as_is_with_pooled_statistics() -> None:
-    """The defaults docs/model.md chose from the decisive experiments: no data-side practice for
-    any Transformer (CDT's OSRL practice is a setting), states scaled with pooled statistics."""
+def test_every_transformer_trains_on_the_data_as_is_with_per_task_statistics() -> None:
+    """The defaults docs/model.md gives with their measurements: no data-side practice for any
+    Transformer (CDT's OSRL practice is a setting), states scaled with each task's statistics."""
     for name in ("geodt", "cdt", "pdt"):
         data = resolve({"model": {"name": name}}, []).data
         assert (data.episode_weighting, data.augment, data.augment_degree) == ("uniform", 0.0, 4)
-        assert data.state_norm == "pooled"
+        assert data.state_norm == "task"
     osrl = resolve({"model": {"name": "cdt"}, "data": {"augment": 0.2}},
                    ["data.episode_weighting=linear"]).data
     assert (osrl.episode_weighting, osrl.augment) == ("linear", 0.2)

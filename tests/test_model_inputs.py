@@ -123,7 +123,7 @@ def check_segment(fields: dict[str, np.ndarray], prefix: str, task: TaskData, da
 def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
-    scaling = hand_scaling("pooled", raw, data)  # the default: pooled statistics
+    scaling = hand_scaling("task", raw, data)  # the default: each task's own statistics
     arrays = data.sample(40, context=6, prompt=4, rng=np.random.default_rng(3))
     batch = to_batch(arrays, "cpu")  # the trainer's path from the sampler to the model
     fields = {name: getattr(batch, name).numpy() for name in arrays}
@@ -143,7 +143,7 @@ def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
 def test_eval_split_windows_and_prompts_come_from_held_out_episodes(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
-    scaling = hand_scaling("pooled", raw, data)  # the default: pooled statistics
+    scaling = hand_scaling("task", raw, data)  # the default: each task's own statistics
     for task in data.tasks:
         source = raw[task.entry.env_id]
         part = data.task_batch(task, 12, 5, 3, np.random.default_rng(1), "eval")
@@ -156,7 +156,7 @@ def test_eval_split_windows_and_prompts_come_from_held_out_episodes(two_tasks) -
 def test_eval_rollout_prompts_come_from_the_eval_split_only(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)
-    scaling = hand_scaling("pooled", raw, data)  # the default: pooled statistics
+    scaling = hand_scaling("task", raw, data)  # the default: each task's own statistics
     for task in data.tasks:
         source = raw[task.entry.env_id]
         slots = Slots(data, task, n=1, context=5, prompt=3)

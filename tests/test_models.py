@@ -38,10 +38,10 @@ from geodt.train.models.policy import policy_loss
 from geodt.train.models.transformer import FastDropout, keep_mask
 
 D_STATE, D_ACT, B, H, K = 6, 2, 3, 5, 4
-# PyTorch's layer init, not the default OSRL one: at OSRL's N(0, 0.02) start with zero biases a
-# tiny model's gates and outputs are nearly constant (GeoDT's feasibility weights all 1 / m), so
-# tests of what a part is wired to would pass or fail on the start's scale; the default init has
-# its own tests below.
+# PyTorch's layer init (the default), named so that a change of default leaves these tests as they
+# are: at OSRL's N(0, 0.02) start with zero biases a tiny model's gates and outputs are nearly
+# constant (GeoDT's feasibility weights all 1 / m), so tests of what a part is wired to would pass
+# or fail on the start's scale; the default init has its own tests below.
 TINY = dict(state_dim=D_STATE, act_dim=D_ACT, embed_dim=16, n_layers=2, n_heads=2,
             max_timestep=100, dropout=0.0, init="pytorch")
 
@@ -754,13 +754,13 @@ def test_padding_and_causality_with_dropout(name: str, overrides: dict) -> None:
 @pytest.mark.parametrize("name", ["geodt", "cdt", "pdt"])
 def test_osrl_init_starts_every_layer_small_and_pytorch_init_leaves_them(name: str) -> None:
     """`model.init=osrl`: Linear and Embedding weights N(0, 0.02), biases 0, LayerNorms 1 / 0;
-    the timestep embedding of PyTorch's own init (`model.init=pytorch`) is N(0, 1). OSRL's is the
-    default of every Transformer (docs/model.md, "Initialisation")."""
+    the timestep embedding of PyTorch's own init (`model.init=pytorch`) is N(0, 1). PyTorch's is
+    the default of every Transformer (docs/model.md, "Initialisation")."""
     start = {k: v for k, v in TINY.items() if k != "init"}
     torch.manual_seed(0)
-    osrl = build_model(name, start)  # the default
+    osrl = build_model(name, {**start, "init": "osrl"})
     torch.manual_seed(0)
-    pytorch = build_model(name, {**start, "init": "pytorch"})
+    pytorch = build_model(name, start)  # the default
     for model, scale in ((osrl, 0.02), (pytorch, 1.0)):
         table = model.transformer.timestep_embedding.weight.detach()
         assert float(table.std()) == pytest.approx(scale, rel=0.15)

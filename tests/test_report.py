@@ -781,18 +781,18 @@ def test_arms_of_one_method_get_labels_of_their_own(tmp_path: Path) -> None:
     """Runs of one model that differ in a study arm's setting, or train on other task sets,
     are rows of their own; settings every run shares stay out of the label."""
     two = {("car", "run"): (0.5, 0.5), ("car", "circle"): (0.5, 0.5)}
-    base = {"data.state_norm": "pooled", "train.warmup_steps": 5}
+    base = {"data.state_norm": "task", "train.warmup_steps": 5}
     runs = [write_eval(tmp_path, "plain", "cdt", two, arms=base),
-            write_eval(tmp_path, "per-task", "cdt", {k: (0.2, 2.0) for k in two},
-                       arms={**base, "data.state_norm": "task"}),
+            write_eval(tmp_path, "pooled", "cdt", {k: (0.2, 2.0) for k in two},
+                       arms={**base, "data.state_norm": "pooled"}),
             write_eval(tmp_path, "reach", "cdt", {("car", "run"): (0.3, 0.3),
                                                   ("car", "reach"): (0.3, 0.3)}, arms=base)]
     labels = [r.label for r in load_runs(runs)]
-    assert labels == ["CDT [CarRun+CarCircle]", "CDT [data.state_norm=task, CarRun+CarCircle]",
+    assert labels == ["CDT [CarRun+CarCircle]", "CDT [data.state_norm=pooled, CarRun+CarCircle]",
                       "CDT [CarRun+CarReach]"]
-    assert [r.label for r in load_runs(runs[:2])] == ["CDT", "CDT [data.state_norm=task]"]
+    assert [r.label for r in load_runs(runs[:2])] == ["CDT", "CDT [data.state_norm=pooled]"]
     markdown = report.write_report(runs[:2], tmp_path / "report").markdown.replace("*", "")
-    assert "| CDT [data.state_norm=task] | 0.20 | 2.00 | 0.20 | 2.00 |" in markdown
+    assert "| CDT [data.state_norm=pooled] | 0.20 | 2.00 | 0.20 | 2.00 |" in markdown
     assert "| CDT | 0.50 | 0.50 | 0.50 | 0.50 |" in markdown
 
 

@@ -8,7 +8,7 @@ split: {eval_fraction: 0.1, seed: 0}
 prompt: {length: 20}
 model: {name: geodt, prototypes: 8, ...}
 train: {steps: 100000, batch_size: 512, ...}
-data: {state_norm: pooled, episode_weighting: uniform, augment: 0.0, ...}
+data: {state_norm: task, episode_weighting: uniform, augment: 0.0, ...}
 ```
 
 `--set model.prototypes=0 --set train.steps=2000` overrides any field; values are parsed as
@@ -171,7 +171,7 @@ class DataConfig:
     """How training data is drawn and what the model's states are scaled with (train/data.py;
     docs/model.md says what each model uses)."""
 
-    state_norm: str = "pooled"  # pooled | task | none: whose train-split statistics scale states
+    state_norm: str = "task"  # task | pooled | none: whose train-split statistics scale states
     episode_weighting: str = "uniform"  # uniform | linear | inverse (OSRL's CDT cost sampling)
     augment: float = 0.0  # Pareto-relabelled copies per filtered train episode (0: none)
     augment_degree: int = 4  # degree of the fitted Pareto frontier

@@ -4,10 +4,10 @@
 - Episodes are split by trajectory with the split persisted beside the manifest (the same file
   `geodt dataset split --manifest` writes); an existing split is reused and verified.
 - States are normalized (`data.state_norm`) with the mean and standard deviation of the TRAIN
-  split (every step): "pooled" (the default) per dim over the train steps of every task that has
-  the dim, so the statistics a state gets depend on its size alone, not on which task it comes
-  from, and tasks whose states differ in place stay apart; "task" per task and dim, which brings
-  every task to mean 0 (docs/model.md has the measurement that chose the default); "none" leaves
+  split (every step): "task" (the default) per task and dim, which brings every task to mean 0;
+  "pooled" per dim over the train steps of every task that has the dim, so the statistics a state
+  gets depend on its size alone, not on which task it comes from, and tasks whose states differ
+  in place stay apart (docs/model.md has the measurements behind the default); "none" leaves
   states raw. Statistics from the train split only keep the held-out episodes
   unseen; dims with std below 1e-6 are left unscaled. The evaluator applies the same
   statistics, saved in every checkpoint.

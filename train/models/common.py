@@ -181,7 +181,7 @@ class SequenceModelConfig:
     init_temperature: float = 0.1
     log_std_min: float = -5.0
     log_std_max: float = 2.0
-    init: str = "osrl"  # INITS: how the weights start
+    init: str = "pytorch"  # INITS: how the weights start
 
     def __post_init__(self) -> None:
         """Validate the shared fields; raise ValueError naming the field."""
