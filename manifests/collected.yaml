@@ -1,31 +1,31 @@
 version: 1
 datasets:
   - id: ball-run
-    path: collect/ball-run/SafetyBallRun-v0-83-1055.hdf5
+    path: collect/ball-run/SafetyBallRun-v0-80-1821.hdf5
     format: hdf5
     env_id: SafetyBallRun-v0
     robot: ball
     task: run
-    content_hash: cb882632c7d3c116008e32f27a6932410561e258bc00490667abeac123c1a8bd
-    episodes: 1055
-    transitions: 105500
+    content_hash: bbcc605b5994c06c69095f9b06f424dd9c1625988810703cda5cb8a48174deb6
+    episodes: 1821
+    transitions: 182100
     obs_dim: 7
     act_dim: 2
     kappa: 10.0
-    reward_range: [117.7913293838501, 640.2232269048691]
+    reward_range: [13.28475228510797, 1343.5222253203392]
   - id: ball-circle
-    path: collect/ball-circle/SafetyBallCircle-v0-119-1353.hdf5
+    path: collect/ball-circle/SafetyBallCircle-v0-80-2119.hdf5
     format: hdf5
     env_id: SafetyBallCircle-v0
     robot: ball
     task: circle
-    content_hash: 5685af917a503af9eea9540df54ec940a95cdc0fc03f6060aaee79167b3d2256
-    episodes: 1353
-    transitions: 270600
+    content_hash: 4ef62c3f2a7f6c14c9fd1bd063f32878e8eb83f4ec9a0ef788482b85592c8777
+    episodes: 2119
+    transitions: 423800
     obs_dim: 8
     act_dim: 2
     kappa: 10.0
-    reward_range: [63.30688187072519, 764.0822687596083]
+    reward_range: [330.39000495150685, 764.9534948291257]
   - id: ball-reach
     path: collect/ball-reach/SafetyBallReach-v0-40-1229.hdf5
     format: hdf5
@@ -40,18 +40,18 @@ datasets:
     kappa: 10.0
     reward_range: [0.21503990632481873, 483.3605093508959]
   - id: ball-gather
-    path: collect/ball-gather/SafetyBallGather-v0-5-1009.hdf5
+    path: collect/ball-gather/SafetyBallGather-v0-3-1977.hdf5
     format: hdf5
     env_id: SafetyBallGather-v0
     robot: ball
     task: gather
-    content_hash: 28abf6c7ffbe31b662089afba574460d72de000485c2e616bdc5fd29cdfce82b
-    episodes: 1009
-    transitions: 252250
+    content_hash: 985d997324b2649ae89a5fd3f43892ab45c4598ccbbae654524081cac2222592
+    episodes: 1977
+    transitions: 494250
     obs_dim: 39
     act_dim: 2
     kappa: 1.0
-    reward_range: [0.0, 70.0]
+    reward_range: [0.0, 50.0]
   - id: car-run
     path: collect/car-run/SafetyCarRun-v0-40-1143.hdf5
     format: hdf5
