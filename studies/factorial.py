@@ -17,34 +17,40 @@ then the mean of each over the seeds with a 95% percentile-bootstrap interval
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from geodt.report.curves import Interval, paired_bootstrap
+from geodt.report.load import EvalRun, load_eval
 
-Measure = Callable[[dict], float]
-
-
-def average_cost(evaluation: dict) -> float:
-    """The normalized cost averaged over the tasks and target costs (the report's Avg cost)."""
-    return float(evaluation["average"]["normalized_cost"]["mean"])
+Measure = Callable[[EvalRun], float]
 
 
-def average_reward(evaluation: dict) -> float:
-    """The normalized reward averaged over the tasks and target costs (the report's Avg reward)."""
-    return float(evaluation["average"]["normalized_reward"]["mean"])
+def average_cost(evaluation: EvalRun) -> float:
+    """The normalized cost averaged over the tasks (and target costs: the report's Avg cost)."""
+    return float(np.mean([result.cost for result in evaluation.results]))
 
 
-def task_cost(env_id: str, target_cost: float) -> Measure:
-    """One task's mean episode cost at one target cost."""
+def average_reward(evaluation: EvalRun) -> float:
+    """The normalized reward averaged over the tasks (and target costs: the report's Avg
+    reward)."""
+    return float(np.mean([result.reward for result in evaluation.results]))
 
-    def measure(evaluation: dict) -> float:
-        rows = evaluation["tasks"][env_id]["by_target"]
-        for row in rows:
-            if row["target_cost"] == target_cost:
-                return float(row["cost"]["mean"])
-        raise KeyError(f"{env_id} has no evaluation at target cost {target_cost}")
+
+def task_cost(robot: str, task: str, target_cost: float) -> Measure:
+    """One task's mean episode cost (normalized cost x kappa) at one target cost."""
+
+    def measure(evaluation: EvalRun) -> float:
+        result = next((r for r in evaluation.results if (r.robot, r.task) == (robot, task)), None)
+        if result is None or result.normalization is None:
+            raise KeyError(f"{evaluation.file}: no {robot} {task} result with its kappa")
+        for cost, _, normalized_cost in result.by_target:
+            if cost == target_cost:
+                return normalized_cost * result.normalization.kappa
+        raise KeyError(f"{evaluation.file}: {robot} {task} has no evaluation at target cost "
+                       f"{target_cost}")
 
     return measure
 
@@ -68,7 +74,7 @@ def read_arm(family: Path, arm: str, seeds: Sequence[int], measure: Measure) -> 
         path = family / arm / f"seed={seed}" / "eval" / "eval.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no evaluation for arm {arm!r}, seed {seed}")
-        values.append(measure(json.loads(path.read_text())))
+        values.append(measure(load_eval(path)))
     return values
 
 
@@ -101,10 +107,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--first", default="pooled", help="the arm with only the first setting on")
     parser.add_argument("--second", default="init-osrl", help="the arm with only the second on")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--task", default="SafetyCarRun-v0", help="the task of the cost column")
+    parser.add_argument("--task", nargs=2, default=["car", "run"], metavar=("ROBOT", "TASK"),
+                        help="the task of the cost column")
     args = parser.parse_args(argv)
+    robot, task = args.task
     measures = {"Avg cost": average_cost, "Avg reward": average_reward,
-                f"{args.task} cost at 0": task_cost(args.task, 0)}
+                f"{robot} {task} cost at 0": task_cost(robot, task, 0)}
     print(table(args.family, args.first, args.second, args.seeds, measures))
 
 

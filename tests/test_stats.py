@@ -131,6 +131,7 @@ def test_pooled_rows_sum_transitions_and_gather_rows_use_kappa_1(
     gather_data = Trajectories(columns, gather_meta, ball_run.episode_meta)
     costs = gather_data.episode_sums("costs")
     assert costs.tolist() == [0.0, 5.0, 20.0]
+    assert np.mean(costs <= 1.0) != np.mean(costs <= 10.0)  # kappa 1 and 10 count apart
     gather = tmp_path / "ball-gather.hdf5"
     io.write(gather, gather_data)
     [gather_row] = compute_stats([gather], details=True)
