@@ -37,6 +37,23 @@ def test_grid_filter_caps_full_cells_and_drops_sparse_ones() -> None:
     assert len(other) == 13 and set(other) != set(kept)  # which 10 is drawn
 
 
+def test_grid_cells_are_a_tenth_of_the_cost_range_and_a_fiftieth_of_the_return_range() -> None:
+    """Cost range 10 (cells 1 wide), return range 100 (cells 2 high): (0, 0), (0, 1.5) and
+    (0.9, 1) share a cell and stay; (0, 3) is one return cell up and (10, 100) alone, both
+    dropped. A 50 x 10 grid would keep (0, 0), (0, 1.5) and (0, 3) instead."""
+    costs = np.array([0.0, 0.0, 0.0, 0.9, 10.0])
+    returns = np.array([0.0, 1.5, 3.0, 1.0, 100.0])
+    assert grid_filter(costs, returns, np.random.default_rng(0)).tolist() == [0, 1, 3]
+
+
+def test_the_largest_cost_falls_in_the_last_cell_with_its_neighbours() -> None:
+    """The range's maximum belongs to the last cell (bins are [lo, hi] with hi included), so
+    9.5, 9.7 and 10 make one cell of three and stay, as do the three at 0."""
+    costs = np.array([0.0, 0.0, 0.0, 9.5, 9.7, 10.0])
+    returns = np.zeros(6)
+    assert grid_filter(costs, returns, np.random.default_rng(0)).tolist() == list(range(6))
+
+
 def three_cells() -> tuple[np.ndarray, np.ndarray]:
     """Three points, each three times (so the filter keeps all 9): the frontier is exact."""
     points = np.array([[0.0, 100.0], [10.0, 300.0], [20.0, 400.0]])
@@ -111,6 +128,28 @@ def test_relabel_with_pinned_draws_by_hand() -> None:
     high = relabel(costs, returns, settings, PinnedRng(0.0, take_high=True))
     np.testing.assert_allclose(high.target_returns, 430.0, rtol=0, atol=1e-9)
     np.testing.assert_allclose(high.return_shift, 430.0 - returns[high.rows], rtol=0, atol=1e-9)
+
+
+def test_target_costs_span_the_filtered_episodes_only() -> None:
+    """A lone episode at cost 100 is dropped by the filter, so the targets span the kept
+    episodes' costs, 0 to 20, not 0 to 100."""
+    costs, returns = three_cells()
+    costs, returns = np.append(costs, 100.0), np.append(returns, 500.0)
+    out = relabel(costs, returns, RelabelSettings(share=1 / 3), np.random.default_rng(0))
+    np.testing.assert_allclose(out.target_costs, [0.0, 10.0, 20.0])
+
+
+def test_repeated_targets_move_to_nearer_episodes_more_often() -> None:
+    """The spreading weight is 1 / (distance + 1): around the anchor (10, 10) the anchor itself
+    weighs 1, (10, 9) at distance 1 weighs 1/2 and (0, 10) at distance 10 weighs 1/11, so of
+    many repeats about 63%, 31% and 6% go to each."""
+    costs, returns = np.array([10.0, 10.0, 0.0]), np.array([10.0, 9.0, 10.0])
+    source = augment._spread_repeats(costs, returns, np.zeros(6001, dtype=np.int64), 5.0,
+                                     np.random.default_rng(0))
+    assert source[0] == 0  # the first target keeps its source
+    share = np.bincount(source[1:], minlength=3) / 6000
+    weights = np.array([1.0, 0.5, 1 / 11])
+    np.testing.assert_allclose(share, weights / weights.sum(), atol=0.02)
 
 
 def test_relabel_properties_on_a_cloud() -> None:

@@ -114,6 +114,16 @@ def test_bootstrap_resamples_with_replacement() -> None:
     assert paired_bootstrap([0.0, 1.0]) == Interval(0.5, 0.0, 1.0, 2)
 
 
+def test_bootstrap_bounds_are_the_two_tail_quantiles_of_the_level() -> None:
+    """Differences (0, 0, 1): a resample's mean is 0, 1/3, 2/3 or 1 with probabilities 8/27,
+    12/27, 6/27 and 1/27, so 96.3% of the draws lie at or below 2/3. The 97.5% quantile (level
+    0.95's upper tail) is therefore 1 and the 95% one (level 0.9's) is 2/3; the lower bounds are
+    the 2.5% and 5% quantiles, both 0 (29.6% of the draws)."""
+    assert paired_bootstrap([0.0, 0.0, 1.0], level=0.95) == Interval(1 / 3, 0.0, 1.0, 3)
+    assert paired_bootstrap([0.0, 0.0, 1.0], level=0.9) == Interval(1 / 3, 0.0, 2 / 3, 3)
+    assert paired_bootstrap([0.0, 1.0, 1.0], level=0.9) == Interval(2 / 3, 1 / 3, 1.0, 3)
+
+
 def test_bootstrap_is_reproducible_with_a_fixed_seed() -> None:
     differences = [0.1, -0.3, 0.4, 0.2, 0.0, 0.5]
     assert paired_bootstrap(differences, seed=7) == paired_bootstrap(differences, seed=7)
