@@ -17,7 +17,7 @@ from geodt.train.diagnostics import (
     task_gradient,
     task_gradients,
 )
-from geodt.train.models import GeoDTConfig, build_model, random_batch
+from geodt.train.models import CDTConfig, GeoDTConfig, build_model, random_batch
 from geodt.train.trainer import train_with_overrides
 from tests.conftest import make_manifest, tiny_sections
 
@@ -37,6 +37,24 @@ def test_opposite_gradients_are_all_negative_pairs() -> None:
                       "grad_norm_mean": pytest.approx(math.sqrt(5.25))}
     same = gradient_conflict([g, 3 * g, g])
     assert same["cosine_mean"] == pytest.approx(1.0) and same["negative_pair_ratio"] == 0.0
+
+
+def test_the_shared_parameters_are_geodts_gate_and_context_else_the_fallbacks() -> None:
+    """GeoDT's geometric parameters (the gate of eq. 3 and the context of eq. 7-12) are taken
+    even though it has a transformer too; CDT, without them, gives its state embedding and
+    transformer."""
+    geodt = build_model("geodt", GeoDTConfig(state_dim=6, act_dim=2, embed_dim=32, n_layers=1,
+                                             context=5, prompt=4))
+    names = {id(p): n for n, p in geodt.named_parameters()}
+    chosen = sorted(names[id(p)] for p in shared_parameters(geodt))
+    assert chosen and all(n.startswith(("gate.", "context.")) for n in chosen)
+    assert any(n.startswith("transformer.") for n in names.values())
+    assert len(chosen) == sum(n.startswith(("gate.", "context.")) for n in names.values())
+    cdt = build_model("cdt", CDTConfig(state_dim=6, act_dim=2, embed_dim=32, n_layers=1,
+                                       context=5))
+    cdt_names = {id(p): n for n, p in cdt.named_parameters()}
+    assert {cdt_names[id(p)].split(".")[0] for p in shared_parameters(cdt)} == {
+        "embed_state", "transformer"}
 
 
 def test_one_batch_twice_gives_cosine_one_in_eval_mode() -> None:
