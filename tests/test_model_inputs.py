@@ -140,6 +140,38 @@ def test_training_batches_are_what_the_hand_computation_says(two_tasks) -> None:
         assert part["state_dim_mask"].sum(axis=1).tolist() == [task.obs_dim] * n
 
 
+def test_an_uneven_batch_gives_the_remainder_to_the_first_tasks(two_tasks) -> None:
+    manifest, _ = two_tasks
+    data = MultiTaskData(manifest)
+    assert data.per_task_counts(40) == [20, 20]
+    assert data.per_task_counts(41) == [21, 20]
+    assert data.per_task_counts(1) == [1, 0]
+    arrays = data.sample(41, context=3, prompt=0, rng=np.random.default_rng(0))
+    real_dims = arrays["state_dim_mask"].sum(axis=1)  # CarCircle 8 dims, then BallRun 7
+    assert real_dims.tolist() == [data.tasks[0].obs_dim] * 21 + [data.tasks[1].obs_dim] * 20
+
+
+def test_next_states_are_each_steps_successor(two_tasks) -> None:
+    """Within a window the next state of a real step that has a real successor is that
+    successor's (normalized, padded) state; the last column's is the file's next observation."""
+    manifest, raw = two_tasks
+    data = MultiTaskData(manifest)
+    for task in data.tasks:
+        part = data.task_batch(task, 30, 6, 0, np.random.default_rng(2), "train")
+        both = part["mask"][:, :-1] & part["mask"][:, 1:]
+        assert both.sum() > 30
+        np.testing.assert_array_equal(part["next_states"][:, :-1][both],
+                                      part["states"][:, 1:][both])
+        source = raw[task.entry.env_id]
+        obs = source.columns["observations"].astype(np.float64)
+        nxt = source.columns["next_observations"].astype(np.float64)
+        last = match_steps(part["states"][:, -1, : task.obs_dim], np.arange(len(obs)),
+                           (obs - task.state_mean) / task.state_std)
+        np.testing.assert_allclose(part["next_states"][:, -1, : task.obs_dim],
+                                   (nxt[last] - task.state_mean) / task.state_std, rtol=1e-5,
+                                   atol=1e-5)
+
+
 def test_eval_split_windows_and_prompts_come_from_held_out_episodes(two_tasks) -> None:
     manifest, raw = two_tasks
     data = MultiTaskData(manifest, reward_scale=REWARD_SCALE)

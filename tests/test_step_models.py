@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
@@ -346,6 +347,19 @@ def test_bc_safe_trains_on_the_safe_episodes_alone(tmp_path: Path, car_files) ->
     assert circle.windows.n_episodes == circle.train.n_episodes
     every = MultiTaskData.for_run(manifest, resolve({}, ["model.name=bc_all"]))
     assert every.tasks[0].window_table("train").n_episodes == len(costs)
+
+
+def test_bc_safe_keeps_an_episode_that_costs_exactly_kappa(tmp_path: Path, car_files) -> None:
+    """Safe is cost <= kappa: with kappa set to the costliest train episode's cost, every train
+    episode stays, that one included."""
+    manifest = make_manifest(tmp_path, car_files)
+    costs = MultiTaskData(manifest).tasks[0].train.episode_costs()
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"][0]["kappa"] = float(costs.max())
+    manifest.write_text(yaml.safe_dump(raw))
+    data = MultiTaskData.for_run(manifest, resolve({}, ["model.name=bc_safe"]))
+    assert costs.max() > costs.min() and data.tasks[0].entry.kappa == costs.max()
+    assert data.tasks[0].windows.n_episodes == len(costs)
 
 
 def test_bc_safe_without_a_safe_episode_names_the_dataset(tmp_path: Path) -> None:
