@@ -217,6 +217,26 @@ def test_eval_conditioning_starts_at_the_target_in_model_units(two_tasks) -> Non
     assert inputs["costs_to_go"][0, -1] == pytest.approx(6.0 / task.entry.kappa)
     np.testing.assert_allclose(inputs["states"][0, -1, : task.obs_dim],
                                (observation[0] - task.state_mean) / task.state_std, rtol=1e-6)
+    assert inputs["cost_scale"][0] == pytest.approx(1.0)  # kappa in units of kappa, as trained
+
+
+def test_a_slot_starts_each_episode_with_an_empty_window(two_tasks) -> None:
+    """The steps of a slot's previous episode never reach the next episode's window."""
+    manifest, _ = two_tasks
+    data = MultiTaskData(manifest)
+    task = data.tasks[0]
+    slots = Slots(data, task, n=1, context=4, prompt=0)
+    rows = np.array([0])
+    slots.start(0, Job(Target(100.0, 5.0), 0, 0))
+    for step in range(3):
+        slots.observe(rows, np.full((1, task.obs_dim), step + 1.0, np.float32))
+        slots.record(rows, np.ones((1, data.act_dim), np.float32), np.ones(1), np.ones(1))
+    slots.start(0, Job(Target(100.0, 5.0), 0, 1))
+    slots.observe(rows, np.zeros((1, task.obs_dim), np.float32))
+    inputs = slots.inputs(rows)
+    assert inputs["mask"][0].tolist() == [False, False, False, True]
+    assert not inputs["states"][0, :-1].any() and not inputs["actions"][0].any()
+    assert not inputs["returns_to_go"][0, :-1].any() and inputs["timesteps"][0, -1] == 0
 
 
 def test_pooled_statistics_weigh_each_task_by_its_steps() -> None:
