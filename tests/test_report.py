@@ -112,6 +112,34 @@ def test_table1_values_and_marks(run_dirs: list[Path]) -> None:
     assert "***bold italic*** = best safe reward" in text
 
 
+def test_best_is_the_best_safe_reward_never_an_unsafe_one(tmp_path: Path) -> None:
+    """CDT's 0.99 costs 1.5 (unsafe), PDT's 0.50 ties GeoDT's but costs 1.2: GeoDT's safe 0.50
+    is the column's best, the two unsafe cells stay plain."""
+    runs = [write_eval(tmp_path, model, model, {("car", "run"): value, ("car", "circle"): value})
+            for model, value in (("geodt", (0.5, 0.5)), ("cdt", (0.99, 1.5)),
+                                 ("pdt", (0.5, 1.2)))]
+    text = render_markdown(build_report(load_runs(runs)))
+    title = "Table 1: multi-task performance"
+    assert markdown_row(text, "GeoDT", title).startswith("| GeoDT | ***0.50*** | **0.50** |")
+    assert markdown_row(text, "CDT", title).startswith("| CDT | 0.99 | 1.50 |")
+    assert markdown_row(text, "PDT", title).startswith("| PDT | 0.50 | 1.20 |")
+
+
+def test_no_seed_spread_when_a_seed_is_pooled_twice(tmp_path: Path) -> None:
+    """Three runs of CDT that say seeds 3, 3 and 4 are not three seeds: the average's ± over
+    seeds is left out (beside a method with seeds 0 and 1, whose average shows one)."""
+    twice = [write_eval(tmp_path, f"cdt-{i}", "cdt", {("car", "run"): (0.8 + 0.1 * i, 0.5),
+                                                     ("car", "circle"): (0.6, 0.4)}, seed=seed)
+             for i, seed in enumerate((3, 3, 4))]
+    seeds = [write_eval(tmp_path, f"geodt-{i}", "geodt", {("car", "run"): (0.8 + 0.1 * i, 0.5),
+                                                         ("car", "circle"): (0.6, 0.4)}, seed=i)
+             for i in range(2)]
+    text = render_markdown(build_report(load_runs(twice + seeds)))
+    title = "Table 1: multi-task performance"
+    assert markdown_row(text, "GeoDT", title).endswith("| 0.725 +/- 0.025 | 0.450 +/- 0.000 |")
+    assert markdown_row(text, "CDT", title).endswith("| 0.750 | 0.450 |")
+
+
 def test_paper_tables_follow_ours(run_dirs: list[Path], tmp_path: Path) -> None:
     """`--paper`: the paper's Tables 1 and 2 for the methods and columns of ours, after ours."""
     runs = load_runs(run_dirs)
