@@ -125,6 +125,23 @@ def test_best_is_the_best_safe_reward_never_an_unsafe_one(tmp_path: Path) -> Non
     assert markdown_row(text, "PDT", title).startswith("| PDT | 0.50 | 1.20 |")
 
 
+def test_table1_takes_a_robots_own_runs_with_the_most_tasks(tmp_path: Path) -> None:
+    """Of GeoDT's Car runs on 2 tasks (0.30), on 3 tasks (0.60) and on Car and Ball together
+    (0.90), the Car cells pool the 3-task Car run alone; the Ball cells pool the Ball run (0.45),
+    not the mixed one."""
+    runs = [write_eval(tmp_path, name, "geodt", {(robot, task): (value, value)
+                                                 for robot, task in tasks})
+            for name, value, tasks in (
+                ("car2", 0.3, [("car", "run"), ("car", "circle")]),
+                ("car3", 0.6, [("car", "run"), ("car", "circle"), ("car", "reach")]),
+                ("ball2", 0.45, [("ball", "run"), ("ball", "circle")]),
+                ("mixed", 0.9, [("car", "run"), ("ball", "run")]))]
+    text = render_markdown(build_report(load_runs(runs)))
+    assert markdown_row(text, "GeoDT", "Table 1: multi-task performance") == (
+        "| GeoDT | ***0.60*** | **0.60** | ***0.60*** | **0.60** | ***0.60*** | **0.60** "
+        "| ***0.45*** | **0.45** | ***0.45*** | **0.45** | 0.540 | 0.540 |")
+
+
 def test_no_seed_spread_when_a_seed_is_pooled_twice(tmp_path: Path) -> None:
     """Three runs of CDT that say seeds 3, 3 and 4 are not three seeds: the average's ± over
     seeds is left out (beside a method with seeds 0 and 1, whose average shows one)."""
