@@ -260,6 +260,25 @@ def test_negative_rewards_flag_the_tsrs(tmp_path: Path) -> None:
     fine = write_eval(tmp_path, "ant-fine", "cdt", {("ant", "run"): (0.50, 0.5),
                                                     ("ant", "gather"): (0.10, 0.4)})
     assert score_runs(load_runs([*refs[:1], fine]), 0.5)[0].out_of_range == ()
+    # eq. 23 leaves [-1, 1] already at -1.5: gather -0.10 against a reference of 0.50
+    refs_half = write_eval(tmp_path, "ref-gather-half", "cdt", {("ant", "gather"): (0.5, 0.5)})
+    below = write_eval(tmp_path, "ant-below", "cdt", {("ant", "run"): (0.60, 0.5),
+                                                      ("ant", "gather"): (-0.10, 0.5)})
+    [score] = score_runs(load_runs([refs[0], refs_half, below]), 0.5)
+    assert score.out_of_range == ("ant-gather",)
+
+
+def test_a_run_evaluated_on_part_of_its_tasks_is_not_scored(tmp_path: Path) -> None:
+    """TSRS and ITBS are over every task a run was trained on: a 3-task run evaluated on two
+    of them gets no score."""
+    run = write_eval(tmp_path, "part", "geodt", GEODT_CAR)
+    file = run / "eval" / "eval.json"
+    data = json.loads(file.read_text())
+    data["tasks_trained"] = [*data["tasks_trained"], "SafetyCarReach-v0"]
+    file.write_text(json.dumps(data))
+    [loaded] = load_runs([run])
+    assert loaded.n == 3 and len(loaded.results) == 2
+    assert score_runs([loaded], 0.5) == []
 
 
 def test_lambda_sweep_names_the_methods_it_leaves_out(tmp_path: Path) -> None:
@@ -268,6 +287,8 @@ def test_lambda_sweep_names_the_methods_it_leaves_out(tmp_path: Path) -> None:
             for model in ("geodt", "cdt") for robot, task in tasks]
     dirs.append(write_eval(tmp_path, "geodt-3", "geodt", dict.fromkeys(tasks, (0.7, 0.6))))
     dirs.append(write_eval(tmp_path, "cdt-2", "cdt", dict.fromkeys(tasks[:2], (0.7, 0.6))))
+    # a smaller GeoDT run given after its 3-task one leaves GeoDT's largest n at 3
+    dirs.append(write_eval(tmp_path, "geodt-2", "geodt", dict.fromkeys(tasks[:2], (0.7, 0.6))))
     text = render_markdown(build_report(load_runs(dirs)))
     sweep = text.split("### Safety coefficient sweep")[1].split("###")[0]
     assert "| GeoDT | Car | 3 |" in sweep and "| CDT |" not in sweep
