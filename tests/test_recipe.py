@@ -277,6 +277,24 @@ def test_a_cut_takes_each_cells_episodes_in_rounds() -> None:
         assert [np.sum(kept < 5), np.sum(kept >= 5)] == want
 
 
+def test_a_cut_counts_cells_over_both_axes() -> None:
+    """On a 2 x 2 grid (0, 10) and the three (10, 0) are different cells, as is (10, 10): a cut
+    to 3 keeps (0, 10), (10, 10) and one of the three, whatever the draw."""
+    returns = np.array([0.0, 10.0, 10.0, 10.0, 10.0])
+    costs = np.array([10.0, 0.0, 0.0, 0.0, 10.0])
+    for seed in range(10):
+        kept = small_release(capacity=3).thin(returns, costs, np.random.default_rng(seed))
+        assert {0, 4} <= set(kept.tolist()) and len(kept) == 3
+
+
+def test_a_buffer_no_larger_than_its_capacity_still_takes_every_episode() -> None:
+    """With a filter interval of 1 the buffer is cut at capacity + 1 episodes, so the stream
+    moves on (a cut at capacity would keep it full forever)."""
+    returns, costs = np.arange(10.0), np.zeros(10)
+    held = small_release(capacity=4, filter_interval=1.0).buffer(returns, costs)
+    assert len(held) == 4 and len(set(held.tolist())) == 4
+
+
 def test_runs_reach_the_buffer_side_by_side() -> None:
     """Runs of 100 and 200 steps: episodes by the share of their run done when they ended."""
     ended = np.array([50, 100, 50, 100, 150, 200])
