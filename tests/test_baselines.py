@@ -260,6 +260,7 @@ def test_o3srl_bandit_moves_once_per_round_in_training_only() -> None:
         model.loss(batch())
     # the round's gain was 1 for arm 4 (overspending at the largest multiplier)
     assert model.bandit.log_weights.argmax().item() == 4 and int(model.round_count) == 0
+    assert float(model.round_excess) == 0.0  # the next round's mean is its own
     assert float(model.multiplier()) == float(model.arm_values[model.bandit.arm])
 
 
@@ -304,6 +305,42 @@ def test_softmod_routing_weights_sum_to_one_per_destination() -> None:
         assert torch.allclose(p.sum(-1), torch.ones(7, 3))
     assert torch.allclose(final.sum(-1), torch.ones(7))
     assert not torch.allclose(squares[0][0], squares[0][1])  # routed per input, no task id
+
+
+def test_softmod_forward_by_hand() -> None:
+    """Destination j of layer l + 1 reads ReLU(sum_i p^l[j, i] out_i^l) and the output
+    ReLU(sum_j q_j out_j^L), with the network's own modules and routing weights."""
+    net = small("softmod", modules=3, module_layers=3).actor
+    x = torch.randn(5, 9)
+    squares, final, features = net.routing(x)
+    assert not torch.allclose(squares[0], squares[0].transpose(1, 2))  # the order matters
+    outs = [m(torch.relu(features)) for m in net.layers[0].linears]
+    for p, layer in zip(squares, net.layers[1:], strict=True):
+        outs = [module(torch.relu(sum(p[:, j, i, None] * outs[i] for i in range(3))))
+                for j, module in enumerate(layer.linears)]
+    expected = net.output(torch.relu(sum(final[:, j, None] * outs[j] for j in range(3))))
+    assert torch.allclose(net(x), expected, atol=1e-6)
+
+
+def test_softmod_routing_reads_the_embedding_times_the_base_features() -> None:
+    """g = gating(embedding(x) * f(x)): with the embedding zeroed every input routes alike."""
+    net = small("softmod", modules=3, module_layers=3).actor
+    with torch.no_grad():
+        net.embedding.weight.zero_()
+        net.embedding.bias.zero_()
+    squares, final, _ = net.routing(torch.randn(4, 9))
+    assert torch.allclose(squares[0][0], squares[0][1]) and torch.allclose(final[0], final[3])
+
+
+def test_softmod_target_actions_read_the_next_state_and_the_budget_after_the_step() -> None:
+    model = small("softmod")
+    b = batch(6).replace(costs_to_go=torch.full((6, 1), 20.0),
+                         cost_scale=torch.full((6,), 10.0), step_costs=torch.full((6, 1), 5.0))
+    t = Transitions.of(b, 1.0, 0.5)
+    assert not torch.equal(t.states, t.next_states)
+    now, after = model.actor_inputs(b, t), model.actor_inputs(b, t, following=True)
+    assert torch.equal(now[:, :-1], t.states) and torch.equal(after[:, :-1], t.next_states)
+    assert now[:, -1].tolist() == [2.0] * 6 and after[:, -1].tolist() == [1.5] * 6
 
 
 def test_softmod_reads_the_budget_left_in_units_of_kappa() -> None:
