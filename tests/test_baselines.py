@@ -129,8 +129,11 @@ def test_lspc_targets_bootstrap_from_the_values_and_floor_the_cost_value() -> No
     model.critic_target = Constant([1.0, 3.0], twins=True)
     model.cost_critic_target = Constant([-2.0, -1.0], twins=True)
     b = batch(8)
+    b = b.replace(next_valid=torch.tensor([[True], [False]] * 4))  # every other row ends
     t = Transitions.of(b, 1.0, 0.5)
+    assert t.not_done.tolist() == [1.0, 0.0] * 4
     q, qc, y, y_cost = model.targets_of(t)
+    assert torch.allclose(y[1::2], t.rewards[1::2])  # no bootstrap past an episode's end
     assert q.tolist() == [1.0] * 8  # the reward twins' minimum
     assert qc.tolist() == [0.0] * 8  # the cost twins' maximum (-1), floored at 0
     assert torch.allclose(y, t.rewards + 0.5 * t.not_done * 4.0)
@@ -145,6 +148,30 @@ def test_lspc_weighs_cheaper_than_typical_actions_more() -> None:
     model.train()
     _, terms = model.loss(batch(8))
     assert float(terms["cost/weight"]) == pytest.approx(math.exp(1.0))
+    # Vc's expectile is 1 - 0.7: Qc - Vc = -1 lies below, weighed 0.7
+    assert float(terms["loss/cost_value"]) == pytest.approx(0.7)
+
+
+def lspc_terms(model: nn.Module, seed: int = 0) -> dict[str, Tensor]:
+    torch.manual_seed(seed)  # the same latent draws for every call
+    return model.train().loss(batch(8))[1]
+
+
+def test_lspc_weights_scale_the_whole_vae_and_actor_losses() -> None:
+    """The VAE's cost weight multiplies its reconstruction and KL terms together, the reward
+    weight the latent policy's regression: with the same draws, a weight of e (cost) or e^4
+    (reward) against 1 scales each loss by exactly that."""
+    model = small("lspc", cost_temperature=1.0, reward_temperature=2.0, weight_clip=1000.0)
+    model.cost_value, model.value = Constant(2.0), Constant(1.0)
+    model.cost_critic_target = Constant([2.0, 0.5], twins=True)  # Vc - Qc = 0: weight 1
+    model.critic_target = Constant([1.0, 5.0], twins=True)  # Q - V = 0: weight 1
+    plain = lspc_terms(model)
+    model.cost_critic_target = Constant([1.0, 0.5], twins=True)  # weight e
+    model.critic_target = Constant([3.0, 5.0], twins=True)  # weight e^4
+    weighted = lspc_terms(model)
+    assert float(weighted["loss/vae"] / plain["loss/vae"]) == pytest.approx(math.e, rel=1e-5)
+    assert float(weighted["loss/actor"] / plain["loss/actor"]) == pytest.approx(math.exp(4.0),
+                                                                              rel=1e-5)
 
 
 def test_lspc_acts_with_the_decoded_mode_of_its_bounded_latent() -> None:
