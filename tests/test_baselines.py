@@ -234,6 +234,68 @@ def test_fisor_takes_the_least_violating_candidate() -> None:
     assert torch.equal(chosen, candidates[candidates[..., 0].argmin(0), torch.arange(6)])
 
 
+def test_fisor_ranks_candidates_by_their_worse_twin() -> None:
+    """Candidate 0 has Qh twins (0, 2), candidate 1 (1, 1.5): by the worse (larger) twin
+    candidate 1 is the less violating, although candidate 0's better twin is lower."""
+    model = small("fisor").eval()
+    candidates = torch.tensor([[[0.5, 0.0]], [[-0.5, 0.0]]])  # (n, B, A)
+    model.sample = lambda states, generator=None: candidates
+
+    class Twins(nn.Module):
+        def forward(self, states: Tensor, actions: Tensor) -> Tensor:
+            return torch.stack([0.5 - actions[:, 0], 1.75 + 0.5 * actions[:, 0]])
+
+    model.feasibility_critic_target = Twins()
+    assert model.act(torch.zeros(1, 8)).tolist() == [[-0.5, 0.0]]
+
+
+class PointMassDenoiser(nn.Module):
+    """The exact noise predictor of data that are all one action a0: from
+    x_t = sqrt(abar_t) a0 + sqrt(1 - abar_t) eps, eps = (x_t - sqrt(abar_t) a0) / sqrt(1 -
+    abar_t); `actions` given per row instead of a0 for the training-side check."""
+
+    def __init__(self, alpha_bars: Tensor, a0: Tensor) -> None:
+        super().__init__()
+        self.alpha_bars, self.a0 = alpha_bars, a0
+
+    def forward(self, noisy: Tensor, states: Tensor, t: Tensor) -> Tensor:
+        abar = self.alpha_bars[t][:, None]
+        return (noisy - abar.sqrt() * self.a0) / (1 - abar).sqrt()
+
+
+def test_fisor_reverse_chain_returns_the_data_under_an_exact_denoiser() -> None:
+    """DDPM's last reverse step with the exact eps of a point mass gives back a0 from any x_0
+    (no noise is added at step 0), so every candidate is a0."""
+    model = small("fisor").eval()
+    a0 = torch.tensor([0.3, -0.6])
+    model.actor_target = PointMassDenoiser(model.alpha_bars, a0)
+    candidates = model.sample(torch.zeros(5, 8), torch.Generator().manual_seed(0))
+    assert torch.allclose(candidates, a0.expand_as(candidates), atol=1e-5)
+
+
+def test_fisor_noises_actions_as_the_variance_preserving_forward_process() -> None:
+    """x_t = sqrt(abar_t) a + sqrt(1 - abar_t) eps: the exact predictor's error is 0."""
+    model = small("fisor")
+    actions = torch.rand(16, 2) * 2 - 1
+    model.actor = PointMassDenoiser(model.alpha_bars, actions)
+    assert float(model.denoising_error(torch.zeros(16, 8), actions).max()) < 1e-8
+
+
+def test_fisor_value_losses_by_hand() -> None:
+    """Vh's expectile is 1 - 0.9: Qh - Vh = -1 lies below, weighed 0.9. The critic loss sums
+    the twins' mean squared errors: twins 1 and 3 against the rewards (V = 0)."""
+    model = small("fisor", feasibility_expectile=0.9)
+    model.feasibility_value = Constant(2.0)
+    model.feasibility_critic_target = Constant([1.0, 0.5], twins=True)
+    model.value, model.critic = Constant(0.0), Constant([1.0, 3.0], twins=True)
+    b = batch(8)
+    _, terms = model.train().loss(b)
+    assert float(terms["loss/feasibility_value"]) == pytest.approx(0.9)
+    rewards = Transitions.of(b, 1.0, model.config.gamma).rewards
+    expected = float(((1.0 - rewards) ** 2).mean() + ((3.0 - rewards) ** 2).mean())
+    assert float(terms["loss/critic"]) == pytest.approx(expected, rel=1e-6)
+
+
 def test_fisor_actor_average_moves_slower_than_the_critics_targets() -> None:
     model = small("fisor", tau=0.5, actor_tau=0.1)
     with torch.no_grad():
