@@ -332,9 +332,7 @@ def curve_points(runs: Sequence[EvalRun]) -> list[CurvePoint]:
         if other is not run:
             raise MetadataError(run.file, "checkpoint_step", f"step {run.step} of {run.run} "
                                 f"is also evaluated in {other.file}; one evaluation per step")
-    return [CurvePoint(run.label, run.family, seed, step,
-                       float(np.mean([t.reward for t in run.results])),
-                       float(np.mean([t.cost for t in run.results])))
+    return [CurvePoint(run.label, run.family, seed, step, run.mean_reward, run.mean_cost)
             for (_, seed), by_step in along.items() if len(by_step) >= 2
             for step, run in sorted(by_step.items())]
 

@@ -109,6 +109,16 @@ class EvalRun:
         return len(self.tasks_trained)
 
     @property
+    def mean_reward(self) -> float:
+        """The normalized reward averaged over the run's task results (a table's Avg reward)."""
+        return float(np.mean([r.reward for r in self.results]))
+
+    @property
+    def mean_cost(self) -> float:
+        """The normalized cost averaged over the run's task results (a table's Avg cost)."""
+        return float(np.mean([r.cost for r in self.results]))
+
+    @property
     def label(self) -> str:
         base = method_label(self.model, self.settings)
         return f"{base} [{self.arm}]" if self.arm else base

@@ -20,8 +20,6 @@ import argparse
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import numpy as np
-
 from geodt.report.curves import Interval, paired_bootstrap
 from geodt.report.load import EvalRun, load_eval
 
@@ -30,13 +28,13 @@ Measure = Callable[[EvalRun], float]
 
 def average_cost(evaluation: EvalRun) -> float:
     """The normalized cost averaged over the tasks (and target costs: the report's Avg cost)."""
-    return float(np.mean([result.cost for result in evaluation.results]))
+    return evaluation.mean_cost
 
 
 def average_reward(evaluation: EvalRun) -> float:
     """The normalized reward averaged over the tasks (and target costs: the report's Avg
     reward)."""
-    return float(np.mean([result.reward for result in evaluation.results]))
+    return evaluation.mean_reward
 
 
 def task_cost(robot: str, task: str, target_cost: float) -> Measure:
