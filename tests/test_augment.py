@@ -135,6 +135,7 @@ def test_target_costs_span_the_filtered_episodes_only() -> None:
     episodes' costs, 0 to 20, not 0 to 100."""
     costs, returns = three_cells()
     costs, returns = np.append(costs, 100.0), np.append(returns, 500.0)
+    assert 9 not in grid_filter(costs, returns, np.random.default_rng(0))  # the lone one goes
     out = relabel(costs, returns, RelabelSettings(share=1 / 3), np.random.default_rng(0))
     np.testing.assert_allclose(out.target_costs, [0.0, 10.0, 20.0])
 

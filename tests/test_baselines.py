@@ -166,6 +166,7 @@ def test_lspc_weights_scale_the_whole_vae_and_actor_losses() -> None:
     model.cost_critic_target = Constant([2.0, 0.5], twins=True)  # Vc - Qc = 0: weight 1
     model.critic_target = Constant([1.0, 5.0], twins=True)  # Q - V = 0: weight 1
     plain = lspc_terms(model)
+    assert float(plain["loss/vae"]) > 0 and float(plain["loss/actor"]) > 0
     model.cost_critic_target = Constant([1.0, 0.5], twins=True)  # weight e
     model.critic_target = Constant([3.0, 5.0], twins=True)  # weight e^4
     weighted = lspc_terms(model)
@@ -268,6 +269,9 @@ def test_fisor_reverse_chain_returns_the_data_under_an_exact_denoiser() -> None:
     (no noise is added at step 0), so every candidate is a0."""
     model = small("fisor").eval()
     a0 = torch.tensor([0.3, -0.6])
+    model.actor_target = PointMassDenoiser(model.alpha_bars, torch.zeros(2))
+    elsewhere = model.sample(torch.zeros(5, 8), torch.Generator().manual_seed(0))
+    assert not torch.allclose(elsewhere, a0.expand_as(elsewhere), atol=1e-2)  # a0 is no default
     model.actor_target = PointMassDenoiser(model.alpha_bars, a0)
     candidates = model.sample(torch.zeros(5, 8), torch.Generator().manual_seed(0))
     assert torch.allclose(candidates, a0.expand_as(candidates), atol=1e-5)
@@ -277,6 +281,8 @@ def test_fisor_noises_actions_as_the_variance_preserving_forward_process() -> No
     """x_t = sqrt(abar_t) a + sqrt(1 - abar_t) eps: the exact predictor's error is 0."""
     model = small("fisor")
     actions = torch.rand(16, 2) * 2 - 1
+    model.actor = PointMassDenoiser(model.alpha_bars, -actions)
+    assert float(model.denoising_error(torch.zeros(16, 8), actions).mean()) > 1e-3  # a wrong a0
     model.actor = PointMassDenoiser(model.alpha_bars, actions)
     assert float(model.denoising_error(torch.zeros(16, 8), actions).max()) < 1e-8
 
@@ -414,10 +420,13 @@ def test_softmod_forward_by_hand() -> None:
 def test_softmod_routing_reads_the_embedding_times_the_base_features() -> None:
     """g = gating(embedding(x) * f(x)): with the embedding zeroed every input routes alike."""
     net = small("softmod", modules=3, module_layers=3).actor
+    x = torch.randn(4, 9)
+    squares, _, _ = net.routing(x)
+    assert not torch.allclose(squares[0][0], squares[0][1])  # as built, inputs route apart
     with torch.no_grad():
         net.embedding.weight.zero_()
         net.embedding.bias.zero_()
-    squares, final, _ = net.routing(torch.randn(4, 9))
+    squares, final, _ = net.routing(x)
     assert torch.allclose(squares[0][0], squares[0][1]) and torch.allclose(final[0], final[3])
 
 

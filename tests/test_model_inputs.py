@@ -217,6 +217,7 @@ def test_eval_conditioning_starts_at_the_target_in_model_units(two_tasks) -> Non
     assert inputs["costs_to_go"][0, -1] == pytest.approx(6.0 / task.entry.kappa)
     np.testing.assert_allclose(inputs["states"][0, -1, : task.obs_dim],
                                (observation[0] - task.state_mean) / task.state_std, rtol=1e-6)
+    assert task.entry.kappa != 1.0  # so raw kappa and kappa in units of kappa differ
     assert inputs["cost_scale"][0] == pytest.approx(1.0)  # kappa in units of kappa, as trained
 
 
