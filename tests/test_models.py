@@ -313,6 +313,8 @@ def test_feasibility_weights_scale_and_saturation() -> None:
     w = feasibility_weights(torch.tensor([[0.0, 10.0, 200.0], [0.0, 0.0, 0.0]]), kappa, 1.0)
     assert w[0, 0] == pytest.approx(0.5) and w[0, 1] == pytest.approx(1 / (1 + math.e))
     assert float(w[0, 2]) < 1e-8  # 20 budgets of remaining cost: saturated at ~0
+    sharp = feasibility_weights(torch.tensor([[10.0]]), kappa[:1], 2.0)
+    assert float(sharp) == pytest.approx(1 / (1 + math.e ** 2))  # sigmoid(-alpha C / kappa)
     log_w = feasibility_weights(torch.tensor([[1e4]]), kappa[:1], 1.0, log=True)
     assert torch.isfinite(log_w).all() and float(log_w) == pytest.approx(-1e3)
 
@@ -412,6 +414,76 @@ def _closed_gate(d: int, value: float) -> GeometrySemanticGate:
         gate.mlp[-1].weight.zero_()
         gate.mlp[-1].bias.fill_(math.log(value / (1 - value)))
     return gate
+
+
+def test_gate_splits_each_state_into_m_s_and_one_minus_m_s() -> None:
+    """Eq. 3-4 by hand: m = sigmoid(MLP(s)) with padded dims zeroed before the MLP and m = 0
+    there; s_geo = m s and s_sem = (1 - m) s. Garbage in a padded dim changes nothing, also when
+    `gate` is called on its own."""
+    torch.manual_seed(0)
+    gate = GeometrySemanticGate(4, hidden_dim=8)
+    states = torch.randn(2, 3, 4)
+    dims = torch.tensor([[True, True, True, False], [True] * 4])
+    zeroed = states * dims[:, None, :]
+    expected_m = torch.sigmoid(gate.mlp(zeroed)) * dims[:, None, :]
+    garbage = states.clone()
+    garbage[0, :, 3] = 50.0
+    with torch.no_grad():
+        out = gate(garbage, dims)
+        torch.testing.assert_close(gate.gate(garbage, dims), expected_m)
+    torch.testing.assert_close(out.gate, expected_m)
+    torch.testing.assert_close(out.s_geo, expected_m * zeroed)
+    torch.testing.assert_close(out.s_sem, (1 - expected_m) * zeroed)
+    assert not torch.allclose(out.s_geo, out.s_sem)  # m is not 0.5 everywhere
+
+
+def test_gate_starts_at_an_even_split() -> None:
+    """The gate MLP's output bias starts at 0 (so m starts near 0.5) under either init."""
+    for init in ("pytorch", "osrl"):
+        model = tiny("geodt", init=init)
+        assert float(model.gate.mlp[-1].bias.detach().abs().max()) == 0.0, init
+    gate = GeometrySemanticGate(6, hidden_dim=8)
+    assert float(gate.mlp[-1].bias.detach().abs().max()) == 0.0
+
+
+def test_geometry_loss_takes_no_gradient_through_its_target() -> None:
+    """The target is detached inside the loss whatever the caller passed (the stop-gradient of
+    eq. 6's target)."""
+    prediction = torch.randn(2, 3, 4, requires_grad=True)
+    target = torch.randn(2, 3, 4, requires_grad=True)
+    loss, _ = geometry_consistency_loss(prediction, target, torch.ones(2, 3, dtype=torch.bool))
+    loss.backward()
+    assert target.grad is None
+    assert prediction.grad is not None and float(prediction.grad.abs().sum()) > 0
+
+
+def test_l_geo_trains_the_gate_through_its_prediction() -> None:
+    """L_geo's gradient reaches the gate through f_psi(s_geo^t, a_t) (the target is detached):
+    the gate's gradient at lambda_geo = 2 minus the one at 1 is L_geo's own, and not zero."""
+    batch = make_batch()
+    grads = []
+    for weight in (1.0, 2.0):
+        model = tiny("geodt", lambda_geo=weight).eval()
+        total, _ = model.loss(batch)
+        total.backward()
+        grads.append(torch.cat([p.grad.flatten() for p in model.gate.parameters()]))
+    assert float((grads[1] - grads[0]).abs().max()) > 1e-6
+
+
+def test_the_prompt_goes_through_the_same_gate() -> None:
+    """c_geo is built from the gated prompt states m(s) s (eq. 3-4 on the prompt, then 7-13)."""
+    batch = make_batch()
+    model = tiny("geodt").eval()
+    with torch.no_grad():
+        prompt = model.gate(batch.prompt_states, batch.state_dim_mask)
+        expected = model.context(prompt.s_geo, batch.prompt_mask, batch.prompt_costs_to_go,
+                                 batch.cost_scale).c_geo
+        ungated = model.context(batch.prompt_states * batch.state_dim_mask[:, None, :],
+                                batch.prompt_mask, batch.prompt_costs_to_go,
+                                batch.cost_scale).c_geo
+        got = model.encode_prompt(batch).c_geo
+    torch.testing.assert_close(got, expected)
+    assert not torch.allclose(got, ungated, atol=1e-5)
 
 
 def test_gate_collapse_does_not_lower_the_normalized_loss() -> None:
@@ -539,6 +611,10 @@ def test_prototype_balancing_loss() -> None:
     stats = prototype_usage_stats(spread)
     assert float(stats["entropy"]) == pytest.approx(0.0, abs=1e-6)
     assert float(stats["usage_entropy"]) == pytest.approx(math.log(M))
+    # Masked-out samples (no prompt) do not count in the mean usage: (1/2, 1/2), not (2/3, 1/3).
+    two = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+    masked = prototype_balancing_loss(two, torch.tensor([True, True, False]))
+    assert float(masked) == pytest.approx(-math.log(2))
 
 
 def test_balancing_term_enters_the_geodt_loss() -> None:
