@@ -20,8 +20,11 @@ from geodt.dataset import io
 from geodt.dataset.errors import HashMismatchError, ManifestError
 from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.dataset.split import load_split
+from geodt.train import trainer as trainer_module
 from geodt.train.config import DataConfig, resolve
 from geodt.train.data import MultiTaskData
+from geodt.train.models import Model
+from geodt.train.models.common import TEMPERATURE_PARAMETER
 from geodt.train.trainer import train_with_overrides
 from tests.conftest import TINY_DATA, cli_error, csv_rows, make_manifest, tiny_sections
 
@@ -246,7 +249,8 @@ def test_resume_drops_log_rows_after_the_checkpoint(tiny_run: tuple[Path, Path])
     assert state["step"] == 20
     # as if interrupted at step 15 after the step-10 checkpoint, mid-way through a log row
     train_csv = (run / "train.csv").read_bytes().decode().splitlines(keepends=True)
-    (run / "train.csv").write_bytes(("".join(train_csv[:4]) + train_csv[4][:7]).encode())
+    # the step-15 row cut to its first character, "1": a step the checkpoint's 10 would keep
+    (run / "train.csv").write_bytes(("".join(train_csv[:3]) + train_csv[3][:1]).encode())
     eval_csv = (run / "eval.csv").read_text().splitlines(keepends=True)
     shutil.copy(run / "last.pt", run / "final.pt")
     older = torch.load(run / "final.pt", weights_only=False)
@@ -285,3 +289,86 @@ def test_torchrun_two_cpu_processes(tmp_path: Path, car_files) -> None:
                "-m", "geodt", "train", "--manifest", str(manifest), "--out", str(tmp_path / "ddp")]
     subprocess.run(command, check=True, env=env, timeout=300)
     assert torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)["step"] == 10
+
+
+def test_warmup_rises_linearly_from_the_first_step() -> None:
+    """The first step already runs at 1 / warmup of the rate, the warmup-th at the full rate."""
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.AdamW([param], lr=1.0)
+    schedule = trainer_module.warmup_schedule(optimizer, 4)
+    rates = []
+    for _ in range(6):
+        rates.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        schedule.step()
+    assert rates == pytest.approx([0.25, 0.5, 0.75, 1.0, 1.0, 1.0])
+
+
+class _RecordedTrainer(trainer_module.Trainer):
+    """The trainer `train` builds, kept for the test to look at."""
+
+    made: list[trainer_module.Trainer] = []
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.made.append(self)
+
+
+@pytest.mark.parametrize("clip", [0.5, 0.0])
+def test_gradients_are_clipped_without_the_temperature(tmp_path: Path, car_files,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       clip: float) -> None:
+    """Every step clips the gradient norm of every parameter but the entropy temperature to
+    train.grad_clip (0 turns clipping off), and calls the model's after_step once."""
+    calls: list[tuple[list[int], float]] = []
+    clip_norm = torch.nn.utils.clip_grad_norm_
+
+    def recording_clip(params, max_norm, *args, **kwargs):
+        params = list(params)
+        calls.append(([id(p) for p in params], max_norm))
+        return clip_norm(params, max_norm, *args, **kwargs)
+
+    after_steps = []
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", recording_clip)
+    monkeypatch.setattr(Model, "after_step", lambda self: after_steps.append(1))
+    monkeypatch.setattr(_RecordedTrainer, "made", [])
+    monkeypatch.setattr(trainer_module, "Trainer", _RecordedTrainer)
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=3, grad_clip=clip))
+    train_with_overrides(manifest, [], out=tmp_path / "run")
+    model = _RecordedTrainer.made[0].model
+    named = dict(model.named_parameters())
+    assert TEMPERATURE_PARAMETER in {name.rsplit(".", 1)[-1] for name in named}
+    expected = [id(p) for name, p in named.items()
+                if name.rsplit(".", 1)[-1] != TEMPERATURE_PARAMETER]
+    if clip == 0:
+        assert calls == []
+    else:
+        assert len(calls) == 3
+        assert all(sorted(ids) == sorted(expected) and norm == clip for ids, norm in calls)
+    assert len(after_steps) == 3
+
+
+def test_the_last_step_is_checkpointed_and_scored_off_the_intervals(tmp_path: Path,
+                                                                     car_files) -> None:
+    """A run of 7 steps checkpointed and scored every 5 still ends with both at step 7."""
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections(
+        steps=7, checkpoint_every=5, eval_every=5, log_every=5))
+    train_with_overrides(manifest, [], out=tmp_path / "run")
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["step"] == 7
+    assert [int(row["step"]) for row in csv_rows(tmp_path / "run" / "eval.csv")] == [5, 7]
+    assert [int(row["step"]) for row in csv_rows(tmp_path / "run" / "train.csv")] == [5, 7]
+
+
+def test_a_trainer_scores_the_same_held_out_batch_every_time(tmp_path: Path, car_files) -> None:
+    """The held-out terms of a model that draws in its loss (BCQ-L's VAE) are the same at two
+    evaluations of the same weights, whatever training drew between them."""
+    sections = tiny_sections("bcql", steps=2)
+    sections["model"] = {"name": "bcql"}
+    manifest = make_manifest(tmp_path, car_files, **sections)
+    config = trainer_module.load_config(manifest, [])
+    trainer = trainer_module.Trainer(manifest, config, tmp_path / "run",
+                                     rollout_scorer=lambda _: {"reward": 0.0, "cost": 0.0})
+    trainer.train_step()
+    first = trainer.eval_terms()
+    torch.rand(100)  # training's stream moves on
+    assert trainer.eval_terms() == first

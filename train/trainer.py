@@ -306,9 +306,8 @@ def trim_logs(folder: Path, step: int) -> None:
             continue
         with path.open(newline="") as handle:  # keep the csv module's \r\n line ends
             lines = handle.read().splitlines(keepends=True)
-        if lines and not lines[-1].endswith("\n"):
-            lines.pop()
-        kept = lines[:1] + [line for line in lines[1:] if _row_step(line) <= step]
+        whole = lines[:-1] if lines and not lines[-1].endswith("\n") else lines
+        kept = whole[:1] + [line for line in whole[1:] if _row_step(line) <= step]
         if kept != lines:
             write_text_atomic(path, "".join(kept), newline="")
 
