@@ -76,11 +76,41 @@ def test_a_change_of_model_data_or_optimization_is_refused(short_run: tuple[Path
 def test_a_resume_cannot_shorten_a_run(short_run: tuple[Path, Path], tmp_path: Path) -> None:
     manifest = short_run[0]
     run = Path(shutil.copytree(short_run[1], tmp_path / "run"))
-    cli_error(["train", "--manifest", manifest, "--out", run, "--resume", "--set",
-               "train.steps=5"], "config.train.steps", "below the checkpoint's step 10")
+    for fewer in (5, 9):
+        cli_error(["train", "--manifest", manifest, "--out", run, "--resume", "--set",
+                   f"train.steps={fewer}"], "config.train.steps", "below the checkpoint's step 10")
     result = CliRunner().invoke(app, ["train", "--manifest", str(manifest), "--out", str(run),
                                       "--resume", "--set", "train.steps=10"])
     assert result.exit_code == 0 and "nothing left to train" in result.stdout
+
+
+def _shift_first_mean(state: dict) -> None:
+    first = state["normalization"][0]
+    first["state_mean"] = [m + 1.0 for m in first["state_mean"]]
+
+
+@pytest.mark.parametrize("edit, key, fragment", [
+    (lambda s: s["normalization"][0].update(content_hash="0" * 64), "content_hash",
+     "the run trained on other data"),
+    (_shift_first_mean, "state_mean", "differs from the data's"),
+    (lambda s: s["normalization"][0].update(cost_unit=123.0), "cost_unit",
+     "divided cost-to-go by 123"),
+    (lambda s: s["normalization"].reverse(), "normalization",
+     "the manifest's datasets differ from the ones the run trained on"),
+    (lambda s: s.pop("step"), "step", "missing; not a geodt checkpoint"),
+], ids=["content-hash", "state-mean", "cost-unit", "task-order", "no-step"])
+def test_a_checkpoint_of_other_data_is_refused(short_run: tuple[Path, Path], tmp_path: Path,
+                                               edit, key: str, fragment: str) -> None:
+    """A resume checks the checkpoint against the data: each dataset's content hash, state
+    statistics and cost unit, the datasets' order, and that the checkpoint is one of ours."""
+    manifest = short_run[0]
+    run = Path(shutil.copytree(short_run[1], tmp_path / "run"))
+    state = torch.load(run / "last.pt", weights_only=True)
+    assert len(state["normalization"]) == 2
+    edit(state)
+    torch.save(state, run / "last.pt")
+    cli_error(["train", "--manifest", manifest, "--out", run, "--resume"], "last.pt", key,
+              fragment)
 
 
 def test_changed_settings_names_each_difference() -> None:
