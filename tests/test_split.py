@@ -17,6 +17,8 @@ def test_default_split_is_90_10_and_covers_every_episode() -> None:
     assert sorted(split.train + split.eval) == list(range(1000))
     assert split == make_split("d", "h" * 64, 1000)
     assert split.eval != make_split("d", "h" * 64, 1000, seed=1).eval
+    # the held-out count is rounded, not truncated: 10% of 17 episodes is 1.7, so 2
+    assert len(make_split("d", "h" * 64, 17).eval) == 2
 
 
 def test_small_datasets_keep_one_eval_episode() -> None:

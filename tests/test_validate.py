@@ -93,6 +93,31 @@ def test_finding_points_at_first_bad_step(tmp_path: Path, ball_run: Trajectories
     assert (finding.count, finding.first_index) == (2, 40)
 
 
+def test_findings_add_up_over_chunks_with_global_indices(tmp_path: Path, ball_run: Trajectories,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Read one 100-step episode per chunk: a defect in the second and third episodes is one
+    finding counting both, pointing at its first step in the file, not in its chunk."""
+    def plant(columns: dict) -> None:
+        columns["costs"][[250, 150, 160]] = -2.0
+    path = planted(tmp_path, ball_run, plant)
+    whole = io.iter_chunks
+    monkeypatch.setattr(io, "iter_chunks", lambda p, *a, **k: whole(p, rows_per_chunk=100))
+    assert sum(1 for _ in io.iter_chunks(path)) == 3
+    [finding] = validate_file(path).findings
+    assert (finding.count, finding.first_index) == (3, 150)
+
+
+@pytest.mark.parametrize("plant", [
+    _set("costs", 10, 1.0),
+    _set("actions", (10, 0), -1.0),
+    _set("actions", (11, 1), 1.0),
+], ids=["cost-one", "action-at-low-bound", "action-at-high-bound"])
+def test_values_on_their_bounds_are_clean(tmp_path: Path, ball_run: Trajectories,
+                                          plant: Callable) -> None:
+    """A step cost of 1 is binary, and an action on its bound is inside it."""
+    assert validate_file(planted(tmp_path, ball_run, plant)).findings == []
+
+
 def test_missing_key(tmp_path: Path, ball_run: Trajectories) -> None:
     columns = copy_columns(ball_run)
     del columns["costs"]
