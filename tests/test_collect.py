@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -20,8 +21,17 @@ import yaml
 from typer.testing import CliRunner
 
 from geodt.cli import app
-from geodt.collect.job import JobSpec, PPOSettings, load_checkpoint, run_job
+from geodt.collect.job import (
+    JobSpec,
+    PPOSettings,
+    _restore,
+    _save,
+    build_model,
+    load_checkpoint,
+    run_job,
+)
 from geodt.collect.random_policy import record_random_episodes
+from geodt.collect.recorder import ShardStore
 from geodt.collect.sweep import GridFilter, SweepSpec, run_sweep, select_episodes
 from geodt.collect.workers import THREAD_VARIABLES, collector_environment
 from geodt.core.errors import OptionError, RunFolderError
@@ -75,9 +85,15 @@ def test_recording_is_lossless_and_valid(tmp_path: Path) -> None:
     cols, ends = data.columns, data.ends
     assert list(data.lengths) == [100] * 10 and cols["timeouts"][ends - 1].all()
     assert not cols["terminals"].any()
-    # The final next observation is the true one, not the next episode's reset observation.
-    assert not np.array_equal(cols["next_observations"][ends[0] - 1], cols["observations"][ends[0]])
+    # The final next observation is the true one, not the reset observation of the same env's
+    # next episode (which the vectorised env hands back in its place).
     meta = data.episode_meta
+    for env in (0, 1):
+        episodes = np.flatnonzero(meta["env_index"] == env)
+        assert len(episodes) == 5
+        for earlier, later in zip(episodes[:-1], episodes[1:], strict=True):
+            assert not np.array_equal(cols["next_observations"][ends[earlier] - 1],
+                                      cols["observations"][data.starts[later]])
     assert list(meta["run_episode"]) == list(range(10))
     assert set(meta["env_index"]) == {0, 1}
     assert (meta["cost_threshold"] == 5.0).all()
@@ -86,6 +102,59 @@ def test_recording_is_lossless_and_valid(tmp_path: Path) -> None:
     # rollout end and the episodes after it carry it.
     assert meta["lagrange_multiplier"][0] == 0.0 and meta["lagrange_multiplier"][-1] > 0
     assert len(set(meta["env_seed"])) == 10
+    # The recorded step costs are the env's: the last two episodes' sums are the costs PPO
+    # itself counted for them (its window of recent episodes, one per env).
+    recent = load_checkpoint(tmp_path / "rec" / "checkpoint.pt")["recent_episode_costs"]
+    last_two = [float(cols["costs"][data.starts[e]:ends[e]].sum()) for e in (-2, -1)]
+    assert max(recent) > 5.0 and sorted(last_two) == pytest.approx(sorted(recent))
+
+
+def test_a_restored_store_removes_the_shards_written_after_its_checkpoint(tmp_path: Path) -> None:
+    store = ShardStore(tmp_path / "shards")
+    episode = record_random_episodes("SafetyBallRun-v0", 1, seed=0)
+    store.commit(episode)
+    checkpoint = store.state()
+    store.commit(episode)
+    store.commit(episode)
+    assert len(list((tmp_path / "shards").glob("shard-*.hdf5"))) == 3
+    resumed = ShardStore(tmp_path / "shards")
+    resumed.restore(checkpoint["committed"], checkpoint["episodes"], checkpoint["sha256"])
+    assert sorted(p.name for p in (tmp_path / "shards").iterdir()) == ["shard-00000.hdf5"]
+    assert (resumed.episodes, resumed.state()) == (1, checkpoint)
+
+
+def _same(saved: object, again: object, where: str = "") -> None:
+    """Nested equality of two checkpoints' contents, tensors bit for bit."""
+    if isinstance(saved, dict):
+        assert isinstance(again, dict) and saved.keys() == again.keys(), where
+        for key in saved:
+            _same(saved[key], again[key], f"{where}.{key}")
+    elif isinstance(saved, (list, tuple)):
+        assert isinstance(again, (list, tuple)) and len(saved) == len(again), where
+        for i, (a, b) in enumerate(zip(saved, again, strict=True)):
+            _same(a, b, f"{where}[{i}]")
+    elif isinstance(saved, torch.Tensor):
+        assert isinstance(again, torch.Tensor) and torch.equal(saved, again), where
+    else:
+        assert saved == again, where
+
+
+def test_a_restored_job_holds_its_checkpoint_exactly(tmp_path: Path) -> None:
+    """Restoring a job's checkpoint into a fresh model, envs and store and saving them again
+    gives the same checkpoint: policy, cost critic, both optimizers, the Lagrange state, the
+    recent episode costs, the counters, the shards and every RNG state come back."""
+    spec = tiny_job(tmp_path, "restore", steps=512)
+    run_job(spec)
+    checkpoint = Path(spec.run_dir) / "checkpoint.pt"
+    saved = load_checkpoint(checkpoint)
+    assert max(saved["recent_episode_costs"]) > 0 and saved["counters"]["policy_updates"] > 0
+    assert saved["multiplier"] != build_model(spec)[0].multiplier.state_dict()
+    random.random(), np.random.random(), torch.rand(1)  # move every global stream on
+    model, envs = build_model(spec)
+    store = ShardStore(Path(spec.run_dir) / "shards")
+    assert _restore(model, envs, store, checkpoint) == saved["attempt"] + 1
+    _save(model, envs, store, tmp_path / "again.pt", saved["attempt"])
+    _same(saved, load_checkpoint(tmp_path / "again.pt"))
 
 
 def _collect_args(out: Path, steps: int) -> list[str]:
