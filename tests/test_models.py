@@ -34,7 +34,7 @@ from geodt.train.models.decomposition import (
     geometry_consistency_loss,
     geometry_target,
 )
-from geodt.train.models.policy import policy_loss
+from geodt.train.models.policy import GaussianPolicyHead, policy_loss
 from geodt.train.models.transformer import FastDropout, keep_mask
 
 D_STATE, D_ACT, B, H, K = 6, 2, 3, 5, 4
@@ -658,6 +658,73 @@ def test_policy_loss_pieces() -> None:
     out.total.backward()
     # d/d log_alpha of alpha * (H - target): the temperature falls when H is above target.
     assert float(log_alpha.grad) == pytest.approx(0.1 * (joint_entropy + 2.0))
+
+
+def test_gaussian_log_prob_and_a_masked_action_dim_by_hand() -> None:
+    """log N(a; mu, sigma^2) per dim at sigma = 2: -z^2 / 2 - log sigma - log(2 pi) / 2 with
+    z = (a - mu) / sigma; a masked action dim counts in neither the nll nor the entropy."""
+    mean = torch.tensor([[[0.5, 0.0]]])
+    log_std = torch.full((1, 1, 2), math.log(2.0))
+    actions = torch.tensor([[[1.5, 100.0]]])
+    per_dim = -0.5 * 0.5**2 - math.log(2.0) - 0.5 * math.log(2 * math.pi)
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    out = policy_loss(mean, log_std, actions, mask, torch.tensor(0.0), target_entropy=-1.0,
+                      action_dim_mask=torch.tensor([[True, False]]))
+    assert float(out.nll) == pytest.approx(-per_dim)
+    assert float(out.entropy) == pytest.approx(math.log(2.0) + 0.5 * (1 + math.log(2 * math.pi)))
+
+
+def test_cdt_cost_classifier_by_hand() -> None:
+    """CDT's auxiliary loss: BCE of the cost logit against step cost > 0 over the real steps,
+    weighted by cost_loss_weight in the total; its accuracy counts logit > 0 as "costly". With
+    the head's output fixed at +10, the loss and accuracy are known in closed form."""
+    batch = make_batch()
+    costs = torch.zeros_like(batch.step_costs)
+    costs[:, ::3] = 1.0
+    costs[1, 1] = 2.5  # any positive cost is a costly step
+    batch = batch.replace(step_costs=costs)
+    model = tiny("cdt", cost_loss_weight=0.5).eval()
+    with torch.no_grad():
+        model.cost_head.weight.zero_()
+        model.cost_head.bias.fill_(10.0)
+        total, terms = model.loss(batch)
+    costly = (costs > 0) & batch.mask
+    share = float(costly.sum() / batch.mask.sum())
+    assert 0 < share < 0.5
+    soft = math.log1p(math.exp(-10.0))
+    expected = share * soft + (1 - share) * (10.0 + soft)
+    assert float(terms["loss/cost"]) == pytest.approx(expected, rel=1e-5)
+    assert float(terms["cost/accuracy"]) == pytest.approx(share)
+    torch.testing.assert_close(
+        total, terms["loss/policy"] + terms["loss/temperature"] + 0.5 * terms["loss/cost"])
+
+
+def test_cdt_cost_logit_reads_the_action_token() -> None:
+    """The cost of step t is predicted from the token of a_t (after it in the sequence), so it
+    changes with that step's action."""
+    batch = make_batch(pad=False)
+    model = tiny("cdt").eval()
+    actions = batch.actions.clone()
+    actions[:, -1] += 1.0
+    with torch.no_grad():
+        before = model(batch).cost_logits
+        after = model(batch.replace(actions=actions)).cost_logits
+    assert not torch.allclose(before[:, -1], after[:, -1], atol=1e-5)
+    torch.testing.assert_close(before[:, :-1], after[:, :-1])
+
+
+def test_the_temperature_loss_trains_the_temperature_alone() -> None:
+    """alpha * (H - target) moves log_alpha only; the entropy's own pull on the policy is the
+    policy term's -alpha H. The head's default target entropy is -act_dim."""
+    log_std = torch.full((2, 3, 2), -0.5, requires_grad=True)
+    log_alpha = torch.tensor(math.log(0.1), requires_grad=True)
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    out = policy_loss(torch.zeros(2, 3, 2), log_std, torch.zeros(2, 3, 2), mask, log_alpha,
+                      target_entropy=-2.0)
+    out.temperature_loss.backward()
+    assert log_std.grad is None or float(log_std.grad.abs().max()) == 0.0
+    assert float(log_alpha.grad) != 0.0
+    assert GaussianPolicyHead(8, 3).target_entropy == -3.0
 
 
 # ---------------------------------------------------------------- a tiny training run
