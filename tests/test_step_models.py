@@ -3,6 +3,7 @@ multipliers they learn with, training on tiny real datasets, resume, and their c
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from geodt.train.data import MultiTaskData
 from geodt.train.models import build_model, random_batch
 from geodt.train.models.batch import ModelBatch
 from geodt.train.models.transition import (
+    ActionVAE,
     EnsembleCritic,
     PIDMultiplier,
     TransitionConfig,
@@ -102,6 +104,49 @@ def test_frozen_passes_gradients_to_the_inputs_only() -> None:
     frozen(critic, torch.randn(4, 3), actions).sum().backward()
     assert actions.grad is not None and float(actions.grad.abs().sum()) > 0
     assert all(p.grad is None for p in critic.parameters())
+
+
+def test_each_ensemble_member_is_a_relu_mlp_by_hand() -> None:
+    """Member i of the ensemble critic is Linear -> ReLU -> Linear -> ReLU -> Linear on [s, a]
+    with its own weights (OSRL's critic), computed here layer by layer."""
+    torch.manual_seed(0)
+    critic = EnsembleCritic(3, TransitionConfig(state_dim=3, act_dim=2, hidden_dim=8,
+                                                dropout=0.0)).eval()
+    states, actions = torch.randn(5, 3), torch.randn(5, 2)
+    with torch.no_grad():
+        got = critic(states, actions)
+        for i in range(3):
+            x = torch.cat([states, actions], -1)
+            for k, layer in enumerate(critic.layers):
+                x = x @ layer.weight[i] + layer.bias[i]
+                if k < len(critic.layers) - 1:
+                    x = torch.relu(x)
+            torch.testing.assert_close(got[i], x.squeeze(-1))
+    assert got.shape == (3, 5) and not torch.allclose(got[0], got[1])
+
+
+def test_the_action_vae_by_hand(monkeypatch: pytest.MonkeyPatch) -> None:
+    """KL(N(mu, sigma^2) || N(0, 1)) per latent dim is (mu^2 + sigma^2 - 1 - 2 log sigma) / 2;
+    the loss decodes the reparameterised z = mu + sigma eps; a training draw of z is clipped to
+    [-0.5, 0.5]."""
+    vae = ActionVAE(TransitionConfig(state_dim=3, act_dim=2, hidden_dim=8, dropout=0.0),
+                    latent_dim=4, width=8, kl_weight=0.5)
+    mean, log_std = torch.full((1, 4), 0.5), torch.full((1, 4), math.log(2.0))
+    assert float(vae.kl(mean, log_std)) == pytest.approx((0.25 + 4.0 - 1.0 - 2 * math.log(2)) / 2)
+    states, actions = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
+    torch.manual_seed(7)
+    loss = vae.loss(states, actions)
+    torch.manual_seed(7)
+    mu, log_sigma = vae.encode(states, actions)
+    z = mu + log_sigma.exp() * torch.randn_like(mu)
+    expected = ((vae.decode(states, z) - actions).pow(2).mean()
+                + 0.5 * vae.kl(mu, log_sigma).mean())
+    torch.testing.assert_close(loss, expected)
+    vae.train()
+    with torch.no_grad():
+        clipped = vae.decode(states, torch.full((6, 4), 0.5))
+        monkeypatch.setattr(torch, "randn", lambda *shape, **kw: torch.full(shape, 3.0))
+        torch.testing.assert_close(vae.decode(states), clipped)
 
 
 def _constant(critic: torch.nn.Module, values: list[float]) -> None:
