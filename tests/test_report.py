@@ -440,7 +440,12 @@ def test_cli_writes_report_and_figures(run_dirs: list[Path], tmp_path: Path) -> 
     assert render_latex(build_report(load_runs(run_dirs))) == latex
 
 
-@pytest.mark.skipif(shutil.which("pdflatex") is None, reason="needs pdflatex (a TeX install)")
+# .ci/run installs Debian's TeX packages, so CI compiles; elsewhere these skip without a TeX.
+NEEDS_PDFLATEX = pytest.mark.skipif(shutil.which("pdflatex") is None,
+                                    reason="needs pdflatex (a TeX install)")
+
+
+@NEEDS_PDFLATEX
 def test_latex_report_compiles(run_dirs: list[Path], tmp_path: Path) -> None:
     out = tmp_path / "out"
     report.write_report(run_dirs, out, "latex")
@@ -787,6 +792,7 @@ def curve_eval_files(folder: Path) -> list[Path]:
     return paths
 
 
+@NEEDS_PDFLATEX
 def test_learning_curves_compile_in_latex(tmp_path: Path) -> None:
     out = tmp_path / "out"
     report.write_report(curve_eval_files(tmp_path), out, "latex")
