@@ -303,6 +303,16 @@ def test_decoder_accepts_unpacked_defaults_and_unknown_fields() -> None:
     assert message.arrays["timeouts"].tolist() == [True]
 
 
+def test_varints_are_protobuf_canonical_both_ways() -> None:
+    """127 is one byte and 128 two (0x80 0x01) when written; a continuation byte of exactly
+    0x80 is read on, also in a packed bool field (a bool written as the varint 128 is True)."""
+    assert encode_episode(one_step_episode(episode_id=127)).startswith(b"\x08\x7f\x10")
+    assert encode_episode(one_step_episode(episode_id=128)).startswith(b"\x08\x80\x01\x10")
+    message = decode_episode(b"\x08\x80\x01\x10\x01" + b"\x5a\x03\x80\x01\x00")
+    assert (message.episode_id, message.length) == (128, 1)
+    assert message.arrays["timeouts"].tolist() == [True, False]
+
+
 def test_encoding_round_trip() -> None:
     message = one_step_episode(episode_id=300, metadata_json='{"a": 1}')
     back = decode_episode(encode_episode(message))
@@ -311,7 +321,8 @@ def test_encoding_round_trip() -> None:
         assert back.arrays[name].tobytes() == array.tobytes()
 
 
-@pytest.mark.parametrize("data", [b"\x08", b"\x2a\x09" + bytes(4), b"\x2a\x03abc", b"\x0b"])
+@pytest.mark.parametrize("data", [b"\x08", b"\x2a\x09" + bytes(4), b"\x2a\x03abc", b"\x0b",
+                                  b"\x2a\x06" + bytes(6)])
 def test_decoder_refuses_malformed_bytes(data: bytes) -> None:
     with pytest.raises(CorruptFileError):
         decode_episode(data)
@@ -464,6 +475,31 @@ def test_episode_count_mismatch(tmp_path: Path) -> None:
     write_raw(path, [encode_episode(one_step_episode())], good_record(2, 2))
     with pytest.raises(CorruptFileError, match="2"):
         FMT.summary(path)
+
+
+def test_step_count_mismatch(tmp_path: Path) -> None:
+    path = tmp_path / "steps.mcap"
+    write_raw(path, [encode_episode(one_step_episode())], good_record(1, 2))
+    with pytest.raises(CorruptFileError, match="1 episodes of 1 steps"):
+        FMT.read(path)
+
+
+def test_an_episode_id_skipped_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "ids.mcap"
+    episodes = [encode_episode(one_step_episode(episode_id=i)) for i in (0, 2)]
+    write_raw(path, episodes, good_record(2, 2))
+    with pytest.raises(CorruptFileError, match="episode id 2 where 1 was expected"):
+        FMT.read(path)
+
+
+def test_an_open_episode_before_another_is_refused(tmp_path: Path) -> None:
+    """Only the final episode may lack its end flag."""
+    path = tmp_path / "open.mcap"
+    open_end = one_step_episode(arrays={"terminals": np.zeros(1, bool)})
+    episodes = [encode_episode(open_end), encode_episode(one_step_episode(episode_id=1))]
+    write_raw(path, episodes, good_record(2, 2))
+    with pytest.raises(ShapeError, match="episode 0: terminals"):
+        FMT.read(path)
 
 
 # --- atomic writes -----------------------------------------------------------------------------
