@@ -11,11 +11,20 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from geodt.core.errors import LimitError
 from geodt.dataset import io
-from geodt.dataset.errors import MetadataError, ShapeError
+from geodt.dataset.errors import DTypeError, MetadataError, ShapeError
 from geodt.dataset.formats import format_names
 from geodt.dataset.hashing import content_hash
-from geodt.dataset.model import COLUMN_NAMES, Trajectories, episode_meta_from_lists
+from geodt.dataset.model import (
+    COLUMN_NAMES,
+    MAX_EPISODE_STEPS,
+    Trajectories,
+    canonical_column,
+    check_episode_lengths,
+    concatenate,
+    episode_meta_from_lists,
+)
 from tests.conftest import write_raw_hdf5
 
 # (name, extension, write options, format): the folder-of-parts Parquet layout is its own case;
@@ -193,3 +202,29 @@ def test_episode_fields_must_be_all_strings_or_all_numbers(values: list) -> None
 def test_episode_fields_must_match_the_episodes(ball_run: Trajectories) -> None:
     with pytest.raises(ShapeError, match=r"episode_meta.env_seed: shape \(2,\)"):
         Trajectories(ball_run.columns, ball_run.meta, {"env_seed": np.arange(2)})
+
+
+def test_episode_length_limit_is_inclusive() -> None:
+    """An episode of exactly MAX_EPISODE_STEPS steps is read; one step more is refused."""
+    check_episode_lengths(np.array([MAX_EPISODE_STEPS]))
+    with pytest.raises(LimitError, match=f"runs {MAX_EPISODE_STEPS + 1} steps"):
+        check_episode_lengths(np.array([5, MAX_EPISODE_STEPS + 6]))
+
+
+def test_integer_rewards_are_refused_not_cast() -> None:
+    with pytest.raises(DTypeError, match="expected a float dtype"):
+        canonical_column("rewards", np.array([1, 2, 3]))
+
+
+def test_episode_sums_accumulate_in_float64(ball_run: Trajectories) -> None:
+    """float32 would lose the unit steps next to 1e8 (its spacing there is 8)."""
+    rewards = np.ones(ball_run.n_transitions, dtype=np.float32)
+    rewards[ball_run.starts] = 1e8
+    data = Trajectories({**ball_run.columns, "rewards": rewards}, ball_run.meta)
+    assert data.episode_sums("rewards").tolist() == [1e8 + 99] * 3
+
+
+def test_joined_chunks_keep_the_first_chunks_episode_index(ball_run: Trajectories) -> None:
+    joined = concatenate([ball_run.select_episodes(1, 2), ball_run.select_episodes(2, 3)])
+    assert (joined.first_episode, joined.n_episodes) == (1, 2)
+    assert joined.episode_ids()[0] == 1
