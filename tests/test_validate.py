@@ -132,6 +132,15 @@ def test_unequal_lengths(tmp_path: Path, ball_run: Trajectories) -> None:
     assert (finding.level, finding.key) == (ERROR, "lengths")
 
 
+def test_a_two_column_scalar_is_refused_not_cut(tmp_path: Path, ball_run: Trajectories) -> None:
+    """DSRL's (N, 1) scalar columns are squeezed; an (N, 2) one is an error, not its first
+    column."""
+    columns = copy_columns(ball_run)
+    columns["rewards"] = np.stack([columns["rewards"]] * 2, axis=1)
+    report = validate_file(raw(tmp_path, ball_run, columns))
+    assert not report.ok and {f.key for f in report.errors} == {"rewards"}
+
+
 def test_dims_differ_from_env(tmp_path: Path, ball_run: Trajectories) -> None:
     columns = copy_columns(ball_run)
     columns["observations"] = columns["observations"][:, :6]
