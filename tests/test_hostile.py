@@ -32,6 +32,7 @@ from geodt.core.locks import lock_path
 from geodt.core.parsing import MAX_NESTING, MAX_YAML_NODES
 from geodt.dataset import io
 from geodt.dataset.errors import ForeignStorageError, ManifestError, MetadataError
+from geodt.dataset.formats.hdf5 import MAX_EXPANSION, SMALL_FILE_SLACK
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.manifest import (
     entry_for_file,
@@ -39,7 +40,7 @@ from geodt.dataset.manifest import (
     parse_manifest,
     upsert_entry,
 )
-from geodt.dataset.model import DatasetMeta, Trajectories
+from geodt.dataset.model import COLUMN_NAMES, DatasetMeta, Trajectories
 from geodt.dataset.sampling import EpisodeTable, sample_windows
 from geodt.dataset.split import load_split
 from geodt.dataset.stats import compute_stats, render
@@ -181,6 +182,17 @@ def test_rows_the_file_does_not_store_are_refused_before_reading(tmp_path: Path)
     # `stats` reads four columns and names the largest of those (rewards).
     assert_refused(path, LimitError, "declares shape (200000000",
                    "does not store the rows it declares")
+
+
+def test_the_declared_bytes_of_all_columns_count_together(tmp_path: Path) -> None:
+    """200k declared rows: every column alone fits the bound, their sum does not."""
+    path = hostile.unstored_rows(tmp_path / "bomb.hdf5", 200_000)
+    with h5py.File(path) as handle:
+        sizes = [handle[name].size * handle[name].dtype.itemsize for name in COLUMN_NAMES]
+    bound = MAX_EXPANSION * path.stat().st_size + SMALL_FILE_SLACK
+    assert max(sizes) < bound < sum(sizes)
+    with pytest.raises(LimitError, match="does not store the rows it declares"):
+        io.info(path)
 
 
 def test_flags_written_sparsely_still_read(tmp_path: Path) -> None:
