@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from geodt.cli import app
 from geodt.core.errors import GeodtError
 from geodt.dataset import io
+from geodt.dataset.envs import binary_cost_task
 from geodt.dataset.model import FORMAT_VERSION, Trajectories, episode_ends, with_meta
 from geodt.dataset.validate import ERROR, WARNING, validate_file
 from tests.conftest import copy_columns, write_raw_hdf5
@@ -115,6 +116,8 @@ def test_findings_add_up_over_chunks_with_global_indices(tmp_path: Path, ball_ru
 def test_values_on_their_bounds_are_clean(tmp_path: Path, ball_run: Trajectories,
                                           plant: Callable) -> None:
     """A step cost of 1 is binary, and an action on its bound is inside it."""
+    assert binary_cost_task(ball_run.meta.env_id)  # the non-binary check applies here
+    assert (ball_run.meta.action_low, ball_run.meta.action_high) == (-1.0, 1.0)
     assert validate_file(planted(tmp_path, ball_run, plant)).findings == []
 
 
