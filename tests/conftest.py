@@ -300,6 +300,8 @@ def tests_data_root(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         patch.setenv("GEODT_DATA", root)
         # Minari's local root (it creates it when asked for it): never the user's home
         patch.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari-root")))
+        # stable-baselines3's logger folder for models built without one: pytest's, not /tmp
+        patch.setenv("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3-logs")))
         yield root
 
 
