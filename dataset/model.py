@@ -314,6 +314,35 @@ def episode_groups(ends: np.ndarray, rows_per_chunk: int) -> Iterator[tuple[int,
         first = stop
 
 
+def regroup(blocks: Iterable[Trajectories], rows_per_chunk: int) -> Iterator[Trajectories]:
+    """Regroup a stream of blocks of whole, consecutive episodes into the chunks that
+    `episode_groups` gives for all of them at once: the most episodes that fit in
+    `rows_per_chunk` steps, or one episode alone when it is longer."""
+    pending: list[Trajectories] = []
+    rows = 0
+    for block in blocks:
+        ends, first = block.ends, 0
+        while first < block.n_episodes:
+            base = 0 if first == 0 else int(ends[first - 1])
+            stop = int(np.searchsorted(ends, base + rows_per_chunk - rows, side="right"))
+            if stop == first and not pending:
+                stop = first + 1
+            if stop > first:
+                pending.append(block.select_episodes(first, stop))
+                rows += pending[-1].n_transitions
+                first = stop
+            # a full chunk goes out now, not after the next block is read
+            if first < block.n_episodes or rows >= rows_per_chunk:
+                yield _joined(pending)
+                pending, rows = [], 0
+    if pending:
+        yield _joined(pending)
+
+
+def _joined(parts: list[Trajectories]) -> Trajectories:
+    return parts[0] if len(parts) == 1 else concatenate(parts)
+
+
 def concatenate(parts: Iterable[Trajectories]) -> Trajectories:
     """Join chunks (in order) into one set; the metadata of the first chunk is kept."""
     parts = list(parts)

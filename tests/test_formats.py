@@ -24,8 +24,9 @@ from geodt.dataset.model import (
     check_episode_lengths,
     concatenate,
     episode_meta_from_lists,
+    regroup,
 )
-from tests.conftest import write_raw_hdf5
+from tests.conftest import make_data, write_raw_hdf5
 
 # (name, extension, write options, format): the folder-of-parts Parquet layout is its own case;
 # a Minari dataset is a folder named NAME-vN, its format named (no extension names it).
@@ -187,6 +188,20 @@ def test_chunks_hold_whole_episodes(tmp_path: Path, ball_run: Trajectories) -> N
             assert chunk.columns["timeouts"][-1], name
 
 
+@pytest.mark.parametrize("rows", [50, 150, 200, 300, 1000])
+def test_every_format_chunks_alike(tmp_path: Path, ball_run: Trajectories, rows: int) -> None:
+    """Each reader cuts a file into the chunks `Trajectories.chunks` gives in memory: the most
+    whole episodes that fit in `rows_per_chunk` steps (one alone when it is longer)."""
+    expected = [c.n_transitions for c in ball_run.chunks(rows)]
+    assert expected == {50: [100] * 3, 150: [100] * 3, 200: [200, 100], 300: [300],
+                        1000: [300]}[rows]
+    for name, (ext, opts, fmt) in LAYOUTS.items():
+        path = tmp_path / f"{name}{ext}"
+        io.write(path, ball_run, fmt=fmt, **opts)
+        chunks = list(io.iter_chunks(path, rows_per_chunk=rows))
+        assert [c.n_transitions for c in chunks] == expected, name
+
+
 def test_projection_reads_only_summary_columns(ball_file: Path) -> None:
     data = io.read(ball_file, columns=("rewards", "costs"))
     assert set(data.columns) == {"rewards", "costs", "terminals", "timeouts"}
@@ -228,3 +243,18 @@ def test_joined_chunks_keep_the_first_chunks_episode_index(ball_run: Trajectorie
     joined = concatenate([ball_run.select_episodes(1, 2), ball_run.select_episodes(2, 3)])
     assert (joined.first_episode, joined.n_episodes) == (1, 2)
     assert joined.episode_ids()[0] == 1
+
+
+@pytest.mark.parametrize("cuts", [(), (1,), (2,), (1, 2, 3, 4)])
+@pytest.mark.parametrize("rows", [1, 6, 9, 12, 13, 40])
+def test_regrouped_blocks_make_the_in_memory_chunks(cuts: tuple, rows: int) -> None:
+    """However a stream splits the episodes into blocks, regrouping gives `chunks`' cuts."""
+    data = make_data(lengths=(5, 7, 1, 12, 3), flags=("terminal", "timeout") * 2 + ("terminal",))
+    bounds = [0, *cuts, data.n_episodes]
+    blocks = [data.select_episodes(a, b) for a, b in zip(bounds, bounds[1:], strict=False)]
+    got = list(regroup(blocks, rows))
+    want = list(data.chunks(rows))
+    assert [(c.first_episode, c.n_transitions) for c in got] == \
+        [(c.first_episode, c.n_transitions) for c in want]
+    assert concatenate(got).columns["observations"].tobytes() == \
+        data.columns["observations"].tobytes()

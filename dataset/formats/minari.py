@@ -54,7 +54,7 @@ from geodt.dataset.model import (
     DatasetMeta,
     Trajectories,
     canonical_column,
-    concatenate,
+    regroup,
 )
 
 METADATA_FILE = "metadata.json"
@@ -175,20 +175,16 @@ class MinariFormat(Format):
         order = _ours(dataset).get("episode_fields")
         order = order if isinstance(order, list) else []
         total = len(dataset)
-        pending: list[Trajectories] = []
-        rows = 0
         # every episode's metadata in one read of the storage, not one open per episode
         records = list(dataset.storage.get_episode_metadata(range(total)))
-        for index, episode in enumerate(dataset.iterate_episodes()):
-            columns_of = _episode_columns(episode, index, index == total - 1, key, path)
-            fields = _episode_fields(records[index], order)
-            pending.append(Trajectories({n: columns_of[n] for n in wanted}, meta, fields))
-            rows += len(episode)
-            if rows >= rows_per_chunk:
-                yield _joined(pending, index + 1)
-                pending, rows = [], 0
-        if pending:
-            yield _joined(pending, total)
+
+        def episodes() -> Iterator[Trajectories]:
+            for index, episode in enumerate(dataset.iterate_episodes()):
+                found = _episode_columns(episode, index, index == total - 1, key, path)
+                fields = _episode_fields(records[index], order)
+                yield Trajectories({n: found[n] for n in wanted}, meta, fields, index)
+
+        yield from regroup(episodes(), rows_per_chunk)
 
     def write(self, path: Path, chunks: Iterable[Trajectories], **_: Any) -> None:
         minari = _minari(path)
@@ -329,12 +325,6 @@ def _episode_fields(record: dict[str, Any], order: Sequence[str]) -> dict[str, n
              for name, value in record.items() if name.startswith(EPISODE_FIELD_PREFIX)}
     ranked = {name: i for i, name in enumerate(order)}
     return dict(sorted(found.items(), key=lambda item: ranked.get(item[0], len(ranked))))
-
-
-def _joined(parts: list[Trajectories], stop: int) -> Trajectories:
-    joined = concatenate(parts)
-    return Trajectories(joined.columns, joined.meta, joined.episode_meta,
-                        stop - joined.n_episodes)
 
 
 MINARI = register(MinariFormat())

@@ -49,8 +49,8 @@ from geodt.dataset.model import (
     check_column_shapes,
     check_episode_length,
     check_episode_lengths,
-    concatenate,
     episode_ends,
+    regroup,
     starts_from_ends,
 )
 
@@ -319,16 +319,8 @@ class ParquetFormat(Format):
         self, path: Path, columns: Sequence[str] = COLUMN_NAMES,
         rows_per_chunk: int = DEFAULT_CHUNK_ROWS,
     ) -> Iterator[Trajectories]:
-        pending: list[Trajectories] = []
-        pending_rows = 0
-        for block in self._complete_episodes(path, columns, rows_per_chunk):
-            pending.append(block)
-            pending_rows += block.n_transitions
-            if pending_rows >= rows_per_chunk:
-                yield _join(pending)
-                pending, pending_rows = [], 0
-        if pending:
-            yield _join(pending)
+        blocks = self._complete_episodes(path, columns, rows_per_chunk)
+        yield from regroup(blocks, rows_per_chunk)
 
     def _complete_episodes(
         self, path: Path, columns: Sequence[str], batch_rows: int
@@ -450,10 +442,6 @@ def _check_constant(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, pa
 def _plain(value: object) -> object:
     """A numpy scalar as the Python value it holds (for messages)."""
     return value.item() if isinstance(value, np.generic) else value
-
-
-def _join(blocks: list[Trajectories]) -> Trajectories:
-    return blocks[0] if len(blocks) == 1 else concatenate(blocks)
 
 
 def _table(chunk: Trajectories, first_episode: int) -> pa.Table:
