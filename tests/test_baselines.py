@@ -518,10 +518,91 @@ def test_td3bc_targets_take_the_reward_twins_minimum_and_the_cost_twins_maximum(
     model.critic_target = Constant([1.0, 3.0], twins=True)
     model.cost_critic_target = Constant([2.0, 4.0], twins=True)
     b = batch(8)
+    b = b.replace(next_valid=torch.tensor([[True], [False]] * 4))  # every other s' past the end
     t = Transitions.of(b, 1.0, 0.5)
+    assert t.not_done.tolist() == [1.0, 0.0] * 4
     y, y_cost = model.targets_of(b, t)
     assert torch.allclose(y, t.rewards + 0.5 * t.not_done * 1.0)
     assert torch.allclose(y_cost, t.costs + 0.5 * t.not_done * 4.0)
+
+
+def test_td3bc_actor_loss_by_hand() -> None:
+    """loss = -alpha J / mean|J| (the scale detached) + mean (pi(s) - a)^2, with J = min(Q1, Q2)
+    - lambda (max(Qc1, Qc2) - q_limit) at pi(s), the critics frozen; here at O3SRL's largest arm,
+    and each part's own learning rate."""
+    model = small("o3srl", actor_lr=1e-5, critic_lr=2e-4)
+    model.bandit.arm.fill_(model.config.arms - 1)
+    lam = float(model.multiplier())
+    assert lam == model.config.lambda_max > 0
+    b = batch(16)
+    t = Transitions.of(b, model.config.cost_limit, model.config.gamma)
+    terms = model.eval().loss(b)[1]
+    actions = torch.tanh(model.actor(t.states))
+    q = model.critic(t.states, actions).min(0).values
+    qc = model.cost_critic(t.states, actions).max(0).values
+    objective = q - lam * (qc - t.q_limit)
+    expected = (-model.config.bc_alpha * objective.mean() / objective.abs().mean().detach()
+                + (actions - t.actions).pow(2).mean())
+    assert float(terms["loss/actor"]) == pytest.approx(float(expected.detach()), rel=1e-5)
+    assert float(terms["loss/imitation"]) == pytest.approx(
+        float((actions - t.actions).pow(2).mean().detach()), rel=1e-5)
+    model.zero_grad()
+    expected.backward()
+    by_hand = [p.grad.clone() for p in model.actor.parameters()]
+    model.zero_grad()
+    # the actor's gradient from the whole loss is the actor term's (the critics' TD errors do
+    # not reach it)
+    model.loss(b)[0].backward()
+    for mine, theirs in zip(by_hand, model.actor.parameters(), strict=True):
+        torch.testing.assert_close(theirs.grad, mine)
+    assert model.part_learning_rates() == {"actor": 1e-5, "critic": 2e-4, "cost_critic": 2e-4}
+
+
+def test_td3bc_target_policy_reads_the_next_state() -> None:
+    model = small("o3srl")
+    seen: list[Tensor] = []
+    model.actor_target.register_forward_hook(lambda _, inputs, __: seen.append(inputs[0]))
+    b = batch(8)
+    t = Transitions.of(b, 1.0, 0.99)
+    model.targets_of(b, t)
+    torch.testing.assert_close(seen[0], t.next_states)
+    assert not torch.equal(t.states, t.next_states)
+
+
+class _Recorder(nn.Module):
+    """A twin critic of value 0 that records the actions it is given."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.actions: list[Tensor] = []
+
+    def forward(self, states: Tensor, actions: Tensor) -> Tensor:
+        self.actions.append(actions)
+        return torch.zeros(2, states.shape[0])
+
+
+@pytest.mark.parametrize("following, standard_noise, expected", [
+    (0.3, 1.0, 0.5),  # tanh(target actor) + 0.2 x 1
+    (0.3, 10.0, 0.8),  # the noise clipped at 0.5
+    (0.8, 10.0, 1.0),  # the sum clipped at the action bound
+    (-0.8, -10.0, -1.0),
+])
+def test_td3bc_target_actions_are_the_smoothed_target_policy(
+        monkeypatch: pytest.MonkeyPatch, following: float, standard_noise: float,
+        expected: float) -> None:
+    """a' = clip(tanh(actor_target(s')) + clip(0.2 N(0, 1), -0.5, 0.5), -1, 1); the live actor
+    is not the one read."""
+    model = small("o3srl")
+    for actor, value in ((model.actor_target, math.atanh(following)), (model.actor, 0.0)):
+        with torch.no_grad():
+            actor[-1].weight.zero_()
+            actor[-1].bias.fill_(value)
+    model.critic_target, model.cost_critic_target = _Recorder(), _Recorder()
+    monkeypatch.setattr(torch, "randn_like", lambda x: torch.full_like(x, standard_noise))
+    b = batch(8)
+    model.targets_of(b, Transitions.of(b, 1.0, 0.99))
+    for critic in (model.critic_target, model.cost_critic_target):
+        torch.testing.assert_close(critic.actions[0], torch.full((8, 2), expected))
 
 
 def test_lspc_latent_policy_weighs_reward_advantage() -> None:

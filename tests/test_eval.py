@@ -475,6 +475,49 @@ def test_probe_fit_is_the_distance_to_the_logged_action(runs: dict[str, Path]) -
     assert probe(run, n=64, seed=3) == probe(run, n=64, seed=3)
 
 
+def test_probe_changes_by_hand(runs: dict[str, Path]) -> None:
+    """With a policy linear in what it reads, each change is known: the cost-to-go from 0 to
+    the task's largest episode cost (kappa when larger) in model units, the return-to-go from 0
+    to r_max in model units, both as the mean |change| over windows and action dims; the prompt
+    changes compare another draw of the task's own prompts, and the other task's prompts."""
+    from dataclasses import replace
+
+    from geodt.evaluate.probe import probe
+    from geodt.evaluate.runner import max_episode_cost
+    run = load_run(runs["pdt"])
+    assert run.prompt > 0 and len(run.data.tasks) == 2
+
+    def linear(b: dict[str, np.ndarray]) -> np.ndarray:
+        wide = {k: np.asarray(v, np.float64) for k, v in b.items()}
+        return np.stack([0.01 * wide["costs_to_go"][:, -1] + 0.5,
+                         0.001 * wide["returns_to_go"][:, -1]
+                         + (wide["prompt_states"][:, :, 0] * wide["prompt_mask"]).sum(1)], -1)
+
+    probes = probe(replace(run, policy=linear), n=16, seed=4)
+    for task, found in zip(run.data.tasks, probes, strict=True):
+        costs = io.read(task.entry.resolved_path(run.data.manifest.path)).episode_sums("costs")
+        assert max_episode_cost(task) == pytest.approx(costs.max())
+        high_cost = max(costs.max(), task.entry.kappa) / run.data.cost_unit(task)
+        assert found.cost_to_go == pytest.approx(0.01 * high_cost / 2, rel=1e-5)
+        high_return = task.entry.reward_range[1] * run.data.reward_scale
+        assert run.data.reward_scale != 1.0 and high_return > 0
+        assert found.return_to_go == pytest.approx(0.001 * high_return / 2, rel=1e-5)
+        assert found.prompt_same > 0 and found.prompt_other > 0
+    # the other task's prompts, not the task's own: recomputed from the same draws
+    rng = np.random.default_rng(4)
+    draw = [run.data.task_batch(t, 16, run.context, run.prompt, rng, "eval")
+            for t in run.data.tasks]
+    again = [run.data.task_batch(t, 16, run.context, run.prompt, rng, "eval")
+             for t in run.data.tasks]
+    for i, found in enumerate(probes):
+        mine = linear(draw[i])
+        def change(prompts: dict[str, np.ndarray], i: int = i, mine: np.ndarray = mine) -> float:
+            swapped = {**draw[i], **{k: v for k, v in prompts.items() if k.startswith("prompt_")}}
+            return float(np.abs(linear(swapped) - mine).mean())
+        assert found.prompt_other == pytest.approx(change(draw[1 - i]), rel=1e-5)
+        assert found.prompt_same == pytest.approx(change(again[i]), rel=1e-5)
+
+
 def test_probe_cli_writes_json_and_refuses_a_bad_split(runs: dict[str, Path],
                                                        tmp_path: Path) -> None:
     out = CliRunner().invoke(app, ["probe", str(runs["pdt"]), "--windows", "32",

@@ -449,3 +449,53 @@ def test_a_symlink_swapped_in_after_planning_is_refused_when_cleared(
     assert sorted(p.name for p in (outside / "geodt" / "seed=0").iterdir()) == \
         ["important.yaml"]
     assert fake_commands == []
+
+
+def test_a_command_killed_by_a_signal_fails_its_piece(study: Path, fake_commands: list[str],
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """A negative exit status (the command died of a signal, as `subprocess` reports it) is a
+    failure: no done marker, and the attempt records the status."""
+    def killed(piece, args, ctx, lock) -> tuple[int, str]:
+        fake_run(piece, args, ctx, lock)
+        return -9, "killed by SIGKILL"
+
+    monkeypatch.setitem(KINDS, "train", dataclasses.replace(KINDS["train"], run=killed))
+    piece = plan_of(study).piece(f"train {RUN}")
+    piece.records.folder.mkdir(parents=True, exist_ok=True)
+    result = execute(piece, RunContext(cwd=os.getcwd()))
+    assert not result.ok and result.exit == -9
+    assert not piece.records.done.exists()
+    assert read_json(piece.records.attempt)["exit"] == -9
+
+
+def test_a_forced_redo_clears_a_stale_piece_but_keeps_its_lock_and_log(
+        study: Path, fake_commands: list[str]) -> None:
+    made(study, fake_commands)
+    piece = plan_of(study).piece(f"train {RUN}")
+    folder = piece.records.folder
+    (folder / "best.pt").write_bytes(b"x" * (folder / "best.pt").stat().st_size)
+    (folder / "left-over.txt").write_text("from the attempt before\n")
+    piece.records.log.write_text("the first attempt's output\n")
+    assert plan_of(study).piece(f"train {RUN}").state == STALE
+    forced = run("run", study, "--force")
+    assert forced.exit_code == 0, forced.output
+    assert not (folder / "left-over.txt").exists()
+    assert piece.records.lock.exists()
+    assert piece.records.log.read_text().startswith("the first attempt's output\n")
+    assert (folder / "best.pt").read_bytes() == f"best.pt of {piece.key}".encode()
+
+
+@pytest.mark.parametrize("damage", ["{not json", "[1, 2]", "[" * 100_000])
+def test_a_damaged_done_marker_counts_as_none(study: Path, fake_commands: list[str],
+                                              damage: str) -> None:
+    """Records are written atomically, so an unreadable one was damaged by someone else: the
+    piece is not done, the report after it is stale, and a forced run makes both again."""
+    made(study, fake_commands)
+    piece = plan_of(study).piece(f"eval {RUN}")
+    piece.records.done.write_text(damage)
+    assert read_json(piece.records.done) is None
+    assert states(study)[f"eval {RUN}"][0] == "missing"
+    assert states(study)["report report"][0] == STALE
+    again = run("run", study, "--force")
+    assert again.exit_code == 0, again.output
+    assert fake_commands[0] == f"eval {RUN}"

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import inspect
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -12,7 +14,7 @@ from geodt.dataset.errors import ManifestError
 from geodt.evaluate.runner import evaluate, load_run
 from geodt.evaluate.selection import rollout_values
 from geodt.train.config import resolve
-from geodt.train.selection import SELECT_SEED_OFFSET, Score, rollout_key
+from geodt.train.selection import SELECT_SEED_OFFSET, Score, check_selection, rollout_key
 from geodt.train.trainer import train_with_overrides
 from tests.conftest import cli_error, make_manifest, tiny_sections
 
@@ -94,3 +96,23 @@ def test_bad_selection_settings_are_one_error(tmp_path: Path, car_files) -> None
     manifest = make_manifest(tmp_path, car_files, **tiny_sections(steps=10))
     cli_error(["train", "--manifest", manifest, "--out", tmp_path / "run", "--set",
                "train.select=best"], "car.yaml", "train.select")
+
+
+@pytest.mark.parametrize("reward_range", [(5.0, 5.0), (6.0, 5.0)])
+def test_rollout_selection_refuses_a_reward_range_without_width(
+        tmp_path: Path, reward_range: tuple[float, float]) -> None:
+    """Eq. 20 divides by r_max - r_min: an empty or reversed range is refused by name."""
+    entry = SimpleNamespace(id="car-run", reward_range=reward_range)
+    data = SimpleNamespace(tasks=[SimpleNamespace(entry=entry)],
+                           manifest=SimpleNamespace(path=tmp_path / "car.yaml"))
+    with pytest.raises(ManifestError, match="car-run.reward_range.*needs r_max > r_min"):
+        check_selection("rollout", data, rollout_values)
+    check_selection("loss", data, None)  # the loss needs no reward range
+
+
+def test_selection_episodes_are_apart_from_geodt_evals() -> None:
+    """The selection's episodes never reuse `geodt eval`'s seeds (0, 1, 2 by default), so a
+    checkpoint is not chosen on the episodes it is then scored on."""
+    eval_seeds = inspect.signature(evaluate).parameters["seeds"].default
+    assert tuple(eval_seeds) == (0, 1, 2)
+    assert all(SELECT_SEED_OFFSET + seed not in eval_seeds for seed in range(1000))

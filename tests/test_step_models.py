@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from torch import Tensor
 
 from geodt.collect.random_policy import record_random_episodes
 from geodt.dataset import io
@@ -250,6 +251,128 @@ def test_cpq_actor_gains_nothing_from_actions_beyond_the_limit() -> None:
     assert float(terms["loss/actor"]) == pytest.approx(-3.0 * 0.5)
 
 
+class _StateActionCritic(torch.nn.Module):
+    """Twin values 10 s_0 + a_0 and 10 s_0 + a_0 + 2 of every (state, action) row, recording
+    the rows it was given."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[tuple[Tensor, Tensor]] = []
+
+    def forward(self, states: Tensor, actions: Tensor) -> Tensor:
+        self.seen.append((states, actions))
+        value = 10 * states[:, 0] + actions[:, 0]
+        return torch.stack([value, value + 2.0])
+
+
+def _set_output(net: torch.nn.Sequential, value: float) -> None:
+    """Make an MLP output `value` on every dim, whatever its input."""
+    with torch.no_grad():
+        net[-1].weight.zero_()
+        net[-1].bias.fill_(value)
+
+
+def test_bcql_targets_take_the_best_target_action_drawn_at_each_next_state(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """y = r + gamma max over the `samples` actions drawn at s' (VAE draw, then the *target*
+    perturbation) of the mixed twins 0.75 min + 0.25 max; y_c the same with the cost critics."""
+    model = small("bcql")
+    k = model.config.samples
+    critic, cost_critic = _StateActionCritic(), _StateActionCritic()
+    monkeypatch.setattr(model, "critic_target", critic)
+    monkeypatch.setattr(model, "cost_critic_target", cost_critic)
+    _set_output(model.actor.net, 5.0)  # the live actor: pushes by +phi tanh(5)
+    _set_output(model.actor_target.net, -5.0)  # the target: by -phi tanh(5)
+    draws = iter(torch.linspace(-0.9, 0.9, 32 * k))
+    monkeypatch.setattr(model.vae, "decode", lambda states, z=None: torch.stack(
+        [torch.full((2,), float(next(draws))) for _ in range(len(states))]))
+    b = _with_steps(batch(), [0.5, 0.25, 0.0], [1.0, 0.0, 2.0], [True, True, True])
+    t = Transitions.of(b, 1.0, 0.99)
+    y, y_cost = model.targets_of(t)
+    states, actions = critic.seen[0]
+    shift = -model.config.phi * math.tanh(5.0)
+    drawn = torch.linspace(-0.9, 0.9, 32 * k)[:len(states)]
+    torch.testing.assert_close(actions[:, 0], (drawn + shift).clamp(-1, 1))
+    for row in range(3):
+        mine = (states == t.next_states[row]).all(1)
+        assert int(mine.sum()) == k
+        best = float((10 * states[mine, 0] + actions[mine, 0]).max()) + 0.5  # the twins' mix
+        assert float(y[row]) == pytest.approx(t.rewards[row].item() + 0.99 * best, rel=1e-5)
+        assert float(y_cost[row]) == pytest.approx(t.costs[row].item() + 0.99 * best, rel=1e-5)
+
+
+def test_bcql_perturbation_by_hand() -> None:
+    """xi(s, a) = clip(a + phi tanh(f([s, a])), -1, 1)."""
+    model = small("bcql", phi=0.2)
+    _set_output(model.actor.net, 1.0)
+    states = torch.zeros(3, 8)
+    actions = torch.tensor([[0.0, -0.5], [0.9, 0.95], [-1.0, 1.0]])
+    shift = 0.2 * math.tanh(1.0)
+    expected = (actions + shift).clamp(-1.0, 1.0)
+    torch.testing.assert_close(model.actor(states, actions), expected)
+    assert float(expected[1, 1]) == 1.0  # the clip binds there
+
+
+def test_bcql_actor_pays_for_the_worse_twin_and_leaves_the_vae_alone() -> None:
+    """The actor minimises -min(Q1, Q2) + lambda (min(Qc1, Qc2) - q_limit), and the VAE's
+    gradient is its own loss's alone: the actor reads the decoded action detached."""
+    model = small("bcql")
+    _constant(model.critic, [1.0, 3.0])
+    terms = eval_terms(model)  # eval: lambda stays at 0
+    assert terms["policy/q_pi"] == pytest.approx(1.0)
+    assert terms["loss/actor"] == pytest.approx(-1.0)
+    model = small("bcql").train()  # critics that read the action
+    torch.manual_seed(5)
+    model.loss(batch())[0].backward()
+    together = [p.grad.clone() for p in model.vae.parameters()]
+    model.zero_grad()
+    torch.manual_seed(5)
+    t = Transitions.of(batch(), model.config.cost_limit, model.config.gamma)
+    model.vae.loss(t.states, t.actions).backward()
+    for mixed, alone in zip(together, model.vae.parameters(), strict=True):
+        torch.testing.assert_close(mixed, alone.grad)
+
+
+def test_cpq_ood_cost_by_hand() -> None:
+    """qc_ood of state b: the mean over its `samples` actor draws a_j of 1[KL(s_b, a_j) at or
+    above the 0.75 quantile of all the batch's draws] x min(Qc1, Qc2)(s_b, a_j), from the
+    target cost critic (OSRL's loss); computed here draw by draw."""
+    model = small("cpq")
+    k, t = model.config.samples, Transitions.of(batch(8), 1.0, 0.99)
+    torch.manual_seed(11)
+    got = model.ood_cost(t)
+    torch.manual_seed(11)
+    with torch.no_grad():
+        draws = model.actor.sample(t.states, k)  # (k, B, A)
+        kl = torch.stack([model.vae.kl(*model.vae.encode(t.states, draws[j])) for j in range(k)])
+        unlikely = kl >= torch.quantile(kl.flatten(), 0.75)
+        values = torch.stack([model.cost_critic_target(t.states, draws[j]).min(0).values
+                              for j in range(k)])
+    expected = (unlikely * values).mean(0)
+    assert 0 < int(unlikely.sum()) < unlikely.numel()
+    assert len({float(v) for v in expected}) > 1  # the states differ
+    torch.testing.assert_close(got, expected)
+
+
+def test_cpq_alpha_stops_at_its_bound() -> None:
+    model = small("cpq", alpha_lr=10.0, alpha_max=0.3).train()
+    _constant(model.cost_critic_target, [-40.0, -50.0])  # unlikely actions look cheap
+    values = [float(model.loss(batch())[1]["cost/alpha"]) for _ in range(3)]
+    assert values == [pytest.approx(0.3)] * 3
+
+
+def test_cpq_acts_with_the_squashed_mean_and_bounds_its_log_std() -> None:
+    model = small("cpq").eval()
+    with torch.no_grad():
+        last = model.actor.net[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.5, 3.0, -30.0, 5.0]))  # means, then log-stds
+    out = model(batch(), last_only=True).action_mean
+    torch.testing.assert_close(out[:, -1], torch.tanh(torch.tensor([0.5, 3.0])).expand(32, 2))
+    scale = model.actor.distribution(torch.zeros(1, 8)).scale
+    torch.testing.assert_close(scale, torch.tensor([[math.exp(-20.0), math.exp(2.0)]]))
+
+
 def eval_terms(model: torch.nn.Module) -> dict[str, float]:
     """The terms of one loss in eval mode (the multipliers stay as they are)."""
     model.eval()
@@ -329,6 +452,17 @@ def step_sections(model: str, steps: int, **train_settings) -> dict:
 
 def _column(folder: Path, name: str) -> list[float]:
     return [float(row[name]) for row in csv_rows(folder / "train.csv")]
+
+
+def test_bc_acts_with_tanh_of_its_network_and_fits_the_last_action() -> None:
+    model = small("bc_all").eval()
+    _set_output(model.actor, 0.5)
+    b = batch(4)
+    out = model(b, last_only=True).action_mean[:, -1]
+    torch.testing.assert_close(out, torch.full((4, 2), math.tanh(0.5)))
+    mse = model.loss(b)[0]
+    assert float(mse.detach()) == pytest.approx(
+        float((math.tanh(0.5) - b.actions[:, -1]).pow(2).mean()))
 
 
 def test_bc_fits_the_data_actions(tmp_path: Path, car_files) -> None:
