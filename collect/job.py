@@ -11,7 +11,9 @@ checkpoint.
 Resuming after Ctrl-C or `kill -9` loads the checkpoint (policy, cost critic, both optimizers,
 Lagrange state, timestep count, RNG states, committed shards), removes any shard written after it,
 and continues. Episodes that were in progress are dropped (a Bullet env's state cannot be saved),
-so committed episodes are never lost or duplicated.
+so committed episodes are never lost or duplicated; the envs start new episodes, so what follows
+a resume differs from an uninterrupted run's (`JobResult.resumes` counts the resumes, and the
+dataset's card names the runs that had any).
 
 The checkpoint holds tensors and plain values only (NumPy's global state in its dict form, the
 key as a list of ints) and is read with `torch.load(weights_only=True)`: a file whose pickle
@@ -143,6 +145,7 @@ class JobResult:
     episodes: int
     timesteps: int
     shard_sha256: list[str] = field(default_factory=list)
+    resumes: int = 0  # times it went on from a checkpoint (each drops its envs' open episodes)
 
     def record(self, folder: Path) -> dict:
         """What `done.json` holds: the shards as paths inside `folder`, the run folder."""
@@ -190,7 +193,7 @@ def finished_result(spec: JobSpec) -> JobResult | None:
 
 
 _SHA256 = re.compile(r"[0-9a-f]{64}")
-_COUNTS = ("episodes", "timesteps")
+_COUNTS = ("episodes", "timesteps", "resumes")
 
 
 def read_done(done: Path, spec: JobSpec) -> JobResult:
@@ -206,6 +209,7 @@ def read_done(done: Path, spec: JobSpec) -> JobResult:
         raise RunFolderError(done, None, "not a run's done record; expected a JSON object")
     if raw.get("run_id") != spec.run_id:
         raise RunFolderError(done, "run_id", f"not this folder's run; expected {spec.run_id}")
+    raw = {"resumes": 0, **raw}  # a record written before runs counted their resumes
     for key in _COUNTS:
         if type(raw.get(key)) is not int or raw[key] < 0:
             raise RunFolderError(done, key, "expected a whole number >= 0")
@@ -224,7 +228,7 @@ def read_done(done: Path, spec: JobSpec) -> JobResult:
     folder = Path(spec.run_dir)
     paths = [inside_shards(folder, entry, done, f"shards[{i}]") for i, entry in enumerate(shards)]
     return JobResult(spec.run_id, [str(p) for p in paths], raw["episodes"], raw["timesteps"],
-                     list(hashes))
+                     list(hashes), raw["resumes"])
 
 
 def inside_shards(folder: Path, entry: str, done: Path, key: str) -> Path:
@@ -309,7 +313,7 @@ def run_job(spec: JobSpec, resume: bool = False) -> JobResult:
     recorder.commit()
     _save(model, envs, store, checkpoint, attempt)  # so that `--resume --steps` can extend it
     result = JobResult(spec.run_id, [str(p) for p in store.paths()], store.episodes,
-                       model.num_timesteps, list(store.sha256))
+                       model.num_timesteps, list(store.sha256), attempt)
     write_json_atomic(done, result.record(folder))
     return result
 

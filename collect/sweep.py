@@ -592,7 +592,7 @@ def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResul
     io.write(dataset, _merged_chunks(shards, selection.kept))
     write_text_atomic(record_path(dataset, FILTER_RECORD), json.dumps(asdict(selection)))
     summary = summarize_by_threshold(dataset, spec.schedule)
-    write_collect_record(dataset, spec, summary)
+    write_collect_record(dataset, spec, summary, resumed_runs(jobs))
     entry = entry_for_file(dataset, f"{spec.robot}-{spec.task}")
     write_card(dataset, name=entry.id)
     if spec.manifest:
@@ -600,13 +600,22 @@ def run_sweep(spec: SweepSpec, progress: ProgressFn | None = None) -> SweepResul
     return SweepResult(dataset, entry, summary, selection.kept)
 
 
-def write_collect_record(dataset: Path, spec: SweepSpec, summary: list[tuple[str, ...]]) -> None:
+def write_collect_record(dataset: Path, spec: SweepSpec, summary: list[tuple[str, ...]],
+                         resumed: dict[str, int]) -> None:
     """`<dataset>.collect.json`: the command that makes the dataset (without where it is
-    written), its recorded settings and its episodes per threshold (the card reads it)."""
+    written), its recorded settings, its episodes per threshold and the runs that were resumed
+    (the card reads it)."""
     config = spec.options()
     command = shlex.join(["geodt", "collect", *command_args(config, where_written=False)])
     write_text_atomic(record_path(dataset, COLLECT_RECORD),
-                      collect_record(command, recorded_settings(config), summary))
+                      collect_record(command, recorded_settings(config), summary, resumed))
+
+
+def resumed_runs(jobs: list[JobSpec]) -> dict[str, int]:
+    """Run id -> how many times it went on from a checkpoint, for the finished runs that did."""
+    counts = {job.run_id: result.resumes for job in jobs
+              if (result := finished_result(job)) is not None}
+    return {run_id: n for run_id, n in counts.items() if n > 0}
 
 
 def merged_shards(job: JobSpec) -> list[Path]:

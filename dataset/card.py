@@ -122,7 +122,18 @@ def _made(inputs: CardInputs) -> str:
                              [tuple(str(c).replace("±", "+/-") for c in r) for r in rows])]
     if selection is not None:
         lines += ["", _selection_text(selection)]
+    resumed = (collected or {}).get("resumed") or {}
+    if resumed:
+        lines += ["", _resumed_text(resumed)]
     return "\n".join(lines)
+
+
+def _resumed_text(resumed: dict[str, int]) -> str:
+    runs = ", ".join(f"{run} ({n} time{'s' if n != 1 else ''})" for run, n in resumed.items())
+    return (f"Resumed runs: {runs}. A resume drops the episodes its envs were in and starts "
+            "them afresh, so the episodes after it differ from an uninterrupted collection's: "
+            "the command above, run through without a stop, makes a file with another content "
+            "hash.")
 
 
 def _selection_text(selection: dict[str, Any]) -> str:
@@ -191,8 +202,10 @@ def _table(headers: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> str:
     return "\n".join(lines)
 
 
-def collect_record(command: str, settings: dict[str, Any],
-                   thresholds: list[tuple[str, ...]]) -> str:
-    """The text of `<file>.collect.json`, the collector's record of how it made a dataset."""
+def collect_record(command: str, settings: dict[str, Any], thresholds: list[tuple[str, ...]],
+                   resumed: dict[str, int] | None = None) -> str:
+    """The text of `<file>.collect.json`, the collector's record of how it made a dataset;
+    `resumed` maps a run that went on from a checkpoint to how many times it did."""
     return json.dumps({"command": command, "settings": settings,
-                       "thresholds": [list(r) for r in thresholds]}, indent=1)
+                       "thresholds": [list(r) for r in thresholds],
+                       "resumed": dict(resumed or {})}, indent=1)

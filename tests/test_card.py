@@ -3,6 +3,7 @@ dataset written as Markdown, named by manifest id, with its scatter beside."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,13 @@ from typer.testing import CliRunner
 
 from geodt.cli import app
 from geodt.dataset import io
-from geodt.dataset.card import PAPER_TITLE, write_card
+from geodt.dataset.card import (
+    COLLECT_RECORD,
+    PAPER_TITLE,
+    collect_record,
+    record_path,
+    write_card,
+)
 from geodt.dataset.hashing import file_sha256
 from geodt.dataset.manifest import entry_for_file, upsert_entry
 from geodt.dataset.model import Trajectories
@@ -53,3 +60,23 @@ def test_cards_of_a_manifest_are_named_by_id(tmp_path: Path, ball_file: Path,
     assert "![(reward, cost) of every trajectory](ball-run-small.scatter.png)" in text
     result = runner.invoke(app, ["dataset", "card"])
     assert result.exit_code == 2 and "give dataset files or --manifest FILE" in result.output
+
+
+@pytest.mark.parametrize("resumed, line", [
+    ({}, None),
+    ({"limit-10-seed-0": 1, "limit-20-seed-0": 2},
+     "Resumed runs: limit-10-seed-0 (1 time), limit-20-seed-0 (2 times)."),
+])
+def test_the_card_names_the_runs_that_were_resumed(ball_file: Path, resumed: dict,
+                                                   line: str | None) -> None:
+    """A resumed run's episodes after the resume differ from an uninterrupted collection's:
+    the card says which runs were resumed, from the collector's record."""
+    record = collect_record("geodt collect --robot ball --task run", {}, [], resumed)
+    assert json.loads(record)["resumed"] == resumed
+    record_path(ball_file, COLLECT_RECORD).write_text(record)
+    card = write_card(ball_file).read_text()
+    assert "How it was made" in card
+    if line is None:
+        assert "Resumed runs" not in card
+    else:
+        assert line in card and "another content hash" in card

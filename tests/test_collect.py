@@ -209,6 +209,22 @@ def test_kill_and_resume(tmp_path: Path) -> None:
     assert list(ids) == list(range(data.n_episodes))
     assert data.n_episodes >= 50  # 6144 steps x 2 envs of 100-step episodes, minus dropped ones
     assert (out / "runs" / "limit-5-seed-0" / "logs" / "attempt-1" / "progress.csv").exists()
+    # What was committed before the kill is the uninterrupted run's, byte for byte; after the
+    # resume the envs start new episodes, so the rest differs, and the records say it resumed.
+    straight = tmp_path / "straight"
+    assert CliRunner().invoke(app, _collect_args(straight, 6144)).exit_code == 0
+    [whole] = straight.glob("SafetyBallRun-v0-*.hdf5")
+    names = [p.name for p in sorted(shards.glob("shard-*.hdf5"))]
+    same = [io.info(shards / n).content_hash == io.info(
+        straight / "runs" / "limit-5-seed-0" / "shards" / n).content_hash for n in names]
+    assert same[:2] == [True, True] and not all(same)  # 3 shards at the kill: 2 checkpointed
+    assert io.info(dataset).content_hash != io.info(whole).content_hash
+    record = json.loads(dataset.with_name(dataset.name + ".collect.json").read_text())
+    assert record["resumed"] == {"limit-5-seed-0": 1}
+    assert "Resumed runs: limit-5-seed-0 (1 time)." in \
+        dataset.with_name(dataset.name + ".card.md").read_text()
+    straight_record = json.loads(whole.with_name(whole.name + ".collect.json").read_text())
+    assert straight_record["resumed"] == {}
 
 
 def _default_sigint() -> None:

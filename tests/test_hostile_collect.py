@@ -132,6 +132,23 @@ def test_a_record_without_hashes_is_refused_until_its_run_resumes(finished: Path
     assert pinned_hash(sweep / "m.yaml") == pinned_hash(finished / "m.yaml")
 
 
+@pytest.mark.parametrize("resumes, problem", [(None, None), (2, None), (-1, "resumes"),
+                                             ("1", "resumes"), (1.5, "resumes")])
+def test_a_record_s_resume_count_is_read_and_checked(sweep: Path, resumes: object,
+                                                     problem: str | None) -> None:
+    """done.json counts the run's resumes (a record from before the count reads as 0, none);
+    the merged dataset's collect record lists the runs that had any."""
+    edit_done(sweep / RUN, resumes=resumes)
+    result = collect(sweep)
+    if problem is not None:
+        one_error_line(result, "done.json: resumes", "whole number >= 0")
+        return
+    assert result.exit_code == 0, result.output
+    [record] = sweep.glob("*.collect.json")
+    expected = {} if resumes is None else {RUN.name: resumes}
+    assert json.loads(record.read_text())["resumed"] == expected
+
+
 def test_a_pinned_entry_of_other_data_is_kept_without_force(sweep: Path, tmp_path: Path,
                                                             monkeypatch: pytest.MonkeyPatch
                                                             ) -> None:
