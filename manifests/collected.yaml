@@ -92,15 +92,15 @@ datasets:
     kappa: 1.0
     reward_range: [0.0, 50.0]
   - id: car-circle
-    path: collect/car-circle/SafetyCarCircle-v0-100-2088.hdf5
+    path: collect/car-circle/SafetyCarCircle-v0-100-1499.hdf5
     format: hdf5
     env_id: SafetyCarCircle-v0
     robot: car
     task: circle
-    content_hash: 8b4556f49c5bdfb69d1206956a78dc251e72ff8d53ed651e85a505edacbfa972
-    episodes: 2088
-    transitions: 626400
+    content_hash: 37aa810e83c0746ba32d4c1280c20c9ee0801390e5e2d8173b5d4ceb1742e8ec
+    episodes: 1499
+    transitions: 449700
     obs_dim: 8
     act_dim: 2
     kappa: 10.0
-    reward_range: [5.128360154250913, 497.4805408194661]
+    reward_range: [8.6362993970979, 508.67006381228566]
