@@ -307,11 +307,17 @@ def episode_groups(ends: np.ndarray, rows_per_chunk: int) -> Iterator[tuple[int,
     `rows_per_chunk` steps."""
     first, n = 0, len(ends)
     while first < n:
-        base = 0 if first == 0 else int(ends[first - 1])
-        stop = int(np.searchsorted(ends, base + rows_per_chunk, side="right"))
-        stop = max(stop, first + 1)
+        stop = _fitting(ends, first, rows_per_chunk, at_least_one=True)
         yield first, stop
         first = stop
+
+
+def _fitting(ends: np.ndarray, first: int, room: int, at_least_one: bool) -> int:
+    """Where the run of episodes from `first` that fits in `room` steps stops (`ends` are the
+    episodes' cumulative ends); one episode alone when none fits and `at_least_one`."""
+    base = 0 if first == 0 else int(ends[first - 1])
+    stop = int(np.searchsorted(ends, base + room, side="right"))
+    return first + 1 if stop == first and at_least_one else stop
 
 
 def regroup(blocks: Iterable[Trajectories], rows_per_chunk: int) -> Iterator[Trajectories]:
@@ -323,10 +329,7 @@ def regroup(blocks: Iterable[Trajectories], rows_per_chunk: int) -> Iterator[Tra
     for block in blocks:
         ends, first = block.ends, 0
         while first < block.n_episodes:
-            base = 0 if first == 0 else int(ends[first - 1])
-            stop = int(np.searchsorted(ends, base + rows_per_chunk - rows, side="right"))
-            if stop == first and not pending:
-                stop = first + 1
+            stop = _fitting(ends, first, rows_per_chunk - rows, at_least_one=not pending)
             if stop > first:
                 pending.append(block.select_episodes(first, stop))
                 rows += pending[-1].n_transitions
