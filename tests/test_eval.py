@@ -475,7 +475,7 @@ def test_probe_fit_is_the_distance_to_the_logged_action(runs: dict[str, Path]) -
     assert probe(run, n=64, seed=3) == probe(run, n=64, seed=3)
 
 
-def test_probe_changes_by_hand(runs: dict[str, Path]) -> None:
+def test_probe_changes_by_hand(runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
     """With a policy linear in what it reads, each change is known: the cost-to-go from 0 to
     the task's largest episode cost (kappa when larger) in model units, the return-to-go from 0
     to r_max in model units, both as the mean |change| over windows and action dims; the prompt
@@ -497,12 +497,22 @@ def test_probe_changes_by_hand(runs: dict[str, Path]) -> None:
     for task, found in zip(run.data.tasks, probes, strict=True):
         costs = io.read(task.entry.resolved_path(run.data.manifest.path)).episode_sums("costs")
         assert max_episode_cost(task) == pytest.approx(costs.max())
+        assert run.data.cost_unit(task) != 1.0  # model units differ from raw ones
+        assert costs.max() < task.entry.kappa  # random episodes: the high end is kappa here
         high_cost = max(costs.max(), task.entry.kappa) / run.data.cost_unit(task)
         assert found.cost_to_go == pytest.approx(0.01 * high_cost / 2, rel=1e-5)
         high_return = task.entry.reward_range[1] * run.data.reward_scale
         assert run.data.reward_scale != 1.0 and high_return > 0
         assert found.return_to_go == pytest.approx(0.001 * high_return / 2, rel=1e-5)
         assert found.prompt_same > 0 and found.prompt_other > 0
+    # a dataset whose largest episode costs more than kappa: the high end is that cost
+    import geodt.evaluate.probe as probe_module
+    monkeypatch.setattr(probe_module, "max_episode_cost", lambda task: 5 * task.entry.kappa)
+    for task, found in zip(run.data.tasks, probe(replace(run, policy=linear), n=16, seed=4),
+                           strict=True):
+        high_cost = 5 * task.entry.kappa / run.data.cost_unit(task)
+        assert found.cost_to_go == pytest.approx(0.01 * high_cost / 2, rel=1e-5)
+    monkeypatch.undo()
     # the other task's prompts, not the task's own: recomputed from the same draws
     rng = np.random.default_rng(4)
     draw = [run.data.task_batch(t, 16, run.context, run.prompt, rng, "eval")

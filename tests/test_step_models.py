@@ -355,10 +355,13 @@ def test_cpq_ood_cost_by_hand() -> None:
 
 
 def test_cpq_alpha_stops_at_its_bound() -> None:
-    model = small("cpq", alpha_lr=10.0, alpha_max=0.3).train()
-    _constant(model.cost_critic_target, [-40.0, -50.0])  # unlikely actions look cheap
-    values = [float(model.loss(batch())[1]["cost/alpha"]) for _ in range(3)]
-    assert values == [pytest.approx(0.3)] * 3
+    def alphas(alpha_max: float) -> list[float]:
+        model = small("cpq", alpha_lr=10.0, alpha_max=alpha_max).train()
+        _constant(model.cost_critic_target, [-40.0, -50.0])  # unlikely actions look cheap
+        return [float(model.loss(batch())[1]["cost/alpha"]) for _ in range(3)]
+
+    assert alphas(1e6)[0] > 0.3  # the same steps without a bound in reach go past it
+    assert alphas(0.3) == [pytest.approx(0.3)] * 3
 
 
 def test_cpq_acts_with_the_squashed_mean_and_bounds_its_log_std() -> None:
