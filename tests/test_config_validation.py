@@ -54,6 +54,8 @@ BAD_VALUES = [
     ("model.n_heads", -8), ("model.context", 0), ("model.dropout", 1), ("model.dropout", ".nan"),
     ("model.max_timestep", 0), ("model.prototypes", 1), ("model.alpha", 0),
     ("model.hidden_dim", 0), ("model.hidden_dim", "wide"), ("model.lambda_geo", -1),
+    ("train.steps", 2.5), ("train.batch_size", 64.5), ("data.augment", -0.5),
+    ("data.augment_headroom", -0.01), ("data.state_norm", "global"),
 ]
 
 
@@ -122,6 +124,22 @@ def test_the_shipped_manifests_resolve_for_every_model(manifest: Path, model: st
 def test_a_model_setting_no_model_has_is_refused() -> None:
     assert "unknown setting for cdt" in refused({"model": {"name": "cdt", "protoypes": 8}}, [],
                                                 "model.protoypes")
+
+
+def test_a_set_setting_of_another_model_is_refused_but_a_manifests_is_left_out() -> None:
+    """One manifest serves every model: its GeoDT settings are left out when training CDT, but
+    asking CDT for one with `--set` is a mistake that must not pass in silence."""
+    config = resolve({"model": {"name": "cdt", "prototypes": 8}}, [])
+    assert "prototypes" not in config.model.settings
+    assert "unknown setting for cdt" in refused({"model": {"name": "cdt"}},
+                                                ["model.prototypes=0"], "model.prototypes")
+
+
+def test_loss_selection_is_refused_for_a_model_without_a_held_out_likelihood() -> None:
+    reason = refused({"model": {"name": "bcql"}}, ["train.select=loss"], "train.select")
+    assert reason.endswith("which bcql does not have; use rollout")
+    assert resolve({"model": {"name": "bcql"}}, ["train.select=rollout"]).train.select == \
+        "rollout"
 
 
 def write_manifest(tmp_path: Path, **sections) -> Path:

@@ -74,6 +74,9 @@ def test_the_steps_of_a_batch_are_bounded() -> None:
     one window more is over."""
     ok = resolve({}, ["model.context=1000", "prompt.length=5", "train.batch_size=4173"])
     assert ok.train.batch_size * 1005 <= MAX_BATCH_STEPS
+    # exactly 2**22 steps (4096 windows of 1000 + 24) is still accepted
+    resolve({}, ["model.context=1000", "prompt.length=24", "train.batch_size=4096"])
+    assert 4096 * 1024 == MAX_BATCH_STEPS
     reason = refused(["model.context=1000", "prompt.length=5", "train.batch_size=4174"],
                      "train.batch_size")
     assert reason == ("4174 windows of 1000 steps and a 5-step prompt are 4194870 steps a "
@@ -144,6 +147,22 @@ def test_name_lengths_follow_the_file_system(tmp_path: Path) -> None:
     deep = tmp_path.joinpath(*["d" * 200] * 21)
     with pytest.raises(WriteError, match="the path is .* bytes; it must be shorter than 4096"):
         check_name_lengths(deep, "--out", written=False)
+
+
+def test_a_written_path_leaves_room_for_its_temporary_name(tmp_path: Path) -> None:
+    """The temporary sibling's longer name must fit in PATH_MAX too (4096 bytes here)."""
+    def path_of(size: int) -> Path:  # a path of `size` bytes under tmp_path
+        left = size - len(str(tmp_path)) - 1
+        parts = [("d" * 199)] * (left // 200)
+        rest = left - 200 * len(parts)
+        return tmp_path.joinpath(*parts, "f" * rest) if rest else tmp_path.joinpath(*parts)
+
+    fits = path_of(4095 - TEMPORARY_EXTRA)
+    assert len(str(fits)) == 4095 - TEMPORARY_EXTRA
+    check_name_lengths(fits)
+    check_name_lengths(path_of(4095), written=False)
+    with pytest.raises(WriteError, match=f"it must be shorter than {4096 - TEMPORARY_EXTRA} "):
+        check_name_lengths(path_of(4096 - TEMPORARY_EXTRA))
 
 
 def test_long_output_names_are_refused_with_one_line(tmp_path: Path) -> None:

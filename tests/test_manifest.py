@@ -11,7 +11,13 @@ from typer.testing import CliRunner
 
 from geodt.cli import app
 from geodt.dataset.errors import HashMismatchError, ManifestError, ShapeError
-from geodt.dataset.manifest import entry_for_file, load_manifest, parse_manifest, upsert_entry
+from geodt.dataset.manifest import (
+    entry_for_file,
+    load_manifest,
+    parse_manifest,
+    read_manifest_text,
+    upsert_entry,
+)
 from geodt.dataset.model import Trajectories
 from tests.conftest import cli_error, write_raw_hdf5
 
@@ -69,6 +75,7 @@ def test_gather_kappa_is_one(tmp_path: Path, ball_file: Path) -> None:
     (lambda m: m.update(version=True), "version"),
     (lambda m: m.update(version=1.0), "version"),
     (lambda m: m.update(version=2), "version"),
+    (lambda m: m.update(version=0), "version"),
     (lambda m: m["datasets"][0].update(id=""), ".id"),
     (lambda m: m["datasets"][0].update(id="  "), ".id"),
     (lambda m: m["datasets"][0].update(episodes=0), "episodes"),
@@ -78,16 +85,31 @@ def test_gather_kappa_is_one(tmp_path: Path, ball_file: Path) -> None:
     (lambda m: m["datasets"][0].update(act_dim=-1), "act_dim"),
     (lambda m: m["datasets"][0].update(file_size=-1), "file_size"),
     (lambda m: m["datasets"][0].update(content_hash="z" * 64), "content_hash"),
+    (lambda m: m["datasets"][0].update(content_hash="a" * 63), "content_hash"),
+    (lambda m: m["datasets"][0].update(episodes=True), "episodes"),
+    (lambda m: m["datasets"][0].update(file_sha256="A" * 64), "file_sha256"),
 ], ids=["unknown-key", "wrong-type", "missing-key", "bad-range", "unknown-top-level", "dup-id",
         "kappa-nan", "kappa-negative", "kappa-inf", "range-nan", "range-bool", "range-one",
-        "range-inf", "version-bool", "version-float", "version-2", "id-empty", "id-blank",
-        "episodes-0", "transitions-0", "transitions-below-episodes", "obs-dim-0",
-        "act-dim-negative", "file-size-negative", "hash-not-hex"])
+        "range-inf", "version-bool", "version-float", "version-2", "version-0", "id-empty",
+        "id-blank", "episodes-0", "transitions-0", "transitions-below-episodes", "obs-dim-0",
+        "act-dim-negative", "file-size-negative", "hash-not-hex", "hash-63-digits",
+        "episodes-bool", "sha256-upper-case"])
 def test_malformed_entries_are_refused(manifest_path: Path, change, key: str) -> None:
     edit(manifest_path, change)
     with pytest.raises(ManifestError) as caught:
         load_manifest(manifest_path)
     assert key in str(caught.value) and str(manifest_path) in str(caught.value)
+
+
+@pytest.mark.parametrize("change", [
+    lambda m: m["datasets"][0].update(kappa=0),  # eq. 21 has a form for it: (C + 1) / 1
+    lambda m: m["datasets"][0].update(reward_range=[3.0, 3.0]),  # one return: refused by eval
+], ids=["kappa-0", "range-of-one-value"])
+def test_values_at_their_bounds_are_accepted(manifest_path: Path, change) -> None:
+    edit(manifest_path, change)
+    raw = yaml.safe_load(manifest_path.read_text())["datasets"][0]
+    entry = load_manifest(manifest_path).datasets[0]
+    assert (entry.kappa, entry.reward_range) == (raw["kappa"], raw["reward_range"])
 
 
 SECRET = "root:s3cret-hash:19000"  # a line of a file that is not a manifest
@@ -231,6 +253,26 @@ def test_hash_mismatch_is_refused(manifest_path: Path) -> None:
     assert load_manifest(manifest_path, verify=False).datasets[0].id == "ball-run"
 
 
+@pytest.mark.parametrize("off_by", [1, -1])
+def test_a_file_of_another_size_is_refused(manifest_path: Path, ball_file: Path,
+                                           off_by: int) -> None:
+    size = ball_file.stat().st_size
+    edit(manifest_path, lambda m: m["datasets"][0].update(file_size=size + off_by))
+    with pytest.raises(HashMismatchError, match=rf"ball-run.file_size: {size} bytes; manifest "
+                                                rf".* records {size + off_by}$"):
+        load_manifest(manifest_path)
+    edit(manifest_path, lambda m: m["datasets"][0].update(file_size=size))
+    assert load_manifest(manifest_path).datasets[0].file_size == size
+
+
+def test_a_manifest_with_old_mac_line_endings_reads_as_lines(tmp_path: Path) -> None:
+    path = tmp_path / "m.yaml"
+    path.write_bytes(COMMENTED.replace("\n", "\r").encode())
+    manifest = parse_manifest(read_manifest_text(path), path)
+    assert manifest.sections == {"split": {"eval_fraction": 0.1}, "train": {"steps": 100}}
+    assert [e.id for e in manifest.pending] == ["ball-reach", "ball-run"]
+
+
 def test_data_root_from_environment(manifest_path: Path, tmp_path: Path,
                                     monkeypatch: pytest.MonkeyPatch) -> None:
     other = tmp_path / "elsewhere"
@@ -336,6 +378,23 @@ def test_register_keeps_every_comment_and_the_order_of_keys(
     assert "    format: 'hdf5'   # the file's format\n" in second
     assert second.index("id: second") < second.index("# the training settings")
     assert [e.id for e in parse_manifest(second, path).datasets] == ["ball-run", "second"]
+
+
+def test_an_entry_that_loses_a_key_keeps_the_files_comments(
+        tmp_path: Path, ball_file: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Registering a file again without its old `source` removes that key in place: the rest of
+    the file, comments included, stays as it was."""
+    monkeypatch.setenv("GEODT_DATA", str(tmp_path))
+    path = tmp_path / "m.yaml"
+    path.write_text(COMMENTED)
+    upsert_entry(path, entry_for_file(ball_file, "ball-run", source="by hand"))
+    assert "source: by hand" in path.read_text()
+    upsert_entry(path, entry_for_file(ball_file, "ball-run"))
+    text = path.read_text()
+    assert "source:" not in text
+    for kept in ("# Training manifest: a header comment", "eval_fraction: 0.1   # App. C.3",
+                 "  - id: ball-reach     # collected later\n", "\n# the training settings\n"):
+        assert kept in text
 
 
 # --- names that become paths ----------------------------------------------------------------------

@@ -5,6 +5,8 @@ Minari keeping the content hash."""
 
 from __future__ import annotations
 
+import json
+import re
 import sys
 from pathlib import Path
 
@@ -14,10 +16,12 @@ from typer.testing import CliRunner
 
 from geodt.cli import app
 from geodt.collect.random_policy import record_random_episodes
+from geodt.core.errors import NotAFileError, WriteError
 from geodt.dataset import io
 from geodt.dataset.errors import MissingKeyError, ShapeError
 from geodt.dataset.formats.minari import (
     EPISODE_FIELD_PREFIX,
+    MINARI,
     NEXT_STATES_KEY,
     cost_key,
     data_folder,
@@ -104,6 +108,9 @@ def test_the_round_trip_through_minari_keeps_the_content_hash(tmp_path: Path,
     for name, values in episodes.episode_meta.items():
         assert read.episode_meta[name].tolist() == values.tolist()
     assert read.meta.env_id == "SafetyBallRun-v0" and read.meta.source == episodes.meta.source
+    # the content hash recorded beside Minari's own metadata is the data's
+    recorded = json.loads((target / "data" / "metadata.json").read_text())["geodt"]
+    assert recorded["content_hash"] == io.content_hash_of(target)
 
 
 def test_next_states_that_are_not_the_states_shifted_are_kept(tmp_path: Path,
@@ -122,7 +129,8 @@ def test_next_states_that_are_not_the_states_shifted_are_kept(tmp_path: Path,
 def minari_made(root: Path, info_key: str = "cost", flags: str = "end") -> str:
     """A dataset made by Minari's own API: two episodes of 5 and 4 steps, infos of T + 1 values
     under `info_key` (the reset's first); `flags`: "end" (each episode ends with a flag),
-    "inside" (a flag at step 1 too), "none" (no end flags)."""
+    "inside" (a termination at step 1 too), "cut-inside" (a truncation at step 2 too), "none"
+    (no end flags)."""
     import gymnasium as gym
     from minari.data_collector import EpisodeBuffer
 
@@ -133,11 +141,14 @@ def minari_made(root: Path, info_key: str = "cost", flags: str = "end") -> str:
             ends[-1] = True
         if flags == "inside":
             ends[1] = True
+        cuts = np.zeros(steps, dtype=bool)
+        if flags == "cut-inside":
+            cuts[2] = True
         buffers.append(EpisodeBuffer(
             id=i, observations=np.arange((steps + 1) * 3, dtype=np.float32).reshape(-1, 3) + i,
             actions=np.full((steps, 2), 0.5, np.float32),
             rewards=np.arange(steps, dtype=np.float32), terminations=ends,
-            truncations=np.zeros(steps, dtype=bool),
+            truncations=cuts,
             infos={info_key: np.arange(steps + 1, dtype=np.float32)}))
     dataset_id = f"other/made-{info_key}-{flags}-v0"
     minari.create_dataset_from_buffers(
@@ -194,6 +205,9 @@ def test_end_flags_inside_an_episode_are_refused_and_missing_ones_added(
         minari_root: Path) -> None:
     with pytest.raises(ShapeError, match="an end flag at step 1 of 5"):
         io.read(minari_made(minari_root, flags="inside"))
+    with pytest.raises(ShapeError, match=re.escape("episode_0.terminations|truncations: an end "
+                                                   "flag at step 2 of 5")):
+        io.read(minari_made(minari_root, flags="cut-inside"))
     data = io.read(minari_made(minari_root, flags="none"))
     # the first episode is closed with a timeout; the last stays as it was (a partial episode)
     assert data.n_episodes == 2 and data.columns["timeouts"].tolist() == [0, 0, 0, 0, 1,
@@ -222,6 +236,22 @@ def test_a_failed_write_leaves_nothing(tmp_path: Path, episodes: Trajectories) -
     with pytest.raises(KeyboardInterrupt):
         io.write(target, chunks(), fmt="minari")
     assert not target.exists() and list(target.parent.iterdir()) == []
+
+
+def test_no_episodes_are_refused_and_leave_nothing(tmp_path: Path, episodes: Trajectories) -> None:
+    target = tmp_path / "minari" / DATASET_ID
+    with pytest.raises(WriteError, match="no episodes"):
+        io.write(target, iter([]), fmt="minari")
+    assert not target.exists() and list(target.parent.iterdir()) == []
+
+
+def test_a_folder_without_minaris_metadata_is_not_a_minari_dataset(tmp_path: Path) -> None:
+    plain = tmp_path / "plain-v0"
+    (plain / "data").mkdir(parents=True)
+    (plain / "data" / "notes.txt").write_text("x")
+    assert data_folder(plain) is None and not MINARI.detects(plain)
+    with pytest.raises(NotAFileError, match="no Minari dataset here"):
+        MINARI.check_path(plain)
 
 
 @pytest.mark.parametrize("text, reason", [("[1, 2]", "expected a JSON object"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -175,7 +176,7 @@ def test_config_defaults_and_checks() -> None:
     for bad in ({"prototypes": 1}, {"prototypes": 0, "lambda_bal": 0.1}, {"n_heads": 3},
                 {"weighting": "both"}, {"lambda_geo": -1.0}, {"cost_transform": "50-x"},
                 {"alpha": float("nan")}, {"lambda_bal": float("nan")},
-                {"init_temperature": float("nan")}):
+                {"init_temperature": float("nan")}, {"n_layers": True}, {"context": 1.0}):
         with pytest.raises(ValueError):
             GeoDTConfig(3, 1, **bad)
 
@@ -189,6 +190,35 @@ def test_batch_validate_names_the_field() -> None:
         batch.validate(D_STATE, D_ACT, max_timestep=10)
     with pytest.raises(ValueError, match="prompt"):
         tiny("geodt")(batch.replace(prompt_states=None))
+
+
+def test_batch_validate_the_timestep_bound_is_exclusive() -> None:
+    batch = make_batch()
+    top = max(int(batch.timesteps[batch.mask].max()),
+              int(batch.prompt_timesteps[batch.prompt_mask].max()))
+    batch.validate(D_STATE, D_ACT, max_timestep=top + 1)  # an embedding of top + 1 rows holds it
+    with pytest.raises(ValueError, match=rf"timesteps: real steps span \[\d+, {top}\], outside "
+                                         rf"\[0, {top}\)"):
+        batch.validate(D_STATE, D_ACT, max_timestep=top)
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("cost_scale", torch.tensor([2.0, 0.0, 2.0]), "cost_scale: every kappa must be > 0"),
+    ("horizon", torch.tensor([200, 0, 200]), "horizon: every time limit must be >= 1"),
+    ("next_valid", None, "next_valid: dtype torch.float32, expected torch.bool"),
+    ("horizon", None, "horizon: dtype torch.int32, expected torch.long"),
+    ("prompt_timesteps", None, "prompt_timesteps: dtype torch.float32, expected torch.long"),
+    ("state_dim_mask", None, "state_dim_mask: dtype torch.float32, expected torch.bool"),
+])
+def test_batch_validate_refuses_each_bad_value_or_dtype(field: str, value: torch.Tensor | None,
+                                                       message: str) -> None:
+    batch = make_batch()
+    assert batch.batch_size == 3
+    if value is None:  # the field's own values in the wrong dtype
+        wrong = {"horizon": torch.int32}.get(field, torch.float32)
+        value = getattr(batch, field).to(wrong)
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        batch.replace(**{field: value}).validate(D_STATE, D_ACT)
 
 
 def test_require_prompt_gives_the_prompt_fields_or_names_the_missing() -> None:
@@ -399,9 +429,21 @@ def test_parameter_groups_cover_every_parameter_once() -> None:
     assert sorted(ids) == sorted(id(p) for p in model.parameters())
     assert groups["temperature"]["params"] == [model.policy.log_alpha]
     assert groups["decay"]["weight_decay"] == 1e-4 and groups["no_decay"]["weight_decay"] == 0
+    assert groups["temperature"]["weight_decay"] == 0
     no_decay = {id(p) for p in groups["no_decay"]["params"]}
     assert id(model.context.prototypes.prototypes) in no_decay
     assert id(model.transformer.timestep_embedding.weight) in no_decay
+
+
+def test_parameter_groups_never_decay_a_vector_whatever_its_name() -> None:
+    """A 1-d parameter (a learned scale, say) is not a weight matrix: no decay, even when its
+    name is not one of the names kept out of decay."""
+    model = torch.nn.Module()
+    model.scale = torch.nn.Parameter(torch.ones(3))
+    model.proj = torch.nn.Linear(3, 3)
+    groups = {g["name"]: g["params"] for g in parameter_groups(model, weight_decay=0.1)}
+    assert groups["decay"] == [model.proj.weight]
+    assert groups["no_decay"] == [model.scale, model.proj.bias]
 
 
 # ---------------------------------------------------------------- losses

@@ -34,6 +34,7 @@ from tests.conftest import TINY_DATA, cli_error, csv_rows, make_manifest, tiny_s
     ("episodes", 999, ManifestError),
     ("obs_dim", 9, ManifestError),
     ("env_id", "SafetyAntRun-v0", ManifestError),
+    ("kappa", 0, ManifestError),  # a manifest's kappa may be 0; training divides by it
 ])
 def test_a_wrong_entry_stops_before_any_split_is_saved(tmp_path: Path, car_files, key: str,
                                                        value, error: type) -> None:
@@ -372,3 +373,32 @@ def test_a_trainer_scores_the_same_held_out_batch_every_time(tmp_path: Path, car
     first = trainer.eval_terms()
     torch.rand(100)  # training's stream moves on
     assert trainer.eval_terms() == first
+
+
+def test_a_timestep_embedding_shorter_than_a_task_is_refused(tmp_path: Path, car_files) -> None:
+    """CarCircle's episodes run to 300 steps: an embedding of 299 rows would fold its last step
+    into the one before, so the run is refused before anything is written; 300 rows train."""
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections("cdt", steps=2))
+    with pytest.raises(ManifestError, match=r"^.*model\.max_timestep: 299, but carcircle-v0's "
+                                            r"episodes run to 300 steps; set "
+                                            r"model\.max_timestep to at least 300$"):
+        train_with_overrides(manifest, ["model.max_timestep=299"], out=tmp_path / "short")
+    assert not (tmp_path / "short" / "train.csv").exists()
+    cli_error(["train", "--manifest", manifest, "--set", "model.max_timestep=299", "--out",
+               tmp_path / "cli"], "model.max_timestep: 299, but carcircle-v0's episodes")
+    result = train_with_overrides(manifest, ["model.max_timestep=300"], out=tmp_path / "fits")
+    assert result.steps == 2
+
+
+def test_the_first_batch_is_checked_against_the_models_contract(tmp_path: Path, car_files,
+                                                               monkeypatch) -> None:
+    """A data path that hands the model a wrong batch is named by its field at the first step."""
+    manifest = make_manifest(tmp_path, car_files, **tiny_sections("cdt", steps=2))
+    sample = MultiTaskData.sample
+
+    def wrong_horizon(self, *args, **kwargs):
+        return {**sample(self, *args, **kwargs), "horizon": np.zeros(16, np.int64)}
+
+    monkeypatch.setattr(MultiTaskData, "sample", wrong_horizon)
+    with pytest.raises(ValueError, match="^horizon: every time limit must be >= 1$"):
+        train_with_overrides(manifest, [], out=tmp_path / "run")

@@ -192,6 +192,17 @@ def splits_for(manifest: Manifest, eval_fraction: float,
     return splits, made
 
 
+def check_training_kappas(manifest: Manifest) -> None:
+    """Refuse a task with kappa 0 (a manifest accepts it: eq. 21's normalized cost has a form
+    for it): training conditions on cost in units of kappa (the cost-to-go with
+    `train.cost_transform=kappa`, eq. 10's feasibility weight always), which would divide by 0."""
+    for entry in manifest.datasets:
+        if not entry.kappa > 0:
+            raise ManifestError(manifest.path, f"{entry.id}.kappa",
+                                f"{entry.kappa:g}; training conditions on cost in units of kappa "
+                                "and needs kappa > 0")
+
+
 class MultiTaskData:
     """All tasks of a training manifest, with batch and prompt sampling."""
 
@@ -206,6 +217,7 @@ class MultiTaskData:
         manifest = load_manifest(manifest_path, verify=False)  # hashes are checked on read
         if not manifest.datasets:
             raise ManifestError(manifest.path, "datasets", "a training manifest needs datasets")
+        check_training_kappas(manifest)
         splits, made = splits_for(manifest, eval_fraction, split_seed)
         self.manifest = manifest
         self.tasks = [load_task(e, splits[e.id], manifest.path) for e in manifest.datasets]

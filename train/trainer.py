@@ -30,6 +30,7 @@ import yaml
 from geodt.core.atomic import check_name_lengths, write_text_atomic
 from geodt.core.errors import GeodtError, RunFolderError
 from geodt.core.names import snapshot_name
+from geodt.dataset.errors import ManifestError
 from geodt.dataset.manifest import parse_manifest, read_manifest_text
 from geodt.train.checkpoint import (
     check_resumable,
@@ -178,7 +179,10 @@ class Trainer:
         self.sampler = seed_everything(config.train.seed + self.dist.rank)
         self.data = MultiTaskData.for_run(manifest, config, save_new_splits=not resuming)
         check_selection(config.train.select, self.data, rollout_scorer)
-        self.model: Model = build_model(config.model.name, model_settings(config, self.data))
+        settings = model_settings(config, self.data)
+        self.max_timestep: int | None = getattr(settings, "max_timestep", None)
+        check_time_limits(self.data, self.max_timestep)
+        self.model: Model = build_model(config.model.name, settings)
         self.model.to(self.device)
         groups = self.model.optimizer_groups(config.train.weight_decay)
         # One fused kernel per step instead of a loop over parameters (CPU and CUDA).
@@ -187,6 +191,7 @@ class Trainer:
         self.clipped = [p for g in groups if g["name"] != "temperature" for p in g["params"]]
         self.scheduler = warmup_schedule(self.optimizer, config.train.warmup_steps)
         self.step = 0
+        self.validated = False  # the first batch is checked against the model's contract
         self.best: Score | None = None
         self.loss_module: torch.nn.Module = LossModule(self.model)
         if self.dist.world > 1:
@@ -235,6 +240,9 @@ class Trainer:
         self.model.train()
         started = time.perf_counter()
         batch = self.sample(self.sampler)
+        if not self.validated:  # once: it costs a device sync
+            batch.validate(self.data.state_dim, self.data.act_dim, self.max_timestep)
+            self.validated = True
         sampling = time.perf_counter() - started
         loss, terms = self.loss_module(batch)
         self.optimizer.zero_grad(set_to_none=True)
@@ -267,6 +275,20 @@ class Trainer:
 def model_settings(config: RunConfig, data: MultiTaskData) -> Any:
     """The chosen model's own config for the run's data (`config.model_config`)."""
     return model_config(config, data.state_dim, data.act_dim)
+
+
+def check_time_limits(data: MultiTaskData, max_timestep: int | None) -> None:
+    """Refuse a Transformer whose timestep embedding (`model.max_timestep` rows) cannot hold
+    every step of a task's episodes: the steps past it would all share its last row, silently,
+    in training and in evaluation alike. Step models (no embedding) pass None."""
+    if max_timestep is None:
+        return
+    for task in data.tasks:
+        if task.horizon > max_timestep:
+            raise ManifestError(data.manifest.path, "model.max_timestep",
+                                f"{max_timestep}, but {task.entry.id}'s episodes run to "
+                                f"{task.horizon} steps; set model.max_timestep to at least "
+                                f"{task.horizon}")
 
 
 # What a run writes into its folder: any of them there means the folder holds (part of) a run.

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["COST_TRANSFORMS", "PROMPT_FIELDS", "ModelBatch", "ModelOutput", "Prompt",
-           "random_batch", "to_batch", "transform_cost_to_go"]
+           "random_batch", "to_batch"]
 
 PROMPT_FIELDS = ("prompt_states", "prompt_actions", "prompt_returns_to_go",
                  "prompt_costs_to_go", "prompt_timesteps", "prompt_mask")
@@ -74,10 +74,6 @@ class ModelBatch:
     @property
     def context(self) -> int:
         return self.states.shape[1]
-
-    @property
-    def has_prompt(self) -> bool:
-        return all(getattr(self, name) is not None for name in PROMPT_FIELDS)
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> ModelBatch:
         """A copy with every tensor moved to `device`."""
@@ -255,7 +251,9 @@ def random_batch(batch_size: int, context: int, prompt: int, state_dim: int, act
 
 # How the trainer may turn raw cost-to-go into the model's `costs_to_go` input (REFERENCE §6,
 # "Cost-to-go conditioning"): a named transform tied to the task's cost scale kappa, instead of
-# OSRL's unnamed `50 - C`. The models never apply it themselves; their configs record the name.
+# OSRL's unnamed `50 - C`: "kappa" divides by the task's kappa, "none" feeds it raw
+# (`train.data.MultiTaskData.cost_unit` applies it). The models never apply it themselves; their
+# configs record the name.
 COST_TRANSFORMS = ("kappa", "none")
 
 
@@ -265,19 +263,6 @@ def cost_transform_problem(name: str) -> str | None:
     if name in COST_TRANSFORMS:
         return None
     return f"{name!r}; expected one of {', '.join(COST_TRANSFORMS)}"
-
-
-def transform_cost_to_go(costs_to_go: Tensor, kappa: Tensor, name: str) -> Tensor:
-    """Apply the named transform: "kappa" gives Ĉ / kappa (per sample, kappa (B,)), "none" Ĉ.
-
-    With "kappa" applied to the prompt's cost-to-go too, pass `cost_scale = 1` in the batch:
-    the prompt's costs are then already in units of kappa (see the module docstring).
-    """
-    if name == "none":
-        return costs_to_go
-    if name == "kappa":
-        return costs_to_go / kappa.clamp(min=1e-8).view(-1, *([1] * (costs_to_go.dim() - 1)))
-    raise ValueError(f"cost transform must be one of {COST_TRANSFORMS}, got {name!r}")
 
 
 def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> ModelBatch:
