@@ -76,7 +76,7 @@ def test_the_steps_of_a_batch_are_bounded() -> None:
     assert ok.train.batch_size * 1005 <= MAX_BATCH_STEPS
     # exactly 2**22 steps (4096 windows of 1000 + 24) is still accepted
     resolve({}, ["model.context=1000", "prompt.length=24", "train.batch_size=4096"])
-    assert 4096 * 1024 == MAX_BATCH_STEPS
+    assert MAX_BATCH_STEPS == 4096 * 1024
     reason = refused(["model.context=1000", "prompt.length=5", "train.batch_size=4174"],
                      "train.batch_size")
     assert reason == ("4174 windows of 1000 steps and a 5-step prompt are 4194870 steps a "
