@@ -174,15 +174,18 @@ class DatasetInfo:
     return_range: tuple[float, float]  # min and max per-episode undiscounted return
 
 
-def info(path: str | Path, fmt: str | None = None) -> DatasetInfo:
-    """Format, env, counts, dims and content hash of a dataset (streams the whole file once)."""
+def info(path: str | Path, fmt: str | None = None,
+         rows_per_chunk: int = DEFAULT_CHUNK_ROWS) -> DatasetInfo:
+    """Format, env, counts, dims and content hash of a dataset (streams the whole file once,
+    `rows_per_chunk` rows at a time)."""
     source = detect(path, fmt)
     hasher = ContentHasher()
     episodes = rows = 0
     meta, fields = None, []
     obs_dim = act_dim = 0
     lowest, highest = math.inf, -math.inf
-    for chunk in hashed(iter_chunks(path, fmt=source.name), hasher):
+    for chunk in hashed(iter_chunks(path, rows_per_chunk=rows_per_chunk, fmt=source.name),
+                        hasher):
         returns = chunk.episode_sums("rewards")
         lowest, highest = min(lowest, float(returns.min())), max(highest, float(returns.max()))
         meta, fields = chunk.meta, list(chunk.episode_meta)

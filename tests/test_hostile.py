@@ -31,7 +31,12 @@ from geodt.core.errors import GeodtError, LimitError, OptionError, WriteError
 from geodt.core.locks import lock_path
 from geodt.core.parsing import MAX_NESTING, MAX_YAML_NODES
 from geodt.dataset import io
-from geodt.dataset.errors import ForeignStorageError, ManifestError, MetadataError
+from geodt.dataset.errors import (
+    CorruptFileError,
+    ForeignStorageError,
+    ManifestError,
+    MetadataError,
+)
 from geodt.dataset.formats.hdf5 import MAX_EXPANSION, SMALL_FILE_SLACK
 from geodt.dataset.hashing import content_hash
 from geodt.dataset.manifest import (
@@ -557,6 +562,46 @@ def test_convert_refuses_a_destination_inside_or_around_its_source(tmp_path: Pat
     assert sorted(p.name for p in parts.iterdir()) == [
         "_geodt.json", "part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]
     assert content_hash(io.read(parts)) == before
+
+
+@pytest.mark.parametrize("unforeseen", [TypeError, AttributeError, KeyError, IndexError,
+                                        ValueError, UnicodeError])
+def test_whatever_a_reader_did_not_foresee_is_one_error_naming_the_file(
+        tmp_path: Path, unforeseen: type[Exception]) -> None:
+    path = tmp_path / "odd.hdf5"
+    with pytest.raises(CorruptFileError, match=f"^{path}: cannot be read as a dataset"), \
+            io.reading(path):
+        raise unforeseen("odd metadata")
+
+
+def test_convert_refuses_a_hard_link_to_its_source(tmp_path: Path) -> None:
+    """Another name of the same file (not a symlink: a second directory entry) is the source."""
+    source = tmp_path / "x.hdf5"
+    io.write(source, synthetic((10, 6)))
+    before = source.read_bytes()
+    other = tmp_path / "other.hdf5"
+    os.link(source, other)
+    with pytest.raises(WriteError, match="destination is the source file"):
+        io.convert(source, other)
+    assert source.read_bytes() == before
+
+
+def test_a_conversion_in_many_chunks_counts_them_all(tmp_path: Path) -> None:
+    source = tmp_path / "x.hdf5"
+    io.write(source, synthetic((10, 6, 8, 5)))
+    result = io.convert(source, tmp_path / "y.parquet", rows_per_chunk=10)
+    assert (result.n_episodes, result.n_transitions) == (4, 29)
+    assert result.raw_bytes == sum(v.nbytes for v in io.read(source).columns.values())
+    whole = io.info(source)
+    for path in (source, tmp_path / "y.parquet"):
+        described = io.info(path, rows_per_chunk=10)  # one episode a chunk
+        assert (described.n_episodes, described.n_transitions) == (4, 29)
+        assert described.return_range == whole.return_range
+        assert described.content_hash == whole.content_hash
+    returns = io.read(source).episode_sums("rewards")
+    assert whole.return_range == (float(returns.min()), float(returns.max()))
+    # the lowest and highest returns are not both in the last episode
+    assert {int(returns.argmin()), int(returns.argmax())} != {3}
 
 
 # --- 10. validation gaps -----------------------------------------------------------------------

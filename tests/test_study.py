@@ -574,6 +574,24 @@ def test_a_failed_piece_is_reported_and_its_dependents_wait(tmp_path: Path) -> N
     assert states(path)["data ball"] == MISSING
 
 
+def test_a_piece_is_ready_when_every_piece_it_needs_is_done_and_stale_only_if_forced(
+        tmp_path: Path) -> None:
+    tiny_study(tmp_path)
+    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}})
+    plan = plan_of(path)
+    report = plan.pieces[-1]  # the report comes last
+    assert report.id.startswith("report")
+    assert len(report.deps) > 1 and all(p.hash is not None for p in plan.pieces)
+    last = report.deps[-1]
+    for piece in plan.pieces:
+        piece.state = MISSING if piece.id in (report.id, last) else DONE
+    assert [p.id for p in plan.ready()] == [last]  # the report waits for its last need too
+    plan.piece(last).state = STALE
+    assert plan.ready() == [] and [p.id for p in plan.ready(force=True)] == [last]
+    plan.piece(last).state = DONE
+    assert plan.ready() == [report]
+
+
 def test_a_locked_piece_is_running(tmp_path: Path) -> None:
     """A piece whose lock another process holds shows as running, and status says so."""
     path = tiny_study(tmp_path)
