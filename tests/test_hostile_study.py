@@ -288,16 +288,25 @@ def test_train_steps_past_training_s_bound_are_one_line(study: Path) -> None:
     cli_error(["study", "status", path], "tiny.yaml", "methods.geodt", "train.steps")
 
 
+def refused_key(path: Path) -> str | None:
+    """The key of the StudyError the study at `path` is refused with."""
+    with pytest.raises(StudyError) as caught:
+        make_plan(load_study(path))
+    return caught.value.key
+
+
 def test_a_plan_past_its_bound_is_refused_before_any_piece_is_built(study: Path) -> None:
     methods = {f"m{i}": {"model": "geodt"} for i in range(6)}
     path = changed(study, methods=methods, seeds=list(range(MAX_SEEDS)))
     cli_error(["study", "status", path], "tiny.yaml", "methods", "the plan would hold 18002 "
               "pieces (6000 multi-task and 0 single-task runs", f"at most {MAX_PIECES}")
+    assert refused_key(path) == "methods"
     methods = {name: {"model": "geodt"} for name in ("a", "b", "c")}
     references = changed(study, methods=methods, references={
         "methods": list(methods), "seeds": list(range(MAX_SEEDS))})
     cli_error(["study", "status", references], "references", "6 multi-task and 6000 "
               "single-task runs")
+    assert refused_key(references) == "references"  # the larger part is named
 
 
 def test_the_planned_count_is_the_plan_s(study: Path, tmp_path: Path) -> None:

@@ -592,6 +592,44 @@ def test_a_piece_is_ready_when_every_piece_it_needs_is_done_and_stale_only_if_fo
     assert plan.ready() == [report]
 
 
+def test_work_no_study_recorded_makes_a_piece_stale(tmp_path: Path) -> None:
+    """A run folder holding a run's files without an attempt record (a `geodt train` by hand
+    into it), or an unfinished attempt of other settings, would be resumed into: stale."""
+    tiny_study(tmp_path)
+    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}})
+    run = next(p for p in plan_of(path).pieces if p.id.startswith("train "))
+    assert states(path)[run.id] == MISSING
+    run.records.folder.mkdir(parents=True)
+    (run.records.folder / "train.csv").write_text("step\n")
+    assert plan_of(path).piece(run.id).note == "its folder holds files no study recorded"
+    assert states(path)[run.id] == STALE
+    (run.records.folder / "train.csv").unlink()
+    run.records.attempt.write_text(json.dumps({"hash": "0" * 64, "attempt": 1}))
+    assert plan_of(path).piece(run.id).note == "an unfinished attempt of other settings is there"
+    assert states(path)[run.id] == STALE
+    run.records.attempt.write_text(json.dumps({"hash": run.hash, "attempt": 1}))
+    assert states(path)[run.id] == MISSING  # its own attempt: resumed, once its data is done
+    data = plan_of(path).piece("data ball")  # needs nothing: its note is its own
+    data.records.folder.mkdir(parents=True, exist_ok=True)
+    for exit_code, note in [(None, "resumes"), (0, "resumes"),
+                            (2, f"failed last time (exit 2; {data.records.log})")]:
+        data.records.attempt.write_text(json.dumps({"hash": data.hash, "exit": exit_code}))
+        assert (plan_of(path).piece(data.id).state, plan_of(path).piece(data.id).note) == \
+            (MISSING, note)
+
+
+def test_a_plan_of_exactly_its_bound_is_accepted(tmp_path: Path, monkeypatch) -> None:
+    import geodt.study.plan as plan_module
+
+    path = tiny_study(tmp_path)
+    size = len(plan_of(path).pieces)
+    monkeypatch.setattr(plan_module, "MAX_PIECES", size)
+    assert len(plan_of(path).pieces) == size
+    monkeypatch.setattr(plan_module, "MAX_PIECES", size - 1)
+    with pytest.raises(StudyError, match=f"the plan would hold {size} pieces"):
+        plan_of(path)
+
+
 def test_a_locked_piece_is_running(tmp_path: Path) -> None:
     """A piece whose lock another process holds shows as running, and status says so."""
     path = tiny_study(tmp_path)
