@@ -240,10 +240,10 @@ class Trainer:
         self.model.train()
         started = time.perf_counter()
         batch = self.sample(self.sampler)
+        sampling = time.perf_counter() - started
         if not self.validated:  # once: it costs a device sync
             batch.validate(self.data.state_dim, self.data.act_dim, self.max_timestep)
             self.validated = True
-        sampling = time.perf_counter() - started
         loss, terms = self.loss_module(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
