@@ -116,6 +116,7 @@ def test_the_best_safe_reward_is_the_best_of_the_safe_episodes(tmp_path: Path,
     path = tmp_path / "unsafe-best.hdf5"
     io.write(path, Trajectories(columns, ball_run.meta, ball_run.episode_meta))
     safe_best = max(r for i, r in enumerate(returns) if i != best)
+    assert f"{safe_best:.1f}" != f"{returns.max():.1f}"  # the two columns can tell them apart
     card = write_card(path).read_text()
     assert f"| 66.7% | {safe_best:.1f} | {returns.max():.1f} |" in card
 

@@ -12,6 +12,7 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
+import geodt.evaluate.probe as probe_module
 from geodt.cli import app
 from geodt.collect.envs import ReproducibleEnv
 from geodt.collect.random_policy import record_random_episodes
@@ -506,7 +507,6 @@ def test_probe_changes_by_hand(runs: dict[str, Path], monkeypatch: pytest.Monkey
         assert found.return_to_go == pytest.approx(0.001 * high_return / 2, rel=1e-5)
         assert found.prompt_same > 0 and found.prompt_other > 0
     # a dataset whose largest episode costs more than kappa: the high end is that cost
-    import geodt.evaluate.probe as probe_module
     monkeypatch.setattr(probe_module, "max_episode_cost", lambda task: 5 * task.entry.kappa)
     for task, found in zip(run.data.tasks, probe(replace(run, policy=linear), n=16, seed=4),
                            strict=True):

@@ -581,6 +581,7 @@ def test_convert_refuses_a_hard_link_to_its_source(tmp_path: Path) -> None:
     before = source.read_bytes()
     other = tmp_path / "other.hdf5"
     os.link(source, other)
+    assert os.path.samefile(source, other) and not other.is_symlink()
     with pytest.raises(WriteError, match="destination is the source file"):
         io.convert(source, other)
     assert source.read_bytes() == before
@@ -592,9 +593,10 @@ def test_a_conversion_in_many_chunks_counts_them_all(tmp_path: Path) -> None:
     result = io.convert(source, tmp_path / "y.parquet", rows_per_chunk=10)
     assert (result.n_episodes, result.n_transitions) == (4, 29)
     assert result.raw_bytes == sum(v.nbytes for v in io.read(source).columns.values())
+    assert len(list(io.iter_chunks(source, rows_per_chunk=10))) == 4  # one episode a chunk
     whole = io.info(source)
     for path in (source, tmp_path / "y.parquet"):
-        described = io.info(path, rows_per_chunk=10)  # one episode a chunk
+        described = io.info(path, rows_per_chunk=10)
         assert (described.n_episodes, described.n_transitions) == (4, 29)
         assert described.return_range == whole.return_range
         assert described.content_hash == whole.content_hash

@@ -555,6 +555,12 @@ def _complete(folder: Path) -> Path:
     return path
 
 
+def given_study(folder: Path, **changes: object) -> Path:
+    """The tiny study with both datasets given (`_complete`): every piece's hash is known."""
+    tiny_study(folder)
+    return tiny_study(folder, datasets={"ball": {"manifest": str(_complete(folder))}}, **changes)
+
+
 def test_a_failed_piece_is_reported_and_its_dependents_wait(tmp_path: Path) -> None:
     """A dataset whose recorded hash is wrong fails the data piece (exit 1, the reason named);
     the runs after it are not started."""
@@ -576,8 +582,7 @@ def test_a_failed_piece_is_reported_and_its_dependents_wait(tmp_path: Path) -> N
 
 def test_a_piece_is_ready_when_every_piece_it_needs_is_done_and_stale_only_if_forced(
         tmp_path: Path) -> None:
-    tiny_study(tmp_path)
-    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}})
+    path = given_study(tmp_path)
     plan = plan_of(path)
     report = plan.pieces[-1]  # the report comes last
     assert report.id.startswith("report")
@@ -595,8 +600,7 @@ def test_a_piece_is_ready_when_every_piece_it_needs_is_done_and_stale_only_if_fo
 def test_work_no_study_recorded_makes_a_piece_stale(tmp_path: Path) -> None:
     """A run folder holding a run's files without an attempt record (a `geodt train` by hand
     into it), or an unfinished attempt of other settings, would be resumed into: stale."""
-    tiny_study(tmp_path)
-    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}})
+    path = given_study(tmp_path)
     run = next(p for p in plan_of(path).pieces if p.id.startswith("train "))
     assert states(path)[run.id] == MISSING
     run.records.folder.mkdir(parents=True)
@@ -743,11 +747,10 @@ def test_kill_9_in_the_middle_then_the_same_command_finishes(tmp_path: Path) -> 
                     reason="Ray is not installed (pip install 'geodt[ray]')")
 def test_ray_backend_runs_the_same_pieces(tmp_path: Path) -> None:
     """The pieces run as Ray tasks (in Ray's worker processes) and record the same way."""
-    tiny_study(tmp_path)
-    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(_complete(tmp_path))}},
-                      scale=["train.steps=20", "train.batch_size=8", "train.log_every=10",
-                             "train.eval_every=10", "train.checkpoint_every=10"],
-                      evaluation={"episodes": 1, "seeds": [0], "envs": 1})
+    path = given_study(tmp_path, scale=["train.steps=20", "train.batch_size=8",
+                                        "train.log_every=10", "train.eval_every=10",
+                                        "train.checkpoint_every=10"],
+                       evaluation={"episodes": 1, "seeds": [0], "envs": 1})
     result = CliRunner().invoke(app, ["study", "run", str(path), "--backend", "ray",
                                       "--jobs", "2"])
     assert result.exit_code == 0, result.output
