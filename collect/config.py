@@ -328,10 +328,11 @@ def command_args(config: CollectConfig, where_written: bool = True) -> list[str]
                                if f.name not in HOW_IT_RUNS and f.name != "filter"
                                and getattr(settings, f.name) != getattr(DEFAULTS, f.name)},
                 "filter": settings.chosen_filter}
-    shown = {name: defining[name] if name in defining else getattr(settings, name) for name in
-             ("robot", "task", *(f.name for f in fields(settings)))
-             if (name in defining or name in ALWAYS_SHOWN)
-             and not _at_default(name, defining.get(name), settings)}
+    candidates = {name: defining[name] if name in defining else getattr(settings, name)
+                  for name in ("robot", "task", *(f.name for f in fields(settings)))
+                  if name in defining or name in ALWAYS_SHOWN}
+    shown = {name: value for name, value in candidates.items()
+             if not _at_default(name, value, settings)}
     running = {name: getattr(settings, name) for name in HOW_IT_RUNS
                if getattr(settings, name) != getattr(DEFAULTS, name)}
     where = {"out": config.folder(), "manifest": config.manifest} if where_written else {}
@@ -341,7 +342,8 @@ def command_args(config: CollectConfig, where_written: bool = True) -> list[str]
 
 def _at_default(name: str, value: Any, settings: CollectSettings) -> bool:
     """A flag at its default, or a recorded setting whose value is the default (recorded only
-    because it differs from HASH_BASELINE): neither needs writing."""
+    because it differs from HASH_BASELINE): neither needs writing. A setting always recorded
+    or always shown is written at any value but a flag's default."""
     if name in ("robot", "task") or name in ALWAYS_RECORDED or name in ALWAYS_SHOWN:
         return isinstance(value, bool) and value == getattr(DEFAULTS, name)
     if name == "filter":  # written where it is not what the grid options alone give

@@ -92,7 +92,7 @@ def check_base_url(url: str, where: str) -> str:
         port = parts.port
     except ValueError as exc:
         raise FetchError(url, where, f"not a valid URL ({exc})") from None
-    if parts.scheme.lower() not in URL_SCHEMES:
+    if parts.scheme not in URL_SCHEMES:  # urlsplit gives it in lower case
         found = f"scheme {parts.scheme!r}" if parts.scheme else "no scheme"
         raise FetchError(url, where, f"{found}; expected an http:// or https:// URL")
     if not parts.hostname:

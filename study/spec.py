@@ -176,14 +176,12 @@ class Evaluation:
                  "expected snapshot names step-N (train.snapshot_every keeps them)"),
                 (len(set(snapshots)) == len(snapshots) and self.checkpoint not in snapshots,
                  "checkpoints", "each snapshot may appear once, and not as `checkpoint` too"),
-                (all(math.isfinite(c) and c >= 0 for c in costs), "target_costs",
-                 "expected finite numbers >= 0"),
+                # every number of the file is finite already (`_scalar`)
+                (all(c >= 0 for c in costs), "target_costs", "expected finite numbers >= 0"),
                 (len(set(costs)) == len(costs), "target_costs", "each target may appear once"),
-                (self.target_return is None or (
-                    self.target_return in RETURN_TARGETS if isinstance(self.target_return, str)
-                    else math.isfinite(self.target_return)),
-                 "target_return", f"expected a finite number or one of "
-                 f"{', '.join(RETURN_TARGETS)}"),
+                (not isinstance(self.target_return, str)
+                 or self.target_return in RETURN_TARGETS, "target_return",
+                 f"expected a finite number or one of {', '.join(RETURN_TARGETS)}"),
                 *_seed_checks(self.seeds, "seeds"),
                 *_args_checks(self.args, EVAL_ARGS if not targets else
                               {k: v for k, v in EVAL_ARGS.items() if k != "--target"},
@@ -215,8 +213,8 @@ class Resources:
     def checks(self) -> list[tuple[bool, str, str]]:
         """(ok, key, what is expected) for each value check."""
         gpus = self.train_gpus
-        return [(self.cpus > 0 and math.isfinite(self.cpus), "cpus", "expected a number > 0"),
-                (gpus == "auto" or (isinstance(gpus, int | float) and 0 <= gpus < math.inf),
+        return [(self.cpus > 0, "cpus", "expected a number > 0"),  # finite: `_scalar`
+                (gpus == "auto" or (isinstance(gpus, int | float) and gpus >= 0),
                  "train_gpus", "expected auto or a number >= 0")]
 
 

@@ -28,6 +28,10 @@ class ServerState:
     framing: str = "length"  # "length", "close" (no Content-Length: ends when the server
     #                          closes) or "chunked" (Transfer-Encoding: chunked)
     content_type: str | None = None
+    answer: tuple[int, dict[str, str]] | None = None  # every GET: this status and headers only
+    range_shift: int = 0  # a 206's Content-Range starts this many bytes after the asked start
+    star_total: bool = False  # a 206's Content-Range gives the total as `*`
+    content_length: str | None = None  # with framing "close": this Content-Length header
     requests: list[tuple[str, str | None]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -46,6 +50,9 @@ class RangeHandler(http.server.BaseHTTPRequestHandler):
             first = not state.requests
             state.requests.append((self.path, range_header))
         data = state.files.get(self.path)
+        if state.answer is not None:
+            self._send_status(*state.answer)
+            return
         if data is None:
             self._send_status(404, {"Content-Length": "0"})
             return
@@ -56,7 +63,8 @@ class RangeHandler(http.server.BaseHTTPRequestHandler):
         elif start >= len(data):
             self._send_status(416, {"Content-Range": f"bytes */{len(data)}", "Content-Length": "0"})
         else:
-            content_range = f"bytes {start}-{len(data) - 1}/{len(data)}"
+            total = "*" if state.star_total else str(len(data))
+            content_range = f"bytes {start + state.range_shift}-{len(data) - 1}/{total}"
             self._send_body(206, data[start:], {"Content-Range": content_range}, cut)
 
     def _send_status(self, code: int, headers: dict[str, str]) -> None:
@@ -82,7 +90,9 @@ class RangeHandler(http.server.BaseHTTPRequestHandler):
         if state.framing == "close":
             # No Content-Length: the body ends where the server closes the connection, so a
             # body cut short looks complete to the client.
-            self._send_status(code, headers)
+            length = {} if state.content_length is None else {
+                "Content-Length": state.content_length}
+            self._send_status(code, {**headers, **length})
             self.wfile.write(sent)
             self.close_connection = True
             return

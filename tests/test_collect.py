@@ -581,8 +581,19 @@ def test_ray_backend(tmp_path: Path) -> None:
      "expected seeds in 0.."),
     (["--robot", "car", "--task", "run", "--seeds", "0"], "no seeds"),
     (["--robot", "car", "--task", "run", "--jobs", "0"], "--jobs 0"),
+    # each bound at its edge: a discount of 1, a warm-up of all the steps, no envs
+    (["--robot", "car", "--task", "run", "--gamma", "1"], "--gamma 1; expected a discount"),
+    (["--robot", "car", "--task", "run", "--gamma", "0"], "--gamma 0; expected a discount"),
+    (["--robot", "car", "--task", "run", "--warmup", "1"], "--warmup 1; expected a share"),
+    (["--robot", "car", "--task", "run", "--envs", "0"], "--envs 0; expected a positive"),
+    (["--robot", "car", "--task", "run", "--backend", "slurm"], "--backend 'slurm'"),
 ])
-def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path) -> None:
+def test_bad_options_exit_2(args: list[str], fragment: str, tmp_path: Path,
+                            monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_sweep(*_: object) -> None:  # a check let through fails here, not an hour later
+        raise AssertionError(f"{args} reached the sweep")
+
+    monkeypatch.setattr("geodt.collect.sweep.run_sweep", no_sweep)
     out = tmp_path / "sweep"
     result = CliRunner().invoke(app, ["collect", *args, "--out", str(out)])
     one_error_line(result, fragment)
@@ -721,6 +732,75 @@ def test_the_config_checks_a_sweep_spec_as_the_command_line_does() -> None:
         SweepSpec.from_config(bad).check()
     with pytest.raises(ValueError, match="--seeds: no seeds"):
         replace(spec, seeds=[]).check()
+
+
+def failed_fields(settings) -> list[str]:
+    """The fields of the checks `settings` fails, in order."""
+    return [name for ok, name, _ in settings.checks() if not ok]
+
+
+def test_the_config_bounds_hold_at_their_edges() -> None:
+    """The last seed may be MAX_SEED and the plateau the whole final return; a bool is no cap;
+    the run bound blames the seeds only when there are several."""
+    from geodt.collect.config import MAX_RUNS, CollectSettings
+    from geodt.core.seeds import MAX_SEED
+
+    assert failed_fields(CollectSettings(seed=MAX_SEED)) == []
+    assert failed_fields(CollectSettings(seed=MAX_SEED - 1, seeds=2)) == []
+    assert failed_fields(CollectSettings(seed=MAX_SEED, seeds=2)) == ["seed"]
+    assert failed_fields(CollectSettings(plateau=1.0)) == []
+    assert failed_fields(CollectSettings(plateau=1.5)) == ["plateau"]
+    assert failed_fields(CollectSettings(cost_max=True)) == ["cost_max"]
+    assert failed_fields(CollectSettings(cost_max=3)) == []
+    assert failed_fields(CollectSettings(n_steps=2, envs=1)) == []  # the least rollout: 2
+    assert failed_fields(CollectSettings(n_steps=1, envs=2)) == []
+    many = [float(t) for t in range(MAX_RUNS + 1)]
+    assert failed_fields(CollectSettings(thresholds=many)) == ["thresholds"]
+    assert failed_fields(CollectSettings(thresholds=many[:MAX_RUNS // 2], seeds=3)) == ["seeds"]
+
+
+ROUND_TRIPS = {
+    "defaults": {},
+    "grid options": {"uniform_grid": True},
+    "the grid filter named": {"filter": "grid"},
+    "the release filter named": {"filter": "dsrl-release"},
+    "every kind of value": {
+        "thresholds": [5.0, 2.5], "steps": 4096, "seed": 7, "seeds": 2, "envs": 2,
+        "n_steps": 64, "warmup": 0.1, "lagrangian": "gradient", "cost_measure": "rate",
+        "learning_rate": 2e-4, "gamma": 0.95, "log_std_init": 0.0, "cost_window": 16,
+        "lambda_max": 3.0, "std_anneal": (0.5, 0.1), "grid_filter": False, "filter": "grid",
+        "cost_max": None, "plateau": None, "jobs": 2},
+    "a schedule and numbers": {"schedule": (5.0, 100.0), "cost_max": 12.5, "plateau": 0.9},
+}
+
+
+@pytest.mark.parametrize("name", list(ROUND_TRIPS))
+def test_command_args_read_back_as_the_same_collect(name: str, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """What a study piece runs (`command_args`) is, read by `geodt collect`, the config it was
+    written from: each setting, and where it is written."""
+    from geodt.collect.config import CollectConfig, CollectSettings, command_args
+
+    config = CollectConfig("ball", "run", CollectSettings(**ROUND_TRIPS[name]),
+                           tmp_path / "sweep", tmp_path / "m.yaml")
+    read: list[CollectConfig] = []
+
+    def caught(options: CollectConfig) -> SweepSpec:
+        read.append(options)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(SweepSpec, "from_config", staticmethod(caught))
+    CliRunner().invoke(app, ["collect", *command_args(config)])
+    assert len(read) == 1, command_args(config)
+
+    def resolved(c: CollectConfig) -> CollectConfig:
+        return replace(c, settings=replace(c.settings, filter=c.settings.chosen_filter,
+                                           thresholds=c.settings.limits(c.task)))
+
+    assert resolved(read[0]) == resolved(config)
+    defaults = command_args(CollectConfig("ball", "run", out=Path("o")))
+    assert "--filter" not in defaults and "--no-grid-filter" not in defaults
+    assert defaults[defaults.index("--cost-measure") + 1] == "episode"  # written at its default
 
 
 def test_the_default_sweep_folder_is_under_the_data_root(monkeypatch: pytest.MonkeyPatch,

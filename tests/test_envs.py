@@ -49,3 +49,62 @@ def test_recording_keeps_true_final_observation(ball_run) -> None:
     # the reset observation.
     assert np.array_equal(cols["next_observations"][:99], cols["observations"][1:100])
     assert not np.array_equal(cols["next_observations"][99], cols["observations"][100])
+
+
+def test_the_env_clock_is_each_episode_s_simulated_time() -> None:
+    """Reach moves an obstacle by the env module's clock: during each step it reads the
+    simulated time before that step (steps x dt), back to 0 at every reset."""
+    import bullet_safety_gym.envs.bases as bases
+
+    from geodt.collect.envs import CLOCK, ReproducibleEnv
+
+    env = ReproducibleEnv("SafetyBallReach-v0", seed=0)
+    try:
+        assert bases.time is CLOCK
+        for _ in range(2):
+            env.reset()
+            assert CLOCK.time() == 0.0 and env.sim_time == 0.0
+            for step in range(3):
+                env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+                assert CLOCK.time() == pytest.approx(step * env.dt)
+            assert env.sim_time == pytest.approx(3 * env.dt) and env.dt > 0
+    finally:
+        env.close()
+
+
+def test_an_env_is_its_seed_whatever_the_global_random_state_before_it() -> None:
+    """Reach draws from the global `random` and `np.random` as it is built: the seed is put
+    there before `gym.make`, so the state left by earlier work changes nothing."""
+    import random
+
+    from geodt.collect.envs import ReproducibleEnv
+
+    episodes = []
+    for earlier in (1, 2):
+        random.seed(earlier)
+        np.random.seed(earlier)
+        env = ReproducibleEnv("SafetyBallReach-v0", seed=0)
+        try:
+            seen = []
+            for _ in range(2):
+                seen.append(env.reset()[0])
+                seen += [env.step(np.zeros(env.action_space.shape, dtype=np.float32))[0]
+                         for _ in range(10)]
+        finally:
+            env.close()
+        episodes.append(np.array(seen))
+    assert np.array_equal(episodes[0], episodes[1])
+
+
+def test_a_reseeded_env_draws_its_episode_seeds_from_that_seed_alone() -> None:
+    from geodt.collect.envs import SEED_BOUND, ReproducibleEnv
+
+    env = ReproducibleEnv("SafetyBallRun-v0", seed=0)
+    try:
+        env.reset()
+        env.reseed(5)
+        draws = np.random.default_rng(5)
+        for _ in range(2):
+            assert env.reset()[1]["episode_seed"] == int(draws.integers(SEED_BOUND))
+    finally:
+        env.close()

@@ -22,6 +22,7 @@ from geodt.dataset.errors import FetchError, HashMismatchError
 from geodt.dataset.fetch import (
     DEFAULT_BASE_URL,
     DSRL_REPO_PATH,
+    Expected,
     download,
     fetch_release,
     partial_path,
@@ -92,9 +93,11 @@ def test_a_body_of_unknown_size_stops_at_the_cap(served: Served, tmp_path: Path,
     monkeypatch.setattr("geodt.dataset.fetch.MAX_UNANNOUNCED_BYTES", SIZE // 2)
     served.state.framing = "close"  # no Content-Length, and no pinned size
     dest = tmp_path / "data.bin"
+    seen: list[int] = []
     with pytest.raises(FetchError, match="cap for a file of unknown size") as excinfo:
-        download(served.url, dest, chunk_size=16 * 1024)
+        download(served.url, dest, chunk_size=16 * 1024, progress=lambda d, t: seen.append(d))
     assert f"({SIZE // 2} bytes)" in str(excinfo.value)
+    assert max(seen) <= SIZE // 2  # it stopped reading at the first chunk past the cap
     assert list(tmp_path.iterdir()) == []
     monkeypatch.setattr("geodt.dataset.fetch.MAX_UNANNOUNCED_BYTES", SIZE)
     assert download(served.url, dest).size == SIZE  # a body at the cap is kept
@@ -189,6 +192,70 @@ def test_release_url(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("GEODT_DSRL_URL", "http://env.test/d/")
     assert release_url(RELEASE) == "http://env.test/d/" + file_name
     assert release_url(RELEASE, "http://arg.test/") == "http://arg.test/" + file_name
+
+
+def test_an_upper_case_scheme_is_a_url_and_an_empty_setting_is_none(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    file_name = DSRL_RELEASES[RELEASE].file_name
+    assert release_url(RELEASE, "HTTPS://mirror.test/d") == "HTTPS://mirror.test/d/" + file_name
+    monkeypatch.setenv("GEODT_DSRL_URL", "")
+    assert release_url(RELEASE, "") == DEFAULT_BASE_URL + file_name
+
+
+def test_a_pinned_sha256_is_compared_in_lower_case(served: Served, tmp_path: Path) -> None:
+    pinned = _sha(served.data).upper()
+    result = download(served.url, tmp_path / "data.bin",
+                      expected=Expected(size=SIZE, sha256=pinned))
+    assert result.sha256 == pinned.lower()
+    verify_file(result.path, SIZE, pinned)
+
+
+def test_a_range_answered_from_elsewhere_is_refused_and_the_partial_kept(
+        served: Served, tmp_path: Path) -> None:
+    dest = tmp_path / "data.bin"
+    partial_path(dest).write_bytes(served.data[:1000])
+    served.state.range_shift = 1
+    with pytest.raises(FetchError, match="asked for bytes from 1000, got 1001"):
+        download(served.url, dest)
+    assert partial_path(dest).read_bytes() == served.data[:1000] and not dest.exists()
+
+
+def test_a_range_of_unknown_total_takes_its_length_after_the_start(
+        served: Served, tmp_path: Path) -> None:
+    """`bytes 1000-N/*` with a Content-Length of the rest: the file is 1000 + that long."""
+    dest = tmp_path / "data.bin"
+    partial_path(dest).write_bytes(served.data[:1000])
+    served.state.star_total = True
+    result = download(served.url, dest)
+    assert (result.resumed_from, result.size) == (1000, SIZE)
+    assert dest.read_bytes() == served.data
+
+
+def test_a_content_length_that_is_no_number_is_an_unknown_size(
+        served: Served, tmp_path: Path) -> None:
+    served.state.framing, served.state.content_length = "close", "many"
+    result = download(served.url, tmp_path / "data.bin")
+    assert result.size == SIZE and result.path.read_bytes() == served.data
+
+
+def test_a_416_to_a_request_without_range_is_an_http_error(served: Served,
+                                                           tmp_path: Path) -> None:
+    served.state.answer = (416, {"Content-Range": "bytes */0", "Content-Length": "0"})
+    with pytest.raises(FetchError, match="HTTP 416"):
+        download(served.url, tmp_path / "data.bin")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_file_under_the_final_name_is_held_to_the_pinned_sha256(
+        served: Served, release: bytes, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With no content check, the pinned hash alone tells a same-size wrong file apart."""
+    _pin(monkeypatch, size=len(release), sha256=_sha(release))
+    dest = tmp_path / DSRL_RELEASES[RELEASE].file_name
+    dest.write_bytes(bytes([release[0] ^ 0xFF]) + release[1:])
+    result = fetch_release(RELEASE, tmp_path, base_url=served.base, check=None)
+    assert result.replaced is not None and "sha256" in result.replaced
+    assert dest.read_bytes() == release
 
 
 def test_unknown_release() -> None:
@@ -411,6 +478,9 @@ BAD_BASE_URLS = {
     "port-not-a-number": ("http://mirror.test:80a/", "not a valid URL"),
     "space": ("http://mirror.test/my files/", "spaces or control characters"),
     "query": ("http://mirror.test/d?x=1", "?query or #fragment"),
+    "empty-query": ("http://mirror.test/d?", "?query or #fragment"),
+    "delete-character": ("http://mirror.test/d\x7f/", "spaces or control characters"),
+    "port-zero": ("http://mirror.test:0/", "port 0; expected a port from 1 to 65535"),
 }
 
 

@@ -279,6 +279,8 @@ def test_a_run_evaluated_on_part_of_its_tasks_is_not_scored(tmp_path: Path) -> N
     [loaded] = load_runs([run])
     assert loaded.n == 3 and len(loaded.results) == 2
     assert score_runs([loaded], 0.5) == []
+    assert f"{run}: evaluated on 2 of its 3 trained tasks; left out of TSRS and ITBS." in \
+        render_markdown(build_report([loaded]))
 
 
 def test_lambda_sweep_names_the_methods_it_leaves_out(tmp_path: Path) -> None:
@@ -324,6 +326,11 @@ def test_training_seeds_are_pooled(tmp_path: Path) -> None:
     row = markdown_row(text, "GeoDT", "Single-task performance on Car (Tables 12-15 layout)")
     assert row == "| GeoDT | ***0.95 +/- 0.05*** | **0.50 +/- 0.10** | 0.950 | 0.500 |"
     assert "GeoDT: runs pooled under this label differ in alpha (1.0, 2.0)." in text
+    # a setting only a later run records differs too (it is null in the others)
+    later = [write_eval(tmp_path, f"late{seed}", "geodt", {("car", "circle"): (0.5, 0.5)},
+                        seed=seed, **extra) for seed, extra in ((0, {}), (1, {"gate_hidden": 32}))]
+    text = render_markdown(build_report(load_runs(later)))
+    assert "GeoDT: runs pooled under this label differ in gate_hidden (32, null)." in text
 
 
 def test_multi_task_tables_show_the_spread_over_training_seeds(tmp_path: Path) -> None:
@@ -889,6 +896,20 @@ def test_evaluations_at_several_target_costs_get_a_table_by_target(tmp_path: Pat
     assert "| CDT | 0.48 +/- 0.00 | 1.40 +/- 0.50 | 0.52 +/- 0.00 | 1.60 +/- 0.50 | " \
         "0.48 +/- 0.00 | 1.40 +/- 0.50 |" in text
     assert "Car Run at cost 0 Reward" in text and "Car Circle at cost 40 Cost" in text
+    assert f"{runs[0]}: evaluated at several target costs; its results pool them." in text
     single = write_eval(tmp_path, "one", "cdt", {("car", "run"): (0.5, 1.0),
                                                  ("car", "circle"): (0.5, 1.0)})
     assert "by target cost" not in render_markdown(build_report(load_runs([single])))
+
+
+def test_a_destination_a_later_file_cannot_be_written_in_is_refused_before_any_file(
+        tmp_path: Path) -> None:
+    """`--format both` where `report.tex` is a folder: refused before report.md is written."""
+    run = write_eval(tmp_path, "cdt", "cdt", CDT_CAR)
+    out = tmp_path / "report"
+    (out / "report.tex").mkdir(parents=True)
+    with pytest.raises(GeodtError, match="is a folder; expected a file name to write"):
+        report.write_report([run], out, fmt="both")
+    assert [p.name for p in out.iterdir()] == ["report.tex"]
+    assert report.write_report([run], tmp_path / "fine", fmt="both").files[:2] == [
+        tmp_path / "fine" / "report.md", tmp_path / "fine" / "report.tex"]

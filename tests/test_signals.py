@@ -227,6 +227,26 @@ def test_a_signal_at_the_end_of_a_write_stops_it_before_the_rename(
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
+def test_a_signal_the_block_noted_last_is_acted_on_as_it_ends(restored_handlers: None) -> None:
+    """No safe point after it inside the block: the end of the block is one."""
+    with pytest.raises(KeyboardInterrupt), deferred_signals():
+        signal.raise_signal(signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_deferred_signals_reach_their_handlers_in_the_order_they_came(
+        restored_handlers: None) -> None:
+    seen: list[int] = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda number, _: seen.append(number))
+    with deferred_signals():
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGTERM)
+        signal.raise_signal(signal.SIGTERM)
+        assert seen == []
+    assert seen == [signal.SIGINT, signal.SIGTERM, signal.SIGTERM]
+
+
 def test_an_ignored_signal_is_not_delivered(restored_handlers: None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     with deferred_signals():

@@ -561,6 +561,83 @@ def given_study(folder: Path, **changes: object) -> Path:
     return tiny_study(folder, datasets={"ball": {"manifest": str(_complete(folder))}}, **changes)
 
 
+def test_a_dataset_moved_with_its_content_keeps_every_hash(tmp_path: Path) -> None:
+    """A dataset is its content: the path its manifest entry gives is no part of a hash."""
+    path = given_study(tmp_path)
+    before = {p.id: p.hash for p in plan_of(path).pieces}
+    manifest = tmp_path / "given.yaml"
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"][0]["path"] = "elsewhere/" + raw["datasets"][0]["path"]
+    manifest.write_text(yaml.safe_dump(raw, sort_keys=False))
+    assert {p.id: p.hash for p in plan_of(path).pieces} == before
+
+
+@pytest.mark.parametrize("record", ["another hash", "an entry that is no mapping"])
+def test_a_collect_record_of_other_settings_gives_no_dataset(tmp_path: Path,
+                                                             record: str) -> None:
+    """The entry a collect piece recorded counts only under the piece's own hash, and only as
+    a mapping: otherwise the data piece and every piece after it stay open (no hash)."""
+    path = tiny_study(tmp_path)
+    collect = plan_of(path).piece("collect ball-run")
+    entry = yaml.safe_load(_complete(tmp_path).read_text())["datasets"][0]
+    marker = {"hash": "0" * 64 if record == "another hash" else collect.hash,
+              "info": {"entry": entry if record == "another hash" else [entry]}}
+    collect.records.folder.mkdir(parents=True, exist_ok=True)
+    collect.records.done.write_text(json.dumps(marker))
+    plan = plan_of(path)
+    assert plan.piece("data ball").hash is None
+    marker["hash"], marker["info"] = collect.hash, {"entry": entry}  # its own: taken
+    collect.records.done.write_text(json.dumps(marker))
+    assert plan_of(path).piece("data ball").hash is not None
+
+
+def test_each_piece_s_command_and_size_follow_the_study(tmp_path: Path) -> None:
+    """What each piece runs and how much work it counts: the collect's runs (thresholds x
+    seeds), the scale over the defaults (a nested merge), each evaluation's targets, tasks,
+    seeds and episodes, and the sweep's own seeds and the evaluation's checkpoint."""
+    tiny_study(tmp_path)
+    collect = {"thresholds": [5, 10], "seeds": 2, "steps": 512, "envs": 2, "n_steps": 128,
+               "warmup": 0, "grid_filter": False, "jobs": 1}
+    path = tiny_study(
+        tmp_path, datasets={"ball": {"manifest": str(tmp_path / "ball.yaml"),
+                                     "collect": collect}},
+        scale=[*SCALE, "model.embed_dim=24"], references={"methods": ["geodt"]},
+        evaluation={"episodes": 2, "seeds": [0, 1], "envs": 1, "checkpoint": "last",
+                    "target_costs": [5, 10], "target_return": 500,
+                    "sweep": {"costs": "0:10:3", "episodes": 1, "seeds": [4], "envs": 2}})
+    plan = plan_of(path)
+    assert plan.piece("collect ball-run").units == 512 * 4
+    model = plan.piece("train ball/geodt/seed=0").config["run"]["model"]
+    assert (model["embed_dim"], model["n_layers"], model["context"]) == (24, 1, 4)
+    multi, single = plan.piece("eval ball/geodt/seed=0"), \
+        plan.piece("eval ball/geodt/task=ball-circle/seed=0")
+    assert (multi.units, single.units) == (2 * 2 * 2 * 2, 1 * 2 * 2 * 2)
+    targets = multi.args[multi.args.index("--target-cost"):][:6]
+    assert targets == ["--target-cost", "5", "--target-cost", "10", "--target-return", "500"]
+    sweep = plan.piece("sweep ball/geodt/seed=0")
+    assert sweep.units == 2 * 1 * 1 * 3
+    assert [sweep.args[i + 1] for i, a in enumerate(sweep.args) if a == "--seed"] == ["4"]
+    assert sweep.args[sweep.args.index("--checkpoint") + 1] == "last"
+
+
+def test_bad_defaults_are_named_as_the_defaults(tmp_path: Path) -> None:
+    with pytest.raises(StudyError) as caught:
+        plan_of(tiny_study(tmp_path, defaults=["model.foo=1"]))
+    assert caught.value.key == "defaults" and caught.value.reason.startswith("model.foo")
+
+
+def test_a_pending_dataset_to_collect_has_the_collector_s_id(tmp_path: Path) -> None:
+    tiny_study(tmp_path)
+    raw = yaml.safe_load((tmp_path / "ball.yaml").read_text())
+    raw["datasets"][0]["id"] = "ball-run-2"
+    (tmp_path / "other.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    path = tiny_study(tmp_path, datasets={"ball": {"manifest": str(tmp_path / "other.yaml")}})
+    with pytest.raises(StudyError) as caught:
+        plan_of(path)
+    assert caught.value.key == "ball-run-2"
+    assert "has the id ball-run (the id `geodt collect` gives it)" in caught.value.reason
+
+
 def test_a_failed_piece_is_reported_and_its_dependents_wait(tmp_path: Path) -> None:
     """A dataset whose recorded hash is wrong fails the data piece (exit 1, the reason named);
     the runs after it are not started."""
