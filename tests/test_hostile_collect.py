@@ -208,6 +208,30 @@ def test_a_long_sweep_draws_a_bar_only_for_each_run_in_progress() -> None:
     assert visible == ["sweep", "r2"]
 
 
+def test_the_bars_count_each_run_up_to_its_total_and_the_sweep_over_all() -> None:
+    """Exactly MAX_BARS runs all have a bar; one more, and runs not in progress get none (not a
+    hidden one); a run past its total counts as its total; the sweep bar sums them."""
+    from rich.console import Console
+
+    from geodt.collect.progress import MAX_BARS, SweepProgress
+
+    def states(count: int) -> list[dict]:
+        steps = [150, 50] + [0] * (count - 2)  # the first run overshot its 100 steps
+        return [{"run_id": f"r{i}", "label": f"r{i}", "total": 100, "timesteps": steps[i]}
+                for i in range(count)]
+
+    # every run: r0 at its total, r1 at 60; past MAX_BARS: r1 alone (r0 is done)
+    for count, first_bars in ((MAX_BARS, [100, 60]), (MAX_BARS + 1, [60])):
+        with SweepProgress(Console(file=open(os.devnull, "w"))) as bars:
+            bars.update(states(count))
+            bars.update([{**s, "timesteps": s["timesteps"] + 10 * (i == 1)}
+                         for i, s in enumerate(states(count))])
+            sweep, *runs = bars.progress.tasks
+        assert len(runs) == (count if count == MAX_BARS else 1), count
+        assert [run.completed for run in runs[:2]] == first_bars
+        assert (sweep.total, sweep.completed) == (100 * count, 100 + 60)
+
+
 def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job starts ignoring it
 

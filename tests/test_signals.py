@@ -8,6 +8,7 @@ several times per test: in h5py's callbacks a KeyboardInterrupt used to be swall
 
 from __future__ import annotations
 
+import os
 import random
 import signal
 import subprocess
@@ -245,6 +246,27 @@ def test_deferred_signals_reach_their_handlers_in_the_order_they_came(
         signal.raise_signal(signal.SIGTERM)
         assert seen == []
     assert seen == [signal.SIGINT, signal.SIGTERM, signal.SIGTERM]
+
+
+def test_a_child_forked_under_sigterm_as_interrupt_ends_by_sigterm(
+        restored_handlers: None) -> None:
+    """The handler acts in the process that installed it; a forked child that set none takes
+    SIGTERM's default action (it ends by the signal), as it would have without the handler."""
+    restore = sigterm_as_interrupt()
+    try:
+        pid = os.fork()
+        if pid == 0:  # the child: end at once whatever happens, with a code that says what
+            try:
+                signal.raise_signal(signal.SIGTERM)
+                os._exit(4)  # it went on
+            except KeyboardInterrupt:
+                os._exit(3)
+            except BaseException:
+                os._exit(5)
+        _, status = os.waitpid(pid, 0)
+    finally:
+        restore()
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGTERM, status
 
 
 def test_an_ignored_signal_is_not_delivered(restored_handlers: None) -> None:
