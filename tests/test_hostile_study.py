@@ -177,8 +177,26 @@ def test_a_same_size_output_is_stale_and_so_is_every_piece_after_it(
                    "(and 3 more stale piece(s))")
     forced = run("run", study, "--force")
     assert forced.exit_code == 0, forced.output
+    assert f"redo (--force) train {RUN} (its outputs changed since it was made)" in forced.output
     assert sorted(fake_commands) == sorted([f"train {RUN}", *downstream()])
     assert all(state == DONE for state, _ in states(study).values())
+
+
+def test_a_piece_made_stale_while_the_study_runs_stops_it(study: Path,
+                                                          fake_commands: list[str],
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run's checkpoint changed while its evaluation runs (another process, say): the next
+    round's plan finds the run stale and the study stops there, naming it."""
+    def eval_and_change_the_run(piece, args: list[str], ctx: RunContext, lock) -> tuple[int, str]:
+        best = study.parent / "runs" / RUN / "best.pt"
+        if piece.key == RUN:
+            best.write_bytes(b"y" * best.stat().st_size)
+        return fake_run(piece, args, ctx, lock)
+
+    monkeypatch.setitem(KINDS, "eval", dataclasses.replace(KINDS["eval"],
+                                                           run=eval_and_change_the_run))
+    one_error_line(run("run", study), f"train {RUN}", "its outputs changed")
+    assert "report report" not in fake_commands
 
 
 def test_a_piece_made_again_makes_the_pieces_after_it_stale(study: Path,
@@ -420,6 +438,26 @@ def test_the_options_a_study_may_add_or_sets_are_the_eval_command_s() -> None:
         annotation = param.type_descriptor.annotation
         value = typing.get_args(annotation)[0] if param.multiple else annotation
         assert not param.is_flag and (str if value is Path else value) is kind, option
+
+
+@pytest.mark.parametrize("jobs, seen_by_each", [("1", (None, True)), ("2", (2, False))])
+def test_pieces_side_by_side_share_the_cores_and_one_alone_is_echoed(
+        study: Path, fake_commands: list[str], monkeypatch: pytest.MonkeyPatch, jobs: str,
+        seen_by_each: tuple[int | None, bool]) -> None:
+    """`--jobs 2` on 4 cores: each command gets 2 BLAS/torch threads and its output goes to its
+    log only; one piece at a time runs with the threads it chooses, its output shown."""
+    seen: list[tuple[int | None, bool]] = []
+
+    def recording(piece, args: list[str], ctx: RunContext, lock) -> tuple[int, str]:
+        seen.append((ctx.threads, ctx.echo))
+        return fake_run(piece, args, ctx, lock)
+
+    monkeypatch.setitem(KINDS, "train", dataclasses.replace(KINDS["train"], run=recording))
+    monkeypatch.setattr("geodt.study.launch.usable_cores", lambda: 4)
+    result = run("run", study, "--jobs", jobs)
+    assert result.exit_code == 0, result.output
+    assert seen == [seen_by_each] * 2  # the two training seeds
+    assert (f"=== make train {RUN}" in result.output) == (jobs == "1")  # a heading when echoed
 
 
 def test_a_command_that_writes_no_result_fails_its_piece(study: Path, fake_commands: list[str],
