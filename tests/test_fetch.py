@@ -253,6 +253,7 @@ def test_a_file_under_the_final_name_is_held_to_the_pinned_sha256(
     _pin(monkeypatch, size=len(release), sha256=_sha(release))
     dest = tmp_path / DSRL_RELEASES[RELEASE].file_name
     dest.write_bytes(bytes([release[0] ^ 0xFF]) + release[1:])
+    assert dest.stat().st_size == len(release) and dest.read_bytes() != release  # only the hash
     result = fetch_release(RELEASE, tmp_path, base_url=served.base, check=None)
     assert result.replaced is not None and "sha256" in result.replaced
     assert dest.read_bytes() == release

@@ -40,21 +40,25 @@ def test_a_training_task_asks_for_the_gpus_set_or_found() -> None:
     assert train_gpus("auto", gpu) == 1.0
 
 
+def eval_piece(folder: Path, state: str, **records: dict) -> SimpleNamespace:
+    """An eval piece of 60 episodes with its records in `folder`: each of `records` (`done`,
+    `attempt`) written as that JSON."""
+    paths = RecordPaths(folder, "eval")
+    paths.folder.mkdir()
+    for name, content in records.items():
+        getattr(paths, name).write_text(json.dumps(content))
+    return SimpleNamespace(kind="eval", state=state, records=paths, units=60)
+
+
 def test_rates_come_from_pieces_done_in_one_attempt_summed_over_them(tmp_path: Path) -> None:
     """Two evaluations of 30 episodes in 10 and 20 s past the start-up: 60 / 30 = 2 episodes a
     second. A resumed piece (its seconds are its last attempt's) and one of 0 s are left out."""
     overhead = KINDS["eval"].overhead
-
-    def done(name: str, **marker: float) -> SimpleNamespace:
-        records = RecordPaths(tmp_path / name, "eval")
-        records.folder.mkdir()
-        records.done.write_text(json.dumps(marker))
-        return SimpleNamespace(kind="eval", state=DONE, records=records)
-
-    pieces = [done("a", seconds=overhead + 10, units=30),
-              done("b", seconds=overhead + 20, units=30),
-              done("resumed", seconds=overhead + 1, units=1000, attempts=2),
-              done("instant", seconds=0, units=1000)]
+    markers = {"a": {"seconds": overhead + 10, "units": 30},
+               "b": {"seconds": overhead + 20, "units": 30},
+               "resumed": {"seconds": overhead + 1, "units": 1000, "attempts": 2},
+               "instant": {"seconds": 0, "units": 1000}}
+    pieces = [eval_piece(tmp_path / name, DONE, done=marker) for name, marker in markers.items()]
     rates, measured = study_rates(SimpleNamespace(pieces=pieces))  # type: ignore[arg-type]
     assert measured == ["eval"] and rates["eval"] == pytest.approx(2.0)
     assert rates["train"] == BUILT_IN_RATES["train"]
@@ -94,18 +98,12 @@ def test_a_running_piece_has_its_elapsed_time_and_what_is_left_of_its_estimate(
     from geodt.study.piece import MISSING, RUNNING
     from geodt.study.status import estimate, study_status
 
-    def piece(name: str, state: str, started: float | None = None) -> SimpleNamespace:
-        records = RecordPaths(tmp_path / name, "eval")
-        records.folder.mkdir()
-        if started is not None:
-            records.attempt.write_text(json.dumps({"started": started}))
-        return SimpleNamespace(kind="eval", state=state, records=records, units=60)
-
-    made = piece("made", DONE)
-    made.records.done.write_text(json.dumps({"seconds": 5.0, "units": 60, "attempts": 2}))
-    pieces = [piece("late", RUNNING, started=0.0), piece("early", RUNNING, started=990.0),
-              piece("waiting", MISSING), SimpleNamespace(kind="fetch", state=MISSING, units=1,
-                                                         records=RecordPaths(tmp_path, "f")),
+    made = eval_piece(tmp_path / "made", DONE, done={"seconds": 5.0, "units": 60, "attempts": 2})
+    pieces = [eval_piece(tmp_path / "late", RUNNING, attempt={"started": 0.0}),
+              eval_piece(tmp_path / "early", RUNNING, attempt={"started": 990.0}),
+              eval_piece(tmp_path / "waiting", MISSING),
+              SimpleNamespace(kind="fetch", state=MISSING, units=1,
+                              records=RecordPaths(tmp_path, "f")),
               made]
     plan = SimpleNamespace(pieces=pieces, counts=lambda: {"running": 2, "missing": 2})
     status = study_status(plan, now=1000.0)  # type: ignore[arg-type]
