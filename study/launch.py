@@ -1,20 +1,24 @@
-"""Launching a study: plan, run what is ready, plan again, until nothing is left to run.
+"""Launching a study: plan, start what is ready, plan again whenever pieces end, until
+nothing runs and nothing is left to start.
 
-Each round runs every ready piece (missing, its inputs known, its dependencies done) through a
-backend: `local` runs them one after another (`--jobs 1`, their output shown) or `--jobs N` at
-a time in a pool of threads, each waiting on its piece's command; `ray` makes each piece one
-Ray task (`ray.remote`) with the CPUs of `resources.cpus` and, for training, the GPUs of
-`resources.train_gpus`. A failed piece is reported at the end; the pieces that need it wait,
-every other piece goes on. Stale pieces stop the study before anything runs, unless `--force`.
+Ready pieces (missing, inputs known, dependencies done) start in the plan's order through a
+backend: `local` runs them one after another (`--jobs 1`, their output shown) or keeps `--jobs
+N` of them running in a pool of threads, each waiting on its piece's command; `ray` submits
+every ready piece as one Ray task (`ray.remote`) with the CPUs of `resources.cpus` and, for
+training, the GPUs of `resources.train_gpus`, and Ray places them as its resources allow. A
+failed piece is reported at the end; the pieces that need it wait, every other piece goes on.
+Stale pieces stop the study before anything runs (and when a new plan finds one), unless
+`--force`.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -82,28 +86,38 @@ def run_study(study: Study, jobs: int = 1, backend: str = "local", force: bool =
                      threads=max(1, usable_cores() // jobs) if jobs > 1 else None)
     run = StudyRun(plan)
     with environment(plan.env):  # the data pieces run in this process
-        _rounds(run, jobs, backend, force, ctx, say)
+        _schedule(run, jobs, backend, force, ctx, say)
     run.seconds = time.time() - started
     return run
 
 
-def _rounds(run: StudyRun, jobs: int, backend: str, force: bool, ctx: RunContext,
-            say: Say) -> None:
-    """Run the ready pieces, plan again, until no piece is ready (each is tried once)."""
+def _schedule(run: StudyRun, jobs: int, backend: str, force: bool, ctx: RunContext,
+              say: Say) -> None:
+    """Keep the launcher's slots full: start ready pieces (in the plan's order) while a slot is
+    free and, each time pieces end, plan again, so that a run's evaluations start as soon as it
+    is trained. Ends when nothing runs and no piece is ready; each piece is tried once."""
     study = run.plan.study
     launcher: LocalLauncher | RayLauncher | None = None  # Ray starts when there is work
     tried: set[str] = set()
     try:
         while True:
             ready = [p for p in run.plan.ready(force) if p.id not in tried]
-            if not ready:
-                return
-            tried.update(p.id for p in ready)
-            if launcher is None:
+            if launcher is None and ready:
                 launcher = RayLauncher(study, jobs) if backend == "ray" else LocalLauncher(jobs)
-            run.results += launcher.run(ready, ctx, say)
+            if launcher is None:
+                return
+            for piece in ready[:launcher.free()]:
+                tried.add(piece.id)
+                launcher.start(piece, ctx, say)
+            if not launcher.busy():
+                return
+            run.results += launcher.wait(say)
             run.plan = make_plan(study)
             refuse_stale(run.plan, force)
+    except KeyboardInterrupt:
+        if launcher is not None:
+            launcher.stop()
+        raise
     finally:
         if launcher is not None:
             launcher.close()
@@ -127,39 +141,51 @@ def outcome(result: PieceResult) -> str:
 
 
 class LocalLauncher:
-    """Pieces in this process's threads, each running its command as a child process."""
+    """Pieces in this process: with one job each runs to its end when started, its output
+    shown; with more, each in a thread of a pool of `jobs`, waiting on its command."""
 
     def __init__(self, jobs: int) -> None:
         self.jobs = jobs
+        self.pool = ThreadPoolExecutor(max_workers=jobs) if jobs > 1 else None
+        self.running: dict[Future[PieceResult], Piece] = {}
+        self.ended: list[PieceResult] = []  # with one job: the piece run by `start`
 
-    def run(self, pieces: list[Piece], ctx: RunContext, say: Say) -> list[PieceResult]:
-        """Run the pieces (in order, or `jobs` at a time); one result per piece."""
-        if self.jobs == 1:
-            results = []
-            for piece in pieces:
-                announce(piece, say, ctx.echo)
-                results.append(execute(piece, ctx))
-                say(outcome(results[-1]))
-            return results
-        with ThreadPoolExecutor(max_workers=self.jobs) as pool:
-            futures = []
-            for piece in pieces:
-                announce(piece, say, False)
-                futures.append(pool.submit(execute, piece, ctx))
-            results = []
-            try:
-                for future in futures:
-                    results.append(future.result())
-                    say(outcome(results[-1]))
-            except KeyboardInterrupt:  # no queued piece starts; the running ones stop
-                for future in futures:
-                    future.cancel()
-                stop_running()
-                raise
-        return results
+    def free(self) -> int:
+        """How many pieces can start now."""
+        return self.jobs - self.busy()
+
+    def busy(self) -> int:
+        """How many pieces were started and not yet handed back by `wait`."""
+        return len(self.running) + len(self.ended)
+
+    def start(self, piece: Piece, ctx: RunContext, say: Say) -> None:
+        """Start the piece (with one job: run it)."""
+        announce(piece, say, ctx.echo)
+        if self.pool is None:
+            self.ended.append(execute(piece, ctx))
+            say(outcome(self.ended[-1]))
+        else:
+            self.running[self.pool.submit(execute, piece, ctx)] = piece
+
+    def wait(self, say: Say) -> list[PieceResult]:
+        """Wait until at least one started piece has ended; the results of those that have."""
+        if self.running:
+            done, _ = wait(self.running, return_when=FIRST_COMPLETED)
+            for future in [f for f in self.running if f in done]:  # in the order started
+                del self.running[future]
+                self.ended.append(future.result())
+                say(outcome(self.ended[-1]))
+        ended, self.ended = self.ended, []
+        return ended
+
+    def stop(self) -> None:
+        """After an interrupt: stop the commands still running."""
+        stop_running()
 
     def close(self) -> None:
-        """Nothing to release."""
+        """Wait for the pool's threads to end."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 class RayLauncher:
@@ -178,23 +204,31 @@ class RayLauncher:
         self.cpus = study.resources.cpus
         self.train_gpus = train_gpus(study.resources.train_gpus, ray)
         self.task = ray.remote(execute)
+        self.running: dict[Any, Piece] = {}
 
-    def run(self, pieces: list[Piece], ctx: RunContext, say: Say) -> list[PieceResult]:
-        """Submit one task per piece, then collect the results in order."""
-        refs = []
-        for piece in pieces:
-            announce(piece, say, False)
-            gpus = self.train_gpus if kind_of(piece).gpus else 0
-            refs.append(self.task.options(num_cpus=self.cpus, num_gpus=gpus).remote(piece, ctx))
+    def free(self) -> int:
+        """No bound: every ready piece is submitted, and Ray queues what its CPUs and GPUs
+        cannot place yet."""
+        return sys.maxsize
+
+    def busy(self) -> int:
+        """How many submitted tasks have not been handed back by `wait`."""
+        return len(self.running)
+
+    def start(self, piece: Piece, ctx: RunContext, say: Say) -> None:
+        """Submit the piece as one task."""
+        announce(piece, say, False)
+        gpus = self.train_gpus if kind_of(piece).gpus else 0
+        ref = self.task.options(num_cpus=self.cpus, num_gpus=gpus).remote(piece, ctx)
+        self.running[ref] = piece
+
+    def wait(self, say: Say) -> list[PieceResult]:
+        """Wait until at least one task has ended; the results of those that have."""
+        done, _ = self.ray.wait(list(self.running), num_returns=1)
         results = []
-        try:
-            for piece, ref in zip(pieces, refs, strict=True):
-                results.append(self._result(piece, ref))
-                say(outcome(results[-1]))
-        except KeyboardInterrupt:
-            for ref in refs:  # each task stops its command as Ctrl-C would
-                self.ray.cancel(ref)
-            raise
+        for ref in [r for r in self.running if r in done]:
+            results.append(self._result(self.running.pop(ref), ref))
+            say(outcome(results[-1]))
         return results
 
     def _result(self, piece: Piece, ref: Any) -> PieceResult:
@@ -203,6 +237,11 @@ class RayLauncher:
         except self.ray.exceptions.RayError as exc:  # the task itself died (worker lost)
             return PieceResult(piece.id, False, exit=1,
                                message=f"Ray task failed: {exc}".splitlines()[0])
+
+    def stop(self) -> None:
+        """After an interrupt: each task stops its command as Ctrl-C would."""
+        for ref in self.running:
+            self.ray.cancel(ref)
 
     def close(self) -> None:
         """Stop the local Ray instance this launcher started."""
