@@ -506,8 +506,9 @@ def _value(kind: Any, value: Any, where: str, path: Path) -> Any:
         if value is None and type(None) in options:
             return None
         others = [o for o in options if o is not type(None)]
-        if len(others) == 1:  # `X | None`: the error is X's own
-            return _value(others[0], value, where, path)
+        fitting = [o for o in others if _fits(o, value)]
+        if len(others) == 1 or len(fitting) == 1:  # the one type it can be: the error is its own
+            return _value((fitting or others)[0], value, where, path)
         for option in others:
             try:
                 return _value(option, value, where, path)
@@ -527,6 +528,16 @@ def _value(kind: Any, value: Any, where: str, path: Path) -> Any:
     if kind is Path:
         return Path(_value(str, value, where, path))
     return _scalar(kind, value, where, path)
+
+
+def _fits(kind: Any, value: Any) -> bool:
+    """Whether `value` has the type of a scalar option of a union (a float takes an integer, no
+    option takes a boolean but bool), so that its refusal (a number not finite) is the reason
+    given, not the union's list of types."""
+    if kind is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    return kind in TYPE_NAMES and isinstance(value, kind) and \
+        (kind is bool or not isinstance(value, bool))
 
 
 def _pair(value: Any, where: str, path: Path) -> tuple[float, float]:
