@@ -116,6 +116,7 @@ def _train_args(piece: Piece) -> list[str]:
 
 
 def _remove_unresumable(piece: Piece) -> None:
+    """A run's files (none of them is one of the piece's records, which stay)."""
     from geodt.train.trainer import RUN_FILES
 
     folder = piece.records.folder
@@ -123,7 +124,7 @@ def _remove_unresumable(piece: Piece) -> None:
         path = folder / name
         if path.is_dir():
             shutil.rmtree(path)
-        elif path.exists() and path.name not in record_names(piece):
+        elif path.exists():
             path.unlink()
 
 
