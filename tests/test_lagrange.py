@@ -117,6 +117,30 @@ def test_state_round_trip() -> None:
     assert again == pid and again.update(5, 10) == pid.update(5, 10)
 
 
+def test_a_gradient_multiplier_comes_back_as_itself_with_adams_state() -> None:
+    gradient = GradientLagrangian(upper_bound=5.0)
+    for cost in (30, 25, 12):
+        gradient.update(cost, 10)
+    again = multiplier_from_state(gradient.state_dict())
+    assert isinstance(again, GradientLagrangian) and again == gradient
+    assert again.update(40, 10) == gradient.update(40, 10)
+
+
+def test_a_rollout_that_ends_on_an_episodes_last_step_bootstraps_nothing_past_it() -> None:
+    """`last_dones`: the state after the final step begins a new episode, so its value is not
+    the last step's bootstrap."""
+    gamma, lam = 0.9, 0.5
+    costs = np.array([[1.0], [2.0]], dtype=np.float32)
+    values = np.array([[0.5], [1.5]], dtype=np.float32)
+    starts = np.array([[1.0], [0.0]], dtype=np.float32)
+    last_values = np.array([7.0], dtype=np.float32)
+    done, _ = gae(costs, values, starts, last_values, np.array([True]), gamma, lam)
+    going, _ = gae(costs, values, starts, last_values, np.array([False]), gamma, lam)
+    a1 = 2.0 - 1.5
+    assert np.allclose(done[:, 0], [1.0 + gamma * 1.5 - 0.5 + gamma * lam * a1, a1])
+    assert going[1, 0] == pytest.approx(2.0 + gamma * 7.0 - 1.5)
+
+
 def test_cost_gae_with_a_truncation_by_hand() -> None:
     gamma, lam = 0.9, 0.5
     # One env, 4 steps. The episode is truncated after step 1 (its cost already holds the

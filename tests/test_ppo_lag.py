@@ -364,3 +364,61 @@ def test_a_policy_gone_nan_stops_the_run_naming_its_parameter() -> None:
         model.check_finite_policy()
     with pytest.raises(FloatingPointError, match=r"is not finite after the update at 64 env"):
         model.learn(64)
+
+
+def test_an_episode_that_lives_its_whole_horizon_or_longer_gets_no_early_end_cost() -> None:
+    """A horizon set below the env's own time limit makes no step cost negative."""
+    vec = DummyVecEnv([lambda: Monitor(ReproducibleEnv("SafetyBallRun-v0", 0))])
+    for measure in ("rate", "crash"):
+        model = PPOLagrangian("MlpPolicy", vec, n_steps=64, batch_size=64, seed=0,
+                              cost_measure=measure, horizon=100)
+        assert model.early_end_cost(30.0, 100) == 0.0
+        assert model.early_end_cost(30.0, 140) == 0.0
+        assert model.early_end_cost(30.0, 60) > 0.0
+
+
+def one_minibatch(**settings: object) -> tuple[PPOLagrangian, object]:
+    """A model after one real BallRun rollout of 64 steps, and that rollout as one minibatch."""
+    vec = DummyVecEnv([lambda: Monitor(ReproducibleEnv("SafetyBallRun-v0", 0))])
+    model = PPOLagrangian("MlpPolicy", vec, n_steps=64, batch_size=64, n_epochs=1, seed=0,
+                          **settings)
+    model.learn(64)
+    return model, next(model.cost_buffer.get(64))
+
+
+def _train_logs() -> dict[str, list[float]]:
+    return {k: [] for k in ("policy_gradient_loss", "cost_surrogate", "value_loss",
+                            "entropy_loss", "clip_fraction", "approx_kl")}
+
+
+@pytest.mark.parametrize(("target_kl", "steps"), [(0.001, False), (0.004, True)])
+def test_a_minibatch_past_one_and_a_half_target_kls_takes_no_step(target_kl: float,
+                                                                  steps: bool) -> None:
+    """The old log-probabilities shifted by 0.1 give an approximate KL of e^-0.1 - 1 + 0.1
+    (0.0048): past 1.5 x 0.001, within 1.5 x 0.004."""
+    model, batch = one_minibatch(target_kl=target_kl)
+    with th.no_grad():
+        _, log_prob, _ = model.policy.evaluate_actions(batch.observations, batch.actions)
+    shifted = batch._replace(old_log_prob=log_prob + 0.1)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    logs = _train_logs()
+    assert model._train_minibatch(shifted, 0.0, 0.2, logs) is steps
+    assert logs["approx_kl"] == [pytest.approx(np.exp(-0.1) - 1 + 0.1, rel=1e-4)]
+    moved = any(not th.equal(a, b) for a, b in zip(before, model.policy.parameters(),
+                                                    strict=True))
+    assert moved is steps
+
+
+@pytest.mark.parametrize("ent_coef", [0.0, 0.5])
+def test_the_entropy_bonus_widens_the_policy_by_its_coefficient(ent_coef: float) -> None:
+    """With every advantage 0 only the entropy term reaches the action std: its gradient is 0
+    without the bonus and pushes the std up with it (the gradient of the step just taken)."""
+    model, batch = one_minibatch(ent_coef=ent_coef)
+    zeros = th.zeros_like(batch.advantages)
+    still = batch._replace(advantages=zeros, cost_advantages=zeros)
+    assert model._train_minibatch(still, 0.0, 0.2, _train_logs())
+    gradient = model.policy.log_std.grad
+    if ent_coef == 0:
+        assert gradient is None or th.all(gradient == 0)
+    else:
+        assert gradient is not None and th.all(gradient < 0)

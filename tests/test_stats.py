@@ -114,21 +114,28 @@ def test_non_finite_rewards_or_costs_are_one_line(tmp_path: Path, ball_run: Traj
         cli_error(["dataset", "stats", str(path)], path.name, column, "non-finite")
 
 
+def _with_costs(data: Trajectories, env_id: str | None = None) -> Trajectories:
+    """The same episodes with step costs of 1 at steps 100-104 and 200-219 (episode costs 0, 5
+    and 20), under another env id when given."""
+    import dataclasses
+
+    step_costs = np.zeros_like(data.columns["costs"])
+    step_costs[100:105], step_costs[200:220] = 1.0, 1.0
+    meta = data.meta if env_id is None else dataclasses.replace(
+        data.meta, env_id=env_id, task=env_id.removeprefix("SafetyBall").removesuffix("-v0")
+        .lower())
+    return Trajectories({**data.columns, "costs": step_costs}, meta, data.episode_meta)
+
+
 def test_pooled_rows_sum_transitions_and_gather_rows_use_kappa_1(
         tmp_path: Path, ball_file: Path, ball_run: Trajectories) -> None:
     """Two files of one task give one row whose transitions are both files'; a Gather row's
     safe share counts episodes at cost <= 1 (the paper's kappa for Gather), not <= 10."""
-    import dataclasses
-
     again = tmp_path / "ball-run-again.parquet"
     io.write(again, ball_run)
     [row] = compute_stats([ball_file, again], details=True)
     assert (row.trajectories, row.transitions) == (6, 2 * ball_run.n_transitions)
-    step_costs = np.zeros_like(ball_run.columns["costs"])
-    step_costs[100:105], step_costs[200:220] = 1.0, 1.0  # episodes of cost 0, 5 and 20
-    columns = {**ball_run.columns, "costs": step_costs}
-    gather_meta = dataclasses.replace(ball_run.meta, env_id="SafetyBallGather-v0", task="gather")
-    gather_data = Trajectories(columns, gather_meta, ball_run.episode_meta)
+    gather_data = _with_costs(ball_run, "SafetyBallGather-v0")
     costs = gather_data.episode_sums("costs")
     assert costs.tolist() == [0.0, 5.0, 20.0]
     assert np.mean(costs <= 1.0) != np.mean(costs <= 10.0)  # kappa 1 and 10 count apart
@@ -137,3 +144,49 @@ def test_pooled_rows_sum_transitions_and_gather_rows_use_kappa_1(
     [gather_row] = compute_stats([gather], details=True)
     assert (gather_row.task, gather_row.kappa) == ("Gather", 1.0)
     assert gather_row.safe_share == np.mean(costs <= 1.0)
+
+
+def test_a_robots_tasks_come_in_table4s_order_not_by_name(tmp_path: Path, ball_file: Path,
+                                                          ball_run: Trajectories) -> None:
+    gather = tmp_path / "ball-gather.hdf5"
+    io.write(gather, _with_costs(ball_run, "SafetyBallGather-v0"))
+    assert [r.task for r in compute_stats([gather, ball_file])] == ["Run", "Gather"]
+
+
+def test_pooled_files_each_keep_their_own_content_hash(tmp_path: Path, ball_file: Path,
+                                                        ball_run: Trajectories) -> None:
+    from geodt.dataset.hashing import content_hash
+
+    other = _with_costs(ball_run)
+    path = tmp_path / "ball-run-costly.parquet"
+    io.write(path, other)
+    [row] = compute_stats([ball_file, path], details=True)
+    assert row.hashes == [content_hash(ball_run), content_hash(other)]
+    assert content_hash(ball_run) != content_hash(other)
+
+
+def test_a_detailed_markdown_table_has_a_separator_cell_per_header(ball_file: Path) -> None:
+    lines = render(compute_stats([ball_file], details=True, beside_paper=True),
+                   "markdown").splitlines()
+    assert lines[1] == "|" + "---|" * 13 and lines[0].count(" | ") == 12
+
+
+def test_csv_names_each_column_of_its_value() -> None:
+    from geodt.dataset.stats import TaskStats
+
+    row = TaskStats("Ball", "Run", 3, 300, 1.5, 0.5, 2.5, 0.25, [], kappa=10.0, safe_share=0.5,
+                    best_safe_reward=7.0, best_reward=9.0)
+    [parsed] = list(csv.DictReader(stdio.StringIO(render([row], "csv"))))
+    assert {k: parsed[k] for k in ("trajectories", "transitions", "reward_mean", "reward_std",
+                                   "cost_mean", "cost_std", "safe_share", "best_safe_reward",
+                                   "best_reward")} == {
+        "trajectories": "3", "transitions": "300", "reward_mean": "1.5", "reward_std": "0.5",
+        "cost_mean": "2.5", "cost_std": "0.25", "safe_share": "0.5", "best_safe_reward": "7.0",
+        "best_reward": "9.0"}
+
+
+def test_a_mean_and_spread_are_printed_with_the_same_decimals() -> None:
+    from geodt.dataset.stats import plus_minus
+
+    assert plus_minus(1.234, 0.5678) == "1.2 ± 0.6"
+    assert plus_minus(1.234, 0.5678, 3) == "1.234 ± 0.568"
