@@ -62,7 +62,7 @@ def test_best_pt_is_the_lowest_eval_nll(tmp_path: Path, car_files) -> None:
 
 def test_rollout_selection_scores_as_geodt_eval(tmp_path: Path, car_files) -> None:
     sections = tiny_sections("cdt", steps=20, eval_every=10, select="rollout",
-                             select_episodes=1)
+                             select_episodes=2)
     manifest = make_manifest(tmp_path, car_files, **sections)
     train_with_overrides(manifest, [], out=tmp_path / "run", rollout_scorer=rollout_values)
     rows = eval_rows(tmp_path / "run")
@@ -70,9 +70,10 @@ def test_rollout_selection_scores_as_geodt_eval(tmp_path: Path, car_files) -> No
     chosen = min(rows, key=lambda r: rollout_key(r["cost"], r["reward"]))
     best = best_of(tmp_path / "run")
     assert best.step == chosen["step"]
-    # the same episodes as geodt eval of best.pt with the selection's seed and one episode
+    # the same episodes as geodt eval of best.pt with the selection's seed and two episodes
+    # (each its own), both scores normalized as geodt eval's (a raw cost differs: kappa 10)
     result = evaluate(load_run(tmp_path / "run", "best"), seeds=[SELECT_SEED_OFFSET],
-                      episodes=1, n_envs=1)
+                      episodes=2, n_envs=2)
     assert result["average"]["normalized_reward"]["mean"] == pytest.approx(chosen["reward"])
     assert result["average"]["normalized_cost"]["mean"] == pytest.approx(chosen["cost"])
 
@@ -116,3 +117,37 @@ def test_selection_episodes_are_apart_from_geodt_evals() -> None:
     eval_seeds = inspect.signature(evaluate).parameters["seeds"].default
     assert tuple(eval_seeds) == (0, 1, 2)
     assert all(SELECT_SEED_OFFSET + seed not in eval_seeds for seed in range(1000))
+
+
+def test_rollout_scores_normalize_each_tasks_episodes_then_average_the_tasks(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Per task: jobs at (r_max, kappa) with the selection's seed, one episode index each, as
+    many envs as episodes; the score is the mean over tasks of each task's mean normalized
+    reward and cost. The rollouts are replaced by fixed outcomes (the episodes of real ones are
+    compared with `geodt eval` above, where a tiny run costs 0)."""
+    from types import SimpleNamespace
+
+    import geodt.evaluate.selection as selection
+    from geodt.evaluate.rollout import Job, Target
+
+    tasks = [SimpleNamespace(entry=SimpleNamespace(reward_range=(0.0, 100.0), kappa=10.0)),
+             SimpleNamespace(entry=SimpleNamespace(reward_range=(50.0, 150.0), kappa=1.0))]
+    outcomes = [[(50.0, 5.0), (100.0, 15.0)], [(100.0, 0.0), (150.0, 4.0)]]
+    calls: list[tuple[list[Job], int]] = []
+
+    def fixed_rollout(policy, data, task, jobs, n_envs, context, prompt_length):
+        calls.append((jobs, n_envs))
+        return [SimpleNamespace(returns=r, cost=c) for r, c in outcomes[tasks.index(task)]]
+
+    monkeypatch.setattr(selection, "rollout", fixed_rollout)
+    monkeypatch.setattr(selection, "Policy", lambda model, device: None)
+    config = SimpleNamespace(train=SimpleNamespace(select_episodes=2, seed=3),
+                             model=SimpleNamespace(context=10), prompt=SimpleNamespace(length=5))
+    trainer = SimpleNamespace(config=config, model=None, device="cpu",
+                              data=SimpleNamespace(tasks=tasks))
+    values = selection.rollout_values(trainer)
+    assert values["reward"] == pytest.approx((0.75 + 0.75) / 2)
+    assert values["cost"] == pytest.approx((1.0 + 2.0) / 2, rel=1e-6)
+    assert calls[0] == ([Job(Target(100.0, 10.0), SELECT_SEED_OFFSET + 3, e) for e in (0, 1)],
+                        2)
+    assert calls[1][0][0].target == Target(150.0, 1.0)

@@ -835,3 +835,49 @@ def test_ray_backend_runs_the_same_pieces(tmp_path: Path) -> None:
     data = read_json(tmp_path / "runs" / "manifests" / "ball.attempt.json")
     assert data["pid"] != os.getpid()  # even the in-process piece ran in a Ray worker
     assert "| GeoDT |" in (tmp_path / "runs" / "report" / "report.md").read_text()
+
+
+def test_the_data_piece_writes_the_familys_manifest_and_one_per_dataset(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With single-task references: the family's manifest holds every dataset in its order and
+    the family's sections, and each dataset gets a manifest of its own with the same sections."""
+    from geodt.study.data import make_data
+
+    piece = plan_of(given_study(tmp_path, references={"methods": ["geodt"]})).piece("data ball")
+    monkeypatch.setenv("GEODT_DATA", str(tmp_path / "data"))
+    lines: list[str] = []
+    make_data(piece, lines.append)
+    whole = yaml.safe_load(Path(piece.extra["manifest"]).read_text())
+    assert [d["id"] for d in whole["datasets"]] == ["ball-run", "ball-circle"]
+    assert whole["prompt"] == {"length": 3}
+    for dataset in ("ball-run", "ball-circle"):
+        single = yaml.safe_load((Path(piece.extra["singles"]) / f"{dataset}.yaml").read_text())
+        assert [d["id"] for d in single["datasets"]] == [dataset]
+        assert single["prompt"] == {"length": 3}
+    assert lines[0].startswith("ball-run: ") and " ok (hdf5, 2 episodes" in lines[0]
+    assert lines[-1].startswith("Dataset statistics (Table 4 layout)\n| Domain | Task |")
+
+
+def test_a_dataset_with_a_validation_error_stops_the_data_piece_before_any_manifest(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A negative step cost (its hashes recorded, so only validation can find it) is refused
+    with the check's name; no manifest is written."""
+    from geodt.dataset.model import Trajectories
+    from geodt.study.data import make_data
+
+    path = given_study(tmp_path)
+    data = tmp_path / "data"
+    circle = record_random_episodes("SafetyBallCircle-v0", 2, seed=1)
+    costs = circle.columns["costs"].copy()
+    costs[5] = -1.0
+    io.write(data / "ball-circle.hdf5",
+             Trajectories({**circle.columns, "costs": costs}, circle.meta, circle.episode_meta))
+    monkeypatch.setenv("GEODT_DATA", str(data))
+    manifest = tmp_path / "given.yaml"
+    raw = yaml.safe_load(manifest.read_text())
+    raw["datasets"][1] = entry_for_file(data / "ball-circle.hdf5", "ball-circle").to_dict()
+    manifest.write_text(yaml.safe_dump(raw, sort_keys=False))
+    piece = plan_of(path).piece("data ball")
+    with pytest.raises(StudyError, match="costs: negative-cost: negative costs"):
+        make_data(piece, lambda line: None)
+    assert not Path(piece.extra["manifest"]).exists()
