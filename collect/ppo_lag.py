@@ -113,7 +113,15 @@ def lagrangian_policy_loss(log_ratio: th.Tensor, reward_advantages: th.Tensor,
     return loss, cost_surrogate
 
 
-# What an episode counts as in lambda's update: its cost, or its cost per step x the time limit.
+# What each PPO minibatch step logs (the means go to SB3's logger as train/<name>).
+TRAIN_LOGS = ("policy_gradient_loss", "cost_surrogate", "value_loss", "entropy_loss",
+              "clip_fraction", "approx_kl")
+
+
+def empty_train_logs() -> dict[str, list[float]]:
+    """The per-minibatch values `_train_minibatch` appends to, before the first."""
+    return {name: [] for name in TRAIN_LOGS}
+
 
 class CostRolloutSamples(NamedTuple):
     """SB3's minibatch fields plus the cost advantages of the same steps."""
@@ -323,9 +331,7 @@ class PPOLagrangian(PPO):
         progress_remaining = self._current_progress_remaining
         clip_range = float(self.clip_range(progress_remaining))  # type: ignore[operator]
         lam = float(self.multiplier.value)
-        logs: dict[str, list[float]] = {k: [] for k in (
-            "policy_gradient_loss", "cost_surrogate", "value_loss", "entropy_loss",
-            "clip_fraction", "approx_kl")}
+        logs = empty_train_logs()
         stop = False
         for _ in range(self.n_epochs):
             for batch in self.cost_buffer.get(self.batch_size):

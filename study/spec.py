@@ -531,13 +531,17 @@ def _value(kind: Any, value: Any, where: str, path: Path) -> Any:
 
 
 def _fits(kind: Any, value: Any) -> bool:
-    """Whether `value` has the type of a scalar option of a union (a float takes an integer, no
-    option takes a boolean but bool), so that its refusal (a number not finite) is the reason
-    given, not the union's list of types."""
+    """Whether `value` has the type of a scalar option of a union, so that its refusal (a
+    number not finite) is the reason given, not the union's list of types."""
+    return kind in TYPE_NAMES and _has_type(kind, value)
+
+
+def _has_type(kind: type, value: Any) -> bool:
+    """Whether `value` reads as the scalar type `kind`: a float takes an integer, and only bool
+    takes a boolean."""
     if kind is float:
         return isinstance(value, int | float) and not isinstance(value, bool)
-    return kind in TYPE_NAMES and isinstance(value, kind) and \
-        (kind is bool or not isinstance(value, bool))
+    return isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
 
 
 def _pair(value: Any, where: str, path: Path) -> tuple[float, float]:
@@ -556,13 +560,13 @@ def _pair(value: Any, where: str, path: Path) -> tuple[float, float]:
 
 
 def _scalar(kind: type, value: Any, where: str, path: Path) -> Any:
-    if kind is float and isinstance(value, int | float) and not isinstance(value, bool):
-        if not math.isfinite(value):
-            raise StudyError(path, where, f"expected a finite number, got {value}")
-        return float(value)
-    if isinstance(value, kind) and (kind is bool or not isinstance(value, bool)):
+    if not _has_type(kind, value):
+        raise StudyError(path, where, f"expected {_type_name(kind)}, got {described(value)}")
+    if kind is not float:
         return value
-    raise StudyError(path, where, f"expected {_type_name(kind)}, got {described(value)}")
+    if not math.isfinite(value):
+        raise StudyError(path, where, f"expected a finite number, got {value}")
+    return float(value)
 
 
 def _type_name(kind: Any) -> str:
