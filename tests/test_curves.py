@@ -83,6 +83,8 @@ def test_episodes_stored_out_of_order_are_read_in_the_order_they_ended(
     marked = Trajectories(data.columns, data.meta, meta)
     backwards = concatenate([marked.select_episodes(i, i + 1)
                              for i in reversed(range(marked.n_episodes))])
+    stored = backwards.episode_meta["timestep"]
+    assert list(stored) != sorted(stored)  # the file's own order is not the order they ended
     path = tmp_path / "backwards.hdf5"
     io.write(path, backwards)
     runs = read_runs(path)

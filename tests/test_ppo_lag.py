@@ -17,6 +17,7 @@ from geodt.collect.lagrange import PIDLagrangian
 from geodt.collect.ppo_lag import (
     CostRolloutBuffer,
     PPOLagrangian,
+    empty_train_logs,
     lagrangian_policy_loss,
     standardise,
 )
@@ -386,11 +387,6 @@ def one_minibatch(**settings: object) -> tuple[PPOLagrangian, object]:
     return model, next(model.cost_buffer.get(64))
 
 
-def _train_logs() -> dict[str, list[float]]:
-    return {k: [] for k in ("policy_gradient_loss", "cost_surrogate", "value_loss",
-                            "entropy_loss", "clip_fraction", "approx_kl")}
-
-
 @pytest.mark.parametrize(("target_kl", "steps"), [(0.001, False), (0.004, True)])
 def test_a_minibatch_past_one_and_a_half_target_kls_takes_no_step(target_kl: float,
                                                                   steps: bool) -> None:
@@ -401,7 +397,7 @@ def test_a_minibatch_past_one_and_a_half_target_kls_takes_no_step(target_kl: flo
         _, log_prob, _ = model.policy.evaluate_actions(batch.observations, batch.actions)
     shifted = batch._replace(old_log_prob=log_prob + 0.1)
     before = [p.detach().clone() for p in model.policy.parameters()]
-    logs = _train_logs()
+    logs = empty_train_logs()
     assert model._train_minibatch(shifted, 0.0, 0.2, logs) is steps
     assert logs["approx_kl"] == [pytest.approx(np.exp(-0.1) - 1 + 0.1, rel=1e-4)]
     moved = any(not th.equal(a, b) for a, b in zip(before, model.policy.parameters(),
@@ -416,7 +412,7 @@ def test_the_entropy_bonus_widens_the_policy_by_its_coefficient(ent_coef: float)
     model, batch = one_minibatch(ent_coef=ent_coef)
     zeros = th.zeros_like(batch.advantages)
     still = batch._replace(advantages=zeros, cost_advantages=zeros)
-    assert model._train_minibatch(still, 0.0, 0.2, _train_logs())
+    assert model._train_minibatch(still, 0.0, 0.2, empty_train_logs())
     gradient = model.policy.log_std.grad
     if ent_coef == 0:
         assert gradient is None or th.all(gradient == 0)

@@ -119,11 +119,12 @@ def _with_costs(data: Trajectories, env_id: str | None = None) -> Trajectories:
     and 20), under another env id when given."""
     import dataclasses
 
+    from geodt.dataset.envs import parse_env_id
+
     step_costs = np.zeros_like(data.columns["costs"])
     step_costs[100:105], step_costs[200:220] = 1.0, 1.0
     meta = data.meta if env_id is None else dataclasses.replace(
-        data.meta, env_id=env_id, task=env_id.removeprefix("SafetyBall").removesuffix("-v0")
-        .lower())
+        data.meta, env_id=env_id, task=parse_env_id(env_id)[1])
     return Trajectories({**data.columns, "costs": step_costs}, meta, data.episode_meta)
 
 
@@ -150,6 +151,7 @@ def test_a_robots_tasks_come_in_table4s_order_not_by_name(tmp_path: Path, ball_f
                                                           ball_run: Trajectories) -> None:
     gather = tmp_path / "ball-gather.hdf5"
     io.write(gather, _with_costs(ball_run, "SafetyBallGather-v0"))
+    assert sorted(["Run", "Gather"]) == ["Gather", "Run"]  # by name they would come the other way
     assert [r.task for r in compute_stats([gather, ball_file])] == ["Run", "Gather"]
 
 

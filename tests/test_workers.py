@@ -41,15 +41,14 @@ def test_an_environment_block_puts_back_what_was_there_and_removes_what_was_not(
     assert os.environ["GEODT_TEST_KEPT"] == "before" and "GEODT_TEST_NEW" not in os.environ
 
 
-def _signalled(sent: int | None) -> tuple[bool, bool, bool]:
-    """In a fresh worker: (flag after `sent`, the worker still alive after SIGINT, the flag
-    when the next job starts)."""
+def _signalled(sent: int | None) -> tuple[bool, bool]:
+    """In a fresh worker that has just been sent SIGINT (it lives on: the owner does the
+    stopping): (the flag after `sent`, the flag when the next job starts)."""
     init_stoppable_worker()
-    os.kill(os.getpid(), signal.SIGINT)  # ignored: the owner does the stopping
+    os.kill(os.getpid(), signal.SIGINT)
     if sent is not None:
         os.kill(os.getpid(), sent)
-    flag = stop_requested()
-    return flag, True, run_stoppable(stop_requested)
+    return stop_requested(), run_stoppable(stop_requested)
 
 
 def _in_worker(sent: int | None, queue: multiprocessing.Queue) -> None:
@@ -67,9 +66,9 @@ def test_a_stoppable_worker_ignores_ctrl_c_and_raises_its_flag_on_stop_or_sigter
         process.start()
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGTERM,))
-    flag, alive, next_job = queue.get(timeout=30)
+    flag, next_job = queue.get(timeout=30)
     process.join(timeout=30)
-    assert process.exitcode == 0 and alive
+    assert process.exitcode == 0  # SIGINT did not end it
     assert flag is (sent is not None)
     assert next_job is False  # a new job starts with the flag down
     assert workers.stop_requested() is False  # this process's own flag is untouched
